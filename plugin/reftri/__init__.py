@@ -1,0 +1,46 @@
+"""reftri: the reference-triangle method of Fu & Dafalias for DEM granular simulations.
+
+Random, overlapping reference triangles (tetrahedra in 3D) attached to particle
+centres each give a velocity gradient L, its rate of deformation D and spin W,
+and the maximum local shear flow rate and direction; statistics over many such
+queries measure the deformation of any region (see method.md).
+
+Public interface: `velocity_gradient`, `velocity_gradient_from_positions`,
+`shear_flow`, `sample_simplices`, `delaunay_simplices`; the pipeline is
+`Frame` -> `Tracker`. Importing this package never imports vtk or pyvista.
+"""
+__version__ = "0.1.0"
+
+from .frame import Frame, FrameError
+from .kinematics import (
+    FLAG_DEGENERATE,
+    FLAG_FLIPPED,
+    FLAG_MISSING,
+    FLAG_OK,
+    SimplexFields,
+    principal_rates,
+    rate_of_deformation,
+    shear_flow,
+    shear_flow_2d,
+    shear_flow_3d,
+    simplex_fields,
+    simplex_fields_from_positions,
+    simplex_quality,
+    spin,
+    trace,
+    velocity_gradient,
+    velocity_gradient_from_positions,
+)
+from .regions import Box, ParticlePolygon, Polygon
+from .sampling import delaunay_simplices, rattler_mask, sample_simplices
+from .stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
+from .tracker import Tracker, TrackerConfig
+
+__all__ = [
+    "__version__", "Frame", "FrameError", "FLAG_OK", "FLAG_FLIPPED", "FLAG_DEGENERATE", "FLAG_MISSING",
+    "SimplexFields", "principal_rates", "rate_of_deformation", "shear_flow", "shear_flow_2d", "shear_flow_3d",
+    "simplex_fields", "simplex_fields_from_positions", "simplex_quality", "spin", "trace", "velocity_gradient",
+    "velocity_gradient_from_positions", "Box", "ParticlePolygon", "Polygon", "delaunay_simplices",
+    "rattler_mask", "sample_simplices", "adaptive_sample", "bootstrap_ci", "conjugate_direction_means",
+    "direction_histogram", "summarize", "Tracker", "TrackerConfig",
+]

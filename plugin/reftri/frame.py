@@ -1,0 +1,164 @@
+"""The one data type every simulator adapter produces: a `Frame`.
+
+A frame is the state of the particles at one instant: ids, positions, velocities
+(optional: dump files may carry positions only), radii, time and step number.
+Everything downstream (sampling, kinematics, statistics, output) reads frames
+only, so whatever works for one simulator works for all.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional
+
+import numpy as np
+
+
+class FrameError(ValueError):
+    """Bad particle data; the message names the source and the particle ids."""
+
+
+def nonfinite_rows(a: np.ndarray) -> np.ndarray:
+    """Indices of rows of `a` holding NaN or infinite entries."""
+    a = np.asarray(a)
+    bad = ~np.isfinite(a)
+    if bad.ndim > 1:
+        bad = bad.reshape(bad.shape[0], -1).any(axis=1)
+    return np.flatnonzero(bad)
+
+
+def _describe(indices: np.ndarray, ids: Optional[np.ndarray], limit: int = 10) -> str:
+    shown = indices[:limit]
+    if ids is not None:
+        text = ", ".join(f"id {int(ids[i])} (index {int(i)})" for i in shown)
+    else:
+        text = ", ".join(f"index {int(i)}" for i in shown)
+    more = len(indices) - len(shown)
+    return text + (f" and {more} more" if more > 0 else "")
+
+
+@dataclass
+class Frame:
+    """Particle state at one instant (the design's `Frame`).
+
+    Attributes
+    ----------
+    ids : (N,) int64, unique particle ids (the simulator's own: YADE body ids,
+        LIGGGHTS atom ids); simplices that persist across frames store these.
+    x : (N, d) float64 positions, d = 2 or 3 (unwrapped across periodic cells).
+    v : (N, d) float64 velocities, or None for position-only sources.
+    radii : (N,) float64 radii.
+    time : simulation time.
+    step : simulator step (iteration) number.
+    source : where the frame came from, used in error messages (file name...).
+    extra : per-particle or scalar extras (e.g. ``coordination``) and boundary
+        quantities (e.g. ``H``, ``v_bc``) that are passed through to statistics.
+    """
+
+    ids: np.ndarray
+    x: np.ndarray
+    v: Optional[np.ndarray]
+    radii: np.ndarray
+    time: float = 0.0
+    step: int = 0
+    source: str = ""
+    extra: Dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
+        self.x = np.asarray(self.x, dtype=np.float64)
+        if self.v is not None:
+            self.v = np.asarray(self.v, dtype=np.float64)
+        self.radii = np.asarray(self.radii, dtype=np.float64).reshape(-1)
+        self.check()
+
+    # ------------------------------------------------------------------ checks
+    def _where(self) -> str:
+        return f" in {self.source}" if self.source else ""
+
+    def check(self) -> None:
+        """Raise `FrameError` naming the offending particles on bad data."""
+        n = self.ids.shape[0]
+        if self.x.ndim != 2 or self.x.shape[1] not in (2, 3):
+            raise FrameError(f"positions must have shape (N, 2) or (N, 3), got {self.x.shape}{self._where()}")
+        if self.x.shape[0] != n:
+            raise FrameError(f"{n} ids but {self.x.shape[0]} positions{self._where()}")
+        if self.v is not None and self.v.shape != self.x.shape:
+            raise FrameError(f"velocities have shape {self.v.shape}, positions {self.x.shape}{self._where()}")
+        if self.radii.shape[0] != n:
+            raise FrameError(f"{n} ids but {self.radii.shape[0]} radii{self._where()}")
+        order = np.argsort(self.ids, kind="stable")
+        sorted_ids = self.ids[order]
+        dup = np.flatnonzero(sorted_ids[1:] == sorted_ids[:-1])
+        if dup.size:
+            dup_ids = np.unique(sorted_ids[dup])
+            raise FrameError(
+                f"duplicate particle ids{self._where()}: " + ", ".join(str(int(i)) for i in dup_ids[:10])
+            )
+        for name, arr in (("position", self.x), ("velocity", self.v), ("radius", self.radii)):
+            if arr is None:
+                continue
+            bad = nonfinite_rows(arr)
+            if bad.size:
+                raise FrameError(f"non-finite {name}{self._where()} for particle " + _describe(bad, self.ids))
+        bad = np.flatnonzero(self.radii <= 0)
+        if bad.size:
+            raise FrameError(f"non-positive radius{self._where()} for particle " + _describe(bad, self.ids))
+
+    # -------------------------------------------------------------- properties
+    @property
+    def dim(self) -> int:
+        """Spatial dimension d (2 or 3)."""
+        return int(self.x.shape[1])
+
+    @property
+    def n(self) -> int:
+        """Number of particles."""
+        return int(self.ids.shape[0])
+
+    def index_of(self, ids: np.ndarray) -> np.ndarray:
+        """Row indices of the given particle ids in this frame; -1 where absent.
+
+        Works on any shape of `ids` (e.g. (M, d+1) simplices given by ids).
+        """
+        ids = np.asarray(ids, dtype=np.int64)
+        order = np.argsort(self.ids, kind="stable")
+        sorted_ids = self.ids[order]
+        pos = np.searchsorted(sorted_ids, ids)
+        pos_clipped = np.minimum(pos, max(len(sorted_ids) - 1, 0))
+        if len(sorted_ids) == 0:
+            return np.full(ids.shape, -1, dtype=np.int64)
+        found = sorted_ids[pos_clipped] == ids
+        return np.where(found, order[pos_clipped], -1).astype(np.int64)
+
+    def subset(self, mask: np.ndarray) -> "Frame":
+        """A frame with only the particles where `mask` is True."""
+        mask = np.asarray(mask)
+        extra = {
+            k: (val[mask] if isinstance(val, np.ndarray) and val.shape[:1] == (self.n,) else val)
+            for k, val in self.extra.items()
+        }
+        return Frame(
+            ids=self.ids[mask],
+            x=self.x[mask],
+            v=None if self.v is None else self.v[mask],
+            radii=self.radii[mask],
+            time=self.time,
+            step=self.step,
+            source=self.source,
+            extra=extra,
+        )
+
+    def as_2d(self) -> "Frame":
+        """Drop z: for quasi-2D scenes (one layer of spheres, z and vz fixed)."""
+        if self.dim == 2:
+            return self
+        return Frame(
+            ids=self.ids,
+            x=self.x[:, :2],
+            v=None if self.v is None else self.v[:, :2],
+            radii=self.radii,
+            time=self.time,
+            step=self.step,
+            source=self.source,
+            extra=dict(self.extra),
+        )

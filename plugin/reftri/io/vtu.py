@@ -1,0 +1,211 @@
+"""VTU/PVD series and CSV statistics, written atomically with meshio (no vtk import: runs inside YADE).
+
+Every file is written to a temporary name in the same folder and renamed
+(`os.replace`, atomic on POSIX), so an interrupted run never leaves a truncated
+file and the `.pvd` collection always lists only complete steps.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import os
+from pathlib import Path
+from typing import Dict, List, Mapping, Optional, Sequence
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+CELL_TYPES = {2: "triangle", 3: "tetra"}
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write `data` to `path` through a temporary file and an atomic rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+    os.replace(tmp, path)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def pad3(a: np.ndarray) -> np.ndarray:
+    """(N, 2) vectors -> (N, 3) with z = 0; (N, 3) unchanged."""
+    a = np.asarray(a, dtype=float)
+    if a.ndim == 2 and a.shape[1] == 2:
+        return np.column_stack([a, np.zeros(a.shape[0])])
+    return a
+
+
+def tensor9(T: np.ndarray) -> np.ndarray:
+    """(M, d, d) tensors -> (M, 9) row-major full 3x3 tensors (2D padded with zeros), as ParaView expects."""
+    T = np.asarray(T, dtype=float)
+    M, d = T.shape[0], T.shape[-1]
+    if d == 3:
+        return T.reshape(M, 9).copy()
+    out = np.zeros((M, 3, 3))
+    out[:, :2, :2] = T
+    return out.reshape(M, 9)
+
+
+def _prepare(name: str, a: np.ndarray, n: int, kind: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.shape[0] != n:
+        raise ValueError(f"{kind} array {name!r} has {a.shape[0]} rows, expected {n}")
+    if a.ndim == 3:
+        a = tensor9(a)
+    elif a.ndim == 2 and a.shape[1] == 2:
+        a = pad3(a)
+    if a.dtype == bool:
+        a = a.astype(np.int8)
+    return np.ascontiguousarray(a)
+
+
+def write_vtu(
+    path: Path,
+    points: np.ndarray,
+    simplices: np.ndarray,
+    point_data: Mapping[str, np.ndarray],
+    cell_data: Mapping[str, np.ndarray],
+    *,
+    compression: Optional[str] = None,
+) -> None:
+    """One VTU: particles as points (with point data), simplices as triangle/tetra cells (with cell data).
+
+    (M, d, d) arrays are written as full 9-component tensors, (N, 2) vectors padded to 3.
+    """
+    import meshio  # imported here: the package imports without it
+
+    pts = pad3(points)
+    s = np.asarray(simplices, dtype=np.int64)
+    d = s.shape[1] - 1 if s.size else (2 if np.asarray(points).shape[1] == 2 else 3)
+    cell_type = CELL_TYPES[d]
+    pd = {k: _prepare(k, v, pts.shape[0], "point") for k, v in point_data.items()}
+    cd = {k: [_prepare(k, v, s.shape[0], "cell")] for k, v in cell_data.items()}
+    mesh = meshio.Mesh(pts, [(cell_type, s.reshape(-1, d + 1))], point_data=pd, cell_data=cd)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    meshio.write(str(tmp), mesh, file_format="vtu", compression=compression)
+    os.replace(tmp, path)
+
+
+def pvd_text(entries: Sequence[tuple]) -> str:
+    """A ParaView collection listing (time, relative file name) entries."""
+    lines = [
+        '<?xml version="1.0"?>',
+        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+        "  <Collection>",
+    ]
+    for t, fname in entries:
+        lines.append(f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(str(fname))}/>')
+    lines += ["  </Collection>", "</VTKFile>", ""]
+    return "\n".join(lines)
+
+
+def read_pvd(path: Path) -> List[tuple]:
+    """(time, absolute path) entries of a .pvd collection."""
+    import xml.etree.ElementTree as ET
+
+    path = Path(path)
+    root = ET.parse(path).getroot()
+    out = []
+    for ds in root.iter("DataSet"):
+        out.append((float(ds.get("timestep")), path.parent / ds.get("file")))
+    return out
+
+
+class SeriesWriter:
+    """A VTU/PVD time series in one folder: `<name>_<step>.vtu` files and `<name>.pvd`.
+
+    `write(time, step, ...)` writes the VTU atomically and then rewrites the PVD
+    atomically, so the collection only ever lists complete files. Re-opening an
+    existing folder with `resume=True` keeps its entries.
+    """
+
+    def __init__(self, out: Path, name: str = "reftri", *, compression: Optional[str] = None, resume: bool = False):
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        self.name = name
+        self.compression = compression
+        self.entries: List[tuple] = []
+        if resume and self.pvd_path.exists():
+            self.entries = [(t, p.name) for t, p in read_pvd(self.pvd_path)]
+
+    @property
+    def pvd_path(self) -> Path:
+        return self.out / f"{self.name}.pvd"
+
+    def write(self, time: float, step: int, points, simplices, point_data, cell_data) -> Path:
+        fname = f"{self.name}_{int(step):09d}.vtu"
+        write_vtu(self.out / fname, points, simplices, point_data, cell_data, compression=self.compression)
+        self.entries = [e for e in self.entries if e[1] != fname] + [(time, fname)]
+        atomic_write_text(self.pvd_path, pvd_text(self.entries))
+        return self.out / fname
+
+
+class CsvTable:
+    """Per-step statistics as CSV, rewritten atomically after each row (columns may grow)."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.rows: List[Dict[str, object]] = []
+        self.columns: List[str] = []
+
+    def append(self, row: Mapping[str, object]) -> None:
+        self.rows.append(dict(row))
+        for k in row:
+            if k not in self.columns:
+                self.columns.append(k)
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=self.columns, restval="", lineterminator="\n")
+        w.writeheader()
+        for r in self.rows:
+            w.writerow({k: _fmt(v) for k, v in r.items()})
+        atomic_write_text(self.path, buf.getvalue())
+
+
+def _fmt(v):
+    if isinstance(v, (float, np.floating)):
+        return repr(float(v)) if math.isfinite(v) else ("nan" if math.isnan(v) else str(float(v)))
+    if isinstance(v, np.integer):
+        return int(v)
+    return v
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomic JSON (NaN written as null)."""
+
+    def clean(o):
+        if isinstance(o, dict):
+            return {str(k): clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, (np.floating, float)):
+            return float(o) if math.isfinite(o) else None
+        if isinstance(o, np.integer):
+            return int(o)
+        if isinstance(o, np.ndarray):
+            return clean(o.tolist())
+        return o
+
+    atomic_write_text(Path(path), json.dumps(clean(obj), indent=2) + "\n")
+
+
+def read_csv(path: Path) -> Dict[str, np.ndarray]:
+    """A statistics CSV as columns (numbers where they parse)."""
+    with open(path, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    cols: Dict[str, np.ndarray] = {}
+    if not rows:
+        return cols
+    for k in rows[0].keys():
+        vals = [r.get(k, "") for r in rows]
+        try:
+            cols[k] = np.array([float(v) if v not in ("", None) else np.nan for v in vals])
+        except ValueError:
+            cols[k] = np.array(vals, dtype=object)
+    return cols

@@ -1,0 +1,234 @@
+"""Choosing reference simplices (method.md sec. 5).
+
+`sample_simplices` places random, randomly oriented regular simplices of the
+requested edge length and snaps their vertices to nearby eligible particles
+(large ones preferred, rattlers excluded), rejecting poor, duplicate and
+out-of-region results. `delaunay_simplices` is the smallest-possible baseline.
+"""
+from __future__ import annotations
+
+import warnings
+from typing import Optional, Union
+
+import numpy as np
+from scipy.spatial import Delaunay, cKDTree
+
+from .kinematics import simplex_quality
+
+SeedLike = Union[None, int, np.random.Generator]
+
+
+def rattler_mask(coordination: np.ndarray, dim: int, min_contacts: Optional[int] = None) -> np.ndarray:
+    """True for rattlers: particles with fewer than `min_contacts` contacts (default d, i.e. 2 in 2D, 3 in 3D).
+
+    Rattlers move fast inside voids and give gradients 10-100x the rest (method.md sec. 5).
+    """
+    c = np.asarray(coordination)
+    return c < (dim if min_contacts is None else min_contacts)
+
+
+def _regular_simplex(d: int, edge: float) -> np.ndarray:
+    """Vertices (d+1, d) of a regular simplex of edge `edge` centred at the origin, positively oriented."""
+    if d == 2:
+        ang = np.array([0.0, 2.0, 4.0]) * np.pi / 3.0
+        r = edge / np.sqrt(3.0)
+        return np.stack([r * np.cos(ang), r * np.sin(ang)], axis=1)
+    v = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], dtype=float) * (edge / (2.0 * np.sqrt(2.0)))
+    E = v[1:] - v[0]
+    if np.linalg.det(E) < 0:
+        v = v[[0, 2, 1, 3]]
+    return v
+
+
+def _random_rotations(rng: np.random.Generator, count: int, d: int) -> np.ndarray:
+    """Uniform random rotation matrices (count, d, d)."""
+    if d == 2:
+        a = rng.uniform(0.0, 2.0 * np.pi, count)
+        c, s = np.cos(a), np.sin(a)
+        return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    q = rng.normal(size=(count, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
+            np.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
+            np.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
+def eligible_particles(
+    radii: np.ndarray,
+    *,
+    exclude: Optional[np.ndarray] = None,
+    radius_quantile: float = 0.0,
+) -> np.ndarray:
+    """Boolean mask of particles that may carry a vertex: not excluded, radius at or above the quantile."""
+    radii = np.asarray(radii, dtype=float)
+    ok = np.ones(radii.shape[0], dtype=bool)
+    if exclude is not None:
+        exclude = np.asarray(exclude, dtype=bool)
+        if exclude.shape != ok.shape:
+            raise ValueError(f"exclude mask has shape {exclude.shape}, expected ({radii.shape[0]},)")
+        ok &= ~exclude
+    if not 0.0 <= radius_quantile < 1.0:
+        raise ValueError(f"radius_quantile must be in [0, 1), got {radius_quantile}")
+    if radius_quantile > 0 and ok.any():
+        ok &= radii >= np.quantile(radii[ok], radius_quantile)
+    return ok
+
+
+def sample_simplices(
+    x: np.ndarray,
+    radii: np.ndarray,
+    edge_length: float,
+    count: int,
+    *,
+    seed: SeedLike = None,
+    region=None,
+    exclude: Optional[np.ndarray] = None,
+    radius_quantile: float = 0.0,
+    prefer_large: float = 0.0,
+    min_quality: float = 0.6,
+    snap_tolerance: float = 0.3,
+    avoid: Optional[np.ndarray] = None,
+    max_rounds: int = 60,
+    warn: bool = True,
+) -> np.ndarray:
+    """Random near-equilateral reference simplices attached to particles (method.md sec. 5).
+
+    Parameters
+    ----------
+    x : (N, d) particle centres; radii : (N,) radii.
+    edge_length : requested edge length (the resolution knob: 4-6 mean diameters resolve a band).
+    count : number of simplices wanted.
+    seed : int or Generator, for reproducible samples.
+    region : Box or Polygon (or anything with `contains`): all vertices must lie inside it.
+    exclude : (N,) bool, particles that may not be vertices (e.g. rattlers, `rattler_mask`).
+    radius_quantile : only particles with radius at or above this quantile may be vertices.
+    prefer_large : weight in [0, inf): each vertex snaps to the candidate among its 4
+        nearest minimizing distance/edge - prefer_large * radius/max_radius.
+    min_quality : reject simplices below this quality (1 = equilateral).
+    snap_tolerance : reject if a vertex had to move more than this fraction of the edge.
+    avoid : (K, d+1) simplices to treat as already taken (no duplicates of them are returned).
+
+    Returns
+    -------
+    (M, d+1) int64 particle indices, M <= count, positively oriented, no two
+    simplices sharing the same vertex set. Warns if fewer than `count` were found.
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[1] not in (2, 3):
+        raise ValueError(f"positions must have shape (N, 2) or (N, 3), got {x.shape}")
+    n, d = x.shape
+    radii = np.asarray(radii, dtype=float)
+    if radii.shape != (n,):
+        raise ValueError(f"radii must have shape ({n},), got {radii.shape}")
+    if not (np.isfinite(edge_length) and edge_length > 0):
+        raise ValueError(f"edge_length must be positive, got {edge_length}")
+    count = int(count)
+    if count < 0:
+        raise ValueError(f"count must be >= 0, got {count}")
+    bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+    if bad.size:
+        raise ValueError(f"non-finite positions for particle indices {bad[:10].tolist()}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+    ok = eligible_particles(radii, exclude=exclude, radius_quantile=radius_quantile)
+    if region is not None:
+        ok &= region.contains(x)
+    cand = np.flatnonzero(ok)
+    empty = np.empty((0, d + 1), dtype=np.int64)
+    if cand.size < d + 1 or count == 0:
+        if warn and count > 0:
+            warnings.warn(f"sample_simplices: only {cand.size} eligible particles, no simplex possible", RuntimeWarning)
+        return empty
+    tree = cKDTree(x[cand])
+    if region is not None and hasattr(region, "bounds"):
+        lo, hi = (np.asarray(b, dtype=float)[:d] for b in region.bounds)
+        lo = np.maximum(lo, x[cand].min(axis=0)[: lo.size])
+        hi = np.minimum(hi, x[cand].max(axis=0)[: hi.size])
+        if lo.size < d:  # a 2D box over 3D points
+            lo = np.r_[lo, x[cand, lo.size:].min(axis=0)]
+            hi = np.r_[hi, x[cand, hi.size:].max(axis=0)]
+    else:
+        lo, hi = x[cand].min(axis=0), x[cand].max(axis=0)
+    template = _regular_simplex(d, edge_length)
+    k = 1 if prefer_large <= 0 else min(4, cand.size)
+    rmax = radii[cand].max()
+
+    def canonical(s: np.ndarray) -> np.ndarray:
+        return np.sort(s, axis=1)
+
+    taken = np.empty((0, d + 1), dtype=np.int64) if avoid is None else canonical(np.asarray(avoid, dtype=np.int64))
+    n_avoid = taken.shape[0]
+    chosen = []
+    have = 0
+    for _ in range(max_rounds):
+        need = count - have
+        if need <= 0:
+            break
+        batch = int(need * 1.6) + 32
+        centres = rng.uniform(lo, hi, size=(batch, d))
+        R = _random_rotations(rng, batch, d)
+        ideal = centres[:, None, :] + np.einsum("bij,kj->bki", R, template)  # (B, d+1, d)
+        dist, nbr = tree.query(ideal.reshape(-1, d), k=k)
+        if k > 1:
+            score = dist / edge_length - prefer_large * radii[cand[nbr]] / rmax
+            score[dist > snap_tolerance * edge_length] = np.inf
+            pick = np.argmin(score, axis=1)
+            rows = np.arange(dist.shape[0])
+            dist, nbr = dist[rows, pick], nbr[rows, pick]
+        dist = dist.reshape(batch, d + 1)
+        s = cand[nbr.reshape(batch, d + 1)]
+        keep = np.all(dist <= snap_tolerance * edge_length, axis=1)
+        srt = canonical(s)
+        keep &= np.all(srt[:, 1:] != srt[:, :-1], axis=1)
+        s = s[keep]
+        if s.shape[0] == 0:
+            continue
+        q = simplex_quality(x, s)
+        flip = q < 0
+        s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
+        s = s[np.abs(q) >= min_quality]
+        if s.shape[0] == 0:
+            continue
+        # drop duplicates, within the batch and against what is taken (first occurrence wins)
+        allc = np.concatenate([taken, canonical(s)])
+        _, first = np.unique(allc, axis=0, return_index=True)
+        fresh = np.zeros(allc.shape[0], dtype=bool)
+        fresh[first] = True
+        fresh = fresh[taken.shape[0]:]
+        s = s[fresh][:need]
+        chosen.append(s)
+        taken = np.concatenate([taken, canonical(s)])
+        have += s.shape[0]
+    out = np.concatenate(chosen) if chosen else empty
+    if warn and out.shape[0] < count:
+        warnings.warn(
+            f"sample_simplices: found {out.shape[0]} of {count} simplices of edge {edge_length:g} "
+            f"({cand.size} eligible particles, {n_avoid} avoided); the region may be too small or the edge "
+            "too short for the particle spacing",
+            RuntimeWarning,
+        )
+    return out.astype(np.int64)
+
+
+def delaunay_simplices(x: np.ndarray, *, positive: bool = True) -> np.ndarray:
+    """Delaunay simplices of all centres (scipy.spatial.Delaunay): the extreme small baseline (sec. 5).
+
+    Returned positively oriented; slivers are kept (the kinematics flags them degenerate).
+    """
+    x = np.asarray(x, dtype=float)
+    if x.ndim != 2 or x.shape[1] not in (2, 3):
+        raise ValueError(f"positions must have shape (N, 2) or (N, 3), got {x.shape}")
+    if x.shape[0] < x.shape[1] + 1:
+        raise ValueError(f"Delaunay needs at least {x.shape[1] + 1} points, got {x.shape[0]}")
+    s = Delaunay(x).simplices.astype(np.int64)
+    if positive:
+        q = simplex_quality(x, s)
+        flip = q < 0
+        s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
+    return s

@@ -1,0 +1,410 @@
+"""The per-step pipeline: Frame -> simplices -> fields -> statistics and files (design.md).
+
+One simulator-agnostic `Tracker` takes a `Frame` per output step. The YADE
+engine, the LIGGGHTS library hook and the dump post-hook only turn their
+simulator's state into Frames and call `Tracker.step`.
+
+Modes (method.md secs. 2, 4, 5):
+- rate='velocity': L from positions and velocities of the frame (eq. 1);
+  rate='increment': L at the midpoint between the previous and this frame from
+  the position increments (central difference, eq. 7). The first frame then only
+  primes the tracker.
+- mode='resample': fresh random simplices every step (independent queries);
+  mode='persistent': simplices stay attached to the same particle ids, carrying
+  the time integrals int tr(L) dt, int D dt and gamma_max = int gdot_max dt (eqs. 14-16);
+  simplices that lose a vertex particle or become poorly shaped are replaced
+  without touching the totals of the others.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from . import __version__
+from .frame import Frame
+from .kinematics import (
+    DEGENERATE_QUALITY,
+    FLAG_DEGENERATE,
+    FLAG_MISSING,
+    SimplexFields,
+    simplex_fields,
+    simplex_quality,
+)
+from .regions import RegionLike, resolve_region
+from .sampling import eligible_particles, rattler_mask, sample_simplices
+from .stats import conjugate_direction_means, summarize
+
+log = logging.getLogger("reftri")
+
+#: quantity name -> function of (fields) giving one value per simplex
+_QUANTITIES: Dict[str, Callable[[SimplexFields], np.ndarray]] = {
+    "tr_L": lambda f: f.tr_L,
+    "gdot_max": lambda f: f.gdot_max,
+}
+for _i in range(3):
+    for _j in range(3):
+        _QUANTITIES[f"L{_i + 1}{_j + 1}"] = (lambda i, j: lambda f: f.L[:, i, j])(_i, _j)
+        _QUANTITIES[f"D{_i + 1}{_j + 1}"] = (lambda i, j: lambda f: f.D[:, i, j])(_i, _j)
+        _QUANTITIES[f"W{_i + 1}{_j + 1}"] = (lambda i, j: lambda f: f.W[:, i, j])(_i, _j)
+
+
+def quantity(fields: SimplexFields, name: str) -> np.ndarray:
+    """Per-simplex values of a named quantity (L11.., D11.., W12.., tr_L, gdot_max), NaN where invalid."""
+    if name not in _QUANTITIES:
+        raise KeyError(f"unknown quantity {name!r}; known: {sorted(_QUANTITIES)}")
+    vals = np.array(_QUANTITIES[name](fields), dtype=float)
+    vals[~fields.valid] = np.nan
+    return vals
+
+
+@dataclass
+class TrackerConfig:
+    """Options of a `Tracker`; every adapter passes its options through to this."""
+
+    edge_length: Optional[float] = None  #: absolute edge length; None: edge_diameters x mean diameter
+    count: int = 3000  #: simplices per step (the cap when adaptive_tolerance is set)
+    edge_diameters: float = 5.0
+    rate: str = "velocity"  #: 'velocity' or 'increment'
+    mode: str = "resample"  #: 'resample' or 'persistent'
+    regions: Mapping[str, RegionLike] = field(default_factory=dict)  #: statistics regions besides 'all'
+    sample_region: RegionLike = None  #: restrict sampling to this region
+    radius_quantile: float = 0.0
+    prefer_large: float = 0.0
+    exclude_rattlers: bool = True  #: uses frame.extra['coordination'] when present
+    min_contacts: Optional[int] = None  #: rattler if fewer contacts (default: d)
+    min_quality: float = 0.6
+    degenerate_quality: float = DEGENERATE_QUALITY
+    replace_quality: float = 0.2  #: persistent: replace simplices whose |quality| fell below this
+    quantities: Sequence[str] = ("D11", "D22", "D12", "W12", "tr_L", "gdot_max")
+    ci: float = 0.95
+    ci_method: str = "t"
+    adaptive_tolerance: Optional[float] = None  #: resample until the CI half-width of adaptive_quantity is below
+    adaptive_quantity: str = "D22"
+    adaptive_batch: int = 500
+    seed: Optional[int] = None
+    out: Optional[str] = None
+    name: str = "reftri"
+    vtu_every: int = 1  #: write a VTU every this many output steps (0: never)
+    compression: Optional[str] = None  #: meshio VTU compression (None is ~7x faster than 'zlib')
+
+    def __post_init__(self) -> None:
+        if self.rate not in ("velocity", "increment"):
+            raise ValueError(f"rate must be 'velocity' or 'increment', got {self.rate!r}")
+        if self.mode not in ("resample", "persistent"):
+            raise ValueError(f"mode must be 'resample' or 'persistent', got {self.mode!r}")
+        if self.edge_length is not None and not (self.edge_length > 0):
+            raise ValueError(f"edge_length must be positive, got {self.edge_length}")
+        if int(self.count) <= 0:
+            raise ValueError(f"count must be positive, got {self.count}")
+        for q in self.quantities:
+            if q not in _QUANTITIES:
+                raise ValueError(f"unknown quantity {q!r}; known: {sorted(_QUANTITIES)}")
+        if "all" in self.regions:
+            raise ValueError("region name 'all' is reserved for the whole specimen")
+
+
+@dataclass
+class StepResult:
+    """What one output step produced."""
+
+    time: float
+    step: int
+    dt: Optional[float]
+    simplex_ids: np.ndarray  #: (M, d+1) particle ids of the vertices
+    simplex_index: np.ndarray  #: (M,) persistent simplex serial numbers
+    simplices: np.ndarray  #: (M, d+1) vertex row indices into `points`
+    points: np.ndarray  #: (N, d) positions the simplices refer to (midpoint in increment mode)
+    point_ids: np.ndarray
+    fields: SimplexFields
+    centroids: np.ndarray
+    row: Dict[str, Any]  #: the statistics row written to the CSV
+    integrals: Dict[str, np.ndarray]
+    vtu: Optional[Path] = None
+
+
+class Tracker:
+    """Reference simplices through a run (MDAnalysis habit: prepare / per-frame / conclude).
+
+    >>> tr = Tracker(TrackerConfig(edge_length=5e-3, count=3000, out="run/"))
+    >>> for frame in frames: tr.step(frame, scalars={"H": ..., "D22_bc": ...})
+    >>> tr.close()
+    """
+
+    def __init__(self, config: Optional[TrackerConfig] = None, **options: Any):
+        if config is None:
+            config = TrackerConfig(**options)
+        elif options:
+            config = TrackerConfig(**{**asdict(config), **options})
+        self.config = config
+        self.rng = np.random.default_rng(config.seed)
+        self.previous: Optional[Frame] = None
+        self.dim: Optional[int] = None
+        self.edge_length: Optional[float] = config.edge_length
+        # persistent state, all indexed like the simplices
+        self.ids: Optional[np.ndarray] = None
+        self.serial: Optional[np.ndarray] = None
+        self.next_serial = 0
+        self.integrals: Dict[str, np.ndarray] = {}
+        self.previous_rates: Optional[Dict[str, np.ndarray]] = None
+        self.previous_rate_time = 0.0
+        self.n_steps = 0
+        self.n_replaced_total = 0
+        self.last: Optional[StepResult] = None
+        self.writer = None
+        self.table = None
+        if config.out is not None:
+            from .io.vtu import CsvTable, SeriesWriter
+
+            self.out = Path(config.out)
+            self.writer = SeriesWriter(self.out, config.name, compression=config.compression)
+            self.table = CsvTable(self.out / "stats.csv")
+        else:
+            self.out = None
+
+    # ------------------------------------------------------------------ helpers
+    def _exclude_mask(self, frame: Frame) -> np.ndarray:
+        excl = np.zeros(frame.n, dtype=bool)
+        if "exclude" in frame.extra:
+            excl |= np.asarray(frame.extra["exclude"], dtype=bool)
+        if self.config.exclude_rattlers and "coordination" in frame.extra:
+            excl |= rattler_mask(frame.extra["coordination"], frame.dim, self.config.min_contacts)
+        return excl
+
+    def _sample(self, x: np.ndarray, frame: Frame, count: int, avoid_idx: Optional[np.ndarray]) -> np.ndarray:
+        c = self.config
+        region = resolve_region(c.sample_region, frame)
+        return sample_simplices(
+            x, frame.radii, self.edge_length, count, seed=self.rng, region=region,
+            exclude=self._exclude_mask(frame), radius_quantile=c.radius_quantile,
+            prefer_large=c.prefer_large, min_quality=c.min_quality, avoid=avoid_idx,
+        )
+
+    def _new_serials(self, k: int) -> np.ndarray:
+        s = np.arange(self.next_serial, self.next_serial + k)
+        self.next_serial += k
+        return s
+
+    def _zero_integrals(self, k: int, d: int, born: float) -> Dict[str, np.ndarray]:
+        return {
+            "int_tr_L": np.zeros(k),
+            "int_D": np.zeros((k, d, d)),
+            "gamma_max": np.zeros(k),
+            "born": np.full(k, float(born)),
+        }
+
+    # ------------------------------------------------------------------ one step
+    def step(self, frame: Frame, scalars: Optional[Mapping[str, Any]] = None) -> Optional[StepResult]:
+        """Process one output step. Returns None for the priming frame of rate='increment'."""
+        c = self.config
+        if self.dim is None:
+            self.dim = frame.dim
+        elif frame.dim != self.dim:
+            raise ValueError(f"frame{' ' + frame.source if frame.source else ''} has dimension {frame.dim}, "
+                             f"earlier frames {self.dim}")
+        if self.edge_length is None:
+            self.edge_length = float(c.edge_diameters * 2.0 * frame.radii.mean())
+
+        if c.rate == "velocity":
+            if frame.v is None:
+                raise ValueError(f"frame{' ' + frame.source if frame.source else ''} has no velocities; "
+                                 "use rate='increment' (central difference of positions)")
+            points, vel, ref, dt, t = frame.x, frame.v, frame, None, frame.time
+            point_ids, radii = frame.ids, frame.radii
+        else:
+            prev = self.previous
+            self.previous = frame
+            if prev is None:
+                return None
+            dt = frame.time - prev.time
+            if not dt > 0:
+                raise ValueError(f"frames must advance in time: {prev.time} then {frame.time}"
+                                 f"{' in ' + frame.source if frame.source else ''}")
+            # particles present in both frames, in the order of this frame
+            j = prev.index_of(frame.ids)
+            both = j >= 0
+            ref = frame.subset(both)
+            x0 = prev.x[j[both]]
+            x1 = ref.x
+            points = 0.5 * (x0 + x1)
+            vel = (x1 - x0) / dt
+            point_ids, radii = ref.ids, ref.radii
+            t = 0.5 * (prev.time + frame.time)
+
+        d = self.dim
+        n_replaced = 0
+        if c.mode == "resample" or self.ids is None:
+            idx = self._choose(points, ref, vel)
+            self.ids = point_ids[idx]
+            self.serial = self._new_serials(idx.shape[0])
+            self.integrals = self._zero_integrals(idx.shape[0], d, t if c.rate == "velocity" else t - 0.5 * dt)
+            self.previous_rates = None
+        else:
+            idx = ref.index_of(self.ids)
+            missing = (idx < 0).any(axis=1)
+            q = np.full(idx.shape[0], np.nan)
+            if (~missing).any():
+                q[~missing] = simplex_quality(points, idx[~missing])
+            bad = missing | ~(np.abs(q) >= c.replace_quality)
+            if bad.any():
+                keep = ~bad
+                n_replaced = int(bad.sum())
+                new = self._sample(points, ref, n_replaced, idx[keep])
+                born = t if c.rate == "velocity" else t - 0.5 * dt
+                idx = np.concatenate([idx[keep], new])
+                self.ids = point_ids[idx]
+                self.serial = np.concatenate([self.serial[keep], self._new_serials(new.shape[0])])
+                fresh = self._zero_integrals(new.shape[0], d, born)
+                self.integrals = {k: np.concatenate([v[keep], fresh[k]]) for k, v in self.integrals.items()}
+                if self.previous_rates is not None:
+                    self.previous_rates = {
+                        k: np.concatenate([v[keep], np.full((new.shape[0],) + v.shape[1:], np.nan)])
+                        for k, v in self.previous_rates.items()
+                    }
+                self.n_replaced_total += n_replaced
+        fields = simplex_fields(points, vel, idx, degenerate_quality=c.degenerate_quality)
+        if c.mode == "persistent":
+            self._integrate(fields, dt, t)
+        centroids = points[idx].mean(axis=1)
+
+        row = self._statistics(fields, centroids, ref, t, frame.step, dt, idx.shape[0], n_replaced)
+        if scalars:
+            for k, v in scalars.items():
+                row.setdefault(k, v)
+        result = StepResult(
+            time=t, step=frame.step, dt=dt, simplex_ids=self.ids, simplex_index=self.serial, simplices=idx,
+            points=points,
+            point_ids=point_ids, fields=fields, centroids=centroids, row=row, integrals=dict(self.integrals),
+        )
+        if self.writer is not None:
+            if c.vtu_every and self.n_steps % c.vtu_every == 0:
+                result.vtu = self._write_vtu(result, ref, radii, vel)
+            self.table.append(row)
+        self.n_steps += 1
+        self.last = result
+        return result
+
+    def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray) -> np.ndarray:
+        c = self.config
+        if c.adaptive_tolerance is None or c.mode == "persistent":
+            return self._sample(points, ref, int(c.count), None)
+        from .stats import adaptive_sample
+
+        def evaluate(s: np.ndarray) -> np.ndarray:
+            return quantity(simplex_fields(points, vel, s, degenerate_quality=c.degenerate_quality),
+                            c.adaptive_quantity)
+
+        res = adaptive_sample(
+            lambda k, taken: self._sample(points, ref, k, taken), evaluate,
+            tolerance=c.adaptive_tolerance, batch=c.adaptive_batch, cap=int(c.count), ci=c.ci,
+        )
+        return res.simplices if res.simplices.size else np.empty((0, self.dim + 1), dtype=np.int64)
+
+    def _integrate(self, fields: SimplexFields, dt: Optional[float], t: float) -> None:
+        """Accumulate eqs. 14-16 per simplex.
+
+        increment rate: L dt over the step is the exact increment dU X_mid^-1 (eq. 16);
+        velocity rate: trapezoid between the previous and this output step, from the
+        rates kept per simplex (a newly sampled simplex starts integrating at its first step).
+        """
+        I = self.integrals
+        cur = {"int_tr_L": fields.tr_L, "int_D": fields.D, "gamma_max": fields.gdot_max}
+        if self.config.rate == "increment":
+            ok = fields.valid
+            for k, v in cur.items():
+                I[k][ok] += v[ok] * dt
+        else:
+            prev = self.previous_rates
+            if prev is not None:
+                h = t - self.previous_rate_time
+                for k, v in cur.items():
+                    both = np.isfinite(prev[k]) & np.isfinite(v)
+                    if both.ndim > 1:
+                        both = both.reshape(both.shape[0], -1).all(axis=1)
+                    I[k][both] += 0.5 * (prev[k][both] + v[both]) * h
+            self.previous_rates = {k: np.array(v, copy=True) for k, v in cur.items()}
+            self.previous_rate_time = t
+
+    def _statistics(self, fields, centroids, ref, t, step, dt, m, n_replaced) -> Dict[str, Any]:
+        c = self.config
+        row: Dict[str, Any] = {"step": int(step), "time": float(t)}
+        if dt is not None:
+            row["dt"] = float(dt)
+        row["n_simplices"] = int(m)
+        row["n_invalid"] = int((~fields.valid).sum())
+        row["n_flipped"] = int(((fields.flags & 1) != 0).sum())
+        row["n_replaced"] = int(n_replaced)
+        row["edge_length"] = float(self.edge_length)
+        regions = {"all": None}
+        for name, reg in c.regions.items():
+            regions[name] = resolve_region(reg, ref)
+        values = {q: quantity(fields, q) for q in c.quantities}
+        if c.mode == "persistent":
+            for k in ("int_tr_L", "gamma_max"):
+                v = self.integrals[k].copy()
+                v[~fields.valid] = np.nan
+                values[k] = v
+        for rname, reg in regions.items():
+            inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
+            row[f"{rname}_n"] = int(inside.sum())
+            for q, vals in values.items():
+                s = summarize(vals[inside], ci=c.ci, method=c.ci_method)
+                for k, v in (("mean", s.mean), ("std", s.std), ("sem", s.sem), ("ci_lo", s.ci_low),
+                             ("ci_hi", s.ci_high)):
+                    row[f"{rname}_{q}_{k}"] = v
+            if fields.theta is not None:
+                ok = inside & fields.valid
+                dm = conjugate_direction_means(fields.theta[ok], fields.gdot_max[ok])
+                for k in ("mean_lo", "sem_lo", "share_lo", "mean_hi", "sem_hi", "share_hi"):
+                    row[f"{rname}_theta_w_{k}"] = dm[k]
+        return row
+
+    def _write_vtu(self, r: StepResult, ref: Frame, radii: np.ndarray, vel: np.ndarray) -> Path:
+        from .io.vtu import pad3
+
+        f = r.fields
+        point_data = {"id": r.point_ids, "radius": radii, "velocity": vel}
+        if "coordination" in ref.extra:
+            point_data["coordination"] = np.asarray(ref.extra["coordination"])
+        point_data["excluded"] = self._exclude_mask(ref).astype(np.int8)
+        cell_data = {
+            "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
+            "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
+        }
+        if f.theta is not None:
+            cell_data["theta"] = f.theta
+            cell_data["theta_deg"] = np.degrees(f.theta)
+            cell_data["plane_normal"] = pad3(np.stack([np.cos(f.theta), np.sin(f.theta)], axis=1))
+            cell_data["shear_direction"] = pad3(np.stack([np.sin(f.theta), -np.cos(f.theta)], axis=1))
+        else:
+            cell_data["plane_normal"] = f.normal
+            cell_data["shear_direction"] = f.tangent
+        if self.config.mode == "persistent":
+            for k, v in self.integrals.items():
+                cell_data[k] = v
+        return self.writer.write(r.time, r.step, r.points, r.simplices, point_data, cell_data)
+
+    # ------------------------------------------------------------------ conclude
+    def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+        """Write summary.json (config, counts, last statistics row plus `summary`) and return it."""
+        from .io.vtu import write_json
+
+        c = asdict(self.config)
+        c["regions"] = {k: repr(v) for k, v in self.config.regions.items()}
+        c["sample_region"] = repr(self.config.sample_region)
+        out = {
+            "reftri_version": __version__,
+            "config": c,
+            "edge_length": self.edge_length,
+            "n_steps": self.n_steps,
+            "n_replaced_total": self.n_replaced_total,
+            "last_row": self.last.row if self.last is not None else None,
+        }
+        if summary:
+            out.update(summary)
+        if self.out is not None:
+            write_json(self.out / "summary.json", out)
+        return out
