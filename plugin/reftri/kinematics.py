@@ -408,37 +408,94 @@ def _shear_sq(L: np.ndarray, n: np.ndarray) -> np.ndarray:
     return np.einsum("mi,mi->m", Ln, Ln) - np.einsum("mi,mi->m", n, Ln) ** 2
 
 
-def _newton_refine(L: np.ndarray, n: np.ndarray, iterations: int = 12) -> np.ndarray:
-    """Riemannian Newton ascent of f(n) = n.Bn - (n.Dn)^2 on the unit sphere, B = L^T L."""
-    B = np.einsum("mki,mkj->mij", L, L)
-    D = rate_of_deformation(L)
+def _pattern_refine(L: np.ndarray, n: np.ndarray, step: float = 0.2, tol: float = 1e-7) -> np.ndarray:
+    """Compass search of f(n) on the unit sphere in local tangent coordinates (robust, derivative-free).
+
+    Tries 8 moves of size h per iteration, keeps the best improving one, halves h
+    when none improves; stops when h < tol (value error ~ h^2 |L|^2).
+    """
+    M = n.shape[0]
+    h = np.full(M, step)
+    fn = _shear_sq(L, n)
+    dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], float)
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    active = np.arange(M)
+    for _ in range(200):
+        if active.size == 0:
+            break
+        na = n[active]
+        e1, e2 = _tangent_basis(na)
+        best_f = fn[active].copy()
+        best_n = na.copy()
+        ha = h[active]
+        La = L[active]
+        for a, b in dirs:
+            cand = na + (ha * a)[:, None] * e1 + (ha * b)[:, None] * e2
+            cand /= np.linalg.norm(cand, axis=1, keepdims=True)
+            fc = _shear_sq(La, cand)
+            better = fc > best_f
+            best_f = np.where(better, fc, best_f)
+            best_n = np.where(better[:, None], cand, best_n)
+        moved = best_f > fn[active]
+        n[active] = best_n
+        fn[active] = best_f
+        h[active] = np.where(moved, ha, 0.5 * ha)
+        active = active[h[active] >= tol]
+    return n
+
+
+def _newton_refine(L: np.ndarray, n: np.ndarray, iterations: int = 10) -> Tuple[np.ndarray, np.ndarray]:
+    """Riemannian Newton ascent of f(n) = n.Bn - (n.Dn)^2 on the unit sphere, B = L^T L.
+
+    Steps are limited to 0.3 rad and kept only if they improve f; rows leave the
+    iteration once converged. Returns the directions and a mask of those that
+    converged to a strict local maximum (Riemannian gradient below 1e-10 |B|,
+    Hessian negative definite).
+    """
+    B_all = np.einsum("mki,mkj->mij", L, L)
+    D_all = rate_of_deformation(L)
+    converged = np.zeros(n.shape[0], dtype=bool)
+    active = np.arange(n.shape[0])
     for _ in range(iterations):
-        Dn = np.einsum("mij,mj->mi", D, n)
-        nDn = np.einsum("mi,mi->m", n, Dn)
-        grad = 2.0 * np.einsum("mij,mj->mi", B, n) - 4.0 * nDn[:, None] * Dn
+        B, D, La, na = B_all[active], D_all[active], L[active], n[active]
+        scale = np.einsum("mii->m", B) + 1e-300
+        Dn = np.einsum("mij,mj->mi", D, na)
+        nDn = np.einsum("mi,mi->m", na, Dn)
+        grad = 2.0 * np.einsum("mij,mj->mi", B, na) - 4.0 * nDn[:, None] * Dn
         hess = 2.0 * B - 8.0 * Dn[:, :, None] * Dn[:, None, :] - 4.0 * nDn[:, None, None] * D
-        ng = np.einsum("mi,mi->m", n, grad)
-        e1, e2 = _tangent_basis(n)
+        ng = np.einsum("mi,mi->m", na, grad)
+        e1, e2 = _tangent_basis(na)
         g1 = np.einsum("mi,mi->m", e1, grad)
         g2 = np.einsum("mi,mi->m", e2, grad)
-        h11 = np.einsum("mi,mij,mj->m", e1, hess, e1) - ng
+        he1 = np.einsum("mij,mj->mi", hess, e1)
+        h11 = np.einsum("mi,mi->m", e1, he1) - ng
+        h12 = np.einsum("mi,mi->m", e2, he1)
         h22 = np.einsum("mi,mij,mj->m", e2, hess, e2) - ng
-        h12 = np.einsum("mi,mij,mj->m", e1, hess, e2)
         det = h11 * h22 - h12 * h12
-        concave = (h11 < 0) & (det > 0)
+        concave = (h11 < -1e-8 * scale) & (det > 1e-16 * scale * scale)
+        done = concave & (np.hypot(g1, g2) < 1e-10 * scale)
+        converged[active[done]] = True
         with np.errstate(divide="ignore", invalid="ignore"):
             d1 = np.where(concave, -(h22 * g1 - h12 * g2) / det, 0.0)
             d2 = np.where(concave, -(h11 * g2 - h12 * g1) / det, 0.0)
-        # where not concave: a short gradient step scaled by |B|
-        scale = 0.05 / (np.einsum("mii->m", B) + 1e-300)
-        d1 = np.where(concave, d1, scale * g1)
-        d2 = np.where(concave, d2, scale * g2)
         step = np.hypot(d1, d2)
-        limit = np.minimum(1.0, 0.3 / np.maximum(step, 1e-300))  # trust region 0.3 rad
-        cand = n + (limit * d1)[:, None] * e1 + (limit * d2)[:, None] * e2
+        limit = np.minimum(1.0, 0.3 / np.maximum(step, 1e-300))
+        cand = na + (limit * d1)[:, None] * e1 + (limit * d2)[:, None] * e2
         cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-        better = _shear_sq(L, cand) >= _shear_sq(L, n)
-        n = np.where(better[:, None], cand, n)
+        better = concave & ~done & (_shear_sq(La, cand) >= _shear_sq(La, na))
+        n[active[better]] = cand[better]
+        active = active[~done]
+        if active.size == 0:
+            break
+    return n, converged
+
+
+def _refine(L: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Newton from each start; a compass search for the starts where Newton did not converge."""
+    n, ok = _newton_refine(L, n)
+    if not ok.all():
+        bad = np.flatnonzero(~ok)
+        n[bad] = _pattern_refine(L[bad], n[bad].copy(), step=0.1)
     return n
 
 
@@ -447,8 +504,9 @@ def shear_flow_3d(L: np.ndarray, *, chunk: int = 20000) -> Tuple[np.ndarray, np.
 
     For a fixed normal n the best tangent is t = P_n L n / |P_n L n| with
     P_n = I - n n^T, so gdot_max = max_n |P_n L n|. The maximum over the sphere is
-    found from the best of 200 hemisphere directions, refined by Riemannian Newton
-    from the three best grid points. Returns (gdot_max (M,), normal (M, 3), tangent (M, 3));
+    found from the three best of 200 hemisphere directions, each refined by a
+    Riemannian Newton ascent (a compass search where Newton does not converge, e.g. on
+    the flat ridges of planar motion). Returns (gdot_max (M,), normal (M, 3), tangent (M, 3));
     the normal is signed so that its largest component is positive (t flips with it).
     NaN rows of L give NaN results.
     """
@@ -467,7 +525,7 @@ def shear_flow_3d(L: np.ndarray, *, chunk: int = 20000) -> Tuple[np.ndarray, np.
         best_n = None
         best_f = None
         for j in range(top.shape[1]):
-            n = _newton_refine(Lc, _GRID_3D[top[:, j]].copy())
+            n = _refine(Lc, _GRID_3D[top[:, j]].copy())
             fn = _shear_sq(Lc, n)
             if best_n is None:
                 best_n, best_f = n, fn

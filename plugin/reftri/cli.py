@@ -1,0 +1,59 @@
+"""The `reftri` command line. Each subcommand lives in its own module, which defines
+`configure_parser(parser)` and `run(args) -> int`; modules are imported when the
+parser is built, so they must not import heavy libraries (pyvista, vtk) at top level.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import List, Optional
+
+from . import __version__
+
+#: subcommand -> (module, one-line help)
+SUBCOMMANDS = {
+    "selftest": ("reftri.selftest", "check the kernel on analytic cases and print pass/fail"),
+    "liggghts": ("reftri.liggghts", "run a LIGGGHTS input in-process with the reference-simplex hook"),
+    "dumps": ("reftri.dumps_cli", "process LIGGGHTS dump files after the run"),
+    "watch": ("reftri.dumps_cli", "process LIGGGHTS dump files while the run writes them"),
+    "bench": ("reftri.bench", "compare strain estimators: accuracy against time, stability"),
+    "inspect": ("reftri.inspect", "make the paper's figures from a run folder"),
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="reftri",
+        description="Reference-triangle (Fu & Dafalias) deformation measurement for YADE and LIGGGHTS runs.",
+    )
+    parser.add_argument("--version", action="version", version=f"reftri {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_text) in SUBCOMMANDS.items():
+        try:
+            mod = importlib.import_module(module)
+        except ImportError as exc:  # a subcommand still being built must not break the others
+            p = sub.add_parser(name, help=f"{help_text} (unavailable: {exc})")
+            p.set_defaults(_unavailable=str(exc))
+            continue
+        p = sub.add_parser(name, help=help_text, description=help_text)
+        configure = getattr(mod, f"configure_{name}", None) or mod.configure_parser
+        configure(p)
+        p.set_defaults(_run=getattr(mod, f"run_{name}", None) or mod.run)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    if getattr(args, "_unavailable", None):
+        print(f"reftri {args.command}: unavailable: {args._unavailable}", file=sys.stderr)
+        return 2
+    return int(args._run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
