@@ -190,7 +190,9 @@ def write_json(path: Path, obj) -> None:
             return int(o)
         if isinstance(o, np.ndarray):
             return clean(o.tolist())
-        return o
+        if isinstance(o, (str, int, bool)) or o is None:
+            return o
+        return str(o)
 
     atomic_write_text(Path(path), json.dumps(clean(obj), indent=2) + "\n")
 

@@ -1,0 +1,66 @@
+"""Statistics tests (method.md sec. 5)."""
+import numpy as np
+import pytest
+
+import reftri
+from reftri.stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
+
+
+def test_summary_counts_invalid_and_ci_covers():
+    rng = np.random.default_rng(0)
+    hits = 0
+    for k in range(200):
+        v = rng.normal(3.0, 2.0, 100)
+        v[:5] = np.nan
+        s = summarize(v)
+        assert s.n == 95 and s.n_invalid == 5
+        hits += s.ci_low <= 3.0 <= s.ci_high
+    assert 0.90 <= hits / 200 <= 0.99  # a 95% interval
+    v = rng.normal(size=500)
+    b = summarize(v, method="bootstrap", seed=1)
+    t = summarize(v)
+    assert abs(b.half_width / t.half_width - 1) < 0.15
+    assert b.ci_low < b.mean < b.ci_high
+
+
+def test_bootstrap_matches_normal_theory():
+    rng = np.random.default_rng(1)
+    v = rng.normal(0, 1, 2000)
+    lo, hi = bootstrap_ci(v, seed=2)
+    s = summarize(v)
+    assert abs((hi - lo) / (s.ci_high - s.ci_low) - 1) < 0.1
+    lo2, hi2 = bootstrap_ci(v, lambda a: np.median(a, axis=1), seed=2)
+    assert lo2 < np.median(v) < hi2
+
+
+def test_direction_histogram_and_conjugate_means():
+    rng = np.random.default_rng(2)
+    th = np.concatenate([rng.normal(np.radians(55), 0.05, 800), rng.normal(np.radians(125), 0.05, 200)])
+    g = np.concatenate([np.full(800, 1.0), np.full(200, 3.0)])
+    h, e = direction_histogram(th)
+    assert abs(h.sum() - 1) < 1e-12 and e[0] == 0 and e[-1] == 180
+    hw, _ = direction_histogram(th, g)
+    assert hw[(e[:-1] >= 110) & (e[:-1] < 140)].sum() > h[(e[:-1] >= 110) & (e[:-1] < 140)].sum()
+    m = conjugate_direction_means(th, g)
+    assert abs(m["mean_lo"] - 55) < 1 and abs(m["mean_hi"] - 125) < 1
+    assert abs(m["share_lo"] - 800 / 1400) < 1e-9
+    assert m["sem_lo"] > 0
+
+
+def test_adaptive_sampling_stops_at_tolerance():
+    x = np.random.default_rng(3).random((20000, 2)) * 100
+    r = np.full(len(x), 0.3)
+    rng = np.random.default_rng(4)
+    v = x @ np.array([[0.0, 0.0], [0.0, -1.0]]).T + rng.normal(0, 0.5, x.shape)
+
+    def sample(k, taken):
+        return reftri.sample_simplices(x, r, 5.0, k, seed=rng, avoid=taken, warn=False)
+
+    def evaluate(s):
+        return reftri.simplex_fields(x, v, s).D[:, 1, 1]
+
+    res = adaptive_sample(sample, evaluate, tolerance=0.01, batch=200, cap=20000)
+    assert res.converged and res.summary.half_width <= 0.01
+    assert len(res.simplices) < 20000
+    res2 = adaptive_sample(sample, evaluate, tolerance=1e-6, batch=200, cap=1000)
+    assert not res2.converged and len(res2.simplices) == 1000

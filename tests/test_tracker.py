@@ -1,0 +1,115 @@
+"""Tracker tests: persistent simplices, integrals (method.md sec. 4), statistics rows and outputs."""
+import json
+
+import numpy as np
+import pytest
+
+import reftri
+from reftri.io.vtu import read_csv, read_pvd
+from conftest import packing
+
+
+def deforming_frames(L0, steps, dt=1.0, n=3000, d=2, seed=0, drop=None):
+    """Exact homogeneous motion x(t) = expm(L0 t) x0 (L0 diagonalizable); velocities L0 x."""
+    from scipy.linalg import expm
+
+    x0, r = packing(n, d, seed=seed)
+    ids = np.arange(n) * 3 + 7
+    for k in range(steps):
+        t = k * dt
+        x = x0 @ expm(L0 * t).T
+        keep = np.ones(n, bool)
+        if drop is not None and k >= drop[0]:
+            keep[drop[1]] = False
+        yield reftri.Frame(ids[keep], x[keep], (x @ L0.T)[keep], r[keep], time=t, step=k * 10)
+
+
+@pytest.mark.parametrize("rate", ["velocity", "increment"])
+def test_persistent_integrals_match_exact_volume_change(rate, tmp_path):
+    L0 = np.array([[0.004, 0.003], [0.001, -0.01]])
+    tr = reftri.Tracker(edge_length=4.0, count=500, rate=rate, mode="persistent", seed=1, out=tmp_path)
+    for f in deforming_frames(L0, 21, dt=1.0):
+        res = tr.step(f)
+    tr.close()
+    T = 20.0
+    exact = np.trace(L0) * T  # ln(V/V0) = tr(L0) t for x = expm(L0 t) x0 (eq. 14)
+    got = res.integrals["int_tr_L"]
+    # both are second-order accurate in the step: eq. 16 midpoint increments, or the trapezoid of rates
+    assert np.abs(got - exact).max() < 1e-4 * abs(exact)
+    np.testing.assert_allclose(res.integrals["int_D"][:, 1, 1], L0[1, 1] * T, rtol=1e-3)
+    # gamma_max accumulates gdot_max
+    g, _ = reftri.shear_flow(L0[None])
+    np.testing.assert_allclose(res.integrals["gamma_max"], g[0] * T, rtol=1e-3)
+    rows = read_csv(tmp_path / "stats.csv")
+    assert len(rows["step"]) == (21 if rate == "velocity" else 20)
+    assert "all_int_tr_L_mean" in rows
+
+
+def test_persistent_replaces_lost_simplices_keeping_others(tmp_path):
+    L0 = np.array([[0.0, 0.01], [0.0, 0.0]])
+    tr = reftri.Tracker(edge_length=4.0, count=400, mode="persistent", seed=2)
+    frames = list(deforming_frames(L0, 6))
+    for f in frames[:3]:
+        r = tr.step(f)
+    before = dict(zip(r.simplex_index.tolist(), r.integrals["gamma_max"].tolist()))
+    lost_id = int(r.simplex_ids[0, 0])
+    f3 = frames[3]
+    keep = f3.ids != lost_id
+    r = tr.step(f3.subset(keep))
+    assert r.row["n_replaced"] >= 1 and len(r.simplex_ids) == 400
+    assert lost_id not in r.simplex_ids
+    after = dict(zip(r.simplex_index.tolist(), r.integrals["gamma_max"].tolist()))
+    survivors = set(before) & set(after)
+    assert len(survivors) >= 390
+    for k in survivors:
+        assert after[k] > before[k]  # kept accumulating
+    new = set(after) - set(before)
+    assert all(after[k] == 0.0 for k in new)
+
+
+def test_resample_velocity_statistics_and_regions(tmp_path):
+    L0 = np.array([[0.01, 0.0], [0.0, -0.02]])
+    box = reftri.Box([10, 10], [40, 40])
+    tr = reftri.Tracker(edge_length=4.0, count=1000, out=tmp_path, regions={"middle": box}, seed=3)
+    frames = list(deforming_frames(L0, 3))
+    for f in frames:
+        r = tr.step(f, scalars={"D22_bc": -0.02, "H": 55.0})
+    summ = tr.close({"note": "test"})
+    assert abs(r.row["all_D22_mean"] + 0.02) < 1e-12 and r.row["all_D22_std"] < 1e-12
+    assert r.row["middle_n"] < r.row["all_n"] and r.row["middle_n"] > 50
+    assert r.row["D22_bc"] == -0.02
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["n_steps"] == 3 and s["note"] == "test"
+    entries = read_pvd(tmp_path / "reftri.pvd")
+    assert len(entries) == 3 and all(p.exists() for _, p in entries)
+
+
+def test_velocity_rate_needs_velocities():
+    x, r = packing(100, 2)
+    tr = reftri.Tracker(edge_length=3.0, count=10)
+    with pytest.raises(ValueError, match="no velocities"):
+        tr.step(reftri.Frame(np.arange(100), x, None, r))
+
+
+def test_increment_rate_rejects_time_going_back():
+    x, r = packing(100, 2)
+    tr = reftri.Tracker(edge_length=3.0, count=10, rate="increment")
+    tr.step(reftri.Frame(np.arange(100), x, None, r, time=1.0))
+    with pytest.raises(ValueError, match="advance in time"):
+        tr.step(reftri.Frame(np.arange(100), x, None, r, time=1.0))
+
+
+def test_frame_checks_name_particles():
+    x, r = packing(10, 2)
+    with pytest.raises(reftri.FrameError, match="duplicate particle ids.*: 3"):
+        reftri.Frame([0, 1, 2, 3, 3, 5, 6, 7, 8, 9], x, None, r)
+    x[4, 0] = np.nan
+    with pytest.raises(reftri.FrameError, match=r"non-finite position in dump.txt for particle id 4 \(index 4\)"):
+        reftri.Frame(np.arange(10), x, None, r, source="dump.txt")
+
+
+def test_adaptive_tracker_uses_fewer_simplices_on_uniform_field():
+    L0 = np.array([[0.01, 0.0], [0.0, -0.02]])
+    tr = reftri.Tracker(edge_length=4.0, count=3000, adaptive_tolerance=1e-6, adaptive_batch=200, seed=4)
+    r = tr.step(next(deforming_frames(L0, 1)))
+    assert r.row["n_simplices"] == 200  # exact field: CI collapses after one batch

@@ -1,0 +1,126 @@
+"""VTU/PVD output: atomic writes, round trip with pyvista and with ParaView's own pvpython."""
+import json
+import os
+import subprocess
+import textwrap
+
+import numpy as np
+import pytest
+
+import reftri
+from reftri.io.vtu import read_pvd
+from conftest import PVPYTHON, packing
+
+ARRAYS_2D = ["L", "D", "W", "tr_L", "gdot_max", "theta", "quality", "flag", "int_tr_L", "int_D", "gamma_max"]
+
+
+def make_run(tmp_path, d=2, steps=3):
+    x, r = packing(1500 if d == 2 else 2000, d)
+    rng = np.random.default_rng(0)
+    L0 = rng.normal(size=(d, d)) * 0.01
+    ids = np.arange(len(x)) + 1
+    tr = reftri.Tracker(edge_length=4.0, count=300, mode="persistent", out=tmp_path, seed=1)
+    for k in range(steps):
+        xk = x + (x @ L0.T) * k
+        v = x @ L0.T + rng.normal(0, 1e-3, x.shape)
+        res = tr.step(reftri.Frame(ids, xk, v, r, time=float(k), step=k))
+    tr.close()
+    return res
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_pyvista_round_trip(tmp_path, d):
+    import pyvista as pv
+
+    res = make_run(tmp_path, d)
+    reader = pv.get_reader(tmp_path / "reftri.pvd")
+    assert list(reader.time_values) == [0.0, 1.0, 2.0]
+    reader.set_active_time_point(2)
+    last = reader.read()[0]
+    assert isinstance(pv.read(tmp_path / "reftri.pvd"), pv.MultiBlock)
+    assert last.n_cells == len(res.simplex_ids) and last.n_points == len(res.point_ids)
+    ct = pv.CellType.TRIANGLE if d == 2 else pv.CellType.TETRA
+    assert set(np.unique(last.celltypes)) == {ct}
+    np.testing.assert_array_equal(last.point_data["id"], res.point_ids)
+    assert last.point_data["velocity"].shape == (last.n_points, 3)
+    L = last.cell_data["L"].reshape(-1, 3, 3)
+    np.testing.assert_array_equal(L[:, :d, :d], res.fields.L)
+    np.testing.assert_array_equal(last.cell_data["gdot_max"], res.fields.gdot_max)
+    np.testing.assert_array_equal(last.cell_data["int_tr_L"], res.integrals["int_tr_L"])
+    names = set(last.cell_data.keys())
+    for a in ["L", "D", "W", "tr_L", "gdot_max", "quality", "flag", "plane_normal", "int_tr_L", "gamma_max"]:
+        assert a in names
+    if d == 2:
+        np.testing.assert_array_equal(last.cell_data["theta"], res.fields.theta)
+    # the cell connectivity points at the right particles
+    cells = last.cells_dict[ct]
+    np.testing.assert_array_equal(last.point_data["id"][cells], res.simplex_ids)
+
+
+def test_interrupted_write_leaves_valid_files(tmp_path, monkeypatch):
+    """A crash inside a VTU write leaves the earlier steps and a PVD listing only complete files."""
+    import meshio
+    import pyvista as pv
+
+    make_run(tmp_path, 2, steps=2)
+    real = meshio.write
+
+    def broken(path, *a, **k):
+        with open(path, "wb") as fh:
+            fh.write(b"<?xml half a file")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(meshio, "write", broken)
+    x, r = packing(1500, 2)
+    tr = reftri.Tracker(edge_length=4.0, count=100, out=tmp_path, seed=2)
+    tr.writer.entries = [(t, p.name) for t, p in read_pvd(tmp_path / "reftri.pvd")]
+    with pytest.raises(KeyboardInterrupt):
+        tr.step(reftri.Frame(np.arange(len(x)) + 1, x, np.zeros_like(x), r, time=9.0, step=99))
+    monkeypatch.setattr(meshio, "write", real)
+    entries = read_pvd(tmp_path / "reftri.pvd")
+    assert len(entries) == 2
+    for _, p in entries:
+        assert pv.read(p).n_cells > 0
+    assert not (tmp_path / "reftri_000000099.vtu").exists()
+
+
+@pytest.mark.paraview
+def test_pvpython_reads_same_arrays(tmp_path):
+    if PVPYTHON is None:
+        pytest.skip("ParaView's pvpython is not installed (Debian package paraview)")
+    import pyvista as pv
+
+    make_run(tmp_path, 2)
+    script = tmp_path / "dump.py"
+    script.write_text(textwrap.dedent(f"""
+        import json
+        from paraview.simple import PVDReader, servermanager
+        from vtk.util.numpy_support import vtk_to_numpy
+        r = PVDReader(FileName={str(tmp_path / 'reftri.pvd')!r})
+        r.UpdatePipeline(max(r.TimestepValues))
+        data = servermanager.Fetch(r)
+        if data.IsA('vtkMultiBlockDataSet'):
+            data = data.GetBlock(0)
+        out = {{'times': list(r.TimestepValues), 'n_cells': data.GetNumberOfCells(), 'cell': {{}}, 'point': {{}}}}
+        cd = data.GetCellData()
+        for i in range(cd.GetNumberOfArrays()):
+            a = cd.GetArray(i)
+            out['cell'][a.GetName()] = vtk_to_numpy(a).tolist()
+        pd = data.GetPointData()
+        for i in range(pd.GetNumberOfArrays()):
+            a = pd.GetArray(i)
+            out['point'][a.GetName()] = vtk_to_numpy(a).tolist()
+        json.dump(out, open({str(tmp_path / 'pv.json')!r}, 'w'))
+    """))
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    proc = subprocess.run([PVPYTHON, "--force-offscreen-rendering", str(script)], capture_output=True, text=True,
+                          timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads((tmp_path / "pv.json").read_text())
+    assert got["times"] == [0.0, 1.0, 2.0]
+    last = pv.read(read_pvd(tmp_path / "reftri.pvd")[-1][1])
+    assert got["n_cells"] == last.n_cells
+    for name in ARRAYS_2D:
+        np.testing.assert_array_equal(np.asarray(got["cell"][name], dtype=float).reshape(last.cell_data[name].shape),
+                                      last.cell_data[name], err_msg=name)
+    np.testing.assert_array_equal(np.asarray(got["point"]["id"]), last.point_data["id"])
