@@ -387,7 +387,10 @@ def _fibonacci_hemisphere(k: int) -> np.ndarray:
     return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
-_GRID_3D = _fibonacci_hemisphere(200)
+_GRID_3D = _fibonacci_hemisphere(400)
+_IU = np.triu_indices(3)
+#: monomials n_i n_j (i <= j) of the grid, doubled off the diagonal: a symmetric A gives n.A n = A6 . mono
+_GRID_MONO = (_GRID_3D[:, _IU[0]] * _GRID_3D[:, _IU[1]] * np.where(_IU[0] == _IU[1], 1.0, 2.0)).T.copy()
 
 
 def _tangent_basis(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
@@ -449,8 +452,7 @@ def _newton_refine(L: np.ndarray, n: np.ndarray, iterations: int = 10) -> Tuple[
 
     Steps are limited to 0.3 rad and kept only if they improve f; rows leave the
     iteration once converged. Returns the directions and a mask of those that
-    converged to a strict local maximum (Riemannian gradient below 1e-10 |B|,
-    Hessian negative definite).
+    converged (Riemannian gradient below 1e-10 |B|).
     """
     B_all = np.einsum("mki,mkj->mij", L, L)
     D_all = rate_of_deformation(L)
@@ -473,16 +475,19 @@ def _newton_refine(L: np.ndarray, n: np.ndarray, iterations: int = 10) -> Tuple[
         h22 = np.einsum("mi,mij,mj->m", e2, hess, e2) - ng
         det = h11 * h22 - h12 * h12
         concave = (h11 < -1e-8 * scale) & (det > 1e-16 * scale * scale)
-        done = concave & (np.hypot(g1, g2) < 1e-10 * scale)
+        # a stationary point reached by improving steps from the best grid direction: a maximum, or a
+        # point of a flat ridge of maxima (planar motion), where the Hessian is singular
+        done = np.hypot(g1, g2) < 1e-10 * scale
         converged[active[done]] = True
         with np.errstate(divide="ignore", invalid="ignore"):
-            d1 = np.where(concave, -(h22 * g1 - h12 * g2) / det, 0.0)
-            d2 = np.where(concave, -(h11 * g2 - h12 * g1) / det, 0.0)
+            # Newton step where the Hessian is negative definite, a gradient step elsewhere
+            d1 = np.where(concave, -(h22 * g1 - h12 * g2) / det, g1 / (2.0 * scale))
+            d2 = np.where(concave, -(h11 * g2 - h12 * g1) / det, g2 / (2.0 * scale))
         step = np.hypot(d1, d2)
         limit = np.minimum(1.0, 0.3 / np.maximum(step, 1e-300))
         cand = na + (limit * d1)[:, None] * e1 + (limit * d2)[:, None] * e2
         cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-        better = concave & ~done & (_shear_sq(La, cand) >= _shear_sq(La, na))
+        better = ~done & (_shear_sq(La, cand) >= _shear_sq(La, na))
         n[active[better]] = cand[better]
         active = active[~done]
         if active.size == 0:
@@ -492,7 +497,7 @@ def _newton_refine(L: np.ndarray, n: np.ndarray, iterations: int = 10) -> Tuple[
 
 def _refine(L: np.ndarray, n: np.ndarray) -> np.ndarray:
     """Newton from each start; a compass search for the starts where Newton did not converge."""
-    n, ok = _newton_refine(L, n)
+    n, ok = _newton_refine(L, n, iterations=15)
     if not ok.all():
         bad = np.flatnonzero(~ok)
         n[bad] = _pattern_refine(L[bad], n[bad].copy(), step=0.1)
@@ -504,7 +509,8 @@ def shear_flow_3d(L: np.ndarray, *, chunk: int = 20000) -> Tuple[np.ndarray, np.
 
     For a fixed normal n the best tangent is t = P_n L n / |P_n L n| with
     P_n = I - n n^T, so gdot_max = max_n |P_n L n|. The maximum over the sphere is
-    found from the three best of 200 hemisphere directions, each refined by a
+    found from the best of 400 hemisphere directions and the best one at least
+    0.4 rad away from it (another basin), each refined by a
     Riemannian Newton ascent (a compass search where Newton does not converge, e.g. on
     the flat ridges of planar motion). Returns (gdot_max (M,), normal (M, 3), tangent (M, 3));
     the normal is signed so that its largest component is positive (t flips with it).
@@ -519,13 +525,20 @@ def shear_flow_3d(L: np.ndarray, *, chunk: int = 20000) -> Tuple[np.ndarray, np.
     for start in range(0, good.size, chunk):
         idx = good[start:start + chunk]
         Lc = L[idx]
-        LG = np.einsum("mij,kj->mki", Lc, _GRID_3D)  # (m, K, 3)
-        f = np.einsum("mki,mki->mk", LG, LG) - np.einsum("ki,mki->mk", _GRID_3D, LG) ** 2
-        top = np.argsort(-f, axis=1)[:, :3]
+        # f(n) = n.B n - (n.D n)^2 on the grid as two (m, 6) x (6, K) products
+        B6 = np.einsum("mki,mkj->mij", Lc, Lc)[:, _IU[0], _IU[1]]
+        D6 = rate_of_deformation(Lc)[:, _IU[0], _IU[1]]
+        f = B6 @ _GRID_MONO
+        f -= np.square(D6 @ _GRID_MONO)
+        first = np.argmax(f, axis=1)
+        # second start: the best grid direction away from the first (another basin, e.g. the conjugate plane)
+        cosang = np.abs(_GRID_3D @ _GRID_3D.T)[first]  # (m, K)
+        f[cosang > np.cos(0.4)] = -np.inf
+        second = np.argmax(f, axis=1)
         best_n = None
         best_f = None
-        for j in range(top.shape[1]):
-            n = _refine(Lc, _GRID_3D[top[:, j]].copy())
+        for start in (first, second):
+            n = _refine(Lc, _GRID_3D[start].copy())
             fn = _shear_sq(Lc, n)
             if best_n is None:
                 best_n, best_f = n, fn
