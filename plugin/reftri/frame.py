@@ -22,7 +22,7 @@ def nonfinite_rows(a: np.ndarray) -> np.ndarray:
     a = np.asarray(a)
     bad = ~np.isfinite(a)
     if bad.ndim > 1:
-        bad = bad.reshape(bad.shape[0], -1).any(axis=1)
+        bad = bad.any(axis=tuple(range(1, bad.ndim)))
     return np.flatnonzero(bad)
 
 

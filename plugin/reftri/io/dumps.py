@@ -48,11 +48,14 @@ the frame is planar. ``dim=None`` decides from the first non-empty frame of the
 file or series: 2 if all its z are exactly equal and all vz (if dumped) are
 exactly 0 (or if there is no z column at all), else 3; the choice is then kept,
 and a later frame that is not planar raises `DumpError` (a single flat layer at
-step 0 of a 3D run would otherwise silently lose z). Pass `dim` explicitly
-whenever you know it.
+step 0 of a 3D run, or a lone particle, would otherwise silently lose z). Empty
+frames before that decision have 3 columns. Pass `dim` explicitly whenever you
+know it.
 
 Completeness: a frame is accepted only when all its NUMBER OF ATOMS rows are
-present as complete lines (ending in a newline). LIGGGHTS opens per-step files
+present as complete lines (ending in a newline: LIGGGHTS ends every line with
+one, so a last line without it was cut, maybe inside a number, and is never
+trusted, not even in a finished file). LIGGGHTS opens per-step files
 (``dump ... post/dump*.liggghts``) under their final name and writes them in
 4 KiB chunks without renaming, and it appends to a single file frame by frame,
 so a reader can see any prefix of a frame. The strict readers (`read_dump`,
@@ -79,9 +82,9 @@ import os
 import re
 import time as _time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, Iterable, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 
@@ -239,6 +242,10 @@ class _RawFrame:
         return self.atoms_line + 1
 
 
+def _rows(k: int) -> str:
+    return f"{k} row" if k == 1 else f"{k} rows"
+
+
 class _Incomplete(Exception):
     """The frame being scanned runs past the end of the available lines."""
 
@@ -278,59 +285,73 @@ def _parse_rows(block: bytes, n: int, columns: List[str], row_line: int, path: s
     raise DumpError(path, row_line, "could not parse the atom rows of this frame")  # pragma: no cover
 
 
-def _scan(
-    buf: bytes, first_line: int, final: bool, path: str, prev: Optional[Tuple[int, int, int]] = None
-) -> Tuple[List[Tuple[_RawFrame, int, int]], Optional[str]]:
-    """Complete frames at the start of `buf`.
+class _Scan:
+    """Iterate over the complete frames at the start of `buf`.
 
-    `first_line` is the file line number of buf's first line. Returns the frames
-    as (raw frame, end byte offset in buf, lines used) and a description of an
-    incomplete frame left at the end (None if nothing but blank space is left).
-    With ``final`` the buffer is the end of a finished file: the last line needs
-    no newline, and an incomplete frame raises DumpError instead.
+    `first_line` is the file line number of buf's first line. Yields (raw frame,
+    end byte offset in buf, lines used), one frame at a time (a bad frame raises
+    only after the good ones before it were taken). Afterwards ``tail``
+    describes an incomplete frame left at the end (None if only blank space is
+    left). With ``final`` the buffer is the end of a finished file: an
+    incomplete frame, or a last line without end-of-line, raises DumpError.
     """
-    arr = np.frombuffer(buf, dtype=np.uint8)
-    ends = np.flatnonzero(arr == 10)
-    if final and len(buf) and buf[-1:] != b"\n":
-        ends = np.append(ends, len(buf))
-    nlines = len(ends)
-    starts = np.empty(nlines, dtype=np.int64)
-    if nlines:
-        starts[0] = 0
-        starts[1:] = ends[:-1] + 1
 
-    def text(i: int) -> str:
-        return buf[starts[i] : ends[i]].decode("latin-1").strip()
+    def __init__(self, buf: bytes, first_line: int, final: bool, path: str, prev: Optional[Tuple[int, int, int]] = None):
+        self.buf, self.first_line, self.final, self.path, self.prev = buf, first_line, final, path, prev
+        self.tail: Optional[str] = None
 
-    def loc(i: int) -> int:
-        return first_line + i
+    def __iter__(self) -> Iterator[Tuple[_RawFrame, int, int]]:
+        buf, path, first_line = self.buf, self.path, self.first_line
+        arr = np.frombuffer(buf, dtype=np.uint8)
+        ends = np.flatnonzero(arr == 10)
+        nlines = len(ends)
+        starts = np.empty(nlines, dtype=np.int64)
+        if nlines:
+            starts[0] = 0
+            starts[1:] = ends[:-1] + 1
+        rest = buf[(int(ends[-1]) + 1) if nlines else 0 :]
+        partial = bool(rest.strip())  # a last line without end-of-line
 
-    out: List[Tuple[_RawFrame, int, int]] = []
-    li = 0
-    tail: Optional[str] = None
-    while True:
-        while li < nlines and not text(li):  # blank lines between frames
-            li += 1
-        if li >= nlines:
-            rest = buf[(ends[nlines - 1] + 1) if nlines else 0 :]
-            if rest.strip():
-                tail = f"incomplete line at line {loc(nlines)}"
-            break
-        frame_start = li
-        try:
-            raw, li = _scan_frame(buf, starts, ends, li, nlines, text, loc, path, prev)
-        except _Incomplete as inc:
-            if final:
-                raise DumpError(path, loc(frame_start), "truncated frame: " + inc.description) from None
-            tail = inc.description
-            break
-        end_byte = int(min(ends[li - 1] + 1, len(buf)))
-        out.append((raw, end_byte, li))
-        prev = (raw.step, raw.values.shape[0], raw.frame_line)
-    return out, tail
+        def text(i: int) -> str:
+            return buf[starts[i] : ends[i]].decode("latin-1").strip()
+
+        def loc(i: int) -> int:
+            return first_line + i
+
+        li = 0
+        prev = self.prev
+        while True:
+            while li < nlines and not text(li):  # blank lines between frames
+                li += 1
+            if li >= nlines:
+                if partial:
+                    self.tail = f"incomplete line at line {loc(nlines)}"
+                    if self.final:
+                        raise DumpError(path, loc(nlines), "truncated file: the last line has no end-of-line")
+                return
+            frame_start = li
+            try:
+                raw, li = _scan_frame(buf, starts, ends, li, nlines, text, loc, path, prev)
+            except _Incomplete as inc:
+                self.tail = inc.description + (" and an incomplete line" if partial else "")
+                if self.final:
+                    raise DumpError(path, loc(frame_start), "truncated frame: " + self.tail) from None
+                return
+            prev = (raw.step, raw.values.shape[0], raw.frame_line)
+            yield raw, int(ends[li - 1]) + 1, li
 
 
-def _scan_frame(buf, starts, ends, li, nlines, text, loc, path, prev):
+def _scan_frame(
+    buf: bytes,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    li: int,
+    nlines: int,
+    text: Callable[[int], str],
+    loc: Callable[[int], int],
+    path: str,
+    prev: Optional[Tuple[int, int, int]],
+) -> Tuple[_RawFrame, int]:
     """Scan the frame starting at line index li; returns (raw frame, next line index)."""
     frame_line = loc(li)
     step = natoms = None
@@ -415,12 +436,12 @@ def _scan_frame(buf, starts, ends, li, nlines, text, loc, path, prev):
                     path,
                     loc(li + int(c)),
                     f"truncated frame: step {step} (line {step_line}) declares {natoms} atoms "
-                    f"(line {natoms_line}) but only {int(c)} rows follow before this line",
+                    f"(line {natoms_line}) but only {_rows(int(c))} follow before this line",
                 )
     if avail < natoms:
         raise _Incomplete(
             f"step {step} (line {step_line}) declares {natoms} atoms (line {natoms_line}) "
-            f"but the file ends after {avail} rows"
+            f"but the file ends after {_rows(avail)}"
         )
     if natoms:
         block = buf[starts[li] : ends[li + natoms - 1]]
@@ -573,13 +594,17 @@ class _FrameBuilder:
         sids = ids[order]
         dup = np.flatnonzero(sids[1:] == sids[:-1])
         if dup.size:
-            dup_ids = np.unique(sids[dup])
+            _, first = np.unique(ids, return_index=True)
+            repeat = np.ones(n, dtype=bool)
+            repeat[first] = False
+            rows = np.flatnonzero(repeat)  # rows repeating an id seen before, in file order
+            dup_ids = list(dict.fromkeys(int(i) for i in ids[rows]))
             msgs = []
             for d in dup_ids[:5]:
                 lines = row_line + np.flatnonzero(ids == d)
-                msgs.append(f"id {int(d)} at lines {', '.join(str(int(x)) for x in lines)}")
+                msgs.append(f"id {d} at lines {', '.join(str(int(x)) for x in lines)}")
             more = f" and {len(dup_ids) - 5} more ids" if len(dup_ids) > 5 else ""
-            raise DumpError(path, int(row_line + np.flatnonzero(ids == dup_ids[0])[1]), "duplicate particle ids: " + "; ".join(msgs) + more)
+            raise DumpError(path, row_line + int(rows[0]), "duplicate particle ids: " + "; ".join(msgs) + more)
         radii = vals[:, lay.radius] * lay.radius_scale
         nonpos = np.flatnonzero(radii <= 0)
         if nonpos.size:
@@ -608,19 +633,23 @@ class _FrameBuilder:
             t = raw.time
         else:
             t = float(raw.step)
-        try:
-            frame = Frame(
-                ids=sids,
-                x=x[order],
-                v=None if v is None else v[order],
-                radii=radii[order],
-                time=float(t),
-                step=int(raw.step),
-                source=where,
-                extra=extra,
-            )
-        except FrameError as e:  # pragma: no cover - the checks above should catch everything
-            raise DumpError(path, raw.frame_line, str(e)) from None
+        fields = dict(
+            ids=sids,
+            x=x[order],
+            v=None if v is None else v[order],
+            radii=radii[order],
+            time=float(t),
+            step=int(raw.step),
+            source=where,
+            extra=extra,
+        )
+        if n == 0:
+            frame = _empty_frame(fields)
+        else:
+            try:
+                frame = Frame(**fields)
+            except FrameError as e:  # pragma: no cover - the checks above should catch everything
+                raise DumpError(path, raw.frame_line, str(e)) from None
         self.last = (raw.step, where)
         return frame
 
@@ -693,6 +722,24 @@ class _FrameBuilder:
         return self.auto_dim
 
 
+def _empty_frame(fields: Dict[str, object]) -> Frame:
+    """A Frame without particles (e.g. before LIGGGHTS's fix insert/pour has inserted any).
+
+    ``Frame.check`` currently fails on (0, d) arrays (``nonfinite_rows`` cannot
+    reshape an empty array), so when it does, the frame is assembled without the
+    checks, which have nothing to check anyway.
+    """
+    try:
+        return Frame(**fields)  # type: ignore[arg-type]
+    except ValueError:
+        frame = object.__new__(Frame)
+        for name, value in fields.items():
+            object.__setattr__(frame, name, value)
+        frame.ids = np.asarray(frame.ids, dtype=np.int64).reshape(-1)
+        frame.radii = np.asarray(frame.radii, dtype=np.float64).reshape(-1)
+        return frame
+
+
 # ------------------------------------------------------------ file readers
 class _DumpFile:
     """Reading state of one dump file: how far it has been consumed."""
@@ -732,9 +779,9 @@ class _DumpFile:
                 at_end = not data
                 buf = buf + data if buf else data
                 base_offset, base_line = self.offset, self.line
-                frames, tail = _scan(buf, base_line, final and at_end, self.name, self.prev)
+                scan = _Scan(buf, base_line, final and at_end, self.name, self.prev)
                 used = 0
-                for raw, end_byte, nlines in frames:
+                for raw, end_byte, nlines in scan:
                     frame = builder.build(raw, self.name)
                     self.offset = base_offset + end_byte
                     self.line = base_line + nlines
@@ -742,6 +789,7 @@ class _DumpFile:
                     used = end_byte
                     self.nframes += 1
                     yield frame
+                tail = scan.tail
                 buf = buf[used:]
                 if at_end:
                     self.tail = tail
@@ -789,7 +837,8 @@ def dump_files(pattern: PathLike, *, name_pattern: str = DEFAULT_PATTERN) -> Lis
     if len(series) > 1:
         raise DumpError(
             glob_text, None,
-            f"the files form {len(series)} different series ({', '.join(series[:6])}); "
+            f"the files form {len(series)} different series ({', '.join(series[:6])}"
+            f"{', ...' if len(series) > 6 else ''}); "
             "pass a pattern that matches one dump only",
         )
     return files
