@@ -12,24 +12,42 @@ from typing import Dict, Optional
 import numpy as np
 
 
+#: column names of the scenes' own tables -> the common names used in statistics and figures
+ALIASES = {"eps_a": "axial_strain", "eps_v": "volumetric_strain", "ratio": "stress_ratio"}
+
+
 class BoundaryTable:
     """Columns of a whitespace- or comma-separated table with a header line (a leading '#' is allowed)."""
 
-    def __init__(self, columns: Dict[str, np.ndarray], source: str = ""):
+    def __init__(self, columns: Dict[str, np.ndarray], source: str = "", meta: Optional[Dict[str, float]] = None):
         self.columns = columns
         self.source = source
+        self.meta = meta or {}  #: "# name value name value ..." comment lines (e.g. H0, dt)
         if "step" not in columns and "time" not in columns:
             raise ValueError(f"boundary table {source}: needs a 'step' or 'time' column, has {sorted(columns)}")
 
     @classmethod
     def read(cls, path: Path) -> "BoundaryTable":
+        """Header: the first line if it is not a comment, else the last comment line before the first data row."""
         path = Path(path)
         lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
         if not lines:
             raise ValueError(f"{path}: empty boundary table")
-        header = lines[0].lstrip("#").replace(",", " ").split()
+        start = 0
+        if lines[0].startswith("#"):
+            first_data = next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))
+            start = max(first_data - 1, 0)
+        header = lines[start].lstrip("#").replace(",", " ").split()
+        meta: Dict[str, float] = {}
+        for ln in lines[:start]:
+            words = ln.lstrip("#").split()
+            if len(words) >= 2 and len(words) % 2 == 0:
+                try:
+                    meta.update({words[i]: float(words[i + 1]) for i in range(0, len(words), 2)})
+                except ValueError:
+                    pass
         rows = []
-        for k, ln in enumerate(lines[1:], start=2):
+        for k, ln in enumerate(lines[start + 1:], start=start + 2):
             if ln.startswith("#"):
                 continue
             parts = ln.replace(",", " ").split()
@@ -42,7 +60,13 @@ class BoundaryTable:
             except ValueError:
                 raise ValueError(f"{path}, line {k}: non-numeric field in {ln!r}")
         arr = np.array(rows, dtype=float).reshape(-1, len(header))
-        return cls({h: arr[:, i] for i, h in enumerate(header)}, str(path))
+        cols = {h: arr[:, i] for i, h in enumerate(header)}
+        for alias, name in ALIASES.items():
+            if alias in cols and name not in cols:
+                cols[name] = cols[alias]
+        if "D22_bc" not in cols and "H" in cols and "v_bc" in cols:
+            cols["D22_bc"] = -2.0 * cols["v_bc"] / cols["H"]  # method.md eq. 17
+        return cls(cols, str(path), meta)
 
     def __len__(self) -> int:
         return len(next(iter(self.columns.values())))

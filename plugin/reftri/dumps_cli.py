@@ -104,7 +104,10 @@ def _timestep(args):
     if args.timestep is None and args.boundary:
         from .boundary import BoundaryTable
 
-        c = BoundaryTable.read(Path(args.boundary)).columns
+        table = BoundaryTable.read(Path(args.boundary))
+        if "dt" in table.meta:
+            return table.meta["dt"]
+        c = table.columns
         if "dt" in c and len(c["dt"]):
             return float(c["dt"][0])
     return args.timestep

@@ -59,6 +59,17 @@ def _random_rotations(rng: np.random.Generator, count: int, d: int) -> np.ndarra
     )
 
 
+def _jittered_grid(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray:
+    """About `count` points, one uniform random point in each cell of a grid over [lo, hi], in random order."""
+    span = np.maximum(hi - lo, 1e-300)
+    d = span.size
+    cell = (np.prod(span) / count) ** (1.0 / d)
+    shape = np.maximum(1, np.round(span / cell)).astype(int)
+    idx = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, d)
+    pts = lo + (idx + rng.random(idx.shape)) * (span / shape)
+    return pts[rng.permutation(len(pts))]
+
+
 def eligible_particles(
     radii: np.ndarray,
     *,
@@ -95,6 +106,7 @@ def sample_simplices(
     snap_tolerance: float = 0.3,
     avoid: Optional[np.ndarray] = None,
     max_rounds: int = 60,
+    stratified: bool = True,
     warn: bool = True,
 ) -> np.ndarray:
     """Random near-equilateral reference simplices attached to particles (method.md sec. 5).
@@ -113,6 +125,10 @@ def sample_simplices(
     min_quality : reject simplices below this quality (1 = equilateral).
     snap_tolerance : reject if a vertex had to move more than this fraction of the edge.
     avoid : (K, d+1) simplices to treat as already taken (no duplicates of them are returned).
+    stratified : the first round's centres are jittered-grid (one uniform point per cell of a grid
+        over the sampling box) rather than independent uniform points: still random and
+        overlapping, but every part of the region gets its share, which lowers the variance of
+        region means when the field is localized (a band); later rounds (refills) are uniform.
 
     Returns
     -------
@@ -160,9 +176,16 @@ def sample_simplices(
     rmax = radii[cand].max()
 
     def canonical(s: np.ndarray) -> np.ndarray:
-        return np.sort(s, axis=1)
+        """Sorted vertex indices, packed into one int64 key per simplex when N^(d+1) fits (fast 1D unique)."""
+        srt = np.sort(s, axis=1)
+        if float(n) ** (d + 1) < 2.0 ** 62:
+            key = srt[:, 0].astype(np.int64)
+            for k in range(1, d + 1):
+                key = key * n + srt[:, k]
+            return key
+        return srt
 
-    taken = np.empty((0, d + 1), dtype=np.int64) if avoid is None else canonical(np.asarray(avoid, dtype=np.int64))
+    taken = canonical(np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64))
     n_avoid = taken.shape[0]
     chosen = []
     have = 0
@@ -170,11 +193,16 @@ def sample_simplices(
         need = count - have
         if need <= 0:
             break
-        batch = int(need * 1.6) + 32
-        centres = rng.uniform(lo, hi, size=(batch, d))
+        batch = int(need * (2.0 if chosen else 1.6)) + 32
+        if stratified and not chosen:
+            centres = _jittered_grid(rng, lo, hi, batch)
+            batch = centres.shape[0]
+        else:
+            centres = rng.uniform(lo, hi, size=(batch, d))
         R = _random_rotations(rng, batch, d)
         ideal = centres[:, None, :] + np.einsum("bij,kj->bki", R, template)  # (B, d+1, d)
-        dist, nbr = tree.query(ideal.reshape(-1, d), k=k)
+        dist, nbr = tree.query(ideal.reshape(-1, d), k=k, distance_upper_bound=snap_tolerance * edge_length * 1.0001)
+        nbr = np.minimum(nbr, cand.size - 1)  # misses come back as index cand.size with dist inf
         if k > 1:
             score = dist / edge_length - prefer_large * radii[cand[nbr]] / rmax
             score[dist > snap_tolerance * edge_length] = np.inf
@@ -184,7 +212,7 @@ def sample_simplices(
         dist = dist.reshape(batch, d + 1)
         s = cand[nbr.reshape(batch, d + 1)]
         keep = np.all(dist <= snap_tolerance * edge_length, axis=1)
-        srt = canonical(s)
+        srt = np.sort(s, axis=1)
         keep &= np.all(srt[:, 1:] != srt[:, :-1], axis=1)
         s = s[keep]
         if s.shape[0] == 0:
@@ -197,7 +225,7 @@ def sample_simplices(
             continue
         # drop duplicates, within the batch and against what is taken (first occurrence wins)
         allc = np.concatenate([taken, canonical(s)])
-        _, first = np.unique(allc, axis=0, return_index=True)
+        _, first = np.unique(allc, axis=0 if allc.ndim == 2 else None, return_index=True)
         fresh = np.zeros(allc.shape[0], dtype=bool)
         fresh[first] = True
         fresh = fresh[taken.shape[0]:]

@@ -7,12 +7,19 @@ and a confidence interval (Student t, or a percentile bootstrap). Invalid values
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
 from scipy import stats as _sps
 
 from .sampling import SeedLike
+
+
+@lru_cache(maxsize=4096)
+def _t_quantile(p: float, dof: int) -> float:
+    """Student t quantile, cached (scipy's ppf costs ~0.25 ms a call; the tracker asks it every step)."""
+    return float(_sps.t.ppf(p, dof))
 
 
 @dataclass(frozen=True)
@@ -95,7 +102,7 @@ def summarize(
     std = float(good.std(ddof=1))
     sem = std / np.sqrt(n)
     if method == "t":
-        h = float(_sps.t.ppf(0.5 + ci / 2.0, n - 1)) * sem
+        h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem
         lo, hi = mean - h, mean + h
     elif method == "bootstrap":
         lo, hi = bootstrap_ci(good, ci=ci, n_boot=n_boot, seed=seed)

@@ -37,7 +37,8 @@ from typing import Any, Callable, Dict, Mapping, Optional
 import numpy as np
 
 from .frame import Frame
-from .tracker import Tracker, TrackerConfig
+from .tracker import TrackerConfig
+from .worker import TrackerWorker
 
 log = logging.getLogger("reftri.yade")
 
@@ -68,7 +69,7 @@ class YadeHook:
 
     def __init__(
         self,
-        tracker: Tracker,
+        sink: TrackerWorker,
         *,
         label: str,
         dim: Any = "auto",
@@ -85,7 +86,8 @@ class YadeHook:
             raise ValueError(f"on_error must be 'stop' or 'log', got {on_error!r}")
         if dim not in ("auto", 2, 3):
             raise ValueError(f"dim must be 'auto', 2 or 3, got {dim!r}")
-        self.tracker = tracker
+        self.sink = sink
+        self.config = sink.config
         self.label = label
         self.dim = dim
         self.particles = particles
@@ -175,7 +177,7 @@ class YadeHook:
         pos = np.array([(p[0], p[1], p[2]) for p in (s.pos for s in states)])
         vel = np.array([(p[0], p[1], p[2]) for p in (s.vel for s in states)])
         extra: Dict[str, Any] = {}
-        if self.rattlers and self.tracker.config.exclude_rattlers:
+        if self.rattlers and self.config.exclude_rattlers:
             if self._coordination is None or self.n_fired % self.rattler_every == 0:
                 self._coordination = self._coordination_numbers()
             extra["coordination"] = self._coordination
@@ -196,17 +198,18 @@ class YadeHook:
             self._last_iter = O.iter
             frame = self.frame()
             scal = dict(self.scalars()) if self.scalars is not None else None
-            self.tracker.step(frame, scalars=scal)
-            if self.verbose and self.tracker.last is not None:
-                r = self.tracker.last.row
-                print(f"reftri: iter {O.iter} t={O.time:.4g} simplices={r['n_simplices']} "
-                      f"mean D22={r.get('all_D22_mean', float('nan')):.4g}")
+            self.sink.submit(frame, scalars=scal)
+            if self.verbose and self.sink.last_row is not None:
+                r = self.sink.last_row
+                print(f"reftri: iter {O.iter} t={O.time:.4g} (last done: step {r['step']}) "
+                      f"simplices={r['n_simplices']} mean D22={r.get('all_D22_mean', float('nan')):.4g}")
         except Exception as exc:
             self.n_errors += 1
             msg = f"reftri engine {self.label!r} failed at iteration {O.iter}: {type(exc).__name__}: {exc}"
-            if self.tracker.out is not None:
+            if self.config.out is not None:
                 try:
-                    with open(Path(self.tracker.out) / "error.log", "a") as fh:
+                    Path(self.config.out).mkdir(parents=True, exist_ok=True)
+                    with open(Path(self.config.out) / "error.log", "a") as fh:
                         fh.write(msg + "\n" + traceback.format_exc() + "\n")
                 except OSError:
                     pass
@@ -222,10 +225,12 @@ class YadeHook:
             self.time_spent += time.perf_counter() - t0
 
     def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
-        extra = {"engine_seconds": self.time_spent, "engine_firings": self.n_fired, "engine_errors": self.n_errors}
+        """Wait for the worker to finish the queued steps and write summary.json (engine costs included)."""
+        extra = {"engine_seconds": self.time_spent, "engine_firings": self.n_fired, "engine_errors": self.n_errors,
+                 "engine_worker": "inline" if self.sink.inline else "process"}
         if summary:
             extra.update(summary)
-        return self.tracker.close(extra)
+        return self.sink.close(extra)
 
 
 def engine(
@@ -243,6 +248,7 @@ def engine(
     rattler_every: int = 1,
     rescan_every: int = 20,
     verbose: bool = False,
+    worker: str = "process",
     **tracker_options: Any,
 ):
     """A YADE `PyRunner` to append to `O.engines`: reference simplices at every `iterPeriod` iterations.
@@ -261,15 +267,21 @@ def engine(
     - scalars: a callable returning a dict of boundary quantities written with each statistics row;
     - on_error='stop' (default: a clear message, the run pauses, the exception propagates) or 'log'
       (log to out/error.log and stderr and go on); files already written stay complete either way;
+    - worker='process' (default: sampling, statistics and files run in a worker process on the other core;
+      the engine only reads state and hands the Frame over) or 'inline' (all in YADE's thread);
     - seed, ci, ci_method, quantities, vtu_every, compression, adaptive_tolerance: see TrackerConfig.
     Returns the PyRunner; `reftri.yade.hook(label)` gives the hook, `reftri.yade.close(label)` writes summary.json.
     """
     _, wrapper = _yade()
     if not isinstance(label, str) or not label.isidentifier():
         raise ValueError(f"label must be a Python identifier, got {label!r}")
+    if worker not in ("process", "inline"):
+        raise ValueError(f"worker must be 'process' or 'inline', got {worker!r}")
     config = TrackerConfig(edge_length=edge_length, count=count, out=out, **tracker_options)
+    if label in _HOOKS and not _HOOKS[label].sink._closed:
+        _HOOKS[label].sink.abort()  # a script that re-creates its engine (e.g. after O.load) replaces the old
     h = YadeHook(
-        Tracker(config), label=label, dim=dim, particles=particles, group_mask=group_mask, scalars=scalars,
+        TrackerWorker(config, inline=(worker == "inline")), label=label, dim=dim, particles=particles, group_mask=group_mask, scalars=scalars,
         on_error=on_error, rattler_every=rattler_every, rescan_every=rescan_every, verbose=verbose,
     )
     _HOOKS[label] = h

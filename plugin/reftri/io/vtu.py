@@ -148,24 +148,33 @@ class SeriesWriter:
 
 
 class CsvTable:
-    """Per-step statistics as CSV, rewritten atomically after each row (columns may grow)."""
+    """Per-step statistics as CSV, rewritten atomically after each row (columns may grow).
+
+    Rows are formatted once and kept as text, so each step costs one new line plus one
+    file write, not a reformat of the whole table (unless a new column appears).
+    """
 
     def __init__(self, path: Path):
         self.path = Path(path)
         self.rows: List[Dict[str, object]] = []
         self.columns: List[str] = []
+        self._lines: List[str] = []
+
+    def _line(self, row: Mapping[str, object]) -> str:
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="\n").writerow([_fmt(row.get(k, "")) for k in self.columns])
+        return buf.getvalue()
 
     def append(self, row: Mapping[str, object]) -> None:
         self.rows.append(dict(row))
-        for k in row:
-            if k not in self.columns:
-                self.columns.append(k)
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=self.columns, restval="", lineterminator="\n")
-        w.writeheader()
-        for r in self.rows:
-            w.writerow({k: _fmt(v) for k, v in r.items()})
-        atomic_write_text(self.path, buf.getvalue())
+        new = [k for k in row if k not in self.columns]
+        if new:
+            self.columns.extend(new)
+            self._lines = [self._line(r) for r in self.rows]
+        else:
+            self._lines.append(self._line(row))
+        header = self._line({k: k for k in self.columns})
+        atomic_write_text(self.path, header + "".join(self._lines))
 
 
 def _fmt(v):

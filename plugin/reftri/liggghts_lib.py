@@ -1,0 +1,738 @@
+"""ctypes binding to the LIGGGHTS shared library (``libliggghts.so.3``).
+
+LIGGGHTS 3.8 exports the (2013) LAMMPS C library interface.  This module wraps
+the part of it that an in-process hook needs: run commands and input files,
+read particle state and variables.  Everything it relies on was measured on
+Debian's LIGGGHTS-PUBLIC 3.8.0 (``/usr/lib/x86_64-linux-gnu/libliggghts.so.3``):
+
+* ``void lammps_open_no_mpi(int argc, char **argv, void **ptr)`` returns void
+  and hands the instance back through ``ptr``; ``argv[0]`` is a dummy program
+  name; it calls ``MPI_Init`` itself.  Opening a second instance in the same
+  process works but re-registers every style (hundreds of "Style collision"
+  warnings on stderr), so this module allows one instance per process: run
+  each session in a fresh process (`LiggghtsProcess` does that for you).
+* ``-screen none`` segfaults as soon as an STL mesh is read (the standalone
+  binary too), so a screen *file* is always used, plus ``-log``.
+* An input error calls ``error->all``: message to the screen and log files,
+  ``MPI_Finalize``, then ``exit(1)`` -- the calling Python process dies, with
+  no Python exception and nothing on its own stdout/stderr.  `Liggghts`
+  checks what it can before handing a command over (files exist, names are
+  known); `LiggghtsProcess` runs the library in a child process and turns a
+  death into `LiggghtsError` carrying the tail of the screen file.
+* ``lammps_command`` blocks until a ``run`` ends.  Each ``run`` costs about
+  3 ms of set-up; ``run N pre no post no`` saves most of it.  The first
+  thermo line of a run (its set-up) reports mesh/surface/stress forces
+  doubled; values read after a run has ended are the last step's.
+* ``lammps_extract_global(ptr, "natoms")`` points to an int64 (``bigint``),
+  ``"nlocal"`` to an int; there is no ``ntimestep`` (use an equal-style
+  variable ``step``).
+* ``lammps_extract_atom`` returns the local arrays: ``id``, ``type``,
+  ``mask`` (int*), ``radius``, ``rmass``, ``density`` (double*), ``x``,
+  ``v``, ``f``, ``omega``, ``torque`` (double**, rows contiguous from
+  ``[0]``); NULL for an unknown name.  Local order is not id order (atoms are
+  sorted spatially), so this module sorts by id.
+* ``lammps_gather_atoms`` requires consecutive ids 1..natoms: otherwise it
+  only prints "WARNING: Library error in lammps_gather_atoms" and leaves the
+  buffer untouched.  `Liggghts.gather` therefore reads the local arrays and
+  sorts by id (valid on one process, where nlocal == natoms), and uses
+  ``gather_atoms`` only when the ids are consecutive.  Deleted or inserted
+  particles are thus handled.
+* ``lammps_extract_variable(ptr, name, group)`` evaluates equal-style
+  variables (malloc'ed double, freed with ``lammps_free``) and atom-style ones
+  (malloc'ed nlocal doubles, local order); it returns NULL for other styles
+  (index, string, loop...) and unknown names.  Calling it with a group that
+  does not exist makes an atom-style variable return NULL while an
+  equal-style one still evaluates: that tells the two apart.
+* Gathering id, x and v of 3,000 particles costs about 27 us (raw library);
+  `gather` (ctypes calls, copies and the sort by id) took 50-90 us for
+  50-900 particles here.  Gathered values are bit-identical to a ``%.17g``
+  dump of the same step (tested).
+* A shear stage split into ``run N`` then ``run N pre no post no`` chunks
+  gives dumps bit-identical to one long run; ``pre yes`` on every chunk
+  re-sorts and re-neighbours and changes the trajectory slightly (1e-4
+  relative in wall stress after 5,000 steps).
+* For a ``mesh/surface/stress/servo`` fix, global vector components 1-3
+  (``extract_fix(id, 0..2)``) are the force of the particles on the mesh,
+  4-6 the torque, 7-9 the current centre (``com`` plus the servo's
+  displacement); ``mesh/surface/stress`` has 1-6 only (no position: a
+  ``move/mesh linear`` mesh's position follows from its velocity).
+"""
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import multiprocessing
+import os
+import re
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+__all__ = [
+    "LiggghtsError",
+    "Liggghts",
+    "LiggghtsProcess",
+    "find_library",
+    "library_available",
+    "read_input_variables",
+    "screen_tail",
+    "ATOM_FIELDS",
+]
+
+DEFAULT_LIBRARY = "/usr/lib/x86_64-linux-gnu/libliggghts.so.3"
+LIBRARY_ENV = "REFTRI_LIGGGHTS_LIB"
+
+#: per-atom fields known to `Liggghts.gather`: name -> (kind, columns);
+#: kind "i" = int*, "d" = double*, "d2" = double** (atom_style granular).
+ATOM_FIELDS: Dict[str, Tuple[str, int]] = {
+    "id": ("i", 1),
+    "type": ("i", 1),
+    "mask": ("i", 1),
+    "radius": ("d", 1),
+    "rmass": ("d", 1),
+    "density": ("d", 1),
+    "x": ("d2", 3),
+    "v": ("d2", 3),
+    "f": ("d2", 3),
+    "omega": ("d2", 3),
+    "torque": ("d2", 3),
+}
+
+_NO_GROUP = b"__reftri_no_such_group__"
+_opened_in_this_process = False
+
+
+class LiggghtsError(RuntimeError):
+    """A LIGGGHTS call failed; the message includes the screen file's tail."""
+
+
+# --------------------------------------------------------------------- library
+def find_library() -> Optional[str]:
+    """Path of the LIGGGHTS shared library, or None if it is absent.
+
+    Looks at ``$REFTRI_LIGGGHTS_LIB``, then Debian's path, then the linker's
+    search (``ctypes.util.find_library('liggghts')``).
+    """
+    env = os.environ.get(LIBRARY_ENV)
+    if env:
+        return env if os.path.exists(env) else None
+    if os.path.exists(DEFAULT_LIBRARY):
+        return DEFAULT_LIBRARY
+    return ctypes.util.find_library("liggghts")
+
+
+def library_available() -> bool:
+    """True if the shared library can be found (it is not loaded)."""
+    return find_library() is not None
+
+
+def _load(path: Optional[str]) -> ctypes.CDLL:
+    path = path or find_library()
+    if path is None:
+        raise LiggghtsError(
+            "libliggghts not found: install Debian's liggghts package or set "
+            f"${LIBRARY_ENV} to the shared library")
+    lib = ctypes.CDLL(path)
+    vp, cp, ci = ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int
+    lib.lammps_open_no_mpi.argtypes = [ci, ctypes.POINTER(cp), ctypes.POINTER(vp)]
+    lib.lammps_open_no_mpi.restype = None
+    lib.lammps_close.argtypes = [vp]
+    lib.lammps_close.restype = None
+    lib.lammps_file.argtypes = [vp, cp]
+    lib.lammps_file.restype = None
+    lib.lammps_command.argtypes = [vp, cp]
+    lib.lammps_command.restype = vp          # internal buffer: never freed
+    lib.lammps_free.argtypes = [vp]
+    lib.lammps_free.restype = None
+    lib.lammps_extract_global.argtypes = [vp, cp]
+    lib.lammps_extract_global.restype = vp
+    lib.lammps_extract_atom.argtypes = [vp, cp]
+    lib.lammps_extract_atom.restype = vp
+    lib.lammps_extract_variable.argtypes = [vp, cp, cp]
+    lib.lammps_extract_variable.restype = vp
+    lib.lammps_extract_fix.argtypes = [vp, cp, ci, ci, ci, ci]
+    lib.lammps_extract_fix.restype = vp
+    lib.lammps_get_natoms.argtypes = [vp]
+    lib.lammps_get_natoms.restype = ci
+    lib.lammps_gather_atoms.argtypes = [vp, cp, ci, ci, vp]
+    lib.lammps_gather_atoms.restype = None
+    return lib
+
+
+def screen_tail(path: Optional[PathLike], lines: int = 25) -> str:
+    """Last `lines` lines of a screen or log file ('' if unreadable)."""
+    if path is None:
+        return ""
+    try:
+        with open(path, "rb") as f:
+            f.seek(0, os.SEEK_END)
+            size = f.tell()
+            f.seek(max(0, size - 64 * 1024))
+            text = f.read().decode("utf-8", "replace")
+    except OSError:
+        return ""
+    return "\n".join(text.splitlines()[-lines:])
+
+
+def _error_lines(text: str) -> str:
+    """ERROR lines of a screen text, else the text itself."""
+    errs = [l for l in text.splitlines() if "ERROR" in l]
+    return "\n".join(errs) if errs else text
+
+
+# ------------------------------------------------------------- input variables
+_VAR_RE = re.compile(r"^\s*variable\s+(\S+)\s+(\S+)\s*(.*?)\s*$")
+
+
+def _strip_comment(line: str) -> str:
+    out, quote = [], None
+    for ch in line:
+        if quote:
+            if ch == quote:
+                quote = None
+        elif ch in "\"'":
+            quote = ch
+        elif ch == "#":
+            break
+        out.append(ch)
+    return "".join(out)
+
+
+def _logical_lines(text: str) -> List[str]:
+    lines, buf = [], ""
+    for raw in text.splitlines():
+        line = _strip_comment(raw).rstrip()
+        if line.endswith("&"):
+            buf += line[:-1] + " "
+            continue
+        lines.append(buf + line)
+        buf = ""
+    if buf:
+        lines.append(buf)
+    return lines
+
+
+def read_input_variables(path: PathLike, overrides: Optional[Mapping[str, Any]] = None,
+                         _depth: int = 0, _out: Optional[Dict[str, Tuple[str, str]]] = None,
+                         _fixed: Optional[set] = None) -> Dict[str, Tuple[str, str]]:
+    """Variables an input file defines, without running it.
+
+    Returns ``{name: (style, value)}`` with LIGGGHTS' precedence: an
+    index-style variable keeps its first value and a ``-var`` override (given
+    here as `overrides`) beats it; equal/atom/string definitions replace
+    earlier ones.  Values are the raw text (equal-style formulas are not
+    evaluated); ``include`` files are followed, their path substituted from
+    the index/string values known so far (relative paths: from the current
+    directory as LIGGGHTS does, else from the including file's directory).
+    Lines inside ``if`` strings are not seen.  Use it e.g. to learn
+    ``nout`` before running, or `Liggghts.variable` for a live value.
+    """
+    out: Dict[str, Tuple[str, str]] = {} if _out is None else _out
+    fixed: set = set() if _fixed is None else _fixed
+    if _depth == 0:
+        for k, v in (overrides or {}).items():
+            out[str(k)] = ("index", str(v))
+            fixed.add(str(k))
+    path = Path(path)
+    text = path.read_text()
+
+    def subst(t: str) -> Optional[str]:
+        def rep(m: "re.Match[str]") -> str:
+            name = m.group(1) or m.group(2)
+            if name not in out or out[name][0] not in ("index", "string", "loop", "world"):
+                raise KeyError(name)
+            return out[name][1]
+        try:
+            return re.sub(r"\$\{(\w+)\}|\$(\w)", rep, t)
+        except KeyError:
+            return None
+
+    for line in _logical_lines(text):
+        words = line.split()
+        if len(words) >= 2 and words[0] == "include" and _depth < 8:
+            inc = subst(words[1])
+            if inc is None:
+                continue
+            cand = [Path(inc)] if os.path.isabs(inc) else [Path(inc), path.parent / inc]
+            for c in cand:
+                if c.is_file():
+                    read_input_variables(c, None, _depth + 1, out, fixed)
+                    break
+            continue
+        m = _VAR_RE.match(line)
+        if not m:
+            continue
+        name, style, rest = m.groups()
+        if style == "delete":
+            out.pop(name, None)
+            fixed.discard(name)
+            continue
+        if name in fixed and style in ("index", "loop", "world", "universe", "uloop"):
+            continue
+        value = rest.strip()
+        if len(value) >= 2 and value[0] == value[-1] and value[0] in "\"'":
+            value = value[1:-1]
+        if style in ("index", "loop"):
+            value = value.split()[0] if value and value[0] not in "\"'" else value
+            fixed.add(name)
+        elif style in ("equal", "atom"):
+            value = " ".join(value.split())
+        out[name] = (style, value)
+    return out
+
+
+# ------------------------------------------------------------------ in-process
+class Liggghts:
+    """One LIGGGHTS instance in this process (via ``lammps_open_no_mpi``).
+
+    Parameters
+    ----------
+    screen, log : files for LIGGGHTS' screen output and log (``"none"`` is
+        refused for the screen: it segfaults once an STL mesh is read).
+    args : further command-line arguments, e.g. ``["-echo", "screen"]``.
+    variables : ``-var NAME VALUE`` pairs (set index-style variables).
+    library : path of the shared library (default: `find_library`).
+    allow_reopen : allow a second instance in the same process (noisy and
+        untested by LIGGGHTS; prefer a fresh process).
+
+    An input error terminates this process with status 1 (see module doc);
+    the message is then in `screen` and `log` only.  Use `LiggghtsProcess`
+    when that must become a Python exception.
+    """
+
+    def __init__(self, screen: PathLike = "screen.liggghts", log: PathLike = "log.liggghts",
+                 args: Sequence[str] = (), variables: Optional[Mapping[str, Any]] = None,
+                 library: Optional[str] = None, allow_reopen: bool = False) -> None:
+        global _opened_in_this_process
+        if str(screen).strip().lower() == "none":
+            raise LiggghtsError("screen='none' makes LIGGGHTS segfault when it reads an STL "
+                                "mesh; give a file name")
+        if _opened_in_this_process and not allow_reopen:
+            raise LiggghtsError("LIGGGHTS was already opened in this process; run each session "
+                                "in a fresh process (LiggghtsProcess) or pass allow_reopen=True")
+        self.screen = os.fspath(screen)
+        self.log = os.fspath(log)
+        for p in (self.screen, self.log):
+            d = os.path.dirname(os.path.abspath(p))
+            if not os.path.isdir(d):
+                raise LiggghtsError(f"directory of {p!r} does not exist")
+        self._lib = _load(library)
+        argv: List[str] = ["reftri", "-screen", self.screen, "-log", self.log]
+        self._known_vars: set = set()
+        self._var_values: Dict[str, str] = {str(k): str(v) for k, v in (variables or {}).items()}
+        for k, v in (variables or {}).items():
+            argv += ["-var", str(k), str(v)]
+            self._known_vars.add(str(k))
+        argv += [str(a) for a in args]
+        for i, a in enumerate(argv[:-2]):
+            if a in ("-var", "-v"):
+                self._known_vars.add(argv[i + 1])
+                self._var_values.setdefault(argv[i + 1], argv[i + 2])
+        self._argv_keep = [a.encode() for a in argv]
+        c_argv = (ctypes.c_char_p * len(argv))(*self._argv_keep)
+        handle = ctypes.c_void_p()
+        self._lib.lammps_open_no_mpi(len(argv), c_argv, ctypes.byref(handle))
+        if not handle.value:
+            raise LiggghtsError("lammps_open_no_mpi returned no instance\n" + screen_tail(self.screen))
+        self._h: Optional[ctypes.c_void_p] = handle
+        _opened_in_this_process = True
+
+    # ------------------------------------------------------------ life cycle
+    def close(self) -> None:
+        """Destroy the instance (closes dump, log and screen files)."""
+        if self._h is not None:
+            self._lib.lammps_close(self._h)
+            self._h = None
+
+    def __enter__(self) -> "Liggghts":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._h is None
+
+    def _handle(self) -> ctypes.c_void_p:
+        if self._h is None:
+            raise LiggghtsError("LIGGGHTS instance is closed")
+        return self._h
+
+    # -------------------------------------------------------------- commands
+    def command(self, cmd: str) -> None:
+        """Execute one input line (blocks until a ``run`` has ended).
+
+        A wrong command ends the process (exit(1)); only simple checks are
+        made here: no embedded newline (use `commands`), and ``variable``
+        definitions are recorded for `variable`.
+        """
+        if "\n" in cmd.strip():
+            raise LiggghtsError("command() takes one line; use commands() for several")
+        self._note_variables(cmd)
+        self._lib.lammps_command(self._handle(), cmd.strip().encode())
+
+    def commands(self, lines: Union[str, Iterable[str]]) -> None:
+        """Execute several lines (a string with newlines, or an iterable)."""
+        if isinstance(lines, str):
+            lines = _logical_lines(lines)
+        for line in lines:
+            if line.strip():
+                self.command(line)
+
+    def file(self, path: PathLike) -> None:
+        """Run an input file (``lammps_file``); relative paths inside it are
+        resolved from the current working directory, as for ``liggghts -in``."""
+        p = os.fspath(path)
+        if not os.path.isfile(p):
+            raise LiggghtsError(f"input file {p!r} does not exist")
+        try:
+            self._known_vars.update(read_input_variables(p, self._var_values))
+        except (OSError, UnicodeDecodeError):
+            pass
+        self._lib.lammps_file(self._handle(), p.encode())
+
+    def run(self, n: int, pre: bool = True, post: bool = False) -> None:
+        """``run n`` (``pre no`` skips the ~3 ms set-up: only valid when
+        nothing changed since the previous run)."""
+        n = int(n)
+        if n < 0:
+            raise LiggghtsError("run needs n >= 0")
+        self.command(f"run {n} pre {'yes' if pre else 'no'} post {'yes' if post else 'no'}")
+
+    def _note_variables(self, cmd: str) -> None:
+        m = _VAR_RE.match(_strip_comment(cmd))
+        if m:
+            if m.group(2) == "delete":
+                self._known_vars.discard(m.group(1))
+            else:
+                self._known_vars.add(m.group(1))
+
+    # --------------------------------------------------------------- globals
+    def natoms(self) -> int:
+        """Total number of particles (``extract_global("natoms")``, int64)."""
+        p = self._lib.lammps_extract_global(self._handle(), b"natoms")
+        return int(ctypes.cast(p, ctypes.POINTER(ctypes.c_int64))[0])
+
+    def nlocal(self) -> int:
+        """Particles owned by this process (int)."""
+        p = self._lib.lammps_extract_global(self._handle(), b"nlocal")
+        return int(ctypes.cast(p, ctypes.POINTER(ctypes.c_int))[0])
+
+    def extract_global(self, name: str) -> Union[float, int]:
+        """A global: ``dt``, ``box[xyz]lo/hi``, ``sub*``: float; ``natoms``,
+        ``nlocal``, ``nghost``, ``proc*``, ``myloc*``, ``ago``: int."""
+        p = self._lib.lammps_extract_global(self._handle(), name.encode())
+        if not p:
+            raise LiggghtsError(f"unknown global {name!r}")
+        if name == "natoms":
+            return int(ctypes.cast(p, ctypes.POINTER(ctypes.c_int64))[0])
+        if name == "dt" or name.startswith(("box", "sub")):
+            return float(ctypes.cast(p, ctypes.POINTER(ctypes.c_double))[0])
+        return int(ctypes.cast(p, ctypes.POINTER(ctypes.c_int))[0])
+
+    def box(self) -> np.ndarray:
+        """Box bounds as a (3, 2) array [[xlo, xhi], [ylo, yhi], [zlo, zhi]]."""
+        return np.array([[self.extract_global(f"box{a}{s}") for s in ("lo", "hi")] for a in "xyz"])
+
+    # -------------------------------------------------------------- variables
+    def extract_variable(self, name: str) -> float:
+        """Value of an equal-style variable (evaluated now).
+
+        Raises `LiggghtsError` for unknown names and for other styles (index,
+        string, atom...: use `variable` or `extract_atom_variable`).  Between
+        runs, a formula using a compute that is not current is an input error
+        (process exit); fix values (``f_ID``) and thermo keywords are safe.
+        """
+        p = self._lib.lammps_extract_variable(self._handle(), name.encode(), _NO_GROUP)
+        if not p:
+            raise LiggghtsError(f"{name!r} is not an equal-style variable (or does not exist)")
+        try:
+            return float(ctypes.cast(p, ctypes.POINTER(ctypes.c_double))[0])
+        finally:
+            self._lib.lammps_free(p)
+
+    def extract_atom_variable(self, name: str, group: str = "all") -> Tuple[np.ndarray, np.ndarray]:
+        """Atom-style variable: ``(ids, values)`` sorted by id (0 outside `group`)."""
+        h = self._handle()
+        ids = self._local("id")
+        p = self._lib.lammps_extract_variable(h, name.encode(), group.encode())
+        if not p:
+            raise LiggghtsError(f"{name!r} is not an atom-style variable or group {group!r} "
+                                "does not exist")
+        try:
+            vals = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)),
+                                         shape=(ids.shape[0],)).copy()
+        finally:
+            self._lib.lammps_free(p)
+        order = np.argsort(ids, kind="stable")
+        return ids[order], vals[order]
+
+    def variable(self, name: str) -> str:
+        """Text value of any variable style (index, string, equal, ...).
+
+        Equal-style ones are evaluated through `extract_variable`; others are
+        written with ``print "${name}" file ...`` to a temporary file.  Since
+        a missing variable would end the process, only names this object has
+        seen defined (``-var``, `command`, `file`) are accepted; else KeyError.
+        """
+        h = self._handle()
+        p = self._lib.lammps_extract_variable(h, name.encode(), _NO_GROUP)
+        if p:
+            try:
+                return repr(float(ctypes.cast(p, ctypes.POINTER(ctypes.c_double))[0]))
+            finally:
+                self._lib.lammps_free(p)
+        if name not in self._known_vars or not re.fullmatch(r"[A-Za-z0-9_]+", name):
+            raise KeyError(f"variable {name!r} is not known to be defined")
+        fd, tmp = tempfile.mkstemp(prefix="reftri_var_", suffix=".txt")
+        os.close(fd)
+        try:
+            self._lib.lammps_command(h, f'print "${{{name}}}" file {tmp}'.encode())
+            with open(tmp) as f:
+                return f.read().rstrip("\n")
+        finally:
+            os.unlink(tmp)
+
+    def variable_int(self, name: str) -> int:
+        """Integer value of a variable (e.g. ``reftri_every``, steps between
+        output steps); raises if it is not integral."""
+        v = float(self.variable(name))
+        if not np.isfinite(v) or v != round(v):
+            raise LiggghtsError(f"variable {name!r} = {v!r} is not an integer")
+        return int(round(v))
+
+    def extract_fix(self, fix_id: str, index: Optional[int] = None) -> float:
+        """A global scalar (``index=None``) or vector component (0-based) of
+        a fix, e.g. ``extract_fix("left", 6)`` = ``f_left[7]``, the x of a
+        servo wall's centre; ``extract_fix("top", 1)`` = y force on a mesh.
+        Raises for an unknown fix id (checked: NULL is returned); an index
+        past the fix's vector is not checked by the library (0-8 for a servo
+        mesh, 0-5 for mesh/surface/stress)."""
+        h = self._handle()
+        if index is None:
+            p = self._lib.lammps_extract_fix(h, fix_id.encode(), 0, 0, 0, 0)
+        else:
+            p = self._lib.lammps_extract_fix(h, fix_id.encode(), 0, 1, int(index), 0)
+        if not p:
+            raise LiggghtsError(f"fix {fix_id!r} has no such global value")
+        try:
+            return float(ctypes.cast(p, ctypes.POINTER(ctypes.c_double))[0])
+        finally:
+            self._lib.lammps_free(p)
+
+    # ------------------------------------------------------------ particles
+    def _local(self, name: str, n: Optional[int] = None) -> np.ndarray:
+        if name not in ATOM_FIELDS:
+            raise LiggghtsError(f"unknown per-atom field {name!r}; known: {sorted(ATOM_FIELDS)}")
+        kind, cols = ATOM_FIELDS[name]
+        h = self._handle()
+        p = self._lib.lammps_extract_atom(h, name.encode())
+        if not p:
+            raise LiggghtsError(f"atom style has no field {name!r}")
+        if n is None:
+            n = self.nlocal()
+        if n == 0:
+            return np.zeros((0,) if cols == 1 else (0, cols),
+                            dtype=np.int64 if kind == "i" else np.float64)
+        if kind == "i":
+            a = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_int)), shape=(n,))
+            return a.astype(np.int64)
+        if kind == "d":
+            a = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)), shape=(n,))
+            return a.copy()
+        rows = ctypes.cast(p, ctypes.POINTER(ctypes.POINTER(ctypes.c_double)))
+        a = np.ctypeslib.as_array(rows[0], shape=(n, cols))
+        return a.copy()
+
+    def ids_consecutive(self) -> bool:
+        """True if the atom ids are exactly 1..natoms (gather_atoms works)."""
+        ids = self._local("id")
+        n = self.natoms()
+        return ids.shape[0] == n and (n == 0 or (int(ids.max()) == n and int(ids.min()) == 1
+                                                 and np.unique(ids).shape[0] == n))
+
+    def gather(self, names: Sequence[str] = ("id", "x", "v", "radius")) -> Dict[str, np.ndarray]:
+        """Per-particle arrays sorted by id: ``{name: array}``; ``id`` always
+        included (int64); vectors are (N, 3) float64, scalars (N,).
+
+        Reads the local arrays (``extract_atom``) and sorts by id, which is
+        robust to deleted or inserted particles (non-consecutive ids).  With
+        several MPI processes (nlocal < natoms) it raises: use
+        `gather_atoms` there, valid only for consecutive ids.
+        """
+        names = list(dict.fromkeys(["id", *names]))
+        for nm in names:
+            if nm not in ATOM_FIELDS:
+                raise LiggghtsError(f"unknown per-atom field {nm!r}; known: {sorted(ATOM_FIELDS)}")
+        natoms, nlocal = self.natoms(), self.nlocal()
+        if nlocal == natoms:
+            ids = self._local("id", nlocal)
+            order = np.argsort(ids, kind="stable")
+            out = {"id": ids[order]}
+            if out["id"].shape[0] > 1 and not np.all(out["id"][1:] > out["id"][:-1]):
+                raise LiggghtsError("duplicate atom ids")
+            for nm in names[1:]:
+                out[nm] = self._local(nm, nlocal)[order]
+            return out
+        # several processes: only gather_atoms can collect, and only for
+        # consecutive ids, which cannot be checked here without computes
+        raise LiggghtsError(f"{nlocal} of {natoms} particles on this process: several MPI "
+                            "processes are not supported by gather(); use gather_atoms() if "
+                            "the ids are known to be consecutive")
+
+    def gather_atoms(self, name: str) -> np.ndarray:
+        """``lammps_gather_atoms``: one field of all processes in id order.
+
+        Only for consecutive ids (checked here: the library itself would just
+        warn and return garbage)."""
+        if name not in ATOM_FIELDS:
+            raise LiggghtsError(f"unknown per-atom field {name!r}")
+        kind, cols = ATOM_FIELDS[name]
+        n = self.natoms()
+        if self.nlocal() == n and not self.ids_consecutive():
+            raise LiggghtsError("atom ids are not consecutive: use gather()")
+        if kind == "i":
+            if cols != 1:
+                raise LiggghtsError("gather_atoms of int arrays is broken for count > 1")
+            buf = np.zeros(n, dtype=np.intc)
+            self._lib.lammps_gather_atoms(self._handle(), name.encode(), 0, 1,
+                                          buf.ctypes.data_as(ctypes.c_void_p))
+            return buf.astype(np.int64)
+        buf = np.zeros(n * cols, dtype=np.float64)
+        self._lib.lammps_gather_atoms(self._handle(), name.encode(), 1, cols,
+                                      buf.ctypes.data_as(ctypes.c_void_p))
+        return buf if cols == 1 else buf.reshape(n, cols)
+
+
+# ------------------------------------------------------------- child process
+def _serve(conn: Any, kwargs: Dict[str, Any]) -> None:  # runs in the child
+    try:
+        lmp = Liggghts(**kwargs)
+    except BaseException as e:  # noqa: BLE001 - report anything to the parent
+        conn.send(("err", ("err", f"{type(e).__name__}: {e}")))
+        return
+    conn.send(("ok", None))
+    while True:
+        try:
+            msg = conn.recv()
+        except EOFError:
+            break
+        method, args, kw = msg
+        if method == "__close__":
+            lmp.close()
+            conn.send(("ok", None))
+            break
+        try:
+            res = getattr(lmp, method)(*args, **kw)
+            conn.send(("ok", res))
+        except BaseException as e:  # noqa: BLE001
+            kind = type(e).__name__ if isinstance(e, (KeyError, ValueError, TypeError)) else "err"
+            conn.send(("err", (kind, f"{type(e).__name__}: {e}" if kind == "err" else e.args)))
+
+
+_PASSED_ERRORS = {"KeyError": KeyError, "ValueError": ValueError, "TypeError": TypeError}
+
+
+class LiggghtsProcess:
+    """A `Liggghts` running in a child process (multiprocessing, spawn).
+
+    Same methods as `Liggghts` (command, commands, file, run, natoms,
+    extract_global, extract_variable, extract_atom_variable, variable,
+    variable_int, extract_fix, ids_consecutive, gather, gather_atoms); each
+    call is sent to the child and its result (numpy arrays included) sent
+    back.  If LIGGGHTS ends the child (``exit(1)`` on an input error, a
+    segfault), the call raises `LiggghtsError` with the exit status and the
+    tail of the screen file, so the message reaches the user.  Every session
+    gets a fresh process, as LIGGGHTS needs (MPI_Init, one instance per
+    process).
+    """
+
+    _METHODS = ("command", "commands", "file", "run", "natoms", "nlocal", "extract_global",
+                "box", "extract_variable", "extract_atom_variable", "variable", "variable_int",
+                "extract_fix", "ids_consecutive", "gather", "gather_atoms")
+
+    def __init__(self, screen: PathLike = "screen.liggghts", log: PathLike = "log.liggghts",
+                 args: Sequence[str] = (), variables: Optional[Mapping[str, Any]] = None,
+                 library: Optional[str] = None, timeout: Optional[float] = None) -> None:
+        self.screen = os.path.abspath(os.fspath(screen))
+        self.log = os.path.abspath(os.fspath(log))
+        self.timeout = timeout
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        kwargs = dict(screen=self.screen, log=self.log, args=list(args),
+                      variables=dict(variables or {}), library=library)
+        self._proc = ctx.Process(target=_serve, args=(child, kwargs), daemon=True)
+        self._proc.start()
+        child.close()
+        self._lock = threading.Lock()
+        self._call_raw(None)
+
+    def _died(self) -> LiggghtsError:
+        self._proc.join(5)
+        code = self._proc.exitcode
+        tail = screen_tail(self.screen)
+        errs = _error_lines(tail)
+        return LiggghtsError(f"LIGGGHTS process ended (exit status {code}); screen file "
+                             f"{self.screen}:\n{errs}\n--- last lines ---\n{tail}")
+
+    def _call_raw(self, msg: Optional[Tuple[str, tuple, dict]]) -> Any:
+        with self._lock:
+            if msg is not None:
+                if not self._proc.is_alive():
+                    raise self._died()
+                try:
+                    self._conn.send(msg)
+                except (BrokenPipeError, OSError):
+                    raise self._died() from None
+            t0 = time.monotonic()
+            while not self._conn.poll(0.05):
+                if not self._proc.is_alive() and not self._conn.poll(0):
+                    raise self._died()
+                if self.timeout is not None and time.monotonic() - t0 > self.timeout:
+                    self._proc.kill()
+                    raise LiggghtsError(f"LIGGGHTS call timed out after {self.timeout} s")
+            try:
+                status, res = self._conn.recv()
+            except EOFError:
+                raise self._died() from None
+        if status == "err":
+            kind, payload = res
+            if kind in _PASSED_ERRORS:
+                raise _PASSED_ERRORS[kind](*payload)
+            raise LiggghtsError(payload)
+        return res
+
+    def __getattr__(self, name: str) -> Any:
+        if name in LiggghtsProcess._METHODS:
+            return lambda *a, **k: self._call_raw((name, a, k))
+        raise AttributeError(name)
+
+    @property
+    def alive(self) -> bool:
+        return self._proc.is_alive()
+
+    def close(self) -> None:
+        """Close the instance and wait for the child to end."""
+        if self._proc.is_alive():
+            try:
+                self._call_raw(("__close__", (), {}))
+            except LiggghtsError:
+                pass
+            self._proc.join(10)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(5)
+        self._conn.close()
+
+    def __enter__(self) -> "LiggghtsProcess":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
