@@ -1,0 +1,171 @@
+"""The LIGGGHTS adapters on real LIGGGHTS 3.8.0: the in-process hook and the dump post-hook (watch mode too)."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reftri.cli import main as reftri_main
+from reftri.io.dumps import read_dump
+from reftri.io.vtu import read_csv, read_pvd
+from conftest import ROOT
+
+INPUTS = ROOT / "liggghts_inputs"
+LIGGGHTS = shutil.which("liggghts") or "/usr/bin/liggghts"
+pytestmark = pytest.mark.liggghts
+
+if not Path(LIGGGHTS).exists():
+    pytest.skip("LIGGGHTS is not installed (Debian package liggghts)", allow_module_level=True)
+
+
+def reftri_cli(*args):
+    """Run the reftri CLI in a subprocess (LIGGGHTS needs a fresh process per session)."""
+    return subprocess.run([sys.executable, "-m", "reftri", *map(str, args)], capture_output=True, text=True,
+                          timeout=600)
+
+
+def d22_ratios(stats):
+    c = read_csv(stats)
+    sel = (c["axial_strain"] > 0.01) & np.isfinite(c["D22_bc"])
+    return c, sel, c["middle_D22_mean"][sel] / c["D22_bc"][sel]
+
+
+@pytest.fixture(scope="module")
+def inprocess_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("lig_inproc")
+    p = reftri_cli("liggghts", INPUTS / "biaxial_small.in", "--out", out, "--var", "dumpdir", out / "dumps",
+                   "--count", 600, "--middle", "0.5", "1.0", "--seed", 3)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    return out, p
+
+
+def test_inprocess_hook_writes_series_with_named_arrays(inprocess_run):
+    import pyvista as pv
+
+    out, p = inprocess_run
+    entries = read_pvd(out / "reftri.pvd")
+    assert len(entries) == 11  # step 0 and 10 output steps
+    mesh = pv.read(entries[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TRIANGLE}
+    for name in ("L", "D", "W", "tr_L", "gdot_max", "theta", "quality", "flag"):
+        assert name in mesh.cell_data.keys(), name
+    assert mesh.n_points == 288 and np.all(mesh.points[:, 2] == 0)
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["n_steps"] == 11 and summary["every"] > 0
+    assert "hook_fraction" in summary
+
+
+def test_gathered_state_equals_dump_of_same_step(inprocess_run):
+    import pyvista as pv
+
+    out, _ = inprocess_run
+    for t, path in read_pvd(out / "reftri.pvd")[::5]:
+        mesh = pv.read(path)
+        step = int(path.stem.split("_")[-1])
+        frame = read_dump(out / "dumps" / f"dump.{step}.liggghts")[0]
+        np.testing.assert_array_equal(mesh.point_data["id"], frame.ids)
+        np.testing.assert_array_equal(mesh.points[:, :2], frame.x[:, :2])  # bit-identical (%.17g dumps)
+        np.testing.assert_array_equal(mesh.point_data["velocity"][:, :2], frame.v[:, :2])
+
+
+def test_inprocess_mean_d22_near_boundary_estimate(inprocess_run):
+    out, _ = inprocess_run
+    c, sel, r = d22_ratios(out / "stats.csv")
+    assert sel.sum() >= 6
+    assert abs(np.median(r) - 1) < 0.10, r  # small scene: 288 spheres, 600 simplices
+    # before localization (3 % strain) the whole specimen deforms about as the middle does
+    assert abs(np.median(c["all_D22_mean"][sel] / c["D22_bc"][sel]) - 1) < 0.15
+
+
+def test_dump_post_hook_reproduces_inprocess_run(inprocess_run, tmp_path):
+    """Same frames, same seed: the dump path and the in-process path give the same statistics."""
+    out, _ = inprocess_run
+    p = reftri_cli("dumps", str(out / "dumps" / "dump.*.liggghts"), "--out", tmp_path, "--count", 600,
+                   "--middle", "0.5", "1.0", "--seed", 3, "--timestep", 2e-6, "--dim", 2)
+    assert p.returncode == 0, p.stderr[-3000:]
+    a = read_csv(out / "stats.csv")
+    b = read_csv(tmp_path / "stats.csv")
+    np.testing.assert_allclose(b["all_D22_mean"], a["all_D22_mean"], rtol=1e-12)
+    np.testing.assert_allclose(b["middle_D22_mean"], a["middle_D22_mean"], rtol=1e-12)
+
+
+def test_dump_post_hook_position_only_and_bad_dumps(inprocess_run, tmp_path):
+    out, _ = inprocess_run
+    files = sorted((out / "dumps").glob("dump.*.liggghts"), key=lambda f: int(f.name.split(".")[1]))
+    # position-only copies: central differences (rate increment chosen automatically)
+    pos = tmp_path / "pos"
+    pos.mkdir()
+    for f in files[:5]:
+        lines = f.read_text().splitlines(True)
+        i = next(k for k, ln in enumerate(lines) if ln.startswith("ITEM: ATOMS"))
+        rows = [" ".join(np.array(ln.split())[[0, 1, 2, 3, 4, 8]]) + "\n" for ln in lines[i + 1:]]
+        (pos / f.name).write_text("".join(lines[:i]) + "ITEM: ATOMS id type x y z radius\n" + "".join(rows))
+    p = reftri_cli("dumps", str(pos / "dump.*.liggghts"), "--out", tmp_path / "o1", "--count", 200,
+                   "--timestep", 2e-6, "--dim", 2)
+    assert p.returncode == 0, p.stderr[-2000:]
+    c = read_csv(tmp_path / "o1" / "stats.csv")
+    assert len(c["step"]) == 4 and np.all(c["dt"] > 0)
+    # a truncated last frame: a clear error naming the file and line, earlier steps kept
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    for f in files[:4]:
+        shutil.copy(f, bad / f.name)
+    text = (bad / files[3].name).read_text().splitlines(True)
+    (bad / files[3].name).write_text("".join(text[:-40]))
+    p = reftri_cli("dumps", str(bad / "dump.*.liggghts"), "--out", tmp_path / "o2", "--count", 200,
+                   "--timestep", 2e-6, "--dim", 2)
+    assert p.returncode == 1
+    assert files[3].name in p.stderr and "line" in p.stderr and "truncated" in p.stderr
+    assert len(read_pvd(tmp_path / "o2" / "reftri.pvd")) == 3
+
+
+def test_inprocess_input_error_reaches_the_user(tmp_path):
+    bad = tmp_path / "bad.in"
+    bad.write_text("units si\natom_style granular\nthis_is_not_a_command 1 2 3\n")
+    p = reftri_cli("liggghts", bad, "--out", tmp_path / "o")
+    assert p.returncode == 1
+    assert "this_is_not_a_command" in p.stderr or "Unknown command" in p.stderr, p.stderr[-2000:]
+
+
+def test_watch_mode_while_liggghts_writes(tmp_path):
+    dumps = tmp_path / "dumps"
+    dumps.mkdir()
+    stop = tmp_path / "done"
+    sim = subprocess.Popen([LIGGGHTS, "-in", str(INPUTS / "biaxial_small.in"), "-var", "dumpdir", str(dumps),
+                            "-var", "inputdir", str(INPUTS), "-var", "meshdir", str(INPUTS / "meshes"),
+                            "-log", str(tmp_path / "log.txt"), "-screen", str(tmp_path / "screen.txt")],
+                           cwd=tmp_path)
+    watch = subprocess.Popen([sys.executable, "-m", "reftri", "watch", str(dumps), "--out", str(tmp_path / "w"),
+                              "--count", "300", "--timestep", "2e-6", "--dim", "2", "--stop-file", str(stop),
+                              "--idle-timeout", "300", "--interval", "0.2"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    seen_during_run = 0
+    while sim.poll() is None:
+        time.sleep(0.5)
+        if (tmp_path / "w" / "reftri.pvd").exists():
+            seen_during_run = max(seen_during_run, len(read_pvd(tmp_path / "w" / "reftri.pvd")))
+    assert sim.returncode == 0
+    stop.touch()
+    so, se = watch.communicate(timeout=300)
+    assert watch.returncode == 0, se[-2000:]
+    assert seen_during_run >= 1  # steps were processed while LIGGGHTS was still writing
+    assert len(read_pvd(tmp_path / "w" / "reftri.pvd")) == 11
+
+
+@pytest.mark.slow
+def test_3d_variant_through_the_hook_writes_tetra(tmp_path):
+    import pyvista as pv
+
+    p = reftri_cli("liggghts", INPUTS / "triaxial3d.in", "--out", tmp_path, "--var", "dumpdir", tmp_path / "d",
+                   "--var", "nx", 6, "--var", "ny", 12, "--var", "nz", 4, "--var", "strain", 0.02, "--var",
+                   "nout", 4, "--count", 200, "--edge-diameters", 3)
+    assert p.returncode == 0, p.stderr[-3000:]
+    mesh = pv.read(read_pvd(tmp_path / "reftri.pvd")[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TETRA}
+    assert "plane_normal" in mesh.cell_data.keys() and np.ptp(mesh.points[:, 2]) > 0
