@@ -83,6 +83,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
+    args.out = str(out)  # the run happens in the input's directory
     variables = _vars(args)
     workdir = Path(args.workdir).resolve() if args.workdir else inp.parent
     # paths given on our command line are relative to the caller's directory, the input's to workdir

@@ -1,0 +1,126 @@
+"""The YADE engine in real YADE (Debian 2023.02a): our biaxial scene (small) and a user-style 3D script."""
+import json
+
+import numpy as np
+import pytest
+
+from reftri.io.vtu import read_csv, read_pvd
+from conftest import ROOT, run_yade
+
+pytestmark = pytest.mark.yade
+
+
+@pytest.fixture(scope="module")
+def small_biaxial(tmp_path_factory):
+    out = tmp_path_factory.mktemp("yade_biaxial")
+    p = run_yade(ROOT / "yade_scripts" / "biaxial.py", "--n", "400", "--strain", "0.03", "--outputs", "12",
+                 "--count", "800", "--out", str(out), timeout=900)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    return out, p
+
+
+def test_biaxial_writes_valid_series(small_biaxial):
+    import pyvista as pv
+
+    out, _ = small_biaxial
+    entries = read_pvd(out / "reftri.pvd")
+    assert len(entries) >= 12
+    times = [t for t, _ in entries]
+    assert times == sorted(times)
+    mesh = pv.read(entries[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TRIANGLE}
+    for name in ("L", "D", "W", "tr_L", "gdot_max", "theta", "quality", "flag", "int_tr_L", "gamma_max"):
+        assert name in mesh.cell_data.keys(), name
+    for name in ("id", "radius", "velocity", "coordination"):
+        assert name in mesh.point_data.keys(), name
+    assert mesh.cell_data["L"].shape[1] == 9
+    assert np.all(mesh.points[:, 2] == 0)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["n_steps"] >= 12 and s["engine_errors"] == 0
+    assert (out / "boundary.csv").exists()
+
+
+def test_biaxial_mean_d22_follows_boundary_estimate(small_biaxial):
+    out, _ = small_biaxial
+    c = read_csv(out / "stats.csv")
+    sel = (c["axial_strain"] > 0.01) & np.isfinite(c["D22_bc"])
+    assert sel.sum() >= 5
+    r = c["middle_D22_mean"][sel] / c["D22_bc"][sel]
+    assert abs(np.median(r) - 1) < 0.10, r
+    assert np.all(c["D22_bc"][sel] < 0)
+
+
+def test_engine_in_a_user_script_3d(tmp_path):
+    import pyvista as pv
+
+    out = tmp_path / "user"
+    p = run_yade(ROOT / "tests" / "yade_scenes" / "user_box3d.py", str(out), timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    assert "USER_BOX3D_DONE" in p.stdout
+    entries = read_pvd(out / "reftri.pvd")
+    assert len(entries) == 9  # iterPeriod 200 over 2 x 1000 iterations
+    mesh = pv.read(entries[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TETRA}
+    assert "plane_normal" in mesh.cell_data.keys()
+    # facets, the wall plate and clump members are not particles; the clump counts once, at its centre
+    ids = mesh.point_data["id"]
+    assert len(ids) == len(np.unique(ids))
+    first = pv.read(entries[0][1])
+    assert set(ids) != set(first.point_data["id"])  # a body was erased and another added mid-run
+
+
+def test_engine_error_stops_with_clear_message_and_keeps_files(tmp_path):
+    script = tmp_path / "bad.py"
+    out = tmp_path / "o"
+    script.write_text(f"""
+import reftri.yade
+for i in range(40):
+    O.bodies.append(sphere((i % 7, i // 7, 0), 0.45))
+O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb()]),
+             InteractionLoop([Ig2_Sphere_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
+                             [Law2_ScGeom_FrictPhys_CundallStrack()]), NewtonIntegrator()]
+O.dt = 1e-4
+calls = [0]
+def boundary():
+    calls[0] += 1
+    if calls[0] == 3:
+        raise ValueError("boundary probe failed on purpose")
+    return {{"H": 1.0}}
+O.engines += [reftri.yade.engine(iterPeriod=10, edge_length=2.0, count=20, out={str(out)!r}, scalars=boundary,
+                                 worker="inline")]
+O.run(100, True)
+print("ITER", O.iter)
+""")
+    p = run_yade(script, timeout=300)
+    text = p.stdout + p.stderr
+    assert "boundary probe failed on purpose" in text and "reftri engine 'reftri' failed at iteration" in text
+    assert "failed at iteration 30" in text and "ITER 3" in text  # the run stopped at the failing (3rd) firing
+    assert len(read_pvd(out / "reftri.pvd")) == 2  # the two complete steps stay valid
+    assert (out / "error.log").exists()
+
+
+def test_engine_on_error_log_goes_on(tmp_path):
+    script = tmp_path / "log.py"
+    out = tmp_path / "o"
+    script.write_text(f"""
+import reftri.yade
+for i in range(40):
+    O.bodies.append(sphere((i % 7, i // 7, 0), 0.45))
+O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb()]),
+             InteractionLoop([Ig2_Sphere_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
+                             [Law2_ScGeom_FrictPhys_CundallStrack()]), NewtonIntegrator()]
+O.dt = 1e-4
+calls = [0]
+def boundary():
+    calls[0] += 1
+    if calls[0] == 3:
+        raise ValueError("boundary probe failed on purpose")
+    return {{"H": 1.0}}
+O.engines += [reftri.yade.engine(iterPeriod=10, edge_length=2.0, count=20, out={str(out)!r}, scalars=boundary,
+                                 on_error="log")]
+O.run(100, True)
+s = reftri.yade.close()
+print("ITER", O.iter, "STEPS", s["n_steps"], "ERRORS", s["engine_errors"])
+""")
+    p = run_yade(script, timeout=300)
+    assert "ITER 100 STEPS 8 ERRORS 1" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
