@@ -30,6 +30,7 @@ def configure_common(p: argparse.ArgumentParser) -> None:
                    help=f"per-atom contact count column for rattler exclusion (default: the first of "
                         f"{', '.join(COORDINATION_COLUMNS)} present)")
     p.add_argument("--name-pattern", default="dump*", help="file pattern inside a directory (default dump*)")
+    p.add_argument("-v", "--verbose", action="store_true", help="a line per output step")
     add_tracker_options(p)
 
 
@@ -83,7 +84,7 @@ def process(frames: Iterable, args: argparse.Namespace) -> int:
                     scalars = table.at(step=frame.step, time=frame.time)
             res = tracker.step(frame, scalars=scalars)
             n += res is not None
-            if res is not None:
+            if res is not None and args.verbose:
                 print(f"reftri: step {frame.step} ({frame.source}): {res.row['n_simplices']} simplices, "
                       f"mean D22 {res.row.get('all_D22_mean', float('nan')):.4g}", flush=True)
     except (ValueError, OSError) as exc:
@@ -114,10 +115,18 @@ def _timestep(args):
 
 
 def run_dumps(args: argparse.Namespace) -> int:
-    from .io.dumps import iter_dump_frames
+    from tqdm import tqdm
 
-    return process(iter_dump_frames(args.pattern, timestep=_timestep(args), dim=args.dim,
-                                    name_pattern=args.name_pattern), args)
+    from .io.dumps import dump_files, iter_dump_frames
+
+    try:
+        n_files = len(dump_files(args.pattern, name_pattern=args.name_pattern))
+    except (ValueError, OSError):
+        n_files = None
+    frames = iter_dump_frames(args.pattern, timestep=_timestep(args), dim=args.dim, name_pattern=args.name_pattern)
+    if n_files and n_files > 1:  # one frame per file: a progress bar over the files (stderr)
+        frames = tqdm(frames, total=n_files, unit="frame", desc="reftri dumps", disable=None)
+    return process(frames, args)
 
 
 def run_watch(args: argparse.Namespace) -> int:
