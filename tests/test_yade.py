@@ -88,13 +88,19 @@ def boundary():
     return {{"H": 1.0}}
 O.engines += [reftri.yade.engine(iterPeriod=10, edge_length=2.0, count=20, out={str(out)!r}, scalars=boundary,
                                  worker="inline")]
-O.run(100, True)
+try:
+    O.run(100, True)
+except Exception as exc:  # depending on timing YADE re-raises the engine's error here or only prints it
+    print("RAISED", exc)
+O.wait()
 print("ITER", O.iter)
 """)
     p = run_yade(script, timeout=300)
     text = p.stdout + p.stderr
     assert "boundary probe failed on purpose" in text and "reftri engine 'reftri' failed at iteration" in text
-    assert "failed at iteration 30" in text and "ITER 3" in text  # the run stopped at the failing (3rd) firing
+    assert "failed at iteration 30" in text
+    it = int(text.split("ITER ")[1].split()[0])
+    assert 30 <= it < 40  # the run stopped at the failing (3rd) firing, not at 100
     assert len(read_pvd(out / "reftri.pvd")) == 2  # the two complete steps stay valid
     assert (out / "error.log").exists()
 
