@@ -66,6 +66,30 @@ def _check_finite_used(arrays: dict, simplices: np.ndarray) -> None:
             )
 
 
+def _velocity_inputs(x, v, simplices):
+    """Checked (x, v, simplices) of the velocity form: shapes, index range, finite vertices."""
+    x = _check_points(x, "positions")
+    v = _check_points(v, "velocities", x.shape[1])
+    if v.shape[0] != x.shape[0]:
+        raise ValueError(f"{x.shape[0]} positions but {v.shape[0]} velocities")
+    s = _check_simplices(simplices, x.shape[0], x.shape[1])
+    _check_finite_used({"position": x, "velocity": v}, s)
+    return x, v, s
+
+
+def _position_inputs(x0, x1, dt, simplices):
+    """Checked (x0, x1, simplices) of the position-increment form; dt must be finite and positive."""
+    x0 = _check_points(x0, "positions x0")
+    x1 = _check_points(x1, "positions x1", x0.shape[1])
+    if x1.shape[0] != x0.shape[0]:
+        raise ValueError(f"{x0.shape[0]} positions in x0 but {x1.shape[0]} in x1")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be finite and positive, got {dt}")
+    s = _check_simplices(simplices, x0.shape[0], x0.shape[1])
+    _check_finite_used({"position x0": x0, "position x1": x1}, s)
+    return x0, x1, s
+
+
 # ----------------------------------------------------------------------------- core kernel
 def _edges(xs: np.ndarray) -> np.ndarray:
     """Edge vectors from vertex 0, shape (M, d, d) with edges along axis 1: E[:, k] = x^{k+1} - x^0."""
@@ -135,6 +159,14 @@ def flags_from_quality(quality: np.ndarray, degenerate_quality: float = DEGENERA
     return flipped * np.int8(FLAG_FLIPPED) + degenerate * np.int8(FLAG_DEGENERATE)
 
 
+def _flag_degenerate(L: np.ndarray, E: np.ndarray, det: np.ndarray, degenerate_quality: float):
+    """(L with NaN on degenerate simplices, quality, flags) from edges E and det X."""
+    q = _quality_from_edges(E, det)
+    flags = flags_from_quality(q, degenerate_quality)
+    L[(flags & FLAG_DEGENERATE) != 0] = np.nan
+    return L, q, flags
+
+
 def simplex_quality(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     """Signed quality of each simplex (1 equilateral, 0 flat, negative flipped); see `_quality_from_edges`."""
     x = _check_points(x, "positions")
@@ -162,19 +194,11 @@ def gradient_and_quality(
     their (correct) L and get the FLIPPED flag. Raises ValueError naming the
     particle indices if a vertex has a non-finite position or velocity.
     """
-    x = _check_points(x, "positions")
-    v = _check_points(v, "velocities", x.shape[1])
-    if v.shape[0] != x.shape[0]:
-        raise ValueError(f"{x.shape[0]} positions but {v.shape[0]} velocities")
-    s = _check_simplices(simplices, x.shape[0], x.shape[1])
-    _check_finite_used({"position": x, "velocity": v}, s)
+    x, v, s = _velocity_inputs(x, v, simplices)
     E = _edges(x[s])
     F = _edges(v[s])
     L, det = _gradient_from_edges(E, F)
-    q = _quality_from_edges(E, det)
-    flags = flags_from_quality(q, degenerate_quality)
-    L[(flags & FLAG_DEGENERATE) != 0] = np.nan
-    return L, q, flags
+    return _flag_degenerate(L, E, det, degenerate_quality)
 
 
 def velocity_gradient(
@@ -213,24 +237,14 @@ def increment_gradient_and_quality(
     displacements u = x1 - x0, and L = dU X_mid^-1 / dt. Quality and flags refer
     to the midpoint configuration. `L * dt` is the increment of eq. 16.
     """
-    x0 = _check_points(x0, "positions x0")
-    x1 = _check_points(x1, "positions x1", x0.shape[1])
-    if x1.shape[0] != x0.shape[0]:
-        raise ValueError(f"{x0.shape[0]} positions in x0 but {x1.shape[0]} in x1")
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be finite and positive, got {dt}")
-    s = _check_simplices(simplices, x0.shape[0], x0.shape[1])
-    _check_finite_used({"position x0": x0, "position x1": x1}, s)
+    x0, x1, s = _position_inputs(x0, x1, dt, simplices)
     a = x0[s]
     b = x1[s]
     E = _edges(0.5 * (a + b))
     dU = _edges(b - a)
     L, det = _gradient_from_edges(E, dU)
     L /= dt
-    q = _quality_from_edges(E, det)
-    flags = flags_from_quality(q, degenerate_quality)
-    L[(flags & FLAG_DEGENERATE) != 0] = np.nan
-    return L, q, flags
+    return _flag_degenerate(L, E, det, degenerate_quality)
 
 
 def velocity_gradient_from_positions(
@@ -630,12 +644,7 @@ def simplex_fields(
     Velocity form (method.md sec. 1, eqs. 1-3, 8-11). 2D runs a fused kernel (one
     pass, component arrays); 3D uses the cofactor inverse and `shear_flow_3d`.
     """
-    x = _check_points(x, "positions")
-    v = _check_points(v, "velocities", x.shape[1])
-    if v.shape[0] != x.shape[0]:
-        raise ValueError(f"{x.shape[0]} positions but {v.shape[0]} velocities")
-    s = _check_simplices(simplices, x.shape[0], x.shape[1])
-    _check_finite_used({"position": x, "velocity": v}, s)
+    x, v, s = _velocity_inputs(x, v, simplices)
     if x.shape[1] == 2:
         return SimplexFields(**_fields_2d(x, v, s, degenerate_quality))
     L, q, flags = gradient_and_quality(x, v, s, degenerate_quality=degenerate_quality)
@@ -659,12 +668,5 @@ def simplex_fields_from_positions(
     Since L = dU X_mid^-1 / dt = (dU / dt) X_mid^-1, this is `simplex_fields` of the
     midpoint positions with the mean velocities (x1 - x0)/dt.
     """
-    x0 = _check_points(x0, "positions x0")
-    x1 = _check_points(x1, "positions x1", x0.shape[1])
-    if x1.shape[0] != x0.shape[0]:
-        raise ValueError(f"{x0.shape[0]} positions in x0 but {x1.shape[0]} in x1")
-    if not (np.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt must be finite and positive, got {dt}")
-    s = _check_simplices(simplices, x0.shape[0], x0.shape[1])
-    _check_finite_used({"position x0": x0, "position x1": x1}, s)
+    x0, x1, s = _position_inputs(x0, x1, dt, simplices)
     return simplex_fields(0.5 * (x0 + x1), (x1 - x0) / dt, s, degenerate_quality=degenerate_quality)
