@@ -128,7 +128,8 @@ def run(args: argparse.Namespace) -> int:
             nonlocal hook_seconds
             th = time.perf_counter()
             g = lig.gather(("id", "x", "v", "radius"))
-            step = int(lig.extract_variable("reftri_step_"))
+            values = lig.extract_variables(["reftri_step_"] + [var for _, var in scalar_vars])
+            step = int(values[0])
             extra = {}
             if args.coordination_compute:
                 ids_c, vals = lig.extract_atom_variable(f"c_{args.coordination_compute}")
@@ -151,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
                     scalars.update(table.at(time=0.5 * (previous_scalars["time"] + frame.time)))
                 else:
                     scalars.update(table.at(step=step, time=frame.time))
-            now = {name: float(lig.extract_variable(var)) for name, var in scalar_vars}
+            now = {name: float(v) for (name, _), v in zip(scalar_vars, values[1:])}
             now["time"] = frame.time
             if increment and previous_scalars:
                 # the increment's L refers to the midpoint in time: boundary values averaged likewise
@@ -171,6 +172,7 @@ def run(args: argparse.Namespace) -> int:
                       f"simplices, mean D22 {r.get('all_D22_mean', float('nan')):.4g}", flush=True)
 
         hook()
+        startup_seconds = hook_seconds  # the first call also starts the worker process (imports numpy, scipy)
         t_run = time.perf_counter()
         done = 0
         for k in range(n_chunks):
@@ -186,14 +188,20 @@ def run(args: argparse.Namespace) -> int:
             "input": str(inp), "variables": variables, "every": every, "steps": steps, "dt": dt,
             "wall_seconds": total, "setup_seconds": setup_seconds, "run_seconds": run_seconds,
             "hook_seconds": hook_seconds,
+            "hook_startup_seconds": startup_seconds,
             "hook_fraction": hook_seconds / max(total - hook_seconds, 1e-12),
+            # during the production run: hook time over LIGGGHTS time (run time less the hook's)
+            "hook_fraction_steady": (hook_seconds - startup_seconds)
+            / max(run_seconds - (hook_seconds - startup_seconds), 1e-12),
             "tracker": "inline" if args.inline else "worker process",
         }
         final = tracker.close(summary)
         drain = time.perf_counter() - t_close
         print(f"reftri liggghts: {final['n_steps']} output steps in {out}; hook {hook_seconds:.2f} s of "
-              f"{total:.1f} s wall ({100 * summary['hook_fraction']:.2f}% of LIGGGHTS time; tracker "
-              f"{'inline' if args.inline else 'in a worker process'}, {drain:.2f} s to finish after the run)")
+              f"{total:.1f} s wall ({100 * summary['hook_fraction']:.2f}% of LIGGGHTS time; "
+              f"{100 * summary['hook_fraction_steady']:.2f}% during the run, after {startup_seconds:.2f} s of "
+              f"start-up; tracker {'inline' if args.inline else 'in a worker process'}, {drain:.2f} s to finish "
+              f"after the run)")
         return 0
     except LiggghtsError as exc:
         print(f"reftri liggghts: LIGGGHTS failed on {inp}:\n{exc}", file=sys.stderr)

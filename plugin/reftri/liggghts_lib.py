@@ -458,6 +458,10 @@ class Liggghts:
         finally:
             self._lib.lammps_free(p)
 
+    def extract_variables(self, names: Sequence[str]) -> List[float]:
+        """Several equal-style variables at once (one round trip through `LiggghtsProcess`)."""
+        return [self.extract_variable(n) for n in names]
+
     def extract_atom_variable(self, name: str, group: str = "all") -> Tuple[np.ndarray, np.ndarray]:
         """Atom-style variable: ``(ids, values)`` sorted by id (0 outside `group`)."""
         h = self._handle()
@@ -655,7 +659,7 @@ class LiggghtsProcess:
     """
 
     _METHODS = ("command", "commands", "file", "run", "natoms", "nlocal", "extract_global",
-                "box", "extract_variable", "extract_atom_variable", "variable", "variable_int",
+                "box", "extract_variable", "extract_variables", "extract_atom_variable", "variable", "variable_int",
                 "extract_fix", "ids_consecutive", "gather", "gather_atoms")
 
     def __init__(self, screen: PathLike = "screen.liggghts", log: PathLike = "log.liggghts",
