@@ -285,8 +285,10 @@ def engine(
         on_error=on_error, rattler_every=rattler_every, rescan_every=rescan_every, verbose=verbose,
     )
     _HOOKS[label] = h
+    # initRun: the first firing is at the iteration the engine is added (the initial state; with
+    # rate='increment' it primes the central difference)
     return wrapper.PyRunner(command=f"import reftri.yade as _rt; _rt.fire({label!r})", iterPeriod=int(iterPeriod),
-                            label=label)
+                            label=label, initRun=True)
 
 
 def hook(label: str = "reftri") -> YadeHook:

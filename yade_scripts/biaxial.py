@@ -1,0 +1,833 @@
+"""Plane-strain biaxial compression of a dense polydisperse disk packing (YADE).
+
+This is the validation scene of the reference-triangle method (Fu & Dafalias
+2011, sec. 3.1; method.md sec. 6). It is physics only: the measurement engine
+(``reftri.yade.engine``) is added with one line when ``import reftri.yade``
+works and ``--no-reftri`` is not given.
+
+Run (from the repository root)::
+
+    python /usr/bin/yade -n -j2 -x yade_scripts/biaxial.py                 # default: 3000 disks to 15 %
+    python /usr/bin/yade -n -j1 -x yade_scripts/biaxial.py --n 300 --strain 0.03 --outputs 10   # quick (CI)
+
+Every option can also be given as an environment variable ``REFTRI_<NAME>``
+(``REFTRI_N=300``, ``REFTRI_STRAIN=0.03``, ``REFTRI_OUT=...``); the command line
+wins over the environment.
+
+What the scene does
+-------------------
+* Particles: N disks, i.e. YADE spheres with centres in the plane z = 0 and
+  ``blockedDOFs='zXY'`` (no z translation, rotation about z only). Diameters are
+  uniform in [d50*(1-fuzz), d50*(1+fuzz)] (default d50 = 0.24 mm as in the paper,
+  fuzz = 1/3, i.e. 0.16-0.32 mm). Mass and rotational inertia are those of
+  spheres of density rho. Linear elastic-frictional contacts (FrictMat,
+  Cundall-Strack law), stiffness level kappa = kn/(p*depth) ~ E/(2p) (1000 by
+  default), interparticle friction angle 35 deg, local (non-viscous) damping.
+* 2D stresses: a force F acting on a boundary of length L is a stress
+  F / (L * depth) with the out-of-plane depth = d50 (a slab one mean diameter
+  thick). All stresses are in Pa, compression positive.
+* Preparation: disks placed at random (area fraction ~0.45) in a box of
+  aspect ratio ``--aspect`` (height/width, default 2), compacted isotropically
+  to the confining stress p (100 kPa) by four rigid walls under stress servo
+  control with FRICTIONLESS contacts (this gives the densest random packing, area
+  fraction ~0.84, void ratio ~0.19); then the friction is raised to 35 deg on all
+  materials and existing contacts, the side walls are replaced by the flexible
+  boundary below, and the specimen is re-equilibrated at p (platens servo-
+  controlled). A dense specimen contracts briefly and then dilates.
+* Shear: top and bottom platens (rigid, infinite YADE walls) move toward each
+  other at constant speed v_bc each; v_bc is set from the inertial number
+  I = (2 v_bc/H0) d50 sqrt(rho/p) (default 1e-3, quasi-static). Simulation time
+  and iteration are reset to 0 at the start of shear, so H(t) = H0 - 2 v_bc t.
+
+Why this boundary (one dominant shear band)
+-------------------------------------------
+With rigid side walls and platens that cannot slide, the specimen is
+kinematically constrained to deform symmetrically and YADE produces a crossed
+X of two conjugate bands. The paper's test lets a single band form: the
+confining pressure is applied to the boundary particles themselves (a flexible
+boundary) and the platens are free to move horizontally. This scene does both:
+
+* Flexible lateral boundary ("membrane"): every ``--membrane-period`` steps the
+  outermost disk of each side is found in every height bin (bin height = the
+  largest diameter). Their outer edge points, joined with the platen surfaces,
+  form a polygon on each side; each polygon edge carries the pressure p
+  (force p * edge length * depth along the inward edge normal), split half/half
+  to its two end disks, and applied to the disk centre as a permanent force.
+  The net horizontal force per side is exactly p * H * depth; the pressure
+  follows the bulging, inclined or stepped boundary.
+* Platens free to slide: each platen is a dynamic body of mass
+  ``--platen-mass`` (times the total disk mass) whose y velocity is imposed
+  (blocked DOF) and whose x motion is free with zero external horizontal force;
+  the rigid block above a band can then slide sideways. Platens do not rotate.
+  Platen friction = interparticle friction (rough platens).
+``--lateral walls`` and ``--platens fixed`` switch back to the rigid
+configuration for comparison.
+
+Output (into ``--out``, default ``runs/yade_biaxial``)
+------------------------------------------------------
+* ``boundary.csv``: one row per output step (``--outputs`` intervals over the
+  run, plus the initial state), columns = the keys of ``boundary_state()``.
+* ``summary.json``: parameters, peak stress ratio and the axial strain at peak,
+  minimum volumetric strain (max contraction) and where, final values, timings.
+* ``positions/step_XXXX.npz`` with ``--save-positions``: ids, x (N,2),
+  v (N,2), radii, time, iter, axial_strain at every output step.
+
+``boundary_state()`` keys (SI units)
+------------------------------------
+time [s] since shear start (O.time); iter (O.iter, 0 at shear start);
+axial_strain = (H0 - H)/H0, compression POSITIVE; H [m] = platen separation
+(y_top - y_bot of the platen surfaces); W [m] = A/H, mean specimen width;
+v_bc [m/s] = speed of each platen (magnitude); D22_bc [1/s] = -2 v_bc / H
+(method.md eq. 17, negative in compression); t_virtual = paper's virtual time
+v_bc t / (0.05 H0) (D22_bc_virtual = -1/(10 - t_virtual)); sigma_axial [Pa] =
+mean platen force / (W depth); sigma_lat [Pa] = lateral force actually applied
+per side / (H depth) (membrane) or side-wall force / (H depth) (walls), mean of
+both sides; sigma_ratio = sigma_axial/sigma_lat (sigma1/sigma3);
+sin_phi = (sigma_axial - sigma_lat)/(sigma_axial + sigma_lat) (mobilized
+friction); p_mean = (sigma_axial + sigma_lat)/2; area [m^2] = specimen area A
+(polygon through the outer edges of the boundary disks and the platen surfaces);
+vol_strain = A/A0 - 1 (continuum sign: dilation POSITIVE, contraction negative);
+ln_area_ratio = ln(A/A0) = ln[(1+e)/(1+e0)] (method.md eq. 14, to compare with the
+integral of tr(L)); area_fraction = sum(pi r^2)/A; void_ratio = 1/area_fraction - 1;
+x_top, x_bot [m] = horizontal platen displacements since shear start;
+unbalanced = YADE unbalanced force ratio.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time as _time
+
+import numpy as np
+
+from yade import O, utils, pack
+from yade.wrapper import (CohFrictMat, Ig2_Sphere_Sphere_ScGeom6D, Ip2_CohFrictMat_CohFrictMat_CohFrictPhys,
+                          Law2_ScGeom6D_CohFrictPhys_CohesionMoment, FrictMat, ForceResetter, InsertionSortCollider, Bo1_Sphere_Aabb,
+                          Bo1_Wall_Aabb, InteractionLoop, Ig2_Sphere_Sphere_ScGeom,
+                          Ig2_Wall_Sphere_ScGeom, Ip2_FrictMat_FrictMat_FrictPhys,
+                          Law2_ScGeom_FrictPhys_CundallStrack, NewtonIntegrator, PyRunner)
+from yade.minieigenHP import Vector3
+
+# ------------------------------------------------------------------ options
+# (name, type, default, help); every option is also read from REFTRI_<NAME>.
+OPTIONS = [
+    ("n", int, 3000, "number of disks"),
+    ("strain", float, 0.15, "axial strain (compression positive) at which shear stops"),
+    ("outputs", int, 100, "number of output intervals over the shear phase"),
+    ("out", str, "runs/yade_biaxial", "run folder (boundary.csv, summary.json, positions/)"),
+    ("friction", float, 35.0, "interparticle friction angle during shear [deg]"),
+    ("platen_friction", float, -1.0, "platen friction angle [deg]; <0: same as --friction"),
+    ("pressure", float, 1e5, "confining stress p [Pa]"),
+    ("inertial", float, 1e-3, "inertial number I = (2 v_bc/H0) d50 sqrt(rho/p), sets v_bc"),
+    ("vbc", float, 0.0, "platen speed v_bc [m/s] (each platen); >0 overrides --inertial"),
+    ("aspect", float, 2.0, "initial height/width of the specimen"),
+    ("d50", float, 2.4e-4, "mean disk diameter [m]"),
+    ("fuzz", float, 1.0 / 3.0, "relative half-width of the uniform diameter distribution"),
+    ("young", float, 2e8, "contact modulus E [Pa] (kn = 2 E r1 r2/(r1+r2)); kappa ~ E/(2p)"),
+    ("poisson", float, 0.5, "ks/kn"),
+    ("density", float, 2650.0, "particle density [kg/m^3] (of spheres)"),
+    ("damping", float, 0.2, "NewtonIntegrator local damping"),
+    ("dt_safety", float, 0.5, "time step = dt_safety * PWaveTimeStep"),
+    ("seed", int, 1, "random seed of the packing"),
+    ("lateral", str, "membrane", "lateral boundary: membrane (flexible, paper) or walls (rigid, servo)"),
+    ("platens", str, "free", "platens: free (slide horizontally, zero net x force) or fixed"),
+    ("platen_control", str, "servo", "free platens: servo (kinematic, x velocity servo-controlled to zero "
+     "net horizontal force) or dynamic (free body of mass --platen-mass)"),
+    ("platen_mass", float, 0.1, "mass of each platen / total disk mass (--platen-control dynamic)"),
+    ("membrane_period", int, 20, "steps between updates of the membrane disks and forces"),
+    ("membrane_bin", float, 1.0, "membrane height bin / largest diameter"),
+    ("tilt", float, 0.0, "free platens: loading axis tilted by this angle [deg] (horizontal platen forces "
+     "+-tan(tilt)*axial force, top pushed +x); 0: zero net horizontal platen force (paper)"),
+    ("imperfection", float, 0.0, "if >0: friction of disks in a small disc of this radius (in d50) "
+     "touching the left side is reduced to zero (seeds a single band); 0: none"),
+    ("imperfection_y", float, 0.5, "height of the imperfection centre / H (from the bottom platen)"),
+    ("rolling", float, 0.0, "rolling resistance coefficient eta_r (max rolling moment = eta_r min(r1,r2) Fn); "
+     "0: none (plain disks)"),
+    ("alpha_kr", float, 2.0, "rolling stiffness kr = alpha_kr ks r1 r2 (with --rolling)"),
+    ("save_positions", "flag", False, "save positions/step_XXXX.npz at every output step"),
+    ("prep_cache", str, "", "npz file: load the compacted packing if it exists, else save it there"),
+    ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
+    ("edge_length", float, 5.0, "reftri: reference triangle edge length / d50"),
+    ("count", int, 3000, "reftri: number of reference triangles"),
+    ("rate", str, "increment", "reftri: L from position increments between output steps (increment, "
+     "method.md sec. 2) or from velocities (velocity)"),
+    ("mode", str, "persistent", "reftri: triangles attached to the same disks with integrals (persistent) "
+     "or fresh ones every output step (resample)"),
+    ("middle", float, 0.5, "reftri: width fraction of the 'middle' statistics region (central, full height)"),
+    ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
+    ("quiet", "flag", False, "less printing"),
+]
+
+
+def parse_args(argv=None):
+    """Options from the command line (args after the script name) and REFTRI_* env vars."""
+    ap = argparse.ArgumentParser(prog="biaxial.py", description=__doc__.split("\n")[0])
+    for name, typ, default, hlp in OPTIONS:
+        env = os.environ.get("REFTRI_" + name.upper())
+        flag = "--" + name.replace("_", "-")
+        if typ == "flag":
+            d = default if env is None else env.strip().lower() in ("1", "true", "yes", "on")
+            ap.add_argument(flag, action="store_true", default=d, help=hlp)
+        else:
+            d = default if env is None else typ(env)
+            ap.add_argument(flag, type=typ, default=d, help=f"{hlp} (default {d})")
+    a = ap.parse_args(sys.argv[1:] if argv is None else argv)
+    if a.lateral not in ("membrane", "walls"):
+        ap.error("--lateral must be membrane or walls")
+    if a.platen_control not in ("servo", "dynamic"):
+        ap.error("--platen-control must be servo or dynamic")
+    if a.platens not in ("free", "fixed"):
+        ap.error("--platens must be free or fixed")
+    if a.platen_friction < 0:
+        a.platen_friction = a.friction
+    return a
+
+
+# ------------------------------------------------------------------ scene
+class Biaxial:
+    """The scene: construction, controllers (called from PyRunners) and measurements."""
+
+    def __init__(self, args):
+        self.a = args
+        self.p = args.pressure
+        self.d50 = args.d50
+        self.depth = args.d50            # out-of-plane thickness used for 2D stresses
+        self.out = args.out
+        self.walls = {}                  # 'left','right','bottom','top' -> body id
+        self.grain_ids = []
+        self.perm = set()                # ids currently carrying membrane forces
+        self.lat_force = [0.0, 0.0]      # applied |Fx| on left, right (membrane)
+        self.shearing = False
+        self.growing = False
+        self.servo_axes = ()             # walls under stress control
+        self.rows = []
+        self.ref = {}
+
+    # ---------------------------------------------------------- building
+    def log(self, *msg):
+        if not self.a.quiet:
+            print("[biaxial]", *msg, flush=True)
+
+    def materials(self):
+        a = self.a
+        if a.rolling > 0:   # rolling resistance: moment law switched on after compaction
+            self.mat_g = O.materials.append(CohFrictMat(young=a.young, poisson=a.poisson, frictionAngle=0.0,
+                                                        density=a.density, isCohesive=False,
+                                                        momentRotationLaw=False, etaRoll=a.rolling,
+                                                        alphaKr=a.alpha_kr, label="grains"))
+        else:
+            self.mat_g = O.materials.append(FrictMat(young=a.young, poisson=a.poisson, frictionAngle=0.0,
+                                                     density=a.density, label="grains"))
+        self.mat_w = O.materials.append(FrictMat(young=a.young, poisson=a.poisson, frictionAngle=0.0,
+                                                 density=a.density, label="walls"))
+
+    PHI_BOX = 0.82     # area fraction of full-size disks in the initial box
+    PHI_CLOUD = 0.45   # area fraction of the random cloud (disks shrunk, then grown)
+
+    def make_cloud(self):
+        """Random non-overlapping disks, shrunk so that they fill PHI_CLOUD of a box that
+        full-size disks would fill to PHI_BOX. Returns (centres (n,2), radii, W, H, growth)."""
+        a = self.a
+        rm = a.d50 / 2.0
+        area = a.n * math.pi * rm ** 2 * (1.0 + a.fuzz ** 2 / 3.0) / self.PHI_BOX
+        W = math.sqrt(area / a.aspect)
+        H = a.aspect * W
+        shrink = math.sqrt(self.PHI_CLOUD / self.PHI_BOX)
+        sp = pack.SpherePack()
+        n = sp.makeCloud((0, 0, 0), (W, H, 0), rMean=rm * shrink, rRelFuzz=a.fuzz, num=a.n, seed=a.seed)
+        if n < a.n:
+            self.log(f"warning: makeCloud placed {n} of {a.n} disks")
+        c = np.array([[s[0][0], s[0][1]] for s in sp])
+        r = np.array([s[1] for s in sp])
+        return c, r, W, H, 1.0 / shrink
+
+    def add_grains(self, c, r):
+        for (x, y), rad in zip(c, r):
+            b = utils.sphere((float(x), float(y), 0.0), float(rad), material=self.mat_g)
+            b.state.blockedDOFs = "zXY"
+            self.grain_ids.append(O.bodies.append(b))
+        self.grains = [O.bodies[i] for i in self.grain_ids]
+        self.radii = np.array([b.shape.radius for b in self.grains])
+        self.rmax = float(self.radii.max())
+        self.disk_area = float(np.sum(math.pi * self.radii ** 2))
+        self.mass = float(sum(b.state.mass for b in self.grains))
+
+    GROW_STEPS = 5000
+    SERVO_PERIOD = 5
+
+    def grow(self):
+        """PyRunner during preparation: grow all disks by a small factor."""
+        if self.grow_left <= 1.0 + 1e-12:
+            return
+        if max(self.wall_stresses()) > self.p:       # let the walls catch up first
+            return
+        m = min(self.grow_step, self.grow_left)
+        utils.growParticles(m, updateMass=True)
+        self.grow_left /= m
+        O.engines[1].doSort = True        # make the collider see the new radii now
+
+    def refresh_radii(self):
+        """Update cached radii/areas/masses and reset contact stiffnesses to the final radii."""
+        self.radii = np.array([b.shape.radius for b in self.grains])
+        self.rmax = float(self.radii.max())
+        self.disk_area = float(np.sum(math.pi * self.radii ** 2))
+        self.mass = float(sum(b.state.mass for b in self.grains))
+        self.reset_stiffness()
+
+    def reset_stiffness(self):
+        """kn = 2 E r1 r2/(r1+r2) (wall: E r, its "radius" is the disk's), ks = poisson kn for all contacts, as Ip2 would
+        compute them for new contacts (growParticles keeps the stiffness of old contacts)."""
+        E, nu = self.a.young, self.a.poisson
+        for i in O.interactions:
+            if not i.isReal:
+                continue
+            s1, s2 = O.bodies[i.id1].shape, O.bodies[i.id2].shape
+            r1 = getattr(s1, "radius", None)
+            r2 = getattr(s2, "radius", None)
+            if r1 is not None and r2 is not None:
+                kn = 2.0 * E * r1 * r2 / (r1 + r2)
+            else:
+                kn = E * (r1 if r1 is not None else r2)
+            i.phys.kn = kn
+            i.phys.ks = nu * kn
+            if r1 is not None and r2 is not None and hasattr(i.phys, "kr"):   # CohFrictPhys
+                mat = O.bodies[i.id1].material
+                i.phys.kr = r1 * r2 * nu * kn * mat.alphaKr
+                i.phys.maxRollPl = mat.etaRoll * min(r1, r2)
+                i.phys.momentRotationLaw = bool(mat.momentRotationLaw)
+
+    def add_walls(self, x0, x1, y0, y1):
+        for name, pos, axis, sense in (("left", x0, 0, 1), ("right", x1, 0, -1),
+                                       ("bottom", y0, 1, 1), ("top", y1, 1, -1)):
+            w = utils.wall(pos, axis=axis, sense=sense, material=self.mat_w)
+            self.walls[name] = O.bodies.append(w)
+
+    def engines(self):
+        if self.a.rolling > 0:
+            # disk-disk: ScGeom6D + CohFrictPhys (rolling moment); disk-platen: ScGeom + FrictPhys
+            loop = InteractionLoop(
+                [Ig2_Sphere_Sphere_ScGeom6D(), Ig2_Wall_Sphere_ScGeom()],
+                [Ip2_CohFrictMat_CohFrictMat_CohFrictPhys(), Ip2_FrictMat_FrictMat_FrictPhys()],
+                [Law2_ScGeom6D_CohFrictPhys_CohesionMoment(useIncrementalForm=True, always_use_moment_law=True),
+                 Law2_ScGeom_FrictPhys_CundallStrack()])
+        else:
+            loop = InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Wall_Sphere_ScGeom()],
+                                   [Ip2_FrictMat_FrictMat_FrictPhys()],
+                                   [Law2_ScGeom_FrictPhys_CundallStrack()])
+        O.engines = [
+            ForceResetter(),
+            InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Wall_Aabb()]),
+            loop,
+            PyRunner(command="_reftri_biaxial.servo()", iterPeriod=self.SERVO_PERIOD, label="servoRunner"),
+            PyRunner(command="_reftri_biaxial.membrane()", iterPeriod=self.a.membrane_period,
+                     dead=True, label="membraneRunner"),
+            NewtonIntegrator(damping=self.a.damping, label="newton"),
+        ]
+
+    # ---------------------------------------------------------- geometry
+    def xy(self):
+        return np.array([(p[0], p[1]) for p in (b.state.pos for b in self.grains)])
+
+    def wpos(self, name):
+        b = O.bodies[self.walls[name]]
+        return b.state.pos[0] if name in ("left", "right") else b.state.pos[1]
+
+    def extent(self):
+        """(x_left, x_right, y_bot, y_top) of the current boundary."""
+        yb, yt = self.wpos("bottom"), self.wpos("top")
+        if "left" in self.walls:
+            return self.wpos("left"), self.wpos("right"), yb, yt
+        xy = self.xy()
+        return (float(np.min(xy[:, 0] - self.radii)), float(np.max(xy[:, 0] + self.radii)), yb, yt)
+
+    def chains(self, xy=None):
+        """Outermost disks per height bin: (left_idx, right_idx, yb, yt), bottom to top."""
+        if xy is None:
+            xy = self.xy()
+        yb, yt = self.wpos("bottom"), self.wpos("top")
+        H = yt - yb
+        nb = max(1, int(H / (2.0 * self.rmax * self.a.membrane_bin)))
+        k = np.clip(((xy[:, 1] - yb) / H * nb).astype(int), 0, nb - 1)
+        out = []
+        for key in (xy[:, 0] - self.radii, -(xy[:, 0] + self.radii)):   # left: min x-r; right: max x+r
+            order = np.lexsort((key, k))
+            _, first = np.unique(k[order], return_index=True)
+            out.append(order[first])
+        return out[0], out[1], yb, yt
+
+    def polygon(self, xy=None):
+        """Specimen outline: right chain up, left chain down, through outer edge points."""
+        if xy is None:
+            xy = self.xy()
+        if "left" in self.walls:
+            xl, xr, yb, yt = self.extent()
+            return np.array([[xl, yb], [xr, yb], [xr, yt], [xl, yt]])
+        L, R, yb, yt = self.chains(xy)
+        xr = xy[R, 0] + self.radii[R]
+        xl = xy[L, 0] - self.radii[L]
+        right = np.vstack([[xr[0], yb], np.c_[xr, xy[R, 1]], [xr[-1], yt]])
+        left = np.vstack([[xl[0], yb], np.c_[xl, xy[L, 1]], [xl[-1], yt]])[::-1]
+        return np.vstack([right, left])
+
+    @staticmethod
+    def shoelace(P):
+        x, y = P[:, 0], P[:, 1]
+        return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+    # ---------------------------------------------------------- controllers
+    def servo(self):
+        """Stress servo of the walls in self.servo_axes, and zero-horizontal-force control of free
+        platens during shear (PyRunner every SERVO_PERIOD steps)."""
+        if self.shearing and self.a.platens == "free" and self.a.platen_control == "servo":
+            for name in ("bottom", "top"):
+                wid = self.walls[name]
+                fx = O.forces.f(wid)[0]            # net horizontal force (contacts + any tilt force)
+                ks = 0.0
+                for i in O.interactions.withBody(wid):
+                    if i.isReal:
+                        ks += i.phys.ks
+                vmax = 5.0 * self.ref["v_bc"]
+                vx = 0.0 if ks <= 0 else min(vmax, max(-vmax, 0.5 * fx / (ks * O.dt * self.SERVO_PERIOD)))
+                b = O.bodies[wid]
+                b.state.vel = Vector3(vx, b.state.vel[1], 0.0)
+        if not self.servo_axes:
+            return
+        yb, yt = self.wpos("bottom"), self.wpos("top")
+        H = yt - yb
+        W = self.wpos("right") - self.wpos("left") if "left" in self.walls else self.width
+        dt = O.dt
+        for name in self.servo_axes:
+            wid = self.walls[name]
+            axis = 0 if name in ("left", "right") else 1
+            s = 1.0 if name in ("left", "bottom") else -1.0      # inward direction
+            F = -s * O.forces.f(wid)[axis]                        # compressive force on wall
+            Ft = self.p * (H if axis == 0 else W) * self.depth
+            k = 0.0
+            for i in O.interactions.withBody(wid):
+                if i.isReal:
+                    k += i.phys.kn
+            L = W if axis == 0 else H
+            vmax = self.vmax_rate * L / 2.0
+            # move by the local elastic correction (wall contacts only: an upper bound of the
+            # stiffness, so this undershoots) over one servo period; capped at vmax
+            v = vmax if k <= 0 else min(vmax, max(-vmax, (Ft - F) / (k * dt * self.SERVO_PERIOD)))
+            if self.growing:
+                v = min(v, 0.0)          # while disks grow, walls may only retreat
+            vel = Vector3(0, 0, 0)
+            vel[axis] = s * v
+            O.bodies[wid].state.vel = vel
+
+    def membrane(self):
+        """Flexible lateral boundary: pressure on the outer polygon of the boundary disks."""
+        xy = self.xy()
+        L, R, yb, yt = self.chains(xy)
+        pt = self.p * self.depth
+        new, outline = {}, []
+        for side, idx, sgn in ((0, L, -1.0), (1, R, 1.0)):
+            xe = xy[idx, 0] + sgn * self.radii[idx]
+            pts = np.vstack([[xe[0], yb], np.c_[xe, xy[idx, 1]], [xe[-1], yt]])
+            seg = np.diff(pts, axis=0)                                 # (m+1, 2): dx, dy
+            fseg = -sgn * pt * np.c_[seg[:, 1], -seg[:, 0]]            # pressure force on each edge
+            f = 0.5 * (fseg[:-1] + fseg[1:])
+            f[0] += 0.5 * fseg[0]
+            f[-1] += 0.5 * fseg[-1]
+            self.lat_force[side] = abs(float(np.sum(f[:, 0])))
+            for j, fi in zip(idx, f):
+                new[self.grain_ids[j]] = fi
+            outline.append(pts if sgn > 0 else pts[::-1])
+        self.width = self.shoelace(np.vstack([outline[1], outline[0]])) / (yt - yb)
+        if self.shearing and self.a.tilt != 0 and self.a.platens == "free":
+            # loading axis tilted by `tilt` degrees: horizontal platen forces = tan(tilt) * axial force
+            t = math.tan(math.radians(self.a.tilt))
+            for name, sgn in (("top", 1.0), ("bottom", -1.0)):
+                wid = self.walls[name]
+                fy = abs(O.forces.f(wid)[1])
+                new[wid] = np.array([sgn * t * fy, 0.0])
+        for bid in self.perm - set(new):
+            O.forces.setPermF(bid, Vector3(0, 0, 0))
+        for bid, fi in new.items():
+            O.forces.setPermF(bid, Vector3(float(fi[0]), float(fi[1]), 0.0))
+        self.perm = set(new)
+
+    def membrane_off(self):
+        for bid in self.perm:
+            O.forces.setPermF(bid, Vector3(0, 0, 0))
+        self.perm = set()
+
+    # ---------------------------------------------------------- measurements
+    def wall_stresses(self):
+        xl, xr, yb, yt = self.extent()
+        H = yt - yb
+        fy = 0.5 * (abs(O.forces.f(self.walls["bottom"])[1]) + abs(O.forces.f(self.walls["top"])[1]))
+        if "left" in self.walls:
+            W = xr - xl
+            fx = 0.5 * (abs(O.forces.f(self.walls["left"])[0]) + abs(O.forces.f(self.walls["right"])[0]))
+        else:
+            W = self.shoelace(self.polygon()) / H
+            fx = 0.5 * (self.lat_force[0] + self.lat_force[1])
+        return fx / (H * self.depth), fy / (W * self.depth)
+
+    def boundary_state(self):
+        """Boundary quantities at the current step (see the module docstring for the keys)."""
+        xy = self.xy()
+        yb, yt = self.wpos("bottom"), self.wpos("top")
+        H = yt - yb
+        A = self.shoelace(self.polygon(xy))
+        W = A / H
+        fy = 0.5 * (abs(O.forces.f(self.walls["bottom"])[1]) + abs(O.forces.f(self.walls["top"])[1]))
+        if "left" in self.walls:
+            fx = 0.5 * (abs(O.forces.f(self.walls["left"])[0]) + abs(O.forces.f(self.walls["right"])[0]))
+        else:
+            fx = 0.5 * (self.lat_force[0] + self.lat_force[1])
+        s_ax = fy / (W * self.depth)
+        s_lat = fx / (H * self.depth)
+        ref = self.ref
+        H0, A0 = ref.get("H0", H), ref.get("A0", A)
+        vbc = ref.get("v_bc", 0.0)
+        phi = self.disk_area / A
+        return {
+            "time": float(O.time),
+            "iter": int(O.iter),
+            "axial_strain": (H0 - H) / H0,
+            "H": H,
+            "W": W,
+            "v_bc": vbc,
+            "D22_bc": -2.0 * vbc / H,
+            "t_virtual": vbc * float(O.time) / (0.05 * H0),
+            "sigma_axial": s_ax,
+            "sigma_lat": s_lat,
+            "sigma_ratio": s_ax / s_lat if s_lat > 0 else float("nan"),
+            "sin_phi": (s_ax - s_lat) / (s_ax + s_lat) if s_ax + s_lat > 0 else float("nan"),
+            "p_mean": 0.5 * (s_ax + s_lat),
+            "area": A,
+            "vol_strain": A / A0 - 1.0,
+            "ln_area_ratio": math.log(A / A0),
+            "area_fraction": phi,
+            "void_ratio": 1.0 / phi - 1.0,
+            "x_top": O.bodies[self.walls["top"]].state.pos[0] - ref.get("x_top0", 0.0),
+            "x_bot": O.bodies[self.walls["bottom"]].state.pos[0] - ref.get("x_bot0", 0.0),
+            "unbalanced": float(utils.unbalancedForce()),
+        }
+
+    # ---------------------------------------------------------- phases
+    def converged(self, tol=0.01, unb=0.01):
+        sx, sy = self.wall_stresses()
+        ok = abs(sx / self.p - 1) < tol and abs(sy / self.p - 1) < tol and utils.unbalancedForce() < unb
+        return ok, sx, sy
+
+    def run_until(self, what, chunk, max_steps, tol=0.01, unb=0.01):
+        t0, n = _time.time(), 0
+        while n < max_steps:
+            O.run(chunk, True)
+            n += chunk
+            ok, sx, sy = self.converged(tol, unb)
+            if os.environ.get("REFTRI_DEBUG"):
+                xl, xr, yb, yt = self.extent()
+                print(f"  {what}: it={O.iter} sxx={sx:.5g} syy={sy:.5g} unb={utils.unbalancedForce():.4f} "
+                      f"phi={self.disk_area / ((xr - xl) * (yt - yb)):.4f}", flush=True)
+            if ok:
+                break
+        self.log(f"{what}: {n} steps, {_time.time() - t0:.1f} s, sxx={sx:.4g} syy={sy:.4g} "
+                 f"unb={utils.unbalancedForce():.3g} {'converged' if ok else 'NOT converged'}")
+        return ok
+
+    def prepare(self):
+        a = self.a
+        self.materials()
+        cache = a.prep_cache
+        if cache and os.path.exists(cache):
+            z = np.load(cache)
+            self.add_grains(z["c"], z["r"])
+            self.add_walls(*[float(v) for v in z["box"]])
+            loaded = True
+            self.log(f"loaded compacted packing from {cache}")
+        else:
+            c, r, W, H, growth = self.make_cloud()
+            self.add_grains(c, r)
+            self.add_walls(0.0, W, 0.0, H)
+            loaded = False
+        # time step of the full-size disks (PWaveTimeStep = r_min sqrt(rho/E))
+        rmin_full = a.d50 / 2.0 * (1.0 - a.fuzz)
+        O.dt = a.dt_safety * rmin_full * math.sqrt(a.density / a.young)
+        self.engines()
+        # wall servo strain-rate cap: 10x the shear strain rate
+        self.vmax_rate = 10.0 * a.inertial / (a.d50 * math.sqrt(a.density / a.pressure))
+        self.servo_axes = ("left", "right", "bottom", "top")
+        if not loaded:
+            # grow the disks to full size over GROW_STEPS steps (homogeneous, little agitation)
+            self.grow_left = growth
+            self.grow_step = growth ** (10.0 / self.GROW_STEPS)
+            O.engines = O.engines[:-1] + [PyRunner(command="_reftri_biaxial.grow()", iterPeriod=10,
+                                                   label="growRunner")] + O.engines[-1:]
+            self.log(f"{len(self.grains)} disks, dt={O.dt:.3g} s, growing x{growth:.3f} and compacting "
+                     f"(frictionless) to p={self.p:g} Pa")
+            t0 = _time.time()
+            self.growing = True
+            O.run(self.GROW_STEPS, True)
+            while self.grow_left > 1.0 + 1e-12 and O.iter < 20 * self.GROW_STEPS:
+                O.run(500, True)
+            self.growing = False
+            self.log(f"growth: {O.iter} steps, {_time.time() - t0:.1f} s")
+            O.engines = [e for e in O.engines if e.label != "growRunner"]
+            self.refresh_radii()
+        self.run_until("isotropic compaction", 200, 400000, tol=0.03, unb=0.08)
+        if cache and not loaded:
+            xl, xr, yb, yt = self.extent()
+            os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
+            np.savez(cache, c=self.xy(), r=self.radii, box=np.array([xl, xr, yb, yt]))
+        xl, xr, yb, yt = self.extent()
+        self.log(f"after compaction: area fraction {self.disk_area / ((xr - xl) * (yt - yb)):.4f}, "
+                 f"H/W = {(yt - yb) / (xr - xl):.3f}")
+
+        # raise friction (materials and existing contacts)
+        tg = math.tan(math.radians(a.friction))
+        tw = math.tan(math.radians(a.platen_friction))
+        O.materials[self.mat_g].frictionAngle = math.radians(a.friction)
+        O.materials[self.mat_w].frictionAngle = math.radians(min(a.friction, a.platen_friction))
+        wall_ids = set(self.walls.values())
+        for i in O.interactions:
+            if i.isReal:
+                i.phys.tangensOfFrictionAngle = min(tg, tw) if (i.id1 in wall_ids or i.id2 in wall_ids) else tg
+        if a.rolling > 0:
+            O.materials[self.mat_g].momentRotationLaw = True
+            self.reset_stiffness()
+        if a.imperfection > 0:
+            self.add_imperfection(a.imperfection)
+
+        if a.lateral == "membrane":
+            for name in ("left", "right"):
+                O.bodies.erase(self.walls.pop(name))
+            self.servo_axes = ("bottom", "top")
+            self.membrane()
+            O.engines[[e.label for e in O.engines].index("membraneRunner")].dead = False
+        self.run_until("re-equilibration at p with friction", 200, 10000, tol=0.01, unb=0.05)
+
+    def add_imperfection(self, radius_d50):
+        """Frictionless disks in a small disc touching the left side."""
+        xl, xr, yb, yt = self.extent()
+        xy = self.xy()
+        c = np.array([xl + radius_d50 * self.d50, yb + self.a.imperfection_y * (yt - yb)])
+        sel = np.flatnonzero(np.hypot(*(xy - c).T) < radius_d50 * self.d50)
+        mat = O.materials.append(FrictMat(young=self.a.young, poisson=self.a.poisson, frictionAngle=0.0,
+                                          density=self.a.density, label="weak"))
+        weak = set()
+        for j in sel:
+            self.grains[j].material = O.materials[mat]
+            weak.add(self.grain_ids[j])
+        for i in O.interactions:
+            if i.isReal and (i.id1 in weak or i.id2 in weak):
+                i.phys.tangensOfFrictionAngle = 0.0
+                if hasattr(i.phys, "momentRotationLaw"):
+                    i.phys.momentRotationLaw = False
+        self.log(f"imperfection: {len(sel)} frictionless disks near ({c[0]:.4g}, {c[1]:.4g})")
+
+    def start_shear(self):
+        a = self.a
+        O.resetTime()
+        yb, yt = self.wpos("bottom"), self.wpos("top")
+        H0 = yt - yb
+        A0 = self.shoelace(self.polygon())
+        if a.vbc > 0:
+            vbc = a.vbc
+        else:
+            vbc = a.inertial * H0 / (2.0 * a.d50 * math.sqrt(a.density / a.pressure))
+        # choose the step count so that outputs divide it and the final strain is exact
+        dt = O.dt
+        nsteps = int(math.ceil(a.strain * H0 / (2 * vbc * dt)))
+        period = max(1, int(math.ceil(nsteps / a.outputs)))
+        nsteps = period * a.outputs
+        O.dt = a.strain * H0 / (2 * vbc * nsteps)
+        self.nsteps, self.period = nsteps, period
+        self.ref = {"H0": H0, "A0": A0, "v_bc": vbc,
+                    "x_top0": O.bodies[self.walls["top"]].state.pos[0],
+                    "x_bot0": O.bodies[self.walls["bottom"]].state.pos[0]}
+        self.servo_axes = ("left", "right") if a.lateral == "walls" else ()
+        for name, sgn in (("bottom", 1.0), ("top", -1.0)):
+            b = O.bodies[self.walls[name]]
+            if a.platens == "free" and a.platen_control == "dynamic":
+                b.dynamic = True
+                b.state.mass = a.platen_mass * self.mass
+                b.state.inertia = Vector3(1, 1, 1) * b.state.mass * H0 ** 2   # rotations blocked anyway
+                b.state.blockedDOFs = "yzXYZ"
+            b.state.vel = Vector3(0, sgn * vbc, 0)
+        self.shearing = True
+        self.log(f"shear: H0={H0:.5g} m, W0={A0 / H0:.5g} m, v_bc={vbc:.4g} m/s, "
+                 f"rate={2 * vbc / H0:.4g} 1/s, I={2 * vbc / H0 * a.d50 * math.sqrt(a.density / a.pressure):.3g}, "
+                 f"{nsteps} steps, dt={O.dt:.4g} s, output every {period} steps")
+
+    # ---------------------------------------------------------- output
+    def output(self):
+        row = self.boundary_state()
+        self.rows.append(row)
+        new = not os.path.exists(self.csv) or len(self.rows) == 1
+        with open(self.csv, "w" if new else "a") as f:
+            if new:
+                f.write(",".join(row) + "\n")
+            f.write(",".join(repr(v) for v in row.values()) + "\n")
+        if self.a.save_positions:
+            d = os.path.join(self.out, "positions")
+            os.makedirs(d, exist_ok=True)
+            xy = self.xy()
+            v = np.array([(u[0], u[1]) for u in (b.state.vel for b in self.grains)])
+            np.savez(os.path.join(d, f"step_{len(self.rows) - 1:04d}.npz"),
+                     ids=np.array(self.grain_ids), x=xy, v=v, radii=self.radii,
+                     time=row["time"], iter=row["iter"], axial_strain=row["axial_strain"],
+                     polygon=self.polygon(xy))
+        if not self.a.quiet:
+            print(f"[biaxial] it={row['iter']:7d} eps_a={row['axial_strain']:.4f} "
+                  f"s1/s3={row['sigma_ratio']:.3f} eps_v={row['vol_strain']:+.4f} "
+                  f"phi={row['area_fraction']:.4f} x_top={row['x_top'] * 1e3:+.3f}mm "
+                  f"x_bot={row['x_bot'] * 1e3:+.3f}mm unb={row['unbalanced']:.3f} "
+                  f"wall={_time.time() - self.t_shear:.1f}s", flush=True)
+
+    def summary(self, timings):
+        r = self.rows
+        sr = np.array([x["sigma_ratio"] for x in r])
+        ea = np.array([x["axial_strain"] for x in r])
+        ev = np.array([x["vol_strain"] for x in r])
+        ip, iv = int(np.nanargmax(sr)), int(np.argmin(ev))
+        s = {
+            "peak_stress_ratio": float(sr[ip]),
+            "strain_at_peak": float(ea[ip]),
+            "peak_sin_phi": float(r[ip]["sin_phi"]),
+            "peak_friction_angle_deg": math.degrees(math.asin(r[ip]["sin_phi"])),
+            "final_stress_ratio": float(sr[-1]),
+            "min_vol_strain": float(ev[iv]),
+            "strain_at_min_vol_strain": float(ea[iv]),
+            "final_vol_strain": float(ev[-1]),
+            "final_axial_strain": float(ea[-1]),
+            "initial_area_fraction": r[0]["area_fraction"],
+            "initial_void_ratio": r[0]["void_ratio"],
+            "n_disks": len(self.grains),
+            "H0": self.ref["H0"], "W0": self.ref["A0"] / self.ref["H0"], "A0": self.ref["A0"],
+            "v_bc": self.ref["v_bc"], "dt": O.dt, "shear_steps": self.nsteps,
+            "output_period": self.period, "depth": self.depth, "d50": self.d50,
+            "inertial_number": 2 * self.ref["v_bc"] / self.ref["H0"] * self.d50
+            * math.sqrt(self.a.density / self.a.pressure),
+            "stress_ratio_definition": "sigma_axial/sigma_lat (sigma1/sigma3)",
+            "vol_strain_definition": "A/A0 - 1, dilation positive",
+            "axial_strain_definition": "(H0-H)/H0, compression positive",
+            "options": vars(self.a),
+            "wall_time_s": timings,
+            "threads": O.numThreads,
+        }
+        with open(os.path.join(self.out, "summary.json"), "w") as f:
+            json.dump(s, f, indent=1)
+        return s
+
+
+# ------------------------------------------------------------------ module API
+SCENE = None
+
+
+def boundary_state():
+    """Boundary quantities of the running scene as a dict (keys: see the module docstring)."""
+    return SCENE.boundary_state()
+
+
+def output_period():
+    """Iterations between output steps (use as iterPeriod of a measurement engine)."""
+    return SCENE.period
+
+
+def build(args=None):
+    """Build and prepare the scene (compaction, friction, flexible boundary); returns it."""
+    global SCENE
+    import __main__
+    a = args if isinstance(args, argparse.Namespace) else parse_args(args)
+    O.reset()
+    SCENE = Biaxial(a)
+    __main__._reftri_biaxial = SCENE          # PyRunner commands run in __main__'s globals
+    __main__.boundary_state = boundary_state
+    return SCENE
+
+
+def reftri_scalars():
+    """The boundary row of this output step, under the names reftri's statistics and figures use.
+
+    The scene's own output runner comes first in O.engines and has just measured it; reading its row
+    avoids measuring twice. volumetric_strain is compaction positive (geomechanics), i.e. -vol_strain.
+    """
+    rows = SCENE.rows
+    r = rows[-1] if rows and rows[-1]["iter"] == O.iter else SCENE.boundary_state()
+    out = dict(r)
+    out["stress_ratio"] = r["sigma_ratio"]
+    out["volumetric_strain"] = -r["vol_strain"]
+    return out
+
+
+def add_reftri(scene):
+    """Add the reftri measurement engine if reftri.yade is importable (and not --no-reftri).
+
+    Output goes into the run folder itself (reftri.pvd, reftri_*.vtu, stats.csv; summary.json is
+    shared with the scene). The 'middle' region is the central --middle fraction of the specimen width
+    over the full height: by the divergence theorem its mean D22 is then exactly -2 v_bc/H for a
+    uniform coverage, whatever localizes inside (a window cut short in height would instead see the
+    band's concentrated strain and read up to H/h times the boundary estimate).
+    """
+    a = scene.a
+    if a.no_reftri:
+        return False
+    try:
+        try:
+            import reftri.yade  # noqa: F401
+        except ImportError:
+            plugin = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "plugin")
+            sys.path.insert(0, os.path.normpath(plugin))
+            import reftri.yade  # noqa: F401
+    except ImportError as e:
+        scene.log(f"reftri.yade not importable ({e}); running without the measurement engine")
+        return False
+    import reftri
+
+    H0, W0 = scene.ref["H0"], scene.ref["A0"] / scene.ref["H0"]
+    xy = scene.xy()
+    xc = 0.5 * (xy[:, 0].min() + xy[:, 0].max())
+    yc = 0.5 * (xy[:, 1].min() + xy[:, 1].max())
+    middle = reftri.Box([xc - 0.5 * a.middle * W0, yc - H0], [xc + 0.5 * a.middle * W0, yc + H0])
+    O.engines += [reftri.yade.engine(iterPeriod=scene.period, edge_length=a.edge_length * a.d50,
+                                     count=a.count, out=scene.out, scalars=reftri_scalars, rate=a.rate,
+                                     mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker)]
+    scene.log(f"reftri measurement engine added: {a.count} triangles of edge {a.edge_length} d50, rate {a.rate}, "
+              f"mode {a.mode}, middle = central {a.middle:.0%} of the width")
+    return True
+
+
+def main(argv=None):
+    t0 = _time.time()
+    s = build(argv)
+    os.makedirs(s.out, exist_ok=True)
+    s.csv = os.path.join(s.out, "boundary.csv")
+    if os.path.exists(s.csv):
+        os.remove(s.csv)
+    s.prepare()
+    t1 = _time.time()
+    s.start_shear()
+    # first engine: sees positions after exactly O.iter steps, so H = H0 - 2 v_bc O.time
+    O.engines = [PyRunner(command="_reftri_biaxial.output()", iterPeriod=s.period, initRun=True,
+                          label="outputRunner")] + O.engines
+    with_reftri = add_reftri(s)
+    s.t_shear = _time.time()
+    O.run(s.nsteps + 1, True)          # outputs at iter 0, period, ..., nsteps
+    t2 = _time.time()
+    summ = s.summary({"prepare": t1 - t0, "shear": t2 - t1, "total": t2 - t0})
+    s.log(f"done: peak sigma1/sigma3 = {summ['peak_stress_ratio']:.3f} at axial strain "
+          f"{summ['strain_at_peak']:.4f}; min vol_strain {summ['min_vol_strain']:+.4f} at "
+          f"{summ['strain_at_min_vol_strain']:.4f}; final vol_strain {summ['final_vol_strain']:+.4f}; "
+          f"wall time {t2 - t0:.1f} s (prepare {t1 - t0:.1f}, shear {t2 - t1:.1f})")
+    if with_reftri:
+        import reftri.yade
+
+        t3 = _time.time()
+        final = reftri.yade.close(summary={"scene": summ})  # one summary.json: the scene's and the engine's
+        s.log(f"reftri: {final['n_steps']} output steps in {s.out} (reftri.pvd, stats.csv); engine "
+              f"{final['engine_seconds']:.2f} s in YADE's thread = {100 * final['engine_seconds'] / (t2 - t1):.2f}% "
+              f"of the shear wall time; worker finished {_time.time() - t3:.1f} s after the run")
+    return s
+
+
+if __name__ == "__main__":
+    main()
