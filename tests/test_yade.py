@@ -29,8 +29,17 @@ def test_biaxial_writes_valid_series(small_biaxial):
     assert times == sorted(times)
     mesh = pv.read(entries[-1][1])
     assert set(np.unique(mesh.celltypes)) == {pv.CellType.TRIANGLE}
-    for name in ("L", "D", "W", "tr_L", "gdot_max", "theta", "quality", "flag", "int_tr_L", "gamma_max"):
+    for name in ("L", "D", "W", "tr_L", "gdot_max", "theta", "quality", "flag", "simplex_id"):
         assert name in mesh.cell_data.keys(), name
+    persistent = read_pvd(out / "persistent" / "reftri.pvd")
+    assert len(persistent) == len(entries)
+    pmesh = pv.read(persistent[-1][1])
+    for name in ("int_tr_L", "int_D", "gamma_max", "born"):
+        assert name in pmesh.cell_data.keys(), name
+    # persistent triangles keep their particles: most ids of the first step are still there at the end
+    first = pv.read(persistent[0][1])
+    keep = np.isin(pmesh.cell_data["simplex_id"], first.cell_data["simplex_id"]).mean()
+    assert keep > 0.8
     for name in ("id", "radius", "velocity", "coordination"):
         assert name in mesh.point_data.keys(), name
     assert mesh.cell_data["L"].shape[1] == 9

@@ -154,8 +154,10 @@ OPTIONS = [
     ("count", int, 3000, "reftri: number of reference triangles"),
     ("rate", str, "increment", "reftri: L from position increments between output steps (increment, "
      "method.md sec. 2) or from velocities (velocity)"),
-    ("mode", str, "persistent", "reftri: triangles attached to the same disks with integrals (persistent) "
-     "or fresh ones every output step (resample)"),
+    ("mode", str, "resample", "reftri: fresh triangles every output step (resample: independent queries, "
+     "the statistics) or triangles attached to the same disks (persistent)"),
+    ("persistent_count", int, 1000, "reftri: also follow this many persistent triangles with their time "
+     "integrals (eq. 14-16), in OUT/persistent/; 0: none"),
     ("middle", float, 0.5, "reftri: width fraction of the 'middle' statistics region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
     ("quiet", "flag", False, "less printing"),
@@ -385,12 +387,17 @@ class Biaxial:
             for name in ("bottom", "top"):
                 wid = self.walls[name]
                 fx = O.forces.f(wid)[0]            # net horizontal force (contacts + any tilt force)
-                ks = 0.0
+                ks, vsum, n = 0.0, 0.0, 0
                 for i in O.interactions.withBody(wid):
                     if i.isReal:
                         ks += i.phys.ks
+                        vsum += O.bodies[i.id2 if i.id1 == wid else i.id1].state.vel[0]
+                        n += 1
+                # follow the mean horizontal velocity of the disks touching the platen, plus a
+                # correction that drives the net horizontal force to zero
                 vmax = 5.0 * self.ref["v_bc"]
-                vx = 0.0 if ks <= 0 else min(vmax, max(-vmax, 0.5 * fx / (ks * O.dt * self.SERVO_PERIOD)))
+                vx = 0.0 if n == 0 else vsum / n + 0.5 * fx / (ks * O.dt * self.SERVO_PERIOD)
+                vx = min(vmax, max(-vmax, vx))
                 b = O.bodies[wid]
                 b.state.vel = Vector3(vx, b.state.vel[1], 0.0)
         if not self.servo_axes:
@@ -790,7 +797,9 @@ def add_reftri(scene):
     middle = reftri.Box([xc - 0.5 * a.middle * W0, yc - H0], [xc + 0.5 * a.middle * W0, yc + H0])
     O.engines += [reftri.yade.engine(iterPeriod=scene.period, edge_length=a.edge_length * a.d50,
                                      count=a.count, out=scene.out, scalars=reftri_scalars, rate=a.rate,
-                                     mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker)]
+                                     mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker,
+                                     persistent_count=a.persistent_count,
+                                     rattler_every=5)]  # quasi-static: contacts change slowly
     scene.log(f"reftri measurement engine added: {a.count} triangles of edge {a.edge_length} d50, rate {a.rate}, "
               f"mode {a.mode}, middle = central {a.middle:.0%} of the width")
     return True

@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "watch": ("reftri.dumps_cli", "process LIGGGHTS dump files while the run writes them"),
     "bench": ("reftri.bench", "compare strain estimators: accuracy against time, stability"),
     "inspect": ("reftri.inspect", "make the paper's figures from a run folder"),
+    "validate": ("reftri.validation", "check a biaxial run against its boundary conditions (eqs. 14, 17)"),
 }
 
 

@@ -112,7 +112,24 @@ class TrackerWorker:
         self._replies: "queue.Queue" = queue.Queue()
         self._reader = threading.Thread(target=self._read_replies, daemon=True, name="reftri-worker-reader")
         self._reader.start()
-        _send(self._proc.stdin, config)
+        # a sender thread writes to the pipe, so that submit() returns at once even while the worker is
+        # busy with the previous step and the pipe is full (the write releases the GIL)
+        self._outgoing: "queue.Queue" = queue.Queue(maxsize=self.max_pending)
+        self._send_error: Optional[BaseException] = None
+        self._sender = threading.Thread(target=self._send_loop, daemon=True, name="reftri-worker-sender")
+        self._sender.start()
+        self._outgoing.put(config)
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self._outgoing.get()
+            try:
+                _send(self._proc.stdin, item)
+            except (BrokenPipeError, OSError, ValueError) as exc:
+                self._send_error = exc
+                return
+            if isinstance(item, tuple) and item[0] == "close":
+                return
 
     def _read_replies(self) -> None:
         try:
@@ -157,13 +174,12 @@ class TrackerWorker:
                 self.last_row = res.row
             return
         self._drain()
-        while self.n_submitted - 1 - self.n_done >= self.max_pending:  # back-pressure
-            self._handle(*self._replies.get())
-        try:
-            _send(self._proc.stdin, ("frame", (frame, dict(scalars) if scalars else None)))
-        except (BrokenPipeError, OSError):
+        if self._send_error is not None:
             self._drain()
             raise WorkerError(f"the reftri worker process ended unexpectedly (exit code {self._proc.poll()})")
+        while self.n_submitted - 1 - self.n_done >= 2 * self.max_pending:  # back-pressure
+            self._handle(*self._replies.get())
+        self._outgoing.put(("frame", (frame, dict(scalars) if scalars else None)))
 
     def close(self, summary: Optional[Mapping[str, Any]] = None, timeout: float = 600.0) -> Dict[str, Any]:
         """Finish the queued steps, write summary.json, and return the summary."""
@@ -173,7 +189,7 @@ class TrackerWorker:
         if self.inline:
             return self._tracker.close(summary)
         try:
-            _send(self._proc.stdin, ("close", dict(summary) if summary else None))
+            self._outgoing.put(("close", dict(summary) if summary else None))
             while True:
                 try:
                     item = self._replies.get(timeout=timeout)
@@ -183,6 +199,7 @@ class TrackerWorker:
                 if item[0] == "closed":
                     return out
         finally:
+            self._sender.join(10)
             try:
                 self._proc.stdin.close()
             except OSError:

@@ -87,6 +87,7 @@ class YadeHook:
         if dim not in ("auto", 2, 3):
             raise ValueError(f"dim must be 'auto', 2 or 3, got {dim!r}")
         self.sink = sink
+        self.sinks = [sink]  # more trackers (e.g. persistent integrals) fed the same frames
         self.config = sink.config
         self.label = label
         self.dim = dim
@@ -101,6 +102,7 @@ class YadeHook:
         self.n_fired = 0
         self.n_errors = 0
         self.time_spent = 0.0
+        self.time_parts = {"read_state": 0.0, "scalars": 0.0, "hand_over": 0.0}
         self._ids: Optional[np.ndarray] = None
         self._states: list = []
         self._bodies: list = []
@@ -196,9 +198,16 @@ class YadeHook:
             if O.iter == self._last_iter:
                 return
             self._last_iter = O.iter
+            t1 = time.perf_counter()
             frame = self.frame()
+            t2 = time.perf_counter()
             scal = dict(self.scalars()) if self.scalars is not None else None
-            self.sink.submit(frame, scalars=scal)
+            t3 = time.perf_counter()
+            for sink in self.sinks:
+                sink.submit(frame, scalars=scal)
+            self.time_parts["read_state"] += t2 - t1
+            self.time_parts["scalars"] += t3 - t2
+            self.time_parts["hand_over"] += time.perf_counter() - t3
             if self.verbose and self.sink.last_row is not None:
                 r = self.sink.last_row
                 print(f"reftri: iter {O.iter} t={O.time:.4g} (last done: step {r['step']}) "
@@ -226,10 +235,14 @@ class YadeHook:
 
     def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
         """Wait for the worker to finish the queued steps and write summary.json (engine costs included)."""
-        extra = {"engine_seconds": self.time_spent, "engine_firings": self.n_fired, "engine_errors": self.n_errors,
+        extra = {"engine_seconds": self.time_spent, "engine_seconds_parts": dict(self.time_parts),
+                 "engine_firings": self.n_fired, "engine_errors": self.n_errors,
                  "engine_worker": "inline" if self.sink.inline else "process"}
         if summary:
             extra.update(summary)
+        for other in self.sinks[1:]:
+            extra.setdefault("also", []).append({"out": other.config.out, "mode": other.config.mode,
+                                                 "n_steps": other.close(extra)["n_steps"]})
         return self.sink.close(extra)
 
 
@@ -249,6 +262,7 @@ def engine(
     rescan_every: int = 20,
     verbose: bool = False,
     worker: str = "process",
+    persistent_count: int = 0,
     **tracker_options: Any,
 ):
     """A YADE `PyRunner` to append to `O.engines`: reference simplices at every `iterPeriod` iterations.
@@ -262,11 +276,16 @@ def engine(
     - regions={'middle': reftri.Box(lo, hi) or a callable of the frame}, sample_region=...;
     - radius_quantile, prefer_large (reference particles by size), exclude_rattlers (True: particles
       with fewer than d contacts in YADE's contact network are not vertices), min_contacts;
+      rattler_every: recount contacts every this many firings (default 1; in a quasi-static scene,
+      where rattlers change slowly, 5 or more halves the engine's cost: counting costs about as much
+      as reading the state);
     - particles='spheres' (default), or a callable body -> bool; group_mask (body.mask & group_mask);
     - dim='auto' (2 when every particle has 'z' in blockedDOFs), 2 or 3;
     - scalars: a callable returning a dict of boundary quantities written with each statistics row;
     - on_error='stop' (default: a clear message, the run pauses, the exception propagates) or 'log'
       (log to out/error.log and stderr and go on); files already written stay complete either way;
+    - persistent_count=N: also follow N persistent simplices (same frames, read once) with their time
+      integrals int tr(L) dt, int D dt, gamma_max (method.md sec. 4), written to OUT/persistent/;
     - worker='process' (default: sampling, statistics and files run in a worker process on the other core;
       the engine only reads state and hands the Frame over) or 'inline' (all in YADE's thread);
     - seed, ci, ci_method, quantities, vtu_every, compression, adaptive_tolerance: see TrackerConfig.
@@ -284,6 +303,10 @@ def engine(
         TrackerWorker(config, inline=(worker == "inline")), label=label, dim=dim, particles=particles, group_mask=group_mask, scalars=scalars,
         on_error=on_error, rattler_every=rattler_every, rescan_every=rescan_every, verbose=verbose,
     )
+    if persistent_count:
+        pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": int(persistent_count),
+                                 "out": None if out is None else str(Path(out) / "persistent")})
+        h.sinks.append(TrackerWorker(pconf, inline=(worker == "inline")))
     _HOOKS[label] = h
     # initRun: the first firing is at the iteration the engine is added (the initial state; with
     # rate='increment' it primes the central difference)
