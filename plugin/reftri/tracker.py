@@ -18,7 +18,7 @@ Modes (method.md secs. 2, 4, 5):
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 
@@ -138,7 +138,7 @@ class Tracker:
         if config is None:
             config = TrackerConfig(**options)
         elif options:
-            config = TrackerConfig(**{**asdict(config), **options})
+            config = replace(config, **options)  # (asdict would turn Box regions into dicts)
         self.config = config
         self.rng = np.random.default_rng(config.seed)
         self.previous: Optional[Frame] = None
