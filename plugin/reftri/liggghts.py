@@ -223,7 +223,7 @@ def run(args: argparse.Namespace) -> int:
 def _int_var(lig, name: str) -> Optional[int]:
     try:
         return int(round(float(lig.variable(name))))
-    except (KeyError, ValueError, Exception):
+    except Exception:  # not defined, or not a number: the caller falls back to --every/--steps
         return None
 
 
