@@ -26,42 +26,75 @@ What the scene does
 * 2D stresses: a force F acting on a boundary of length L is a stress
   F / (L * depth) with the out-of-plane depth = d50 (a slab one mean diameter
   thick). All stresses are in Pa, compression positive.
-* Preparation: disks placed at random (area fraction ~0.45) in a box of
-  aspect ratio ``--aspect`` (height/width, default 2), compacted isotropically
-  to the confining stress p (100 kPa) by four rigid walls under stress servo
-  control with FRICTIONLESS contacts (this gives the densest random packing, area
-  fraction ~0.84, void ratio ~0.19); then the friction is raised to 35 deg on all
-  materials and existing contacts, the side walls are replaced by the flexible
-  boundary below, and the specimen is re-equilibrated at p (platens servo-
-  controlled). A dense specimen contracts briefly and then dilates.
+* Preparation: shrunk disks placed at random (area fraction 0.45) in a box of
+  aspect ratio ``--aspect`` (height/width, default 2) that full-size disks fill
+  to 0.82; the disks are grown to full size in 5000 steps (walls may only
+  retreat meanwhile), then the four rigid walls compact the packing isotropically
+  to the confining stress p (100 kPa) under stress servo control, all with
+  FRICTIONLESS contacts (densest random packing: area fraction ~0.835, void ratio
+  ~0.20); contact stiffnesses are reset to the final radii, the friction is
+  raised to 35 deg on materials and existing contacts, the side walls are
+  replaced by the flexible boundary below, and the specimen is re-equilibrated
+  at p (platens servo-controlled). Local damping 0.2 during preparation,
+  ``--damping`` (0.2) during shear.
 * Shear: top and bottom platens (rigid, infinite YADE walls) move toward each
   other at constant speed v_bc each; v_bc is set from the inertial number
   I = (2 v_bc/H0) d50 sqrt(rho/p) (default 1e-3, quasi-static). Simulation time
   and iteration are reset to 0 at the start of shear, so H(t) = H0 - 2 v_bc t.
 
-Why this boundary (one dominant shear band)
--------------------------------------------
-With rigid side walls and platens that cannot slide, the specimen is
-kinematically constrained to deform symmetrically and YADE produces a crossed
-X of two conjugate bands. The paper's test lets a single band form: the
-confining pressure is applied to the boundary particles themselves (a flexible
-boundary) and the platens are free to move horizontally. This scene does both:
+Boundary conditions and the shear band
+--------------------------------------
+With rigid side walls and platens that cannot slide, YADE gives a crossed X of
+two conjugate bands (about 62 and 114 deg). The paper lets a single band form
+by applying the confining pressure to the boundary particles themselves (a
+flexible boundary) and by letting the platens move horizontally. This scene
+does both, and adds a small imperfection:
 
-* Flexible lateral boundary ("membrane"): every ``--membrane-period`` steps the
-  outermost disk of each side is found in every height bin (bin height = the
-  largest diameter). Their outer edge points, joined with the platen surfaces,
-  form a polygon on each side; each polygon edge carries the pressure p
-  (force p * edge length * depth along the inward edge normal), split half/half
-  to its two end disks, and applied to the disk centre as a permanent force.
-  The net horizontal force per side is exactly p * H * depth; the pressure
-  follows the bulging, inclined or stepped boundary.
-* Platens free to slide: each platen is a dynamic body of mass
-  ``--platen-mass`` (times the total disk mass) whose y velocity is imposed
-  (blocked DOF) and whose x motion is free with zero external horizontal force;
-  the rigid block above a band can then slide sideways. Platens do not rotate.
-  Platen friction = interparticle friction (rough platens).
-``--lateral walls`` and ``--platens fixed`` switch back to the rigid
-configuration for comparison.
+* Flexible lateral boundary ("membrane"): every ``--membrane-period`` steps
+  (20) the outermost disk of each side is found in every height bin (bin height
+  = the largest diameter). Their outer edge points, joined to the platen
+  surfaces, form a polygon on each side; each polygon edge carries the pressure
+  p (force p * edge length * depth along the inward edge normal), split
+  half/half to its end disks and applied at the disk centres as permanent
+  forces. The net horizontal force per side is exactly p * H * depth and the
+  pressure follows the bulging, inclined or stepped boundary.
+* Platens free to slide (``--platens free``): the y velocity of each platen is
+  imposed (+-v_bc); its x velocity follows the mean x velocity of the disks
+  touching it plus a servo correction that drives the net horizontal force on
+  it to zero (``--platen-control servo``, every 5 steps). A dynamic free body
+  (``--platen-control dynamic``, mass ``--platen-mass``) works too but jitters
+  and agitates the specimen (unbalanced force 0.13 instead of 0.06). Platens
+  are rigid, do not rotate, and are rough (friction = interparticle friction,
+  ``--platen-friction``).
+* Imperfection (``--imperfection 0.13 --imperfection-y 0.8``): the disks within
+  0.13 W (5 d50 for 3000 disks) of a point on the left side at 0.8 H are made
+  frictionless (about 80 of 3000 disks). A band
+  through the specimen at ~55 deg from there runs corner to corner; it nucleates
+  there first and carries most of the shear from about the peak to 10-12 %
+  axial strain. ``--imperfection 0`` removes it.
+
+What was measured (3000 disks): this boundary does NOT yet give one dominant
+band by 10-15 % axial strain. Plain disks still form an X whose arms start at
+the "dead cones" under the rough platens, and the two platens hardly slide
+relative to each other (< 0.1 mm while the specimen shortens 2.8 mm), i.e. the
+specimen does not choose the two-block mechanism even though it is free to. The
+imperfection makes the arm through it (about 125-133 deg, i.e. 47-55 deg from
+horizontal, descending to the right) the strongest one from about the peak to
+10-12 % (1.4-1.8 times the conjugate direction in the shear-increment direction
+scan), but the conjugate arm persists; at 12-15 % the pattern was an X again in
+2 of 3 default runs. Tried without success (one band by 15 %): rigid walls;
+dynamic free platens; frictionless, 10-deg or one frictionless platen; tilting
+the load by 1-5 deg; 10,000 disks; rolling resistance (``--rolling`` 0.1-0.3,
+sharper bands, still X); 2-4x slower loading; damping 0.05-0.8; aspect 2.4.
+Local damping raises the peak strength (peak sigma1/sigma3 2.9 at damping 0.05,
+3.6-3.8 at 0.2, 4.7 at 0.5), as does faster loading (2.95 at I = 2.5e-4).
+
+Other options: ``--lateral walls`` (rigid side walls, stress servo) and
+``--platens fixed`` for the rigid configuration; ``--rolling ETA`` adds rolling
+resistance (CohFrictMat moment law, max rolling moment ETA * min(r1,r2) * Fn)
+as a proxy for non-circular grains; ``--tilt DEG`` tilts the loading axis
+(horizontal platen forces +-tan(DEG) * axial force); ``--prep-cache FILE``
+reuses a compacted packing (saved after the frictionless compaction).
 
 Output (into ``--out``, default ``runs/yade_biaxial``)
 ------------------------------------------------------
@@ -120,6 +153,7 @@ OPTIONS = [
     ("out", str, "runs/yade_biaxial", "run folder (boundary.csv, summary.json, positions/)"),
     ("friction", float, 35.0, "interparticle friction angle during shear [deg]"),
     ("platen_friction", float, -1.0, "platen friction angle [deg]; <0: same as --friction"),
+    ("bottom_friction", float, -1.0, "bottom platen friction angle [deg]; <0: same as --platen-friction"),
     ("pressure", float, 1e5, "confining stress p [Pa]"),
     ("inertial", float, 1e-3, "inertial number I = (2 v_bc/H0) d50 sqrt(rho/p), sets v_bc"),
     ("vbc", float, 0.0, "platen speed v_bc [m/s] (each platen); >0 overrides --inertial"),
@@ -141,9 +175,9 @@ OPTIONS = [
     ("membrane_bin", float, 1.0, "membrane height bin / largest diameter"),
     ("tilt", float, 0.0, "free platens: loading axis tilted by this angle [deg] (horizontal platen forces "
      "+-tan(tilt)*axial force, top pushed +x); 0: zero net horizontal platen force (paper)"),
-    ("imperfection", float, 0.0, "if >0: friction of disks in a small disc of this radius (in d50) "
-     "touching the left side is reduced to zero (seeds a single band); 0: none"),
-    ("imperfection_y", float, 0.5, "height of the imperfection centre / H (from the bottom platen)"),
+    ("imperfection", float, 0.13, "radius / specimen width of a disc of frictionless disks touching the left side "
+     "(seeds the band); 0: none"),
+    ("imperfection_y", float, 0.8, "height of the imperfection centre / H (from the bottom platen)"),
     ("rolling", float, 0.0, "rolling resistance coefficient eta_r (max rolling moment = eta_r min(r1,r2) Fn); "
      "0: none (plain disks)"),
     ("alpha_kr", float, 2.0, "rolling stiffness kr = alpha_kr ks r1 r2 (with --rolling)"),
@@ -185,6 +219,8 @@ def parse_args(argv=None):
         ap.error("--platens must be free or fixed")
     if a.platen_friction < 0:
         a.platen_friction = a.friction
+    if a.bottom_friction < 0:
+        a.bottom_friction = a.platen_friction
     return a
 
 
@@ -258,6 +294,7 @@ class Biaxial:
         self.mass = float(sum(b.state.mass for b in self.grains))
 
     GROW_STEPS = 5000
+    PREP_DAMPING = 0.2     # local damping during preparation (shear uses --damping)
     SERVO_PERIOD = 5
 
     def grow(self):
@@ -326,7 +363,7 @@ class Biaxial:
             PyRunner(command="_reftri_biaxial.servo()", iterPeriod=self.SERVO_PERIOD, label="servoRunner"),
             PyRunner(command="_reftri_biaxial.membrane()", iterPeriod=self.a.membrane_period,
                      dead=True, label="membraneRunner"),
-            NewtonIntegrator(damping=self.a.damping, label="newton"),
+            NewtonIntegrator(damping=self.PREP_DAMPING, label="newton"),
         ]
 
     # ---------------------------------------------------------- geometry
@@ -595,9 +632,21 @@ class Biaxial:
         O.materials[self.mat_g].frictionAngle = math.radians(a.friction)
         O.materials[self.mat_w].frictionAngle = math.radians(min(a.friction, a.platen_friction))
         wall_ids = set(self.walls.values())
+        bot = self.walls["bottom"]
+        tb = math.tan(math.radians(a.bottom_friction))
+        if a.bottom_friction != a.platen_friction:
+            mb = O.materials.append(FrictMat(young=a.young, poisson=a.poisson, density=a.density,
+                                             frictionAngle=math.radians(min(a.friction, a.bottom_friction)),
+                                             label="bottom"))
+            O.bodies[bot].material = O.materials[mb]
         for i in O.interactions:
             if i.isReal:
-                i.phys.tangensOfFrictionAngle = min(tg, tw) if (i.id1 in wall_ids or i.id2 in wall_ids) else tg
+                if bot in (i.id1, i.id2):
+                    i.phys.tangensOfFrictionAngle = min(tg, tb)
+                elif i.id1 in wall_ids or i.id2 in wall_ids:
+                    i.phys.tangensOfFrictionAngle = min(tg, tw)
+                else:
+                    i.phys.tangensOfFrictionAngle = tg
         if a.rolling > 0:
             O.materials[self.mat_g].momentRotationLaw = True
             self.reset_stiffness()
@@ -612,12 +661,13 @@ class Biaxial:
             O.engines[[e.label for e in O.engines].index("membraneRunner")].dead = False
         self.run_until("re-equilibration at p with friction", 200, 10000, tol=0.01, unb=0.05)
 
-    def add_imperfection(self, radius_d50):
+    def add_imperfection(self, frac):
         """Frictionless disks in a small disc touching the left side."""
         xl, xr, yb, yt = self.extent()
         xy = self.xy()
-        c = np.array([xl + radius_d50 * self.d50, yb + self.a.imperfection_y * (yt - yb)])
-        sel = np.flatnonzero(np.hypot(*(xy - c).T) < radius_d50 * self.d50)
+        rad = frac * (xr - xl)
+        c = np.array([xl + rad, yb + self.a.imperfection_y * (yt - yb)])
+        sel = np.flatnonzero(np.hypot(*(xy - c).T) < rad)
         mat = O.materials.append(FrictMat(young=self.a.young, poisson=self.a.poisson, frictionAngle=0.0,
                                           density=self.a.density, label="weak"))
         weak = set()
@@ -634,6 +684,7 @@ class Biaxial:
     def start_shear(self):
         a = self.a
         O.resetTime()
+        O.engines[[e.label for e in O.engines].index("newton")].damping = a.damping
         yb, yt = self.wpos("bottom"), self.wpos("top")
         H0 = yt - yb
         A0 = self.shoelace(self.polygon())
