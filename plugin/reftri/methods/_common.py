@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
 from ..frame import Frame
+from ..sampling import rattler_mask
 
 
 class MethodUnavailable(RuntimeError):
@@ -373,3 +374,15 @@ def points_near(points: np.ndarray, tree: cKDTree, r: float) -> Tuple[np.ndarray
     """Pairs (query index, tree index) with distance <= r (a sparse distance matrix, vectorized)."""
     m = cKDTree(points).sparse_distance_matrix(tree, r, output_type="ndarray")  # includes zero distances
     return m["i"].astype(np.intp), m["j"].astype(np.intp)
+
+
+def rattlers_to_exclude(data: "MotionData", enabled: bool, info: Dict[str, Any]) -> Optional[np.ndarray]:
+    """The rattler mask from the frame's contact counts when `enabled` (None otherwise), noted in `info`."""
+    if not enabled:
+        return None
+    if data.coordination is None:
+        info["rattlers"] = "no coordination in frame.extra: nothing excluded"
+        return None
+    mask = rattler_mask(data.coordination, data.dim)
+    info["n_rattlers_excluded"] = int(mask.sum())
+    return mask

@@ -33,8 +33,7 @@ from typing import Any, Dict
 
 import numpy as np
 
-from ..sampling import rattler_mask
-from ._common import Estimator, MotionData, accumulate, points_near, solve_right
+from ._common import Estimator, MotionData, accumulate, points_near, rattlers_to_exclude, solve_right
 
 
 def _kernel(name: str, dist: np.ndarray, c: float, d: int):
@@ -74,13 +73,9 @@ class CoarseGraining(Estimator):
         c = float(p["width"]) * data.spacing
         Q = q.shape[0]
         m_all = data.particle_mass()
-        if p["exclude_rattlers"]:
-            if data.coordination is None:
-                info["rattlers"] = "no coordination in frame.extra: nothing excluded"
-            else:
-                r = rattler_mask(data.coordination, d)
-                info["n_rattlers_excluded"] = int(r.sum())
-                m_all = np.where(r, 0.0, m_all)  # a rattler contributes nothing to any sum
+        r = rattlers_to_exclude(data, p["exclude_rattlers"], info)
+        if r is not None:
+            m_all = np.where(r, 0.0, m_all)  # a rattler contributes nothing to any sum
         sums = self._sums_particles(data, c, m_all) if at_particles else self._sums_points(data, q, c, m_all)
         rho, grho, P, G, Px, Gx, n = sums
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -31,8 +31,7 @@ from typing import Any, Dict
 
 import numpy as np
 
-from ..sampling import rattler_mask
-from ._common import Estimator, MotionData, accumulate, points_near, solve_right
+from ._common import Estimator, MotionData, accumulate, points_near, rattlers_to_exclude, solve_right
 
 
 class LeastSquares(Estimator):
@@ -51,13 +50,7 @@ class LeastSquares(Estimator):
         rc = float(p["cutoff"]) * data.spacing
         rmean = float(data.radii.mean())
         reach = rc * (data.radii.max() / rmean if p["radius_scaled"] else 1.0)
-        rattler = None
-        if p["exclude_rattlers"]:
-            if data.coordination is None:
-                info["rattlers"] = "no coordination in frame.extra: nothing excluded"
-            else:
-                rattler = rattler_mask(data.coordination, d)
-                info["n_rattlers_excluded"] = int(rattler.sum())
+        rattler = rattlers_to_exclude(data, p["exclude_rattlers"], info)
         Q = q.shape[0]
         if at_particles:
             L, n, ok_n = self._particle_form(data, rc, reach, rmean, rattler)
@@ -123,9 +116,7 @@ class LeastSquares(Estimator):
         """At arbitrary points (a grid): ordered pairs (point, particle), mean centring (free offset)."""
         p = self.params
         d = data.dim
-        rattler = None
-        if p["exclude_rattlers"] and data.coordination is not None:
-            rattler = rattler_mask(data.coordination, d)
+        rattler = rattlers_to_exclude(data, p["exclude_rattlers"], {})
         i, j = points_near(q, data.tree, reach)
         dx = data.x[j] - q[i]
         keep = None

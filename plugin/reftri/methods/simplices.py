@@ -41,8 +41,8 @@ import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
 from ..kinematics import FLAG_DEGENERATE, gradient_and_quality
-from ..sampling import rattler_mask, sample_simplices
-from ._common import Estimator, MotionData, accumulate, simplex_volume
+from ..sampling import sample_simplices
+from ._common import Estimator, MotionData, accumulate, rattlers_to_exclude, simplex_volume
 
 
 def _invalid(q: np.ndarray, d: int, reason: str):
@@ -148,13 +148,7 @@ class ReferenceSimplices(Estimator):
         d = data.dim
         info: Dict[str, Any] = {}
         edge = float(p["edge"]) * data.d50
-        exclude = None
-        if p["exclude_rattlers"]:
-            if data.coordination is None:
-                info["rattlers"] = "no coordination in frame.extra: nothing excluded"
-            else:
-                exclude = rattler_mask(data.coordination, d)
-                info["n_rattlers_excluded"] = int(exclude.sum())
+        exclude = rattlers_to_exclude(data, p["exclude_rattlers"], info)
         vol = data.volume
         if vol <= 0:
             return _invalid(q, d, "flat particle set (zero hull volume): no simplex possible")
