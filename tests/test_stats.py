@@ -64,3 +64,45 @@ def test_adaptive_sampling_stops_at_tolerance():
     assert len(res.simplices) < 20000
     res2 = adaptive_sample(sample, evaluate, tolerance=1e-6, batch=200, cap=1000)
     assert not res2.converged and len(res2.simplices) == 1000
+
+
+def test_area_summary_undoes_uneven_sampling_density():
+    """Simplices 4x denser in the left half, value 1 there and 0 on the right: the area average is 1/2."""
+    from reftri.stats import CellGrid, area_summary
+
+    rng = np.random.default_rng(3)
+    material = rng.uniform(0, 1, (20000, 2))  # particles: uniform, the region's area
+    left = rng.uniform(0, 1, (4000, 2)) * [0.5, 1.0]
+    right = rng.uniform(0, 1, (1000, 2)) * [0.5, 1.0] + [0.5, 0.0]
+    pts = np.concatenate([left, right])
+    vals = (pts[:, 0] < 0.5).astype(float) + rng.normal(0, 0.3, len(pts))
+    plain = summarize(vals)
+    assert abs(plain.mean - 0.8) < 0.03  # what the plain mean reads
+    grid = CellGrid.over(material, 0.1)
+    a = area_summary(vals, grid.index(pts), grid.weight)
+    assert abs(a.mean - 0.5) < 0.03
+    assert a.ci_low < 0.5 < a.ci_high
+    assert a.n == len(pts) and a.sem > 0
+
+
+def test_area_summary_weights_cells_by_their_material():
+    """Material in the triangle y > x of the unit square: cells cut by the diagonal count by their particles."""
+    from reftri.stats import CellGrid, area_summary
+
+    rng = np.random.default_rng(4)
+    p = rng.uniform(0, 1, (60000, 2))
+    material = p[p[:, 1] > p[:, 0]]
+    s = rng.uniform(0, 1, (40000, 2))
+    s = s[s[:, 1] > s[:, 0]]
+    s = s[np.abs(s[:, 1] - s[:, 0]) > 0.03]  # like simplices, none within a strip of the edge
+    vals = s[:, 0]  # area average of x over the triangle: 1/3
+    grid = CellGrid.over(material, 0.1)
+    weighted = area_summary(vals, grid.index(s), grid.weight)
+    equal = area_summary(vals, grid.index(s))
+    assert abs(weighted.mean - 1 / 3) < 0.008
+    assert abs(equal.mean - 1 / 3) > 2 * abs(weighted.mean - 1 / 3)  # equal weights over-count the cut cells
+    nan_vals = vals.copy()
+    nan_vals[:100] = np.nan
+    assert area_summary(nan_vals, grid.index(s), grid.weight).n_invalid == 100
+    with pytest.raises(ValueError, match="cells"):
+        area_summary(vals, grid.index(s)[:-1])

@@ -113,3 +113,40 @@ def test_adaptive_tracker_uses_fewer_simplices_on_uniform_field():
     tr = reftri.Tracker(edge_length=4.0, count=3000, adaptive_tolerance=1e-6, adaptive_batch=200, seed=4)
     r = tr.step(next(deforming_frames(L0, 1)))
     assert r.row["n_simplices"] == 200  # exact field: CI collapses after one batch
+
+
+def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
+    """Compression concentrated in the middle height, rigid end zones (the dead zones under rough platens).
+
+    v2(y) = -c * G(y), G a smooth step from 0 to 1 between y = 18 and 36 in a 55-high column, so D22 = -c G'(y)
+    and the area average over the column is -c / H exactly, which is what -2 v_bc / H measures. Simplices
+    cannot sit within about half an edge of the ends: the plain mean over-reads by about H / (H - strip);
+    the post-stratified area mean does not.
+    """
+    from scipy.special import erf
+
+    x, r = packing(3025, 2, seed=5)
+    H = x[:, 1].max() - x[:, 1].min()
+    y = x[:, 1] - x[:, 1].min()
+    c = 2.0
+    G = 0.5 * (1 + erf((y - 27.0) / 4.0))
+    v = np.stack([np.zeros_like(y), -c * G], axis=1)
+    exact = -c * (G.max() - G.min()) / H
+    tr = reftri.Tracker(edge_length=5.0, count=3000, seed=3, out=tmp_path, rate="velocity")
+    for k in range(3):
+        row = tr.step(reftri.Frame(np.arange(len(x)), x, v, r, time=float(k), step=k),
+                      scalars={"axial_strain": 0.02 * (k + 1), "D22_bc": exact}).row
+    tr.close()
+    plain, area = row["all_D22_mean"] / exact, row["all_D22_area_mean"] / exact
+    # over seeds 0-5: plain 1.051 +- 0.013, area 0.990 +- 0.008 (this seed: 1.036, 0.978)
+    assert plain > 1.025  # the strips near the ends are missed
+    assert abs(area - 1) < 0.035 and abs(area - 1) < abs(plain - 1)
+    assert row["all_D22_area_ci_lo"] < exact < row["all_D22_area_ci_hi"]
+
+    from reftri.validation import boundary_validation, format_table
+
+    val = boundary_validation(tmp_path / "stats.csv", region="all")
+    assert val["estimator"] == "area" and val["steps"] == 3 and val["each_step_ok"] and val["median_ok"]
+    assert val["plain"]["median_ratio"] > 1.025
+    assert "post-stratified" in format_table(val)
+    assert boundary_validation(tmp_path / "stats.csv", region="all", estimator="plain")["median_ratio"] > 1.025

@@ -185,12 +185,13 @@ OPTIONS = [
     ("prep_cache", str, "", "npz file: load the compacted packing if it exists, else save it there"),
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
     ("edge_length", float, 5.0, "reftri: reference triangle edge length / d50"),
-    ("count", int, 3000, "reftri: number of reference triangles"),
+    ("count", int, 6000, "reftri: number of reference triangles per output step (6000: the middle-portion "
+     "mean D22 within 10 %% of -2 v_bc/H at every step; 3000 misses 1-3 steps in 94, see README)"),
     ("rate", str, "increment", "reftri: L from position increments between output steps (increment, "
      "method.md sec. 2) or from velocities (velocity)"),
     ("mode", str, "resample", "reftri: fresh triangles every output step (resample: independent queries, "
      "the statistics) or triangles attached to the same disks (persistent)"),
-    ("persistent_count", int, 1000, "reftri: also follow this many persistent triangles with their time "
+    ("persistent_count", int, 3000, "reftri: also follow this many persistent triangles with their time "
      "integrals (eq. 14-16), in OUT/persistent/; 0: none"),
     ("middle", float, 0.5, "reftri: width fraction of the 'middle' statistics region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),

@@ -37,6 +37,9 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--keep-rattlers", action="store_true",
                    help="do not exclude particles with fewer than d contacts (needs a contact count)")
     g.add_argument("--min-contacts", type=int, default=None, help="rattler threshold (default: d)")
+    g.add_argument("--area-cell", type=float, default=1.0,
+                   help="cell side, in edge lengths, of the post-stratified area means written beside the plain "
+                        "means ({region}_{Q}_area_mean ...; 0: none; default 1)")
     g.add_argument("--seed", type=int, default=None)
     g.add_argument("--vtu-every", type=int, default=1, help="write a VTU every N output steps (0: never)")
     g.add_argument("--dim", type=int, choices=[2, 3], default=None,
@@ -81,7 +84,7 @@ def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Opt
         edge_length=args.edge_length, edge_diameters=args.edge_diameters, count=args.count, rate=rate,
         mode=args.mode, regions=regions, radius_quantile=args.radius_quantile, prefer_large=args.prefer_large,
         exclude_rattlers=not args.keep_rattlers, min_contacts=args.min_contacts, seed=args.seed, out=args.out,
-        vtu_every=args.vtu_every,
+        vtu_every=args.vtu_every, area_cell=args.area_cell,
     )
     kw.update(overrides)
     return TrackerConfig(**kw)

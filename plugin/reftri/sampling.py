@@ -260,3 +260,28 @@ def delaunay_simplices(x: np.ndarray, *, positive: bool = True) -> np.ndarray:
         flip = q < 0
         s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
     return s
+
+
+def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
+    """Centroids and areas (volumes) of a tiling of the material: Delaunay simplices of the centres whose
+    vertices are all `inside` (default: all) and whose edges are all shorter than two largest diameters
+    (neighbours, not the long chords and slivers of the convex hull). Voids between particles are part
+    of the material's area; that is what a boundary measure such as H x W counts. (Weights of the
+    post-stratified means, `stats.area_summary`.)
+    """
+    x = np.asarray(x, dtype=float)
+    d = x.shape[1]
+    if x.shape[0] < d + 1:
+        return np.empty((0, d)), np.empty(0)
+    s = Delaunay(x).simplices
+    if inside is not None:
+        s = s[np.asarray(inside, dtype=bool)[s].all(axis=1)]
+    max_edge = 4.0 * float(np.max(radii))
+    longest = np.zeros(s.shape[0])
+    for i in range(d + 1):
+        for j in range(i + 1, d + 1):
+            longest = np.maximum(longest, np.linalg.norm(x[s[:, i]] - x[s[:, j]], axis=1))
+    s = s[longest <= max_edge]
+    E = x[s[:, 1:]] - x[s[:, :1]]
+    size = np.abs(np.linalg.det(E)) / (2.0 if d == 2 else 6.0)
+    return x[s].mean(axis=1), size

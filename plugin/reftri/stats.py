@@ -111,6 +111,95 @@ def summarize(
     return Summary(n, n_bad, mean, std, sem, lo, hi, ci, method)
 
 
+@dataclass(frozen=True)
+class CellGrid:
+    """A grid of about `cell` side over the bounding box of a region's particle centres (the strata of `area_summary`).
+
+    The box is divided into round(span / cell) cells per axis (at least one), so no cell is cut short by
+    the grid itself. `weight` is how much of the region each cell holds: the sum of `weights` of the
+    points in it (default one per point). With the centroids and areas of a tiling of the region
+    (`sampling.material_tiling`) it is the cell's area of material, voids included, so that cells cut
+    by the specimen's edge weigh less and a dilated band weighs by its area, not by its particle count.
+    """
+
+    lo: np.ndarray
+    span: np.ndarray
+    shape: Tuple[int, ...]
+    weight: np.ndarray  #: (n_cells,) area (or point count) per cell
+
+    @classmethod
+    def over(cls, particles: np.ndarray, cell: float, points: Optional[np.ndarray] = None,
+             weights: Optional[np.ndarray] = None) -> "CellGrid":
+        """Grid over the particles' bounding box; weights summed from `points` (default: the particles)."""
+        p = np.asarray(particles, dtype=float)
+        if p.shape[0] == 0:
+            return cls(np.zeros(p.shape[1]), np.ones(p.shape[1]), (1,) * p.shape[1], np.zeros(1))
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        span = np.maximum(hi - lo, 1e-300)
+        shape = tuple(int(k) for k in np.maximum(1, np.round(span / cell)))
+        g = cls(lo, span, shape, np.zeros(int(np.prod(shape))))
+        q = p if points is None else np.asarray(points, dtype=float)
+        w = np.bincount(g.index(q), weights=weights, minlength=g.weight.size).astype(float)
+        return cls(lo, span, shape, w)
+
+    def index(self, points: np.ndarray) -> np.ndarray:
+        """Cell number of each point (points outside the box go to the nearest cell)."""
+        p = np.asarray(points, dtype=float)
+        if p.shape[0] == 0:
+            return np.empty(0, dtype=np.int64)
+        shape = np.asarray(self.shape)
+        k = np.clip(np.floor((p - self.lo) / self.span * shape).astype(np.int64), 0, shape - 1)
+        return np.ravel_multi_index(tuple(k.T), self.shape)
+
+
+def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np.ndarray] = None, *,
+                 ci: float = 0.95) -> Summary:
+    """Post-stratified mean of simplex values: an estimate of the region's area average (method.md sec. 6).
+
+    The plain mean weights every place by how many simplices cover it. Simplices cannot sit within
+    about half an edge of the specimen's boundary (their vertices must be particles), so the plain mean
+    under-weights the strips along platens and sides; when those strips deform less than the interior
+    (dead zones under rough platens) it over-reads the region average by about strip width / height.
+    Here the region is cut into cells (`CellGrid`, about one edge length, anchored on the particles,
+    not on the simplices) and each cell counts by its material, `cell_weight[c]` (default: equally),
+    whatever its number of simplices: simplex i in cell c weighs cell_weight[c] / n_c. A boundary
+    estimate such as D22 = -2 v_bc / H is an area average, so this is the estimate to compare with it.
+    Cells holding no simplex cannot be represented; with cells of one edge length every cell of the
+    specimen but the outermost rows holds several.
+
+    Uncertainty: the stratified standard error sem^2 = sum_c (W_c / sum W)^2 s_c^2 / n_c, with s_c^2 the
+    variance of the values inside cell c (the pooled within-cell variance for cells holding one simplex),
+    and mean +- t_{(1+ci)/2, n-1} sem. It leaves out what the cells explain (a band's large-scale
+    pattern); the simplices' own scatter stays. `std` is the plain standard deviation of the values.
+    NaN values are left out before the simplices are counted.
+    """
+    v = np.asarray(values, dtype=float).ravel()
+    cells = np.asarray(cells).ravel()
+    if cells.shape != v.shape:
+        raise ValueError(f"cells has {cells.size} entries for {v.size} values")
+    finite = np.isfinite(v)
+    good, cg = v[finite], cells[finite]
+    n, n_bad = int(good.size), int(v.size - good.size)
+    u, inv, counts = np.unique(cg, return_inverse=True, return_counts=True)
+    W = np.ones(u.size) if cell_weight is None else np.asarray(cell_weight, dtype=float)[u]
+    sw = float(W.sum()) if n else 0.0
+    if n == 0 or not sw > 0:
+        return Summary(n, n_bad, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area")
+    cell_mean = np.bincount(inv, weights=good, minlength=u.size) / counts
+    mean = float(np.dot(W, cell_mean) / sw)
+    if n == 1:
+        return Summary(1, n_bad, mean, np.nan, np.nan, np.nan, np.nan, ci, "area")
+    std = float(good.std(ddof=1))
+    ss = np.bincount(inv, weights=(good - cell_mean[inv]) ** 2, minlength=u.size)
+    several = counts > 1
+    pooled = float(ss[several].sum() / (counts[several] - 1).sum()) if several.any() else std * std
+    var_c = np.full(u.size, pooled)
+    var_c[several] = ss[several] / (counts[several] - 1)
+    sem = float(np.sqrt(np.sum((W / sw) ** 2 * var_c / counts)))
+    h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem
+    return Summary(n, n_bad, mean, std, sem, mean - h, mean + h, ci, "area")
+
+
 def direction_histogram(
     theta: np.ndarray,
     weights: Optional[np.ndarray] = None,

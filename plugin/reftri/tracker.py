@@ -35,8 +35,8 @@ from .kinematics import (
     simplex_quality,
 )
 from .regions import RegionLike, resolve_region
-from .sampling import eligible_particles, rattler_mask, sample_simplices
-from .stats import conjugate_direction_means, summarize
+from .sampling import eligible_particles, material_tiling, rattler_mask, sample_simplices
+from .stats import CellGrid, area_summary, conjugate_direction_means, summarize
 
 log = logging.getLogger("reftri")
 
@@ -82,6 +82,7 @@ class TrackerConfig:
     quantities: Sequence[str] = ("D11", "D22", "D12", "W12", "tr_L", "gdot_max")
     ci: float = 0.95
     ci_method: str = "t"
+    area_cell: float = 1.0  #: cell side (edge lengths) of the post-stratified area means ({region}_{Q}_area_*); 0: none
     adaptive_tolerance: Optional[float] = None  #: resample until the CI half-width of adaptive_quantity is below
     adaptive_quantity: str = "D22"
     adaptive_batch: int = 500
@@ -270,7 +271,7 @@ class Tracker:
             self._integrate(fields, dt, t)
         centroids = points[idx].mean(axis=1)
 
-        row = self._statistics(fields, centroids, ref, t, frame.step, dt, idx.shape[0], n_replaced)
+        row = self._statistics(fields, centroids, points, ref, t, frame.step, dt, idx.shape[0], n_replaced)
         if scalars:
             for k, v in scalars.items():
                 row.setdefault(k, v)
@@ -328,7 +329,7 @@ class Tracker:
             self.previous_rates = {k: np.array(v, copy=True) for k, v in cur.items()}
             self.previous_rate_time = t
 
-    def _statistics(self, fields, centroids, ref, t, step, dt, m, n_replaced) -> Dict[str, Any]:
+    def _statistics(self, fields, centroids, points, ref, t, step, dt, m, n_replaced) -> Dict[str, Any]:
         c = self.config
         row: Dict[str, Any] = {"step": int(step), "time": float(t)}
         if dt is not None:
@@ -347,14 +348,30 @@ class Tracker:
                 v = self.integrals[k].copy()
                 v[~fields.valid] = np.nan
                 values[k] = v
+        whole_tiling = None
         for rname, reg in regions.items():
             inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
             row[f"{rname}_n"] = int(inside.sum())
+            grid = cells = None
+            if c.area_cell > 0:
+                # cells weigh by their area of material: the tiling of all centres, the part inside the region
+                whole_tiling = whole_tiling or material_tiling(points, ref.radii)
+                tc, ta = whole_tiling
+                if reg is not None:
+                    keep = reg.contains(tc)
+                    tc, ta = tc[keep], ta[keep]
+                grid = CellGrid.over(points if reg is None else points[reg.contains(points)],
+                                     c.area_cell * self.edge_length, tc, ta)
+                cells = grid.index(centroids[inside])
             for q, vals in values.items():
                 s = summarize(vals[inside], ci=c.ci, method=c.ci_method)
                 for k, v in (("mean", s.mean), ("std", s.std), ("sem", s.sem), ("ci_lo", s.ci_low),
                              ("ci_hi", s.ci_high)):
                     row[f"{rname}_{q}_{k}"] = v
+                if cells is not None:
+                    a = area_summary(vals[inside], cells, grid.weight, ci=c.ci)
+                    for k, v in (("mean", a.mean), ("sem", a.sem), ("ci_lo", a.ci_low), ("ci_hi", a.ci_high)):
+                        row[f"{rname}_{q}_area_{k}"] = v
             if fields.theta is not None:
                 ok = inside & fields.valid
                 dm = conjugate_direction_means(fields.theta[ok], fields.gdot_max[ok])

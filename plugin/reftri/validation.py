@@ -7,7 +7,9 @@ Reads the run's stats.csv (statistics and boundary columns) and reports:
   the boundary value inside the interval);
 - the whole-specimen mean, which should be smaller in magnitude after localization (paper fig. 8b);
 - with persistent simplices, the mean of int tr(L) dt against ln(A/A0) of the specimen (eq. 14), when the
-  run recorded `ln_area_ratio` (YADE scene) or `volumetric_strain` (compaction positive: ln(1 - eps_v)).
+  run recorded `ln_area_ratio` (YADE scene) or `volumetric_strain` (compaction positive: ln(1 - eps_v));
+- and eq. 14 on a material region inside the specimen, from the persistent VTU series: the area-weighted
+  int tr(L) dt against the region's area change from the particle positions (`volumetric`).
 """
 from __future__ import annotations
 
@@ -15,11 +17,12 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any, Dict, Optional
 
 import numpy as np
 
 from .io.vtu import read_csv
+from .volumetric import eq14_material_region, format_eq14
 
 
 def find_stats(run_dir: Path) -> Path:
@@ -30,40 +33,66 @@ def find_stats(run_dir: Path) -> Path:
     raise FileNotFoundError(f"no stats.csv in {run_dir}")
 
 
-def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "middle") -> Dict[str, Any]:
-    """The numbers of the validation table (see the module docstring)."""
+def _criteria(ea, bc, m, lo, hi, sel) -> Dict[str, Any]:
+    r = m[sel] / bc[sel]
+    within = np.abs(r - 1) <= 0.10
+    inside = (bc[sel] >= lo[sel]) & (bc[sel] <= hi[sel])
+    nan = float("nan")
+    out = {
+        "median_ratio": float(np.median(r)) if r.size else nan,
+        "frac_within_10pct": float(within.mean()) if r.size else nan,
+        "frac_bc_inside_ci95": float(inside.mean()) if r.size else nan,
+        "frac_pass_each_step": float((within | inside).mean()) if r.size else nan,
+        "median_rel_halfwidth_ci95": float(np.median(0.5 * (hi[sel] - lo[sel]) / np.abs(bc[sel]))) if r.size
+        else nan,
+    }
+    out["median_ok"] = bool(abs(out["median_ratio"] - 1) <= 0.05)
+    out["each_step_ok"] = bool(out["frac_pass_each_step"] == 1.0)
+    return out
+
+
+def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "middle",
+                        estimator: str = "auto", eq14_region: Optional[tuple] = (0.7, 0.8)) -> Dict[str, Any]:
+    """The numbers of the validation table (see the module docstring).
+
+    estimator: 'area' (the post-stratified area mean, `{region}_D22_area_*`, tracker option area_cell),
+    'plain' (the plain mean over simplices, the paper's statistic), or 'auto' (area when recorded).
+    Both are reported when both were recorded; the criteria are judged on the chosen one.
+    eq14_region: (fx, fy) of the material region of the eq. 14 check on the persistent series
+    (`volumetric.eq14_material_region`), None to skip it.
+    """
     c = read_csv(stats_csv)
     for col in ("axial_strain", "D22_bc", f"{region}_D22_mean"):
         if col not in c:
             raise ValueError(f"{stats_csv}: no column {col!r} (a run without boundary records?)")
+    has_area = f"{region}_D22_area_mean" in c
+    if estimator == "auto":
+        estimator = "area" if has_area else "plain"
+    if estimator == "area" and not has_area:
+        raise ValueError(f"{stats_csv}: no column {region}_D22_area_mean (a run with area_cell = 0?)")
+    if estimator not in ("area", "plain"):
+        raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
     ea = c["axial_strain"]
     bc = c["D22_bc"]
-    m = c[f"{region}_D22_mean"]
-    lo, hi = c[f"{region}_D22_ci_lo"], c[f"{region}_D22_ci_hi"]
+    key = "area_" if estimator == "area" else ""
+    m = c[f"{region}_D22_{key}mean"]
+    lo, hi = c[f"{region}_D22_{key}ci_lo"], c[f"{region}_D22_{key}ci_hi"]
+    whole_m = c[f"all_D22_{key}mean"] if f"all_D22_{key}mean" in c else c["all_D22_mean"]
     sel = (ea > after) & np.isfinite(bc) & np.isfinite(m)
-    r = m[sel] / bc[sel]
-    within = np.abs(r - 1) <= 0.10
-    inside = (bc[sel] >= lo[sel]) & (bc[sel] <= hi[sel])
-    whole = c["all_D22_mean"][sel] / bc[sel]
-    out: Dict[str, Any] = {
-        "stats": str(stats_csv),
-        "steps": int(sel.sum()),
-        "median_ratio": float(np.median(r)) if r.size else float("nan"),
-        "frac_within_10pct": float(within.mean()) if r.size else float("nan"),
-        "frac_bc_inside_ci95": float(inside.mean()) if r.size else float("nan"),
-        "frac_pass_each_step": float((within | inside).mean()) if r.size else float("nan"),
-        "whole_median_ratio": float(np.median(whole)) if r.size else float("nan"),
-        "median_rel_halfwidth_ci95": float(np.median(0.5 * (hi[sel] - lo[sel]) / np.abs(bc[sel]))) if r.size
-        else float("nan"),
-    }
-    out["median_ok"] = bool(abs(out["median_ratio"] - 1) <= 0.05)
-    out["each_step_ok"] = bool(out["frac_pass_each_step"] == 1.0)
+    out: Dict[str, Any] = {"stats": str(stats_csv), "steps": int(sel.sum()), "estimator": estimator}
+    out.update(_criteria(ea, bc, m, lo, hi, sel))
+    out["whole_median_ratio"] = float(np.median(whole_m[sel] / bc[sel])) if sel.any() else float("nan")
+    if estimator == "area":
+        out["plain"] = _criteria(ea, bc, c[f"{region}_D22_mean"], c[f"{region}_D22_ci_lo"],
+                                 c[f"{region}_D22_ci_hi"], sel)
+        out["plain"]["whole_median_ratio"] = float(np.median(c["all_D22_mean"][sel] / bc[sel])) if sel.any() \
+            else float("nan")
     rows = []
     for k in np.linspace(0, max(sel.sum() - 1, 0), min(10, int(sel.sum()))).astype(int):
         i = np.flatnonzero(sel)[k]
         rows.append({"axial_strain": float(ea[i]), "D22_bc": float(bc[i]), "middle_mean": float(m[i]),
                      "ci_lo": float(lo[i]), "ci_hi": float(hi[i]), "ratio": float(m[i] / bc[i]),
-                     "whole_mean": float(c["all_D22_mean"][i])})
+                     "whole_mean": float(whole_m[i]), "middle_plain_mean": float(c[f"{region}_D22_mean"][i])})
     out["table"] = rows
     pers = Path(stats_csv).parent / "persistent" / "stats.csv"
     if "all_int_tr_L_mean" not in c and pers.exists():
@@ -82,26 +111,46 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
             out["eq14"] = {"axial_strain": float(ea[i]), "mean_int_tr_L": float(c["all_int_tr_L_mean"][i]),
                            "int_tr_L_ci": [float(c["all_int_tr_L_ci_lo"][i]), float(c["all_int_tr_L_ci_hi"][i])],
                            "ln_area_ratio": float(ref[i])}
+    pvd = Path(stats_csv).parent / "persistent" / "reftri.pvd"
+    if not pvd.exists():
+        pvd = Path(stats_csv).parent / "reftri.pvd"
+    if eq14_region is not None and "all_int_tr_L_mean" in c and pvd.exists():
+        try:
+            out["eq14_region"] = eq14_material_region(pvd, fx=eq14_region[0], fy=eq14_region[1])
+        except ValueError as exc:  # a 3D or velocity-only series: say why, keep the rest
+            out["eq14_region_error"] = str(exc)
     return out
 
 
 def format_table(v: Dict[str, Any]) -> str:
+    est = "area mean (post-stratified)" if v.get("estimator") == "area" else "plain mean"
     lines = [
-        f"{v['steps']} output steps after 1% axial strain ({v['stats']}):",
+        f"{v['steps']} output steps after 1% axial strain ({v['stats']}), D22 {est}:",
         f"  median middle-D22 / D22_bc = {v['median_ratio']:.4f} ({'within' if v['median_ok'] else 'NOT within'} 5%)",
         f"  steps within 10%: {100 * v['frac_within_10pct']:.1f}%; D22_bc inside the 95% CI: "
         f"{100 * v['frac_bc_inside_ci95']:.1f}%; either: {100 * v['frac_pass_each_step']:.1f}%",
         f"  median CI half-width / |D22_bc|: {100 * v['median_rel_halfwidth_ci95']:.1f}%",
         f"  whole-specimen median ratio: {v['whole_median_ratio']:.4f}",
-        "  axial strain | D22_bc | middle mean [95% CI] | ratio | whole mean",
     ]
+    if "plain" in v:
+        p = v["plain"]
+        lines.append(f"  plain mean (the paper's statistic): median ratio {p['median_ratio']:.4f}, within 10%: "
+                     f"{100 * p['frac_within_10pct']:.1f}%, inside CI: {100 * p['frac_bc_inside_ci95']:.1f}%, either: "
+                     f"{100 * p['frac_pass_each_step']:.1f}%, whole {p['whole_median_ratio']:.4f}")
+    lines.append("  axial strain | D22_bc | middle mean [95% CI] | ratio | whole mean | middle plain mean")
     for r in v["table"]:
         lines.append(f"  {r['axial_strain']:.4f} | {r['D22_bc']:.4g} | {r['middle_mean']:.4g} "
-                     f"[{r['ci_lo']:.4g}, {r['ci_hi']:.4g}] | {r['ratio']:.3f} | {r['whole_mean']:.4g}")
+                     f"[{r['ci_lo']:.4g}, {r['ci_hi']:.4g}] | {r['ratio']:.3f} | {r['whole_mean']:.4g} | "
+                     f"{r['middle_plain_mean']:.4g}")
     if "eq14" in v:
         e = v["eq14"]
         lines.append(f"  eq. 14 at axial strain {e['axial_strain']:.4f}: mean int tr(L) dt = {e['mean_int_tr_L']:.5f} "
-                     f"[{e['int_tr_L_ci'][0]:.5f}, {e['int_tr_L_ci'][1]:.5f}] vs ln(A/A0) = {e['ln_area_ratio']:.5f}")
+                     f"[{e['int_tr_L_ci'][0]:.5f}, {e['int_tr_L_ci'][1]:.5f}] vs ln(A/A0) = {e['ln_area_ratio']:.5f} "
+                     "(whole specimen, plain mean)")
+    if "eq14_region" in v:
+        lines.append(format_eq14(v["eq14_region"]))
+    elif "eq14_region_error" in v:
+        lines.append(f"  eq. 14 on a material region: not checked ({v['eq14_region_error']})")
     return "\n".join(lines)
 
 
@@ -109,12 +158,18 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("run_dir", help="a run folder with stats.csv holding boundary columns (D22_bc, axial_strain)")
     p.add_argument("--after", type=float, default=0.01, help="only steps after this axial strain (default 0.01)")
     p.add_argument("--region", default="middle")
+    p.add_argument("--estimator", choices=["auto", "area", "plain"], default="auto",
+                   help="judge the post-stratified area mean or the plain mean (default: area when recorded)")
+    p.add_argument("--eq14-region", nargs=2, type=float, default=(0.7, 0.8), metavar=("FX", "FY"),
+                   help="material region of the eq. 14 check: the central FX x FY of the first persistent frame "
+                        "(default 0.7 0.8: away from the platens' dead zones and the free sides)")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        v = boundary_validation(find_stats(Path(args.run_dir)), after=args.after, region=args.region)
+        v = boundary_validation(find_stats(Path(args.run_dir)), after=args.after, region=args.region,
+                                estimator=args.estimator, eq14_region=tuple(args.eq14_region))
     except (OSError, ValueError) as exc:
         print(f"reftri validate: {exc}", file=sys.stderr)
         return 2

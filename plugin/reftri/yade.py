@@ -288,7 +288,7 @@ def engine(
       integrals int tr(L) dt, int D dt, gamma_max (method.md sec. 4), written to OUT/persistent/;
     - worker='process' (default: sampling, statistics and files run in a worker process on the other core;
       the engine only reads state and hands the Frame over) or 'inline' (all in YADE's thread);
-    - seed, ci, ci_method, quantities, vtu_every, compression, adaptive_tolerance: see TrackerConfig.
+    - seed, ci, ci_method, area_cell, quantities, vtu_every, compression, adaptive_tolerance: see TrackerConfig.
     Returns the PyRunner; `reftri.yade.hook(label)` gives the hook, `reftri.yade.close(label)` writes summary.json.
     """
     _, wrapper = _yade()
