@@ -72,6 +72,12 @@ def test_gathered_state_equals_dump_of_same_step(inprocess_run):
         np.testing.assert_array_equal(mesh.point_data["id"], frame.ids)
         np.testing.assert_array_equal(mesh.points[:, :2], frame.x[:, :2])  # bit-identical (%.17g dumps)
         np.testing.assert_array_equal(mesh.point_data["velocity"][:, :2], frame.v[:, :2])
+        # contact counts: the input's reftri_coordination (compute contact/atom), the same as the dump column,
+        # and particles with fewer than 2 contacts are no vertices (rattlers), from the first frame on
+        np.testing.assert_array_equal(mesh.point_data["coordination"], frame.extra["c_contacts"].astype(int))
+        rattler = mesh.point_data["coordination"] < 2
+        np.testing.assert_array_equal(mesh.point_data["excluded"].astype(bool), rattler)
+        assert not np.isin(np.flatnonzero(rattler), mesh.cells_dict[5]).any()
 
 
 def test_inprocess_mean_d22_near_boundary_estimate(inprocess_run):

@@ -150,3 +150,33 @@ def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
     assert val["plain"]["median_ratio"] > 1.025
     assert "post-stratified" in format_table(val)
     assert boundary_validation(tmp_path / "stats.csv", region="all", estimator="plain")["median_ratio"] > 1.025
+
+
+def test_vtu_every_still_ends_the_series_with_the_last_step(tmp_path):
+    L0 = np.array([[0.0, 0.01], [0.0, 0.0]])
+    tr = reftri.Tracker(edge_length=4.0, count=200, mode="persistent", seed=2, out=tmp_path, vtu_every=3)
+    frames = list(deforming_frames(L0, 5, n=800))
+    for f in frames:
+        tr.step(f)
+    tr.close()
+    entries = read_pvd(tmp_path / "reftri.pvd")
+    assert [t for t, _ in entries] == [0.0, 3.0, 4.0]
+    assert len(read_csv(tmp_path / "stats.csv")["step"]) == 5
+
+
+def test_vtu_count_writes_a_random_subset_and_keeps_all_for_statistics(tmp_path):
+    import meshio
+
+    L0 = np.array([[0.0, 0.01], [0.0, 0.0]])
+    tr = reftri.Tracker(edge_length=4.0, count=600, seed=2, out=tmp_path, vtu_count=150)
+    for f in deforming_frames(L0, 2, n=2000):
+        res = tr.step(f)
+    tr.close()
+    m = meshio.read(read_pvd(tmp_path / "reftri.pvd")[-1][1])
+    assert m.cells_dict["triangle"].shape[0] == 150 and m.cell_data["D"][0].shape[0] == 150
+    assert read_csv(tmp_path / "stats.csv")["all_n"][-1] == 600
+    # a random subset: spread over the whole specimen, not one corner
+    c = res.centroids[:150]
+    assert np.ptp(c[:, 0]) > 0.8 * np.ptp(res.centroids[:, 0]) and np.ptp(c[:, 1]) > 0.8 * np.ptp(res.centroids[:, 1])
+    with pytest.raises(ValueError, match="vtu_count"):
+        reftri.TrackerConfig(vtu_count=0)

@@ -60,6 +60,9 @@ def test_biaxial_mean_d22_follows_boundary_estimate(small_biaxial):
     # default 3,000-disk scene is validated to 5% in the table.
     assert abs(np.median(r) - 1) < 0.20, r
     assert np.all(c["D22_bc"][sel] < 0)
+    # the post-stratified area mean gives those layers their share (stats.area_summary)
+    ra = c["middle_D22_area_mean"][sel] / c["D22_bc"][sel]
+    assert abs(np.median(ra) - 1) < 0.10, ra
 
 
 def test_engine_in_a_user_script_3d(tmp_path):

@@ -184,15 +184,22 @@ OPTIONS = [
     ("save_positions", "flag", False, "save positions/step_XXXX.npz at every output step"),
     ("prep_cache", str, "", "npz file: load the compacted packing if it exists, else save it there"),
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
-    ("edge_length", float, 5.0, "reftri: reference triangle edge length / d50"),
-    ("count", int, 6000, "reftri: number of reference triangles per output step (6000: the middle-portion "
-     "mean D22 within 10 %% of -2 v_bc/H at every step; 3000 misses 1-3 steps in 94, see README)"),
+    ("edge_length", float, 6.0, "reftri: reference triangle edge length / d50 (method.md sec. 5: 4-6 resolve a band; "
+     "6 lowers the per-step scatter of the middle-portion mean by about a quarter against 5)"),
+    ("count", int, 12000, "reftri: reference triangles per output step for the statistics (with 3000 the "
+     "middle-portion mean D22 misses 'within 10 %% of -2 v_bc/H or inside the 95 %% CI' at 1-3 of 94 steps, "
+     "with 6000 at about one; see README)"),
+    ("vtu_count", int, 3000, "reftri: of which this many (a random subset) are written to each VTU; 0: all"),
     ("rate", str, "increment", "reftri: L from position increments between output steps (increment, "
      "method.md sec. 2) or from velocities (velocity)"),
     ("mode", str, "resample", "reftri: fresh triangles every output step (resample: independent queries, "
      "the statistics) or triangles attached to the same disks (persistent)"),
-    ("persistent_count", int, 3000, "reftri: also follow this many persistent triangles with their time "
-     "integrals (eq. 14-16), in OUT/persistent/; 0: none"),
+    ("persistent_count", int, 20000, "reftri: also follow this many persistent triangles with their time "
+     "integrals (eq. 14-16), in OUT/persistent/; 0: none. Eq. 14 on a material box from 3,000 of them scatters "
+     "by 7 %% from sample to sample (a shear band makes the triangles' area changes very unequal); 20,000 by "
+     "under 3 %%"),
+    ("persistent_vtu_every", int, 10, "reftri: write the persistent triangles' VTU every this many output steps "
+     "(and the last)"),
     ("middle", float, 0.5, "reftri: width fraction of the 'middle' statistics region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
     ("quiet", "flag", False, "less printing"),
@@ -851,6 +858,8 @@ def add_reftri(scene):
                                      count=a.count, out=scene.out, scalars=reftri_scalars, rate=a.rate,
                                      mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker,
                                      persistent_count=a.persistent_count,
+                                     persistent_vtu_every=a.persistent_vtu_every,
+                                     vtu_count=a.vtu_count if a.vtu_count > 0 else None,
                                      rattler_every=5)]  # quasi-static: contacts change slowly
     scene.log(f"reftri measurement engine added: {a.count} triangles of edge {a.edge_length} d50, rate {a.rate}, "
               f"mode {a.mode}, middle = central {a.middle:.0%} of the width")
@@ -887,6 +896,10 @@ def main(argv=None):
         s.log(f"reftri: {final['n_steps']} output steps in {s.out} (reftri.pvd, stats.csv); engine "
               f"{final['engine_seconds']:.2f} s in YADE's thread = {100 * final['engine_seconds'] / (t2 - t1):.2f}% "
               f"of the shear wall time; worker finished {_time.time() - t3:.1f} s after the run")
+        cpu = [final.get("worker_cpu_seconds")] + [o.get("worker_cpu_seconds") for o in final.get("also", [])]
+        if all(c is not None for c in cpu):
+            s.log(f"reftri: worker processes used {sum(cpu):.1f} s of CPU ({100 * sum(cpu) / (t2 - t1):.1f}% of one "
+                  "core over the shear), on the core YADE's second thread also uses at -j2")
     return s
 
 

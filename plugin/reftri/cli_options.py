@@ -42,6 +42,9 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                         "means ({region}_{Q}_area_mean ...; 0: none; default 1)")
     g.add_argument("--seed", type=int, default=None)
     g.add_argument("--vtu-every", type=int, default=1, help="write a VTU every N output steps (0: never)")
+    g.add_argument("--vtu-count", type=int, default=None,
+                   help="write only the first N simplices of each step to the VTU (a random subset; the statistics "
+                        "use all --count of them)")
     g.add_argument("--dim", type=int, choices=[2, 3], default=None,
                    help="2 for quasi-2D scenes (one layer of spheres at z = 0), 3, or automatic")
 
@@ -84,7 +87,7 @@ def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Opt
         edge_length=args.edge_length, edge_diameters=args.edge_diameters, count=args.count, rate=rate,
         mode=args.mode, regions=regions, radius_quantile=args.radius_quantile, prefer_large=args.prefer_large,
         exclude_rattlers=not args.keep_rattlers, min_contacts=args.min_contacts, seed=args.seed, out=args.out,
-        vtu_every=args.vtu_every, area_cell=args.area_cell,
+        vtu_every=args.vtu_every, vtu_count=args.vtu_count, area_cell=args.area_cell,
     )
     kw.update(overrides)
     return TrackerConfig(**kw)

@@ -261,11 +261,14 @@ def fig8b_d22(run: RunData, path: Path, dpi: int = 110, component: str = "D22") 
         col = f"C{k}"
         lab = names.get(r, r)
         ax1.plot(t, m, "o-", color=col, ms=3, lw=1.4, label=f"mean, {lab}")
+        am = run.column(f"{r}_{component}_area_mean")
+        if am is not None:  # stats.area_summary: the region's area average
+            ax1.plot(t, am, ":", color=col, lw=1.6, label=f"area mean (post-stratified), {lab}")
         if lo is not None and hi is not None:
             ax1.fill_between(t, lo, hi, color=col, alpha=0.3, lw=0, label=f"95 % CI of the mean, {lab}")
         if sd is not None:
             ax2.plot(t, sd, "o-", color=col, ms=3, lw=1.4, label=f"standard deviation, {lab}")
-        out[r] = {"mean": m, "std": sd, "ci_lo": lo, "ci_hi": hi}
+        out[r] = {"mean": m, "std": sd, "ci_lo": lo, "ci_hi": hi, "area_mean": am}
     if bc is not None:
         ax1.plot(t, bc, "k--", lw=1.4, label="boundary estimate −2 v_bc/H(t) (eq. 17)")
         ax2.plot(t, np.abs(bc), "k--", lw=1.0, label="|boundary estimate|")

@@ -12,8 +12,11 @@ Protocol (what an input does to be driven by the hook):
    `run N pre no post no` afterwards (facts measured on LIGGGHTS 3.8.0: each `run` costs about 3 ms of set-up,
    `pre no` saves most; the trajectory is bit-identical to a single run), calling the hook at the start and
    after each chunk.
-3. The hook gathers id, x, v, radius (and a per-atom contact count if `--coordination-compute` names a compute
-   such as `compute contact/atom`) sorted by id (robust to deleted or inserted atoms), builds a `Frame` and
+3. The hook gathers id, x, v, radius (and a per-atom contact count, for rattler exclusion, from the input's
+   atom-style variable `reftri_coordination`, or from `--coordination-compute ID`; LIGGGHTS refuses a compute
+   in a variable between runs unless it is current, so the input must use it at every output step, e.g. as
+   a dump column; the runner then does a `run 0` before the first frame, to make it current there) sorted by id
+   (robust to deleted or inserted atoms), builds a `Frame` and
    hands it to the `Tracker`, with the boundary row of the same step from `--boundary` (the input's own
    boundary record, e.g. `boundary.txt`) and any `--scalar-var` equal-style variables.
 If the input has no `nsteps`/`reftri_every` variables and no `--steps`/`--every` is given, the hook fires once,
@@ -51,7 +54,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         'variable reftri_scalars string "NAME=VARIABLE ..."')
     p.add_argument("--coordination-compute", default=None, metavar="ID",
                    help="a per-atom compute giving contact counts (e.g. compute ID all contact/atom), "
-                        "for rattler exclusion")
+                        "for rattler exclusion; it must be current at every output step (e.g. a dump column). "
+                        "Default: the input's atom-style variable reftri_coordination, if it has one")
     p.add_argument("--timestep", type=float, default=None, help="dt (default: read from the library)")
     p.add_argument("--workdir", default=None, help="directory to run in (default: the input's directory)")
     p.add_argument("--inline", action="store_true",
@@ -117,6 +121,16 @@ def run(args: argparse.Namespace) -> int:
         if "reftri_scalars" in known:
             scalar_vars += [w.split("=", 1) if "=" in w else (w, w) for w in lig.variable("reftri_scalars").split()]
         previous_scalars: Dict[str, float] = {}
+        coordination_var = None
+        if args.coordination_compute:
+            lig.commands([f"variable reftri_coordination_ atom c_{args.coordination_compute}"])
+            coordination_var = "reftri_coordination_"
+        elif "reftri_coordination" in known:
+            coordination_var = "reftri_coordination"
+        if coordination_var:
+            # `run 0` invokes the dump (and the compute in it) at the current step, so that the first frame
+            # has its contact counts too; the state does not change
+            lig.run(0, pre=True, post=False)
         if every is None or steps is None:
             print("reftri liggghts: no --every/--steps and no reftri_every/nsteps variables in the input: "
                   "one output step after the input", file=sys.stderr)
@@ -131,10 +145,10 @@ def run(args: argparse.Namespace) -> int:
             values = lig.extract_variables(["reftri_step_"] + [var for _, var in scalar_vars])
             step = int(values[0])
             extra = {}
-            if args.coordination_compute:
-                ids_c, vals = lig.extract_atom_variable(f"c_{args.coordination_compute}")
+            if coordination_var:
+                ids_c, vals = lig.extract_atom_variable(coordination_var)
                 order = np.searchsorted(ids_c, g["id"])
-                extra["coordination"] = np.asarray(vals)[order].astype(int)
+                extra["coordination"] = np.rint(np.asarray(vals)[order]).astype(int)
             x, v = g["x"], g["v"]
             frame = Frame(g["id"], x, v, g["radius"], time=step * dt, step=step,
                           source=f"LIGGGHTS step {step} of {inp.name}", extra=extra)

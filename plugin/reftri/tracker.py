@@ -89,7 +89,8 @@ class TrackerConfig:
     seed: Optional[int] = None
     out: Optional[str] = None
     name: str = "reftri"
-    vtu_every: int = 1  #: write a VTU every this many output steps (0: never)
+    vtu_every: int = 1  #: write a VTU every this many output steps, and the last one (0: never)
+    vtu_count: Optional[int] = None  #: write only the first vtu_count simplices of a step (a random subset); stats use all
     compression: Optional[str] = None  #: meshio VTU compression (None is ~7x faster than 'zlib')
 
     def __post_init__(self) -> None:
@@ -101,6 +102,8 @@ class TrackerConfig:
             raise ValueError(f"edge_length must be positive, got {self.edge_length}")
         if int(self.count) <= 0:
             raise ValueError(f"count must be positive, got {self.count}")
+        if self.vtu_count is not None and int(self.vtu_count) <= 0:
+            raise ValueError(f"vtu_count must be positive or None, got {self.vtu_count}")
         for q in self.quantities:
             if q not in _QUANTITIES:
                 raise ValueError(f"unknown quantity {q!r}; known: {sorted(_QUANTITIES)}")
@@ -153,6 +156,7 @@ class Tracker:
         self.previous_rates: Optional[Dict[str, np.ndarray]] = None
         self.previous_rate_time = 0.0
         self.n_steps = 0
+        self._unwritten = None  # (result, frame, radii, velocities) of a step vtu_every skipped
         self.n_replaced_total = 0
         self.last: Optional[StepResult] = None
         self.writer = None
@@ -283,6 +287,9 @@ class Tracker:
         if self.writer is not None:
             if c.vtu_every and self.n_steps % c.vtu_every == 0:
                 result.vtu = self._write_vtu(result, ref, radii, vel)
+                self._unwritten = None
+            elif c.vtu_every:
+                self._unwritten = (result, ref, radii, vel)  # close() writes the last step if it was skipped
             self.table.append(row)
         self.n_steps += 1
         self.last = result
@@ -402,13 +409,22 @@ class Tracker:
         if self.config.mode == "persistent":
             for k, v in self.integrals.items():
                 cell_data[k] = v
-        return self.writer.write(r.time, r.step, r.points, r.simplices, point_data, cell_data)
+        cells = r.simplices
+        k = self.config.vtu_count
+        if k is not None and cells.shape[0] > k:  # the sample is in random order: the first k are a random subset
+            cells = cells[:k]
+            cell_data = {name: a[:k] for name, a in cell_data.items()}
+        return self.writer.write(r.time, r.step, r.points, cells, point_data, cell_data)
 
     # ------------------------------------------------------------------ conclude
     def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
         """Write summary.json (config, counts, last statistics row plus `summary`) and return it."""
         from .io.vtu import write_json
 
+        if self._unwritten is not None:  # vtu_every skipped the last step: the series ends there
+            r = self._unwritten[0]
+            r.vtu = self._write_vtu(*self._unwritten)
+            self._unwritten = None
         c = asdict(self.config)
         c["regions"] = {k: repr(v) for k, v in self.config.regions.items()}
         c["sample_region"] = repr(self.config.sample_region)

@@ -108,7 +108,8 @@ def material_box_area_change(x0: np.ndarray, ids0: np.ndarray, x1: np.ndarray, i
 
 
 def eq14_material_region(series: Path, *, fx: float = 0.7, fy: float = 0.8, first: int = 0, last: int = -1,
-                         ci: float = 0.95, n_boot: int = 2000, seed: Optional[int] = 0) -> Dict[str, Any]:
+                         ci: float = 0.95, n_boot: int = 2000, seed: Optional[int] = 0,
+                         cell: float = 1.0) -> Dict[str, Any]:
     """The numbers of the eq. 14 check between two frames of a persistent-simplex series (module docstring)."""
     series = Path(series)
     pvd = series if series.suffix == ".pvd" else series / "reftri.pvd"
@@ -146,7 +147,7 @@ def eq14_material_region(series: Path, *, fx: float = 0.7, fy: float = 0.8, firs
     radius = radius0 if radius0.max() > 0 else np.full(len(x0), 0.5 * edge)
     tc, ta = material_tiling(x0, radius)  # cells weigh by their area of material inside the box
     inbox = np.all(np.abs(tc - mid) <= half, axis=1)
-    grid = CellGrid.over(x0[inside0], edge, tc[inbox], ta[inbox])
+    grid = CellGrid.over(x0[inside0], cell * edge, tc[inbox], ta[inbox])
     cell = grid.index(x0[s_first].mean(axis=1))
     u, inv, counts = np.unique(cell, return_inverse=True, return_counts=True)
     W = grid.weight[u]

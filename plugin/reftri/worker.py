@@ -20,6 +20,7 @@ import struct
 import subprocess
 import sys
 import threading
+import time
 import traceback
 from typing import Any, BinaryIO, Dict, Mapping, Optional
 
@@ -72,7 +73,10 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
                 res = tracker.step(frame, scalars=scalars)
                 _send(out, ("row", None if res is None else res.row))
             elif kind == "close":
-                _send(out, ("closed", tracker.close(payload)))
+                summary = dict(payload or {})
+                # this process's CPU time (imports included): what it took from the other core
+                summary["worker_cpu_seconds"] = time.process_time()
+                _send(out, ("closed", tracker.close(summary)))
                 break
         except BaseException as exc:  # noqa: BLE001 - everything goes back to the simulation
             _send(out, ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))

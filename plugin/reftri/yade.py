@@ -241,8 +241,10 @@ class YadeHook:
         if summary:
             extra.update(summary)
         for other in self.sinks[1:]:
+            done = other.close(extra)
             extra.setdefault("also", []).append({"out": other.config.out, "mode": other.config.mode,
-                                                 "n_steps": other.close(extra)["n_steps"]})
+                                                 "n_steps": done["n_steps"],
+                                                 "worker_cpu_seconds": done.get("worker_cpu_seconds")})
         return self.sink.close(extra)
 
 
@@ -263,6 +265,7 @@ def engine(
     verbose: bool = False,
     worker: str = "process",
     persistent_count: int = 0,
+    persistent_vtu_every: int = 1,
     **tracker_options: Any,
 ):
     """A YADE `PyRunner` to append to `O.engines`: reference simplices at every `iterPeriod` iterations.
@@ -286,9 +289,11 @@ def engine(
       (log to out/error.log and stderr and go on); files already written stay complete either way;
     - persistent_count=N: also follow N persistent simplices (same frames, read once) with their time
       integrals int tr(L) dt, int D dt, gamma_max (method.md sec. 4), written to OUT/persistent/;
+      persistent_vtu_every=K writes their VTU every K firings and at the end (large sets);
     - worker='process' (default: sampling, statistics and files run in a worker process on the other core;
       the engine only reads state and hands the Frame over) or 'inline' (all in YADE's thread);
-    - seed, ci, ci_method, area_cell, quantities, vtu_every, compression, adaptive_tolerance: see TrackerConfig.
+    - seed, ci, ci_method, area_cell, quantities, vtu_every, vtu_count, compression, adaptive_tolerance: see
+      TrackerConfig (vtu_count applies to the resampled series only).
     Returns the PyRunner; `reftri.yade.hook(label)` gives the hook, `reftri.yade.close(label)` writes summary.json.
     """
     _, wrapper = _yade()
@@ -305,7 +310,8 @@ def engine(
     )
     if persistent_count:
         pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": int(persistent_count),
-                                 "out": None if out is None else str(Path(out) / "persistent")})
+                                 "out": None if out is None else str(Path(out) / "persistent"),
+                                 "vtu_every": int(persistent_vtu_every), "vtu_count": None})
         h.sinks.append(TrackerWorker(pconf, inline=(worker == "inline")))
     _HOOKS[label] = h
     # initRun: the first firing is at the iteration the engine is added (the initial state; with
