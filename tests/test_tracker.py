@@ -180,3 +180,19 @@ def test_vtu_count_writes_a_random_subset_and_keeps_all_for_statistics(tmp_path)
     assert np.ptp(c[:, 0]) > 0.8 * np.ptp(res.centroids[:, 0]) and np.ptp(c[:, 1]) > 0.8 * np.ptp(res.centroids[:, 1])
     with pytest.raises(ValueError, match="vtu_count"):
         reftri.TrackerConfig(vtu_count=0)
+
+
+def test_area_means_survive_a_flat_3d_frame(tmp_path):
+    """Centres of a 3D frame all in one plane cannot be tetrahedralized: cells then weigh by particle count."""
+    from reftri.sampling import material_tiling
+
+    x, r = packing(400, 2, seed=1)
+    x3 = np.c_[x, np.zeros(len(x))]
+    assert material_tiling(x3, r) is None
+    assert material_tiling(x3[:3], r[:3]) is None
+    tr = reftri.Tracker(edge_length=4.0, count=50, seed=1, out=tmp_path)
+    v = np.zeros_like(x3)
+    with pytest.warns(RuntimeWarning):  # flat: no tetrahedron passes the quality test
+        row = tr.step(reftri.Frame(np.arange(len(x)), x3, v, r, time=0.0, step=0)).row
+    tr.close()
+    assert "all_D22_area_mean" in row

@@ -14,7 +14,8 @@ pytestmark = pytest.mark.yade
 def small_biaxial(tmp_path_factory):
     out = tmp_path_factory.mktemp("yade_biaxial")
     p = run_yade(ROOT / "yade_scripts" / "biaxial.py", "--n", "400", "--strain", "0.03", "--outputs", "12",
-                 "--count", "800", "--out", str(out), timeout=900)
+                 "--count", "800", "--persistent-count", "300", "--persistent-vtu-every", "1", "--out", str(out),
+                 timeout=900)
     assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
     return out, p
 
@@ -137,3 +138,18 @@ print("ITER", O.iter, "STEPS", s["n_steps"], "ERRORS", s["engine_errors"])
 """))
     p = run_yade(script, timeout=300)
     assert "ITER 100 STEPS 9 ERRORS 1" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
+
+
+def test_validate_reads_the_run(small_biaxial, tmp_path):
+    """`reftri validate` on the YADE run: the boundary table, and eq. 14 on a material box from persistent/."""
+    from reftri.validation import boundary_validation, format_table
+
+    out, _ = small_biaxial
+    v = boundary_validation(out / "stats.csv")
+    assert v["estimator"] == "area" and v["steps"] >= 5 and "plain" in v
+    e = v["eq14_region"]
+    assert e["simplices_in_region"] > 50 and e["reference_ln_area_ratio"] != 0
+    # int tr(L) dt integrates each triangle's own area change (eq. 14 per simplex, eq. 16 increments)
+    assert abs(e["simplex_areas_ln_ratio"] - e["area_weighted_int_tr_L"]) < 1e-3 * abs(e["reference_ln_area_ratio"]) + 1e-6
+    assert e["ci"][0] <= e["area_weighted_int_tr_L"] <= e["ci"][1]
+    assert "material region" in format_table(v)

@@ -216,6 +216,9 @@ def run(args: argparse.Namespace) -> int:
               f"{100 * summary['hook_fraction_steady']:.2f}% during the run, after {startup_seconds:.2f} s of "
               f"start-up; tracker {'inline' if args.inline else 'in a worker process'}, {drain:.2f} s to finish "
               f"after the run)")
+        if final.get("worker_cpu_seconds") is not None:
+            print(f"reftri liggghts: the worker process used {final['worker_cpu_seconds']:.1f} s of CPU on the other "
+                  f"core ({100 * final['worker_cpu_seconds'] / total:.1f}% of one core over the wall time)")
         return 0
     except LiggghtsError as exc:
         print(f"reftri liggghts: LIGGGHTS failed on {inp}:\n{exc}", file=sys.stderr)

@@ -267,13 +267,17 @@ def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarra
     vertices are all `inside` (default: all) and whose edges are all shorter than two largest diameters
     (neighbours, not the long chords and slivers of the convex hull). Voids between particles are part
     of the material's area; that is what a boundary measure such as H x W counts. (Weights of the
-    post-stratified means, `stats.area_summary`.)
+    post-stratified means, `stats.area_summary`.) None when the centres cannot be triangulated (fewer than
+    d + 1, or all in a plane in 3D): the caller then weighs cells by their particle count.
     """
     x = np.asarray(x, dtype=float)
     d = x.shape[1]
     if x.shape[0] < d + 1:
-        return np.empty((0, d)), np.empty(0)
-    s = Delaunay(x).simplices
+        return None
+    try:
+        s = Delaunay(x).simplices
+    except Exception:  # scipy's QhullError: flat or degenerate point sets (e.g. a 3D frame of coplanar centres)
+        return None
     if inside is not None:
         s = s[np.asarray(inside, dtype=bool)[s].all(axis=1)]
     max_edge = 4.0 * float(np.max(radii))

@@ -362,9 +362,10 @@ class Tracker:
             grid = cells = None
             if c.area_cell > 0:
                 # cells weigh by their area of material: the tiling of all centres, the part inside the region
-                whole_tiling = whole_tiling or material_tiling(points, ref.radii)
-                tc, ta = whole_tiling
-                if reg is not None:
+                if whole_tiling is None:
+                    whole_tiling = material_tiling(points, ref.radii) or (None, None)
+                tc, ta = whole_tiling  # None: no tiling possible (flat point set), cells weigh by particle count
+                if reg is not None and tc is not None:
                     keep = reg.contains(tc)
                     tc, ta = tc[keep], ta[keep]
                 grid = CellGrid.over(points if reg is None else points[reg.contains(points)],

@@ -145,7 +145,10 @@ def eq14_material_region(series: Path, *, fx: float = 0.7, fy: float = 0.8, firs
     s_first = s0[i0][sel][ok]
     edge = float(np.median(np.linalg.norm(x0[s_first[:, 1]] - x0[s_first[:, 0]], axis=1)))
     radius = radius0 if radius0.max() > 0 else np.full(len(x0), 0.5 * edge)
-    tc, ta = material_tiling(x0, radius)  # cells weigh by their area of material inside the box
+    tiling = material_tiling(x0, radius)  # cells weigh by their area of material inside the box
+    if tiling is None:
+        raise ValueError(f"{f0}: the particle centres cannot be triangulated")
+    tc, ta = tiling
     inbox = np.all(np.abs(tc - mid) <= half, axis=1)
     grid = CellGrid.over(x0[inside0], cell * edge, tc[inbox], ta[inbox])
     cell = grid.index(x0[s_first].mean(axis=1))
