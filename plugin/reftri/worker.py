@@ -89,9 +89,15 @@ class TrackerWorker:
 
     `max_pending` bounds the frames in flight (back-pressure: `submit` waits
     when the worker is that far behind), so memory stays bounded on long runs.
+
+    `nice` (default 19, the lowest priority): when the simulation keeps every core
+    busy (YADE -j2 on a 2-core machine) the worker must not take a core from it:
+    an OpenMP loop waits for its slowest thread, so a worker at normal priority
+    that preempts one of YADE's threads stalls both. Measured on the default scene
+    at 3,000 triangles: see benchmarks/yade_overhead.py and the README.
     """
 
-    def __init__(self, config: TrackerConfig, *, inline: bool = False, max_pending: int = 4):
+    def __init__(self, config: TrackerConfig, *, inline: bool = False, max_pending: int = 4, nice: int = 19):
         self.config = config
         self.inline = inline
         self.last_row: Optional[Dict[str, Any]] = None
@@ -111,7 +117,8 @@ class TrackerWorker:
         pkg_parent = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env["PYTHONPATH"] = pkg_parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "reftri.worker"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+            [sys.executable, "-m", "reftri.worker", str(int(nice))], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            env=env,
         )
         self._replies: "queue.Queue" = queue.Queue()
         self._reader = threading.Thread(target=self._read_replies, daemon=True, name="reftri-worker-reader")
@@ -222,4 +229,6 @@ class TrackerWorker:
 
 
 if __name__ == "__main__":
+    if len(sys.argv) > 1 and int(sys.argv[1]):
+        os.nice(int(sys.argv[1]))
     serve(sys.stdin.buffer, sys.stdout.buffer)

@@ -311,7 +311,8 @@ def engine(
     if persistent_count:
         pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": int(persistent_count),
                                  "out": None if out is None else str(Path(out) / "persistent"),
-                                 "vtu_every": int(persistent_vtu_every), "vtu_count": None})
+                                 "vtu_every": int(persistent_vtu_every), "vtu_count": None,
+                                 "area_cell": 0.0})  # region means come from the resampled set
         h.sinks.append(TrackerWorker(pconf, inline=(worker == "inline")))
     _HOOKS[label] = h
     # initRun: the first firing is at the iteration the engine is added (the initial state; with

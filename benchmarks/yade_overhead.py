@@ -1,0 +1,90 @@
+"""Wall-time cost of the reftri engine on the default YADE biaxial scene. A benchmark: it prints figures.
+
+Target (issue 3): the engine adds at most 1 % to the wall time of the default scene at 3,000 triangles per
+output step and 100 output steps, VTU writing included.
+
+The scene runs alternately without the engine (--no-reftri) and with it, --repeat times each, at -j2 (both
+cores: YADE's second thread then shares a core with the engine's worker process), from the same compacted
+packing (--prep-cache), and the shear phase's wall time of every run is printed with the medians and their
+difference. Configurations with the engine: "issue" = --count 3000 --vtu-count 0 --persistent-count 0 (the
+issue's figure) and, with --defaults, the scene's defaults (12,000 triangles for the statistics, 3,000 of them
+in each VTU, 20,000 persistent). Also printed: the engine's own time in YADE's thread and the worker processes'
+CPU time, from summary.json.
+
+    .venv/bin/python benchmarks/yade_overhead.py [--repeat 3] [--defaults] [--threads 2]
+
+YADE runs at -j2 are not bit-reproducible (the order of OpenMP reductions varies), so the runs differ slightly
+in their trajectories as well as in their timings; the spread of the repeats says how far to trust the medians.
+Keep the machine otherwise idle.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+YADE = "/usr/bin/yade"
+CONFIGS = {
+    "issue": ["--count", "3000", "--vtu-count", "0", "--persistent-count", "0"],
+    "defaults": [],
+}
+
+
+def run_scene(out: Path, extra, threads: int, cache: Path) -> dict:
+    cmd = [sys.executable, YADE, "-n", f"-j{threads}", "-x", str(ROOT / "yade_scripts" / "biaxial.py"),
+           "--out", str(out), "--prep-cache", str(cache), "--quiet", *extra]
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+    if p.returncode != 0:
+        raise SystemExit(f"scene failed ({' '.join(cmd)}):\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
+    s = json.loads((out / "summary.json").read_text())
+    scene = s.get("scene", s)
+    row = {"shear": scene["wall_time_s"]["shear"], "engine": s.get("engine_seconds"),
+           "worker_cpu": None}
+    cpu = [s.get("worker_cpu_seconds")] + [o.get("worker_cpu_seconds") for o in s.get("also", [])]
+    if "engine_seconds" in s and all(c is not None for c in cpu):
+        row["worker_cpu"] = sum(cpu)
+    return row
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--defaults", action="store_true", help="also time the scene's default engine configuration")
+    args = ap.parse_args(argv)
+    names = ["none", "issue"] + (["defaults"] if args.defaults else [])
+    times = {n: [] for n in names}
+    extras = {n: [] for n in names}
+    with tempfile.TemporaryDirectory(prefix="reftri_overhead_") as tmp:
+        tmp = Path(tmp)
+        cache = tmp / "packing.npz"
+        run_scene(tmp / "warmup", ["--no-reftri", "--strain", "0.001", "--outputs", "2"], args.threads, cache)
+        for k in range(args.repeat):
+            for n in names:
+                extra = ["--no-reftri"] if n == "none" else CONFIGS[n]
+                r = run_scene(tmp / f"{n}_{k}", extra, args.threads, cache)
+                times[n].append(r["shear"])
+                extras[n].append(r)
+                eng = "" if r["engine"] is None else (f"; engine {r['engine']:.2f} s in YADE's thread, workers "
+                                                      f"{r['worker_cpu']:.1f} s CPU")
+                print(f"run {k + 1} {n:>8}: shear {r['shear']:.1f} s{eng}", flush=True)
+    base = statistics.median(times["none"])
+    print(f"\nshear-phase wall time, median of {args.repeat} at -j{args.threads}: without the engine {base:.1f} s "
+          f"(runs {', '.join(f'{t:.1f}' for t in times['none'])})")
+    for n in names[1:]:
+        m = statistics.median(times[n])
+        eng = statistics.median(r["engine"] for r in extras[n])
+        cpu = statistics.median(r["worker_cpu"] for r in extras[n])
+        print(f"  with the engine ({n}): {m:.1f} s, {100 * (m - base) / base:+.1f} % "
+              f"(runs {', '.join(f'{t:.1f}' for t in times[n])}); engine in YADE's thread {eng:.2f} s = "
+              f"{100 * eng / base:.2f} %; worker processes {cpu:.1f} s CPU = {100 * cpu / base:.1f} % of one core")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
