@@ -88,6 +88,13 @@ the load by 1-5 deg; 10,000 disks; rolling resistance (``--rolling`` 0.1-0.3,
 sharper bands, still X); 2-4x slower loading; damping 0.05-0.8; aspect 2.4.
 Local damping raises the peak strength (peak sigma1/sigma3 2.9 at damping 0.05,
 3.6-3.8 at 0.2, 4.7 at 0.5), as does faster loading (2.95 at I = 2.5e-4).
+Also tried (second session, on a copy of this script with Hertz-Mindlin contacts
+added), the conditions under which the LIGGGHTS input gives one band: rigid
+frictionless walls and platens, Hertz contacts with restitution 0.3, no local
+damping, I = 2e-4 (7-10 min a run): one band crossing the specimen in 1 of 4
+packings over 5-15 %, spreading out again by 12.5-15 %; the other packings gave
+an X, a V or diffuse shear. Softer contacts (E = 1e8, the LIGGGHTS value) or
+faster loading (I = 5e-4, 1e-3) gave no band.
 
 Other options: ``--lateral walls`` (rigid side walls, stress servo) and
 ``--platens fixed`` for the rigid configuration; ``--rolling ETA`` adds rolling
