@@ -113,16 +113,23 @@ def test_engine_error_stops_with_clear_message_and_keeps_files(tmp_path):
     script.write_text(failing_probe_script(out, 'worker="inline"', """
 try:
     O.run(100, True)
-except Exception as exc:  # depending on timing YADE re-raises the engine's error here or only prints it
+except Exception as exc:  # depending on timing YADE re-raises the engine's error here, in O.wait(), or only prints it
     print("RAISED", exc)
-O.wait()
+try:
+    O.wait()
+except Exception as exc:
+    print("RAISED", exc)
 print("ITER", O.iter)
 """))
     p = run_yade(script, timeout=300)
     text = p.stdout + p.stderr
     assert "boundary probe failed on purpose" in text and "reftri engine 'reftri' failed at iteration" in text
     assert "failed at iteration 20" in text
-    it = int(text.split("ITER ")[1].split()[0])
+    import re
+
+    found = re.search(r"^ITER (\d+)$", p.stdout, re.M)
+    assert found, text[-3000:]
+    it = int(found.group(1))
     assert 20 <= it < 30  # the run stopped at the failing (3rd) firing (iterations 0, 10, 20), not at 100
     assert len(read_pvd(out / "reftri.pvd")) == 2  # the two complete steps stay valid
     assert (out / "error.log").exists()

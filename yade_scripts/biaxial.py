@@ -906,7 +906,7 @@ def main(argv=None):
         cpu = [final.get("worker_cpu_seconds")] + [o.get("worker_cpu_seconds") for o in final.get("also", [])]
         if all(c is not None for c in cpu):
             s.log(f"reftri: worker processes used {sum(cpu):.1f} s of CPU ({100 * sum(cpu) / (t2 - t1):.1f}% of one "
-                  "core over the shear), on the core YADE's second thread also uses at -j2")
+                  "core over the shear; it slows YADE too, see benchmarks/yade_overhead.py)")
     return s
 
 
