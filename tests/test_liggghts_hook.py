@@ -175,3 +175,5 @@ def test_3d_variant_through_the_hook_writes_tetra(tmp_path):
     mesh = pv.read(read_pvd(tmp_path / "reftri.pvd")[-1][1])
     assert set(np.unique(mesh.celltypes)) == {pv.CellType.TETRA}
     assert "plane_normal" in mesh.cell_data.keys() and np.ptp(mesh.points[:, 2]) > 0
+    # contact counts from the input's reftri_coordination: fewer than 3 (d) contacts are rattlers in 3D
+    np.testing.assert_array_equal(mesh.point_data["excluded"].astype(bool), mesh.point_data["coordination"] < 3)
