@@ -33,7 +33,7 @@ def find_stats(run_dir: Path) -> Path:
     raise FileNotFoundError(f"no stats.csv in {run_dir}")
 
 
-def _criteria(ea, bc, m, lo, hi, sel) -> Dict[str, Any]:
+def _criteria(bc, m, lo, hi, sel) -> Dict[str, Any]:
     r = m[sel] / bc[sel]
     within = np.abs(r - 1) <= 0.10
     inside = (bc[sel] >= lo[sel]) & (bc[sel] <= hi[sel])
@@ -80,10 +80,10 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
     whole_m = c[f"all_D22_{key}mean"] if f"all_D22_{key}mean" in c else c["all_D22_mean"]
     sel = (ea > after) & np.isfinite(bc) & np.isfinite(m)
     out: Dict[str, Any] = {"stats": str(stats_csv), "steps": int(sel.sum()), "estimator": estimator}
-    out.update(_criteria(ea, bc, m, lo, hi, sel))
+    out.update(_criteria(bc, m, lo, hi, sel))
     out["whole_median_ratio"] = float(np.median(whole_m[sel] / bc[sel])) if sel.any() else float("nan")
     if estimator == "area":
-        out["plain"] = _criteria(ea, bc, c[f"{region}_D22_mean"], c[f"{region}_D22_ci_lo"],
+        out["plain"] = _criteria(bc, c[f"{region}_D22_mean"], c[f"{region}_D22_ci_lo"],
                                  c[f"{region}_D22_ci_hi"], sel)
         out["plain"]["whole_median_ratio"] = float(np.median(c["all_D22_mean"][sel] / bc[sel])) if sel.any() \
             else float("nan")
