@@ -30,13 +30,14 @@ def test_area_weighted_int_tr_L_matches_the_material_region(tmp_path):
     ref = r["reference_ln_area_ratio"]
     # the region's area grows by about a * (S(top) - S(bottom)) / its height: the whole band is inside
     assert 0.1 < ref < 0.2
-    # over seeds 0-5: +0.4, +2.7, +0.4, -0.8, 0.0, +0.9 %, with 95 % CI half-widths of about 2.2 %
+    # over seeds 0-5: +0.7, +1.4, +1.4, +1.0, +0.7, -1.0 %, with 95 % CI half-widths of about 2.2 %
     assert abs(r["area_weighted_int_tr_L"] - ref) < 0.05 * ref
     half = 0.5 * (r["ci"][1] - r["ci"][0])
     assert 0.005 * ref < half < 0.05 * ref
     assert r["ci"][0] - half < ref < r["ci"][1] + half
-    # the plain mean of the per-simplex integrals is lower (Jensen: mean ln J < ln mean J)
-    assert r["plain_mean_int_tr_L"] < ref - 0.1 * ref
+    # the plain mean of the per-simplex integrals is lower (Jensen: mean ln J < ln mean J): over seeds 0-5
+    # by 7-13 %, more than twice the CI half-width
+    assert r["plain_mean_int_tr_L"] < ref - 0.05 * ref
     # int tr(L) dt reproduces each simplex's own area change (eq. 14 per simplex, eq. 16 increments)
     assert abs(r["simplex_areas_ln_ratio"] - r["area_weighted_int_tr_L"]) < 0.002 * ref
     assert r["time_first"] == 1.0 and r["time_last"] == 10.0  # the ends of the increments

@@ -57,31 +57,68 @@ def test_pyvista_round_trip(tmp_path, d):
     np.testing.assert_array_equal(last.point_data["id"][cells], res.simplex_ids)
 
 
-def test_interrupted_write_leaves_valid_files(tmp_path, monkeypatch):
-    """A crash inside a VTU write leaves the earlier steps and a PVD listing only complete files."""
+@pytest.mark.parametrize("d", [2, 3])
+def test_raw_and_meshio_vtu_hold_the_same_arrays(tmp_path, d):
+    """The raw appended writer (default) and meshio's zlib writer give the same arrays to pyvista and meshio."""
     import meshio
     import pyvista as pv
 
-    make_run(tmp_path, 2, steps=2)
-    real = meshio.write
+    from reftri.io.vtu import write_vtu
 
-    def broken(path, *a, **k):
-        with open(path, "wb") as fh:
-            fh.write(b"<?xml half a file")
+    rng = np.random.default_rng(3)
+    n, m = 50, 40
+    pts, cells = rng.random((n, d)), rng.integers(0, n, (m, d + 1))
+    point_data = {"id": np.arange(n, dtype=np.int64) + 7, "radius": rng.random(n), "velocity": rng.random((n, d)),
+                  "excluded": rng.random(n) > 0.5}
+    cell_data = {"L": rng.random((m, d, d)), "flag": rng.integers(0, 8, m).astype(np.uint8),
+                 "f32": rng.random(m).astype(np.float32), "i32": rng.integers(-5, 5, m).astype(np.int32)}
+    for comp in (None, "zlib"):
+        path = tmp_path / f"t_{comp}.vtu"
+        write_vtu(path, pts, cells, point_data, cell_data, compression=comp)
+        g = pv.read(path)
+        assert g.n_points == n and g.n_cells == m
+        np.testing.assert_array_equal(g.points[:, :d], pts)
+        np.testing.assert_array_equal(g.cells_dict[pv.CellType.TRIANGLE if d == 2 else pv.CellType.TETRA], cells)
+        np.testing.assert_array_equal(g.point_data["id"], point_data["id"])
+        np.testing.assert_array_equal(g.point_data["velocity"][:, :d], point_data["velocity"])
+        np.testing.assert_array_equal(g.point_data["excluded"], point_data["excluded"].astype(np.int8))
+        np.testing.assert_array_equal(g.cell_data["L"].reshape(m, 3, 3)[:, :d, :d], cell_data["L"])
+        for k in ("flag", "f32", "i32"):
+            assert g.cell_data[k].dtype == cell_data[k].dtype
+            np.testing.assert_array_equal(g.cell_data[k], cell_data[k])
+        mm = meshio.read(path)
+        assert np.asarray(mm.point_data["radius"]).shape == (n,)  # scalars come back as (N,), not (N, 1)
+        np.testing.assert_array_equal(mm.cell_data["f32"][0], cell_data["f32"])
+
+
+def test_interrupted_write_leaves_valid_files(tmp_path, monkeypatch):
+    """A crash in the middle of a VTU write leaves the earlier steps and a PVD listing only complete files."""
+    import pyvista as pv
+
+    import reftri.io.vtu as vtu
+
+    make_run(tmp_path, 2, steps=2)
+    real = vtu._raw_vtu_chunks
+
+    def broken(*a, **k):
+        chunks = real(*a, **k)
+        yield chunks[0]  # the XML header and the first array reach the file, then the run is interrupted
+        yield chunks[1]
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(meshio, "write", broken)
+    monkeypatch.setattr(vtu, "_raw_vtu_chunks", broken)
     x, r = packing(1500, 2)
     tr = reftri.Tracker(edge_length=4.0, count=100, out=tmp_path, seed=2)
     tr.writer.entries = [(t, p.name) for t, p in read_pvd(tmp_path / "reftri.pvd")]
     with pytest.raises(KeyboardInterrupt):
         tr.step(reftri.Frame(np.arange(len(x)) + 1, x, np.zeros_like(x), r, time=9.0, step=99))
-    monkeypatch.setattr(meshio, "write", real)
+    monkeypatch.setattr(vtu, "_raw_vtu_chunks", real)
     entries = read_pvd(tmp_path / "reftri.pvd")
     assert len(entries) == 2
     for _, p in entries:
         assert pv.read(p).n_cells > 0
     assert not (tmp_path / "reftri_000000099.vtu").exists()
+    assert list(tmp_path.glob(".reftri_000000099.vtu.tmp*"))  # the half-written file kept its temporary name
 
 
 @pytest.mark.paraview

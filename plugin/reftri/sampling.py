@@ -59,15 +59,20 @@ def _random_rotations(rng: np.random.Generator, count: int, d: int) -> np.ndarra
     )
 
 
-def _jittered_grid(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray:
-    """About `count` points, one uniform random point in each cell of a grid over [lo, hi], in random order."""
+def _jittered_grid(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, count: int):
+    """About `count` points, one uniform random point in each cell of a grid over [lo, hi].
+
+    Returns (points in grid order, a random permutation of them): the caller queries the KD-tree in
+    grid order (neighbouring queries walk the same branches: about a fifth faster) and then puts the
+    results in the permuted order, so that any first k of them are a random subset.
+    """
     span = np.maximum(hi - lo, 1e-300)
     d = span.size
     cell = (np.prod(span) / count) ** (1.0 / d)
     shape = np.maximum(1, np.round(span / cell)).astype(int)
     idx = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, d)
     pts = lo + (idx + rng.random(idx.shape)) * (span / shape)
-    return pts[rng.permutation(len(pts))]
+    return pts, rng.permutation(len(pts))
 
 
 def eligible_particles(
@@ -193,15 +198,21 @@ def sample_simplices(
         need = count - have
         if need <= 0:
             break
-        batch = int(need * (2.0 if chosen else 1.6)) + 32
+        # first round: in a dense packing about 85 % of the candidates pass (the rest reach past the
+        # boundary); refills: whatever is missing, twice over
+        batch = int(need * (2.0 if chosen else 1.25)) + 32
+        order = None
         if stratified and not chosen:
-            centres = _jittered_grid(rng, lo, hi, batch)
+            centres, order = _jittered_grid(rng, lo, hi, batch)
             batch = centres.shape[0]
         else:
             centres = rng.uniform(lo, hi, size=(batch, d))
         R = _random_rotations(rng, batch, d)
         ideal = centres[:, None, :] + np.einsum("bij,kj->bki", R, template)  # (B, d+1, d)
         dist, nbr = tree.query(ideal.reshape(-1, d), k=k, distance_upper_bound=snap_tolerance * edge_length * 1.0001)
+        if order is not None:  # back to random order (queried in grid order)
+            rows = (order[:, None] * (d + 1) + np.arange(d + 1)).ravel()
+            dist, nbr = dist[rows], nbr[rows]
         nbr = np.minimum(nbr, cand.size - 1)  # misses come back as index cand.size with dist inf
         if k > 1:
             score = dist / edge_length - prefer_large * radii[cand[nbr]] / rmax
@@ -262,20 +273,19 @@ def delaunay_simplices(x: np.ndarray, *, positive: bool = True) -> np.ndarray:
     return s
 
 
-def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
-    """Centroids and areas (volumes) of a tiling of the material: Delaunay simplices of the centres whose
-    vertices are all `inside` (default: all) and whose edges are all shorter than two largest diameters
-    (neighbours, not the long chords and slivers of the convex hull). Voids between particles are part
-    of the material's area; that is what a boundary measure such as H x W counts. (Weights of the
-    post-stratified means, `stats.area_summary`.) None when the centres cannot be triangulated (fewer than
-    d + 1, or all in a plane in 3D): the caller then weighs cells by their particle count.
+def material_tiling_simplices(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
+    """The simplices of `material_tiling`: (K, d+1) vertex indices, positively oriented, or None.
+
+    Delaunay simplices of the centres whose vertices are all `inside` (default: all) and whose edges are
+    all shorter than two largest diameters (neighbours, not the long chords and slivers of the convex
+    hull). None when the centres cannot be triangulated (fewer than d + 1, or all in a plane in 3D).
     """
     x = np.asarray(x, dtype=float)
     d = x.shape[1]
     if x.shape[0] < d + 1:
         return None
     try:
-        s = Delaunay(x).simplices
+        s = Delaunay(x).simplices.astype(np.int64)
     except Exception:  # scipy's QhullError: flat or degenerate point sets (e.g. a 3D frame of coplanar centres)
         return None
     if inside is not None:
@@ -286,6 +296,38 @@ def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarra
         for j in range(i + 1, d + 1):
             longest = np.maximum(longest, np.linalg.norm(x[s[:, i]] - x[s[:, j]], axis=1))
     s = s[longest <= max_edge]
+    flip = _signed_measure(x, s) < 0
+    s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
+    return s
+
+
+def _signed_measure(x: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """Signed area (2D) or volume (3D) of simplices `s` of points `x`."""
+    d = x.shape[1]
     E = x[s[:, 1:]] - x[s[:, :1]]
-    size = np.abs(np.linalg.det(E)) / (2.0 if d == 2 else 6.0)
-    return x[s].mean(axis=1), size
+    if d == 2:
+        return 0.5 * (E[:, 0, 0] * E[:, 1, 1] - E[:, 0, 1] * E[:, 1, 0])
+    return np.linalg.det(E) / 6.0
+
+
+def tiling_measure(x: np.ndarray, s: np.ndarray):
+    """Centroids and signed areas (volumes) of tiling simplices `s` at positions `x`.
+
+    A tiling computed at an earlier step and carried by the particles stays a tiling of the same material
+    as long as no simplex inverts (negative measure); the caller re-triangulates when one does.
+    """
+    x = np.asarray(x, dtype=float)
+    return x[s].mean(axis=1), _signed_measure(x, s)
+
+
+def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
+    """Centroids and areas (volumes) of a tiling of the material (`material_tiling_simplices`).
+
+    Voids between particles are part of the material's area; that is what a boundary measure such as
+    H x W counts. (Weights of the post-stratified means, `stats.area_summary`.) None when the centres
+    cannot be triangulated: the caller then weighs cells by their particle count.
+    """
+    s = material_tiling_simplices(x, radii, inside)
+    if s is None:
+        return None
+    return tiling_measure(x, s)

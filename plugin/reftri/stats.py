@@ -11,15 +11,16 @@ from functools import lru_cache
 from typing import Callable, Dict, Optional, Tuple
 
 import numpy as np
-from scipy import stats as _sps
+from scipy.special import stdtrit
 
 from .sampling import SeedLike
 
 
 @lru_cache(maxsize=4096)
 def _t_quantile(p: float, dof: int) -> float:
-    """Student t quantile, cached (scipy's ppf costs ~0.25 ms a call; the tracker asks it every step)."""
-    return float(_sps.t.ppf(p, dof))
+    """Student t quantile, cached (the tracker asks it every step). scipy.special's stdtrit is the same
+    function as scipy.stats.t.ppf without importing scipy.stats (0.15 s of a worker process's start)."""
+    return float(stdtrit(dof, p))
 
 
 @dataclass(frozen=True)

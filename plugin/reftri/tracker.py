@@ -35,7 +35,7 @@ from .kinematics import (
     simplex_quality,
 )
 from .regions import RegionLike, resolve_region
-from .sampling import eligible_particles, material_tiling, rattler_mask, sample_simplices
+from .sampling import eligible_particles, material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
 from .stats import CellGrid, area_summary, conjugate_direction_means, summarize
 
 log = logging.getLogger("reftri")
@@ -83,6 +83,9 @@ class TrackerConfig:
     ci: float = 0.95
     ci_method: str = "t"
     area_cell: float = 1.0  #: cell side (edge lengths) of the post-stratified area means ({region}_{Q}_area_*); 0: none
+    #: re-triangulate the area means' material tiling every this many steps; in between the same triangles,
+    #: carried by the particles, are measured again (at once anew if one inverts or the particles change)
+    tiling_every: int = 10
     adaptive_tolerance: Optional[float] = None  #: resample until the CI half-width of adaptive_quantity is below
     adaptive_quantity: str = "D22"
     adaptive_batch: int = 500
@@ -102,6 +105,8 @@ class TrackerConfig:
             raise ValueError(f"edge_length must be positive, got {self.edge_length}")
         if int(self.count) <= 0:
             raise ValueError(f"count must be positive, got {self.count}")
+        if int(self.tiling_every) < 1:
+            raise ValueError(f"tiling_every must be >= 1, got {self.tiling_every}")
         if self.vtu_count is not None and int(self.vtu_count) <= 0:
             raise ValueError(f"vtu_count must be positive or None, got {self.vtu_count}")
         for q in self.quantities:
@@ -157,6 +162,7 @@ class Tracker:
         self.previous_rate_time = 0.0
         self.n_steps = 0
         self._unwritten = None  # (result, frame, radii, velocities) of a step vtu_every skipped
+        self._tiling = None  # (particle ids, tiling simplices, step computed) of the area means
         self.n_replaced_total = 0
         self.last: Optional[StepResult] = None
         self.writer = None
@@ -363,7 +369,7 @@ class Tracker:
             if c.area_cell > 0:
                 # cells weigh by their area of material: the tiling of all centres, the part inside the region
                 if whole_tiling is None:
-                    whole_tiling = material_tiling(points, ref.radii) or (None, None)
+                    whole_tiling = self._material_tiling(points, ref)
                 tc, ta = whole_tiling  # None: no tiling possible (flat point set), cells weigh by particle count
                 if reg is not None and tc is not None:
                     keep = reg.contains(tc)
@@ -386,6 +392,29 @@ class Tracker:
                 for k in ("mean_lo", "sem_lo", "share_lo", "mean_hi", "sem_hi", "share_hi"):
                     row[f"{rname}_theta_w_{k}"] = dm[k]
         return row
+
+    def _material_tiling(self, points: np.ndarray, ref: Frame):
+        """(centroids, areas) of the tiling of all centres that weighs the area means' cells, or (None, None).
+
+        Delaunay (`sampling.material_tiling_simplices`) every `tiling_every` steps; in between, the same
+        triangles at the current positions: in a granular flow they stay a tiling of the same material
+        (signed areas: the sum is the area of the moved outline) until they fold, and re-triangulating
+        costs more than the rest of the statistics.
+        """
+        cached = self._tiling
+        if (cached is not None and self.n_steps - cached[2] < self.config.tiling_every
+                and cached[0].shape == ref.ids.shape and np.array_equal(cached[0], ref.ids)):
+            centroids, size = tiling_measure(points, cached[1])
+            # slivers at the edges invert within a step or two; their signed areas keep the sum exact
+            # (the moved outline's area), so only a fold of more than 0.1 % of the area re-triangulates
+            if -size[size < 0].sum() <= 1e-3 * size[size > 0].sum():
+                return centroids, size
+        s = material_tiling_simplices(points, ref.radii)
+        if s is None:
+            self._tiling = None
+            return None, None
+        self._tiling = (ref.ids.copy(), s, self.n_steps)
+        return tiling_measure(points, s)
 
     def _write_vtu(self, r: StepResult, ref: Frame, radii: np.ndarray, vel: np.ndarray) -> Path:
         from .io.vtu import pad3

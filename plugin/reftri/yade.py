@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
+import operator
 import sys
 import time
 import traceback
@@ -169,23 +170,36 @@ class YadeHook:
         """Real contacts per particle, boundaries (walls, facets) included: they constrain it too."""
         return np.array([sum(1 for i in b.intrs() if i.isReal) for b in self._bodies], dtype=np.int64)
 
+    def _read_vectors(self, attribute: str, d: int) -> np.ndarray:
+        """(N, d) array of `state.pos` or `state.vel` of the cached states (about 0.3 us per component)."""
+        out: list = []
+        put = out.extend
+        vectors = map(operator.attrgetter(attribute), self._states)
+        if d == 2:
+            for p in vectors:
+                put((p[0], p[1]))
+        else:
+            for p in vectors:
+                put((p[0], p[1], p[2]))
+        return np.array(out, dtype=float).reshape(-1, d)
+
     def frame(self) -> Frame:
         """The current scene as a Frame (positions unwrapped: YADE keeps state.pos unwrapped)."""
         yade, _ = _yade()
         O = yade.Omega()
         if self._stale(O):
             self._rescan()
-        states = self._states
-        pos = np.array([(p[0], p[1], p[2]) for p in (s.pos for s in states)])
-        vel = np.array([(p[0], p[1], p[2]) for p in (s.vel for s in states)])
+        d = self._dim
+        pos = self._read_vectors("pos", d)
+        # rate='increment' takes L from positions only: velocities are not read
+        vel = self._read_vectors("vel", d) if any(s.config.rate == "velocity" for s in self.sinks) else None
         extra: Dict[str, Any] = {}
         if self.rattlers and self.config.exclude_rattlers:
             if self._coordination is None or self.n_fired % self.rattler_every == 0:
                 self._coordination = self._coordination_numbers()
             extra["coordination"] = self._coordination
-        d = self._dim
         return Frame(
-            ids=self._ids, x=pos[:, :d], v=vel[:, :d], radii=self._radii, time=O.time, step=O.iter,
+            ids=self._ids, x=pos, v=vel, radii=self._radii, time=O.time, step=O.iter,
             source=f"YADE iteration {O.iter}", extra=extra,
         )
 

@@ -1,4 +1,4 @@
-"""VTU/PVD series and CSV statistics, written atomically with meshio (no vtk import: runs inside YADE).
+"""VTU/PVD series and CSV statistics, written atomically (no vtk import: runs inside YADE).
 
 Every file is written to a temporary name in the same folder and renamed
 (`os.replace`, atomic on POSIX), so an interrupted run never leaves a truncated
@@ -20,12 +20,15 @@ import numpy as np
 CELL_TYPES = {2: "triangle", 3: "tetra"}
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write `data` to `path` through a temporary file and an atomic rename."""
+def atomic_write_bytes(path: Path, data) -> None:
+    """Write `data` (bytes, or a list of byte chunks) to `path` through a temporary file and an atomic rename."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     with open(tmp, "wb") as fh:
-        fh.write(data)
+        if isinstance(data, (bytes, bytearray, memoryview)):
+            fh.write(data)
+        else:
+            fh.writelines(data)
     os.replace(tmp, path)
 
 
@@ -65,6 +68,62 @@ def _prepare(name: str, a: np.ndarray, n: int, kind: str) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+_VTK_TYPES = {("f", 8): "Float64", ("f", 4): "Float32", ("i", 8): "Int64", ("i", 4): "Int32", ("i", 2): "Int16",
+              ("i", 1): "Int8", ("u", 8): "UInt64", ("u", 4): "UInt32", ("u", 2): "UInt16", ("u", 1): "UInt8"}
+_VTK_CELL_TYPE = {2: 5, 3: 10}  # VTK_TRIANGLE, VTK_TETRA
+
+
+def _vtk_array(name: str, a: np.ndarray):
+    """(contiguous little-endian array, VTK type name, number of components) of one data array."""
+    a = np.asarray(a)
+    if a.dtype == bool:
+        a = a.astype(np.int8)
+    vtype = _VTK_TYPES.get((a.dtype.kind, a.dtype.itemsize))
+    if vtype is None:
+        raise ValueError(f"data array {name!r} has dtype {a.dtype}; VTU arrays must be numbers")
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    return a, vtype, (1 if a.ndim == 1 else int(np.prod(a.shape[1:])))
+
+
+def _raw_vtu_chunks(points: np.ndarray, cells: np.ndarray, cell_type: int, point_data, cell_data) -> list:
+    """A VTU (XML UnstructuredGrid, version 1.0) with every array as raw little-endian appended data.
+
+    Each appended block is a UInt64 byte count followed by the bytes: no base64, no compression, so
+    writing costs about one copy of the data. VTK, ParaView, pyvista and meshio read it. Returns the
+    file as chunks (bytes and views of the arrays) for `atomic_write_bytes`.
+    """
+    n_pts, n_cells = points.shape[0], cells.shape[0]
+    nv = cells.shape[1] if cells.ndim == 2 else 0
+    blocks: list = []
+    offset = 0
+
+    def add(name: str, a: np.ndarray) -> str:
+        nonlocal offset
+        arr, vtype, ncomp = _vtk_array(name, a)
+        blocks.extend((np.uint64(arr.nbytes).tobytes(), arr.reshape(-1).view(np.uint8).data))  # no copy
+        comps = "" if arr.ndim == 1 else f' NumberOfComponents="{ncomp}"'  # scalars: readers give (N,)
+        xml = f'<DataArray type="{vtype}" Name={quoteattr(name)}{comps} format="appended" offset="{offset}"/>'
+        offset += 8 + arr.nbytes
+        return xml
+
+    pd = "".join(add(k, v) for k, v in point_data.items())
+    cd = "".join(add(k, v) for k, v in cell_data.items())
+    pts = add("Points", points)
+    conn = add("connectivity", cells.reshape(-1).astype("<i8"))
+    offs = add("offsets", (np.arange(1, n_cells + 1, dtype="<i8") * nv))
+    types = add("types", np.full(n_cells, cell_type, dtype=np.uint8))
+    head = (
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
+        f'<UnstructuredGrid><Piece NumberOfPoints="{n_pts}" NumberOfCells="{n_cells}">\n'
+        f"<PointData>{pd}</PointData>\n<CellData>{cd}</CellData>\n"
+        f"<Points>{pts}</Points>\n<Cells>{conn}{offs}{types}</Cells>\n"
+        "</Piece></UnstructuredGrid>\n"
+        '<AppendedData encoding="raw">\n_'
+    )
+    return [head.encode("ascii"), *blocks, b"\n</AppendedData>\n</VTKFile>\n"]
+
+
 def write_vtu(
     path: Path,
     points: np.ndarray,
@@ -76,18 +135,26 @@ def write_vtu(
 ) -> None:
     """One VTU: particles as points (with point data), simplices as triangle/tetra cells (with cell data).
 
-    (M, d, d) arrays are written as full 9-component tensors, (N, 2) vectors padded to 3.
+    (M, d, d) arrays are written as full 9-component tensors, (N, 2) vectors padded to 3. Without
+    `compression` the file holds raw appended binary (`_raw_vtu_chunks`, the fast path inside a running
+    simulation); with compression='zlib' (or 'lzma') meshio writes it, several times slower.
+    Written to a temporary name and renamed: an interrupted run never leaves a truncated file.
     """
-    import meshio  # imported here: the package imports without it
-
     pts = pad3(points)
     s = np.asarray(simplices, dtype=np.int64)
     d = s.shape[1] - 1 if s.size else (2 if np.asarray(points).shape[1] == 2 else 3)
-    cell_type = CELL_TYPES[d]
+    if s.size == 0:
+        s = s.reshape(0, d + 1)
     pd = {k: _prepare(k, v, pts.shape[0], "point") for k, v in point_data.items()}
-    cd = {k: [_prepare(k, v, s.shape[0], "cell")] for k, v in cell_data.items()}
-    mesh = meshio.Mesh(pts, [(cell_type, s.reshape(-1, d + 1))], point_data=pd, cell_data=cd)
+    cd = {k: _prepare(k, v, s.shape[0], "cell") for k, v in cell_data.items()}
     path = Path(path)
+    if compression is None:
+        atomic_write_bytes(path, _raw_vtu_chunks(pts, s, _VTK_CELL_TYPE[d], pd, cd))
+        return
+    import meshio  # imported here: the package imports without it
+
+    mesh = meshio.Mesh(pts, [(CELL_TYPES[d], s.reshape(-1, d + 1))], point_data=pd,
+                       cell_data={k: [v] for k, v in cd.items()})
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     meshio.write(str(tmp), mesh, file_format="vtu", compression=compression)
     os.replace(tmp, path)
