@@ -106,3 +106,36 @@ def test_area_summary_weights_cells_by_their_material():
     assert area_summary(nan_vals, grid.index(s), grid.weight).n_invalid == 100
     with pytest.raises(ValueError, match="cells"):
         area_summary(vals, grid.index(s)[:-1])
+
+
+@pytest.mark.parametrize("case", ["clean", "invalid rows", "odd column", "singletons", "one cell"])
+def test_summarize_columns_equals_the_one_column_functions(case):
+    """The tracker's all-quantities-at-once statistics give the numbers of summarize and area_summary."""
+    from reftri.stats import CellGrid, area_summary, summarize_columns
+
+    rng = np.random.default_rng(7)
+    n, Q = 900, 5
+    x = rng.random((n, 2)) * [3.0, 6.0]
+    V = rng.normal(size=(n, Q)) * [1, 2, 3, 4, 5] + x[:, :1] * 4.0  # a trend the cells pick up
+    cell = 1.0
+    if case == "invalid rows":
+        V[rng.random(n) < 0.05] = np.nan
+    if case == "odd column":
+        V[rng.random(n) < 0.03] = np.nan
+        V[rng.random(n) < 0.1, 2] = np.inf
+    if case == "singletons":
+        cell = 0.12  # many cells with one value (pooled variance)
+    if case == "one cell":
+        cell = 100.0
+    grid = CellGrid.over(x, cell, x, rng.random(n) + 0.5)
+    cells = grid.index(x)
+    plain, area = summarize_columns(V, ci=0.9, cells=cells, cell_weight=grid.weight)
+    for q in range(Q):
+        p1 = summarize(V[:, q], ci=0.9)
+        a1 = area_summary(V[:, q], cells, grid.weight, ci=0.9)
+        for got, want in ((plain[q], p1), (area[q], a1)):
+            assert got.n == want.n and got.n_invalid == want.n_invalid and got.method == want.method
+            np.testing.assert_allclose([got.mean, got.std, got.sem, got.ci_low, got.ci_high],
+                                       [want.mean, want.std, want.sem, want.ci_low, want.ci_high], rtol=1e-10)
+    plain_only, none = summarize_columns(V[:, :2])
+    assert none is None and plain_only[1].mean == summarize(V[:, 1]).mean

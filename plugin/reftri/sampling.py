@@ -208,7 +208,7 @@ def sample_simplices(
         else:
             centres = rng.uniform(lo, hi, size=(batch, d))
         R = _random_rotations(rng, batch, d)
-        ideal = centres[:, None, :] + np.einsum("bij,kj->bki", R, template)  # (B, d+1, d)
+        ideal = centres[:, None, :] + np.matmul(R, template.T).transpose(0, 2, 1)  # (B, d+1, d)
         dist, nbr = tree.query(ideal.reshape(-1, d), k=k, distance_upper_bound=snap_tolerance * edge_length * 1.0001)
         if order is not None:  # back to random order (queried in grid order)
             rows = (order[:, None] * (d + 1) + np.arange(d + 1)).ravel()
@@ -303,11 +303,7 @@ def material_tiling_simplices(x: np.ndarray, radii: np.ndarray, inside: Optional
 
 def _signed_measure(x: np.ndarray, s: np.ndarray) -> np.ndarray:
     """Signed area (2D) or volume (3D) of simplices `s` of points `x`."""
-    d = x.shape[1]
-    E = x[s[:, 1:]] - x[s[:, :1]]
-    if d == 2:
-        return 0.5 * (E[:, 0, 0] * E[:, 1, 1] - E[:, 0, 1] * E[:, 1, 0])
-    return np.linalg.det(E) / 6.0
+    return tiling_measure(x, s)[1]
 
 
 def tiling_measure(x: np.ndarray, s: np.ndarray):
@@ -317,7 +313,12 @@ def tiling_measure(x: np.ndarray, s: np.ndarray):
     as long as no simplex inverts (negative measure); the caller re-triangulates when one does.
     """
     x = np.asarray(x, dtype=float)
-    return x[s].mean(axis=1), _signed_measure(x, s)
+    v = [x[s[:, k]] for k in range(s.shape[1])]
+    centroids = sum(v[1:], v[0]) / len(v)
+    if x.shape[1] == 2:
+        a, b = v[1] - v[0], v[2] - v[0]
+        return centroids, 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
+    return centroids, np.einsum("ij,ij->i", v[1] - v[0], np.cross(v[2] - v[0], v[3] - v[0])) / 6.0
 
 
 def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):

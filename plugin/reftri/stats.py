@@ -208,6 +208,91 @@ def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np
     return Summary(n, n_bad, mean, std, sem, mean - h, mean + h, ci, "area")
 
 
+def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[np.ndarray] = None,
+                      cell_weight: Optional[np.ndarray] = None) -> Tuple[list, Optional[list]]:
+    """`summarize` (method 't') and, with `cells`, `area_summary` of every column of `values` (n, Q) at once.
+
+    The same numbers as the one-column functions, computed with one pass of array operations over all
+    columns (the tracker summarizes 6 quantities in each region at every step). Columns whose NaNs are
+    not in the same rows as the others' (rows of invalid simplices are NaN in every quantity) go through
+    the one-column functions. Returns (plain summaries, area summaries or None).
+    """
+    V = np.asarray(values, dtype=float)
+    if V.ndim != 2:
+        raise ValueError(f"values must be (n, Q), got shape {V.shape}")
+    n_all, Q = V.shape
+    fin = np.isfinite(V)
+    rows = fin.all(axis=1)
+    same = ~(fin & ~rows[:, None]).any(axis=0)  # columns finite exactly on `rows`
+    plain: list = [None] * Q
+    area: Optional[list] = None if cells is None else [None] * Q
+    for q in np.flatnonzero(~same):
+        plain[q] = summarize(V[:, q], ci=ci)
+        if cells is not None:
+            area[q] = area_summary(V[:, q], cells, cell_weight, ci=ci)
+    cols = np.flatnonzero(same)
+    if cols.size == 0:
+        return plain, area
+    G = V[rows][:, cols]
+    n, n_bad = int(G.shape[0]), int(n_all - G.shape[0])
+    nan = np.full(cols.size, np.nan)
+    if n == 0:
+        mean = std = sem = lo = hi = nan
+    else:
+        mean = G.mean(axis=0)
+        std = G.std(axis=0, ddof=1) if n > 1 else nan
+        sem = std / np.sqrt(n)
+        h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else nan
+        lo, hi = mean - h, mean + h
+    for j, q in enumerate(cols):
+        plain[q] = Summary(n, n_bad, float(mean[j]), float(std[j]), float(sem[j]), float(lo[j]), float(hi[j]),
+                           ci, "t")
+    if cells is None:
+        return plain, area
+    cg = np.asarray(cells).ravel()
+    if cg.shape[0] != n_all:
+        raise ValueError(f"cells has {cg.size} entries for {n_all} values")
+    cg = cg[rows].astype(np.int64)
+    if n and cg.min() < 0:
+        raise ValueError("cell numbers must be non-negative (CellGrid.index)")
+    size = max(int(cg.max()) + 1 if n else 0, 0 if cell_weight is None else len(cell_weight))
+    counts = np.bincount(cg, minlength=size)
+    occupied = counts > 0
+    W = (np.ones(size) if cell_weight is None else np.asarray(cell_weight, dtype=float))[occupied]
+    sw = float(W.sum()) if n else 0.0
+    if n == 0 or not sw > 0:
+        for q in cols:
+            area[q] = Summary(n, n_bad, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area")
+        return plain, area
+    k = cols.size
+    # one bincount over (column, cell) pairs
+    flat = (np.arange(k)[None, :] * size + cg[:, None]).ravel()
+    sums = np.bincount(flat, weights=G.ravel(), minlength=k * size).reshape(size, k, order="F")
+    counts_o = counts[occupied]
+    cell_mean = np.zeros((size, k))
+    cell_mean[occupied] = sums[occupied] / counts_o[:, None]
+    amean = W @ cell_mean[occupied] / sw
+    if n == 1:
+        for j, q in enumerate(cols):
+            area[q] = Summary(1, n_bad, float(amean[j]), np.nan, np.nan, np.nan, np.nan, ci, "area")
+        return plain, area
+    dev2 = (G - cell_mean[cg]) ** 2
+    ss = np.bincount(flat, weights=dev2.ravel(), minlength=k * size).reshape(size, k, order="F")[occupied]
+    several = counts_o > 1
+    if several.any():
+        pooled = ss[several].sum(axis=0) / (counts_o[several] - 1).sum()
+    else:
+        pooled = std * std
+    var_c = np.broadcast_to(pooled, ss.shape).copy()
+    var_c[several] = ss[several] / (counts_o[several] - 1)[:, None]
+    asem = np.sqrt(((W / sw) ** 2 / counts_o) @ var_c)
+    h = _t_quantile(0.5 + ci / 2.0, n - 1) * asem
+    for j, q in enumerate(cols):
+        area[q] = Summary(n, n_bad, float(amean[j]), float(std[j]), float(asem[j]), float(amean[j] - h[j]),
+                          float(amean[j] + h[j]), ci, "area")
+    return plain, area
+
+
 def direction_histogram(
     theta: np.ndarray,
     weights: Optional[np.ndarray] = None,

@@ -36,7 +36,7 @@ from .kinematics import (
 )
 from .regions import RegionLike, resolve_region
 from .sampling import eligible_particles, material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
-from .stats import CellGrid, area_summary, conjugate_direction_means, summarize
+from .stats import CellGrid, area_summary, conjugate_direction_means, summarize, summarize_columns
 
 log = logging.getLogger("reftri")
 
@@ -377,13 +377,21 @@ class Tracker:
                 grid = CellGrid.over(points if reg is None else points[reg.contains(points)],
                                      c.area_cell * self.edge_length, tc, ta)
                 cells = grid.index(centroids[inside])
-            for q, vals in values.items():
-                s = summarize(vals[inside], ci=c.ci, method=c.ci_method)
+            names = list(values)
+            V = np.stack([values[q][inside] for q in names], axis=1)
+            if c.ci_method == "t":  # all quantities at once
+                plain, area = summarize_columns(V, ci=c.ci, cells=cells, cell_weight=None if grid is None else grid.weight)
+            else:
+                plain = [summarize(V[:, j], ci=c.ci, method=c.ci_method) for j in range(len(names))]
+                area = None if cells is None else [area_summary(V[:, j], cells, grid.weight, ci=c.ci)
+                                                   for j in range(len(names))]
+            for j, q in enumerate(names):
+                s = plain[j]
                 for k, v in (("mean", s.mean), ("std", s.std), ("sem", s.sem), ("ci_lo", s.ci_low),
                              ("ci_hi", s.ci_high)):
                     row[f"{rname}_{q}_{k}"] = v
-                if cells is not None:
-                    a = area_summary(vals[inside], cells, grid.weight, ci=c.ci)
+                if area is not None:
+                    a = area[j]
                     for k, v in (("mean", a.mean), ("sem", a.sem), ("ci_lo", a.ci_low), ("ci_hi", a.ci_high)):
                         row[f"{rname}_{q}_area_{k}"] = v
             if fields.theta is not None:
