@@ -3,17 +3,18 @@
 Target (issue 3): the engine adds at most 1 % to the wall time of the default scene at 3,000 triangles per
 output step and 100 output steps, VTU writing included.
 
-The scene runs alternately without the engine (--no-reftri) and with it, --repeat times each, at -j2 (both
-cores: YADE's second thread then shares a core with the engine's worker process), from the same compacted
-packing (--prep-cache), and the shear phase's wall time of every run is printed with the medians and their
-difference. Configurations with the engine: "issue" = --count 3000 --vtu-count 0 --persistent-count 0 (the
+The scene runs alternately without the engine (--no-reftri) and with it, --repeat times each, at -j1 (as
+`scripts/run-biaxial` runs it; --threads 2 lets YADE's second thread share a core with the engine's worker
+process), from the same compacted packing (--prep-cache), and the shear phase's wall time of every run is
+printed with the medians and their difference, and the median of the differences within each pair of
+neighbouring runs (slow drifts of the machine cancel in those). Configurations with the engine: "issue" = --count 3000 --vtu-count 0 --persistent-count 0 (the
 issue's figure) and, with --defaults, the scene's defaults (12,000 triangles for the statistics, 3,000 of them
 in each VTU, 20,000 persistent). Also printed: the engine's own time in YADE's thread and the worker processes'
 CPU time, from summary.json.
 
-    .venv/bin/python benchmarks/yade_overhead.py [--repeat 3] [--defaults] [--threads 2]
+    .venv/bin/python benchmarks/yade_overhead.py [--repeat 4] [--defaults] [--threads 1]
 
-YADE runs at -j2 are not bit-reproducible (the order of OpenMP reductions varies), so the runs differ slightly
+YADE runs at -j1 are reproducible; at -j2 they are not bit-reproducible (the order of OpenMP reductions varies), so the runs differ slightly
 in their trajectories as well as in their timings; the spread of the repeats says how far to trust the medians.
 Keep the machine otherwise idle.
 """
@@ -53,8 +54,8 @@ def run_scene(out: Path, extra, threads: int, cache: Path) -> dict:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeat", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=4)
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--defaults", action="store_true", help="also time the scene's default engine configuration")
     args = ap.parse_args(argv)
     names = ["none", "issue"] + (["defaults"] if args.defaults else [])
@@ -80,9 +81,12 @@ def main(argv=None) -> int:
         m = statistics.median(times[n])
         eng = statistics.median(r["engine"] for r in extras[n])
         cpu = statistics.median(r["worker_cpu"] for r in extras[n])
+        pairs = [100 * (t - t0) / t0 for t, t0 in zip(times[n], times["none"])]
         print(f"  with the engine ({n}): {m:.1f} s, {100 * (m - base) / base:+.1f} % "
-              f"(runs {', '.join(f'{t:.1f}' for t in times[n])}); engine in YADE's thread {eng:.2f} s = "
-              f"{100 * eng / base:.2f} %; worker processes {cpu:.1f} s CPU = {100 * cpu / base:.1f} % of one core")
+              f"(runs {', '.join(f'{t:.1f}' for t in times[n])}); paired differences "
+              f"{', '.join(f'{d:+.1f}' for d in pairs)} %, median {statistics.median(pairs):+.1f} %; "
+              f"engine in YADE's thread {eng:.2f} s = {100 * eng / base:.2f} %; worker processes {cpu:.1f} s CPU = "
+              f"{100 * cpu / base:.1f} % of one core")
     return 0
 
 

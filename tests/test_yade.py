@@ -160,3 +160,50 @@ def test_validate_reads_the_run(small_biaxial, tmp_path):
     assert abs(e["simplex_areas_ln_ratio"] - e["area_weighted_int_tr_L"]) < 1e-3 * abs(e["reference_ln_area_ratio"]) + 1e-6
     assert e["ci"][0] <= e["area_weighted_int_tr_L"] <= e["ci"][1]
     assert "material region" in format_table(v)
+
+
+def test_coordination_numbers_count_real_contacts_of_spheres_and_clumps(tmp_path):
+    """Rattler exclusion reads YADE's contact network: a sphere's real interactions (walls included), a
+    clump's those of its members; the fast C++ count equals YADE's per-body interactions."""
+    script = tmp_path / "coord.py"
+    out = tmp_path / "coord.json"
+    script.write_text(f"""
+import json
+import numpy as np
+import reftri.yade
+from yade import utils
+r = 1.0
+for i in range(8):
+    for j in range(6):  # a square lattice, neighbours 1.98 r apart: 4 contacts inside, fewer at the edges
+        O.bodies.append(utils.sphere((1.98 * r * i, 1.98 * r * j, 0), r))
+far = O.bodies.append(utils.sphere((100, 100, 0), r))  # a rattler: no contact at all
+wall = O.bodies.append(utils.wall((0, -0.99 * r, 0), axis=1))  # touches the bottom row
+clump, members = O.bodies.appendClumped([utils.sphere((1.98 * r * 8, 0, 0), r), utils.sphere((1.98 * r * 8, 1.98 * r, 0), r)])
+O.bodies.erase(3)
+O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb(), Bo1_Wall_Aabb()]),
+             InteractionLoop([Ig2_Sphere_Sphere_ScGeom(), Ig2_Wall_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
+                             [Law2_ScGeom_FrictPhys_CundallStrack()]), NewtonIntegrator(damping=0.9)]
+O.dt = 1e-8
+O.engines += [reftri.yade.engine(iterPeriod=1, edge_length=4.0, count=10, out={str(tmp_path / 'run')!r})]
+O.run(2, True)
+h = reftri.yade.hook()
+f = h.frame()
+expect = []
+for i in f.ids:
+    b = O.bodies[int(i)]
+    bodies = [O.bodies[m] for m in b.shape.members.keys()] if b.isClump else [b]
+    expect.append(sum(1 for m in bodies for it in m.intrs() if it.isReal))
+json.dump({{"ids": f.ids.tolist(), "coordination": f.extra["coordination"].tolist(), "expect": expect,
+           "far": far, "clump": clump, "members": list(members)}}, open({str(out)!r}, "w"))
+reftri.yade.close()
+""")
+    p = run_yade(script, timeout=300)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    d = json.loads(out.read_text())
+    ids, coord = d["ids"], dict(zip(d["ids"], d["coordination"]))
+    assert d["coordination"] == d["expect"]
+    assert 3 not in ids and d["clump"] in ids and not set(d["members"]) & set(ids)
+    assert coord[d["far"]] == 0
+    assert coord[d["clump"]] == 3  # each member touches one sphere of the right column, the lower one the wall
+    assert coord[0] == 3  # corner of the lattice: two neighbours and the wall
+    assert coord[6 + 1] == 4  # an inner sphere

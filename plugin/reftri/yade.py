@@ -13,16 +13,16 @@ scene into a `reftri.Frame` and hands it to a `reftri.Tracker`: this module only
 reads YADE state.
 
 Reading state: `State` objects of the selected bodies are cached and their `pos`
-and `vel` indexed directly (about 1 us per body, against 10 us through
-`O.bodies`); the cache is rebuilt when bodies are erased or added (checked every
+(and `vel`, only for rate='velocity') indexed directly (about 0.3 us per body in
+2D, against 10 us through `O.bodies`); the cache is rebuilt when bodies are erased or added (checked every
 firing by the body count and a sample of the cached ids, and fully every
 `rescan_every` firings). Only spheres count by default (walls, boxes and facets
 are boundaries); clumps count as one particle at their centre, with the radius
 of the sphere of equal member volume. Coordination numbers (for rattler
-exclusion) are the real interactions of each body, `b.intrs()`, boundaries included.
+exclusion) are the real interactions of each body (a clump's: its members'), boundaries included.
 
 Never imports vtk or pyvista (two VTK builds in one process segfault): VTU files
-are written with meshio.
+are written by `reftri.io.vtu` (raw binary; meshio when compressed).
 """
 from __future__ import annotations
 
@@ -111,6 +111,8 @@ class YadeHook:
         self._n_slots = -1
         self._dim: Optional[int] = None
         self._coordination: Optional[np.ndarray] = None
+        self._member_ids = np.empty(0, dtype=np.int64)
+        self._member_owner = np.empty(0, dtype=np.int64)
         self._last_iter = -1
 
     # ------------------------------------------------------------------ selecting bodies
@@ -134,8 +136,11 @@ class YadeHook:
             raise RuntimeError("reftri: no particles to attach simplices to (no spheres or clumps selected)")
         ids = np.array([b.id for b in bodies], dtype=np.int64)
         radii = np.empty(len(bodies))
+        member_ids, member_owner = [], []  # clump members, and the row of their clump
         for k, b in enumerate(bodies):
             if b.isClump:
+                member_ids += list(b.shape.members.keys())
+                member_owner += [k] * len(b.shape.members)
                 members = [O.bodies[i] for i in b.shape.members.keys()]
                 vol = sum(m.shape.radius ** 3 for m in members if isinstance(m.shape, Sphere))
                 radii[k] = vol ** (1.0 / 3.0) if vol > 0 else np.nan
@@ -145,6 +150,8 @@ class YadeHook:
         if bad.size:
             raise RuntimeError(f"reftri: bodies without a usable radius: ids {ids[bad][:10].tolist()}")
         self._bodies = bodies
+        self._member_ids = np.array(member_ids, dtype=np.int64)
+        self._member_owner = np.array(member_owner, dtype=np.int64)
         self._states = [b.state for b in bodies]
         self._ids = ids
         self._radii = radii
@@ -167,8 +174,26 @@ class YadeHook:
 
     # ------------------------------------------------------------------ reading state
     def _coordination_numbers(self) -> np.ndarray:
-        """Real contacts per particle, boundaries (walls, facets) included: they constrain it too."""
-        return np.array([sum(1 for i in b.intrs() if i.isReal) for b in self._bodies], dtype=np.int64)
+        """Real contacts per particle, boundaries (walls, facets) included: they constrain it too.
+
+        A clump's contacts are its members' (the clump body itself has none). YADE's
+        `_utils.numIntrsOfEachBody()` counts every body's real interactions in C++ (1 ms for 3,000 disks,
+        against 4 ms for `b.intrs()` body by body, which is the fallback).
+        """
+        try:
+            from yade import _utils
+
+            per_body = np.asarray(_utils.numIntrsOfEachBody(), dtype=np.int64)
+        except (ImportError, AttributeError):
+            yade, _ = _yade()
+            O = yade.Omega()
+            per_body = np.zeros(len(O.bodies), dtype=np.int64)
+            for i in np.r_[self._ids, self._member_ids]:
+                per_body[int(i)] = sum(1 for it in O.bodies[int(i)].intrs() if it.isReal)
+        coordination = per_body[self._ids]
+        if self._member_ids.size:
+            np.add.at(coordination, self._member_owner, per_body[self._member_ids])
+        return coordination
 
     def _read_vectors(self, attribute: str, d: int) -> np.ndarray:
         """(N, d) array of `state.pos` or `state.vel` of the cached states (about 0.3 us per component)."""
@@ -293,9 +318,9 @@ def engine(
     - regions={'middle': reftri.Box(lo, hi) or a callable of the frame}, sample_region=...;
     - radius_quantile, prefer_large (reference particles by size), exclude_rattlers (True: particles
       with fewer than d contacts in YADE's contact network are not vertices), min_contacts;
-      rattler_every: recount contacts every this many firings (default 1; in a quasi-static scene,
-      where rattlers change slowly, 5 or more halves the engine's cost: counting costs about as much
-      as reading the state);
+      rattler_every: recount contacts every this many firings (default 1; counting takes about 1 ms
+      per 3,000 bodies, as long as reading the positions; in a quasi-static scene, where rattlers
+      change slowly, 5 saves most of it);
     - particles='spheres' (default), or a callable body -> bool; group_mask (body.mask & group_mask);
     - dim='auto' (2 when every particle has 'z' in blockedDOFs), 2 or 3;
     - scalars: a callable returning a dict of boundary quantities written with each statistics row;
