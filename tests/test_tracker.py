@@ -196,3 +196,22 @@ def test_area_means_survive_a_flat_3d_frame(tmp_path):
         row = tr.step(reftri.Frame(np.arange(len(x)), x3, v, r, time=0.0, step=0)).row
     tr.close()
     assert "all_D22_area_mean" in row
+
+
+def test_direction_share_tells_one_band_from_an_x():
+    """validate's band indicator (fig. 10): about 0.5 for two conjugate bands, near 0.8 for one band family."""
+    from reftri.validation import direction_share
+
+    rng = np.random.default_rng(5)
+    ea = np.linspace(0.0, 0.15, 76)
+    x_lo = np.clip(0.5 + rng.normal(0, 0.05, ea.size), 0, 1)
+    one = np.where(ea > 0.06, 0.8, 0.5) + rng.normal(0, 0.04, ea.size)
+    x = direction_share({"axial_strain": ea, "middle_theta_w_share_lo": x_lo, "middle_theta_w_share_hi": 1 - x_lo})
+    b = direction_share({"axial_strain": ea, "middle_theta_w_share_lo": 1 - one, "middle_theta_w_share_hi": one})
+    assert x["steps"] == b["steps"] == int(((ea >= 0.10) & (ea <= 0.15)).sum())
+    assert abs(x["mean_share"] - 0.5) < 0.05 and not x["one_band"]
+    assert abs(b["mean_share"] - 0.8) < 0.03 and b["one_band"] and b["half"] == "90-180 deg"
+    assert b["frac_steps_leading"] == 1.0
+    assert direction_share({"axial_strain": ea}) is None  # a run without the columns
+    assert direction_share({"axial_strain": ea * 0.5, "middle_theta_w_share_lo": x_lo,
+                            "middle_theta_w_share_hi": 1 - x_lo}) is None  # never reached 10 %

@@ -9,7 +9,11 @@ Reads the run's stats.csv (statistics and boundary columns) and reports:
 - with persistent simplices, the mean of int tr(L) dt against ln(A/A0) of the specimen (eq. 14), when the
   run recorded `ln_area_ratio` (YADE scene) or `volumetric_strain` (compaction positive: ln(1 - eps_v));
 - and eq. 14 on a material region inside the specimen, from the persistent VTU series: the area-weighted
-  int tr(L) dt against the region's area change from the particle positions (`volumetric`).
+  int tr(L) dt against the region's area change from the particle positions (`volumetric`);
+- the band pattern in numbers (paper fig. 10 and sec. 4.1): over the steps between 10 and 15 % axial strain,
+  the share of the gdot_max-weighted shear directions that falls in the stronger half, [0, 90) or
+  [90, 180) deg (`direction_share`). Two conjugate bands of equal activity (an X) give about 0.5; one band
+  (with its parallel bands) that carries the shear while the conjugate direction dies out gives 0.75-0.9.
 """
 from __future__ import annotations
 
@@ -49,6 +53,35 @@ def _criteria(bc, m, lo, hi, sel) -> Dict[str, Any]:
     out["median_ok"] = bool(abs(out["median_ratio"] - 1) <= 0.05)
     out["each_step_ok"] = bool(out["frac_pass_each_step"] == 1.0)
     return out
+
+
+def direction_share(c: Dict[str, np.ndarray], *, region: str = "middle", strain_range=(0.10, 0.15),
+                    one_band: float = 0.7) -> Optional[Dict[str, Any]]:
+    """Share of the gdot_max-weighted shear directions in the stronger half of [0, 180) deg (fig. 10).
+
+    From the stats columns `{region}_theta_w_share_lo/hi` (the weight fraction of directions below and
+    above 90 deg) over the steps whose axial strain is in `strain_range`. Returns the mean share of the
+    half that is stronger on average, its standard deviation over the steps, the fraction of steps in
+    which that half is the stronger one, the trace direction of that half, and `one_band` when the mean
+    share is at least `one_band` (0.7) and the same half leads in at least 90 % of the steps. None when
+    the run has no such columns or no step in the range.
+    """
+    klo, khi = f"{region}_theta_w_share_lo", f"{region}_theta_w_share_hi"
+    if klo not in c or khi not in c or "axial_strain" not in c:
+        return None
+    ea = c["axial_strain"]
+    sel = (ea >= strain_range[0]) & (ea <= strain_range[1]) & np.isfinite(c[klo]) & np.isfinite(c[khi])
+    if not sel.any():
+        return None
+    lo, hi = c[klo][sel], c[khi][sel]
+    half = "lo" if lo.mean() >= hi.mean() else "hi"
+    share = lo if half == "lo" else hi
+    leads = float(np.mean(share >= 0.5))
+    mean = float(share.mean())
+    return {"region": region, "strain_range": [float(strain_range[0]), float(strain_range[1])],
+            "steps": int(sel.sum()), "half": "0-90 deg" if half == "lo" else "90-180 deg",
+            "mean_share": mean, "sd_share": float(share.std(ddof=1)) if share.size > 1 else float("nan"),
+            "frac_steps_leading": leads, "one_band": bool(mean >= one_band and leads >= 0.9)}
 
 
 def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "middle",
@@ -94,6 +127,9 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
                      "ci_lo": float(lo[i]), "ci_hi": float(hi[i]), "ratio": float(m[i] / bc[i]),
                      "whole_mean": float(whole_m[i]), "middle_plain_mean": float(c[f"{region}_D22_mean"][i])})
     out["table"] = rows
+    share = direction_share(c, region=region)
+    if share is not None:
+        out["direction_share"] = share
     pers = Path(stats_csv).parent / "persistent" / "stats.csv"
     if "all_int_tr_L_mean" not in c and pers.exists():
         c = read_csv(pers)  # the integrals live with the persistent simplices
@@ -142,6 +178,14 @@ def format_table(v: Dict[str, Any]) -> str:
         lines.append(f"  {r['axial_strain']:.4f} | {r['D22_bc']:.4g} | {r['middle_mean']:.4g} "
                      f"[{r['ci_lo']:.4g}, {r['ci_hi']:.4g}] | {r['ratio']:.3f} | {r['whole_mean']:.4g} | "
                      f"{r['middle_plain_mean']:.4g}")
+    if "direction_share" in v:
+        b = v["direction_share"]
+        lines.append(f"  band (fig. 10), {b['region']} region, {100 * b['strain_range'][0]:.0f}-"
+                     f"{100 * b['strain_range'][1]:.0f}% axial strain ({b['steps']} steps): "
+                     f"{b['mean_share']:.2f} (sd {b['sd_share']:.2f}) of the gdot_max-weighted shear directions in "
+                     f"{b['half']}, the stronger half in {100 * b['frac_steps_leading']:.0f}% of the steps: "
+                     + ("one band family dominates" if b["one_band"] else
+                        "no single dominant band (an X of conjugate bands gives about 0.5)"))
     if "eq14" in v:
         e = v["eq14"]
         lines.append(f"  eq. 14 at axial strain {e['axial_strain']:.4f}: mean int tr(L) dt = {e['mean_int_tr_L']:.5f} "
