@@ -1,4 +1,4 @@
-"""Plane-strain biaxial compression of a dense polydisperse disk packing (YADE).
+"""Plane-strain biaxial compression of a dense polydisperse packing of elongated grains or disks (YADE).
 
 This is the validation scene of the reference-triangle method (Fu & Dafalias
 2011, sec. 3.1; method.md sec. 6). It is physics only: the measurement engine
@@ -7,7 +7,8 @@ works and ``--no-reftri`` is not given.
 
 Run (from the repository root)::
 
-    python /usr/bin/yade -n -j2 -x yade_scripts/biaxial.py                 # default: 3000 disks to 15 %
+    python /usr/bin/yade -n -j1 -x yade_scripts/biaxial.py                 # default: 1200 clumps to 15 %
+    python /usr/bin/yade -n -j1 -x yade_scripts/biaxial.py --grains disks  # 3000 disks (an X of two bands)
     python /usr/bin/yade -n -j1 -x yade_scripts/biaxial.py --n 300 --strain 0.03 --outputs 10   # quick (CI)
 
 Every option can also be given as an environment variable ``REFTRI_<NAME>``
@@ -16,11 +17,16 @@ wins over the environment.
 
 What the scene does
 -------------------
-* Particles: N disks, i.e. YADE spheres with centres in the plane z = 0 and
-  ``blockedDOFs='zXY'`` (no z translation, rotation about z only). Diameters are
-  uniform in [d50*(1-fuzz), d50*(1+fuzz)] (default d50 = 0.24 mm as in the paper,
-  fuzz = 1/3, i.e. 0.16-0.32 mm). Mass and rotational inertia are those of
-  spheres of density rho. Linear elastic-frictional contacts (FrictMat,
+* Particles (default ``--grains clumps``): N = 1200 elongated grains, each a YADE
+  clump of 3 equal disks in a row, width/length 1/2 (``--clump-n``,
+  ``--clump-aspect``), long axes within +-20 deg of horizontal (``--clump-angle``):
+  the analogue of the paper's ellipses (aspect ratio 1/3, horizontal bedding).
+  ``--grains disks``: N = 3000 single disks. Disks are YADE spheres with centres
+  in the plane z = 0 and ``blockedDOFs='zXY'`` (no z translation, rotation about
+  z only; clumps and members alike). Disk (clump width) diameters are uniform in
+  [d50*(1-fuzz), d50*(1+fuzz)] (default d50 = 0.24 mm as in the paper, fuzz =
+  1/3, i.e. 0.16-0.32 mm). Mass and rotational inertia are those of spheres of
+  density rho (a clump's: of its members). Linear elastic-frictional contacts (FrictMat,
   Cundall-Strack law), stiffness level kappa = kn/(p*depth) ~ E/(2p) (1000 by
   default), interparticle friction angle 35 deg, local (non-viscous) damping.
 * 2D stresses: a force F acting on a boundary of length L is a stress
@@ -48,7 +54,9 @@ With rigid side walls and platens that cannot slide, YADE gives a crossed X of
 two conjugate bands (about 62 and 114 deg). The paper lets a single band form
 by applying the confining pressure to the boundary particles themselves (a
 flexible boundary) and by letting the platens move horizontally. This scene
-does both, and adds a small imperfection:
+does both and adds a small imperfection; with disks that is still not enough
+(an X, see "What was measured with disks"); with elongated grains with a
+horizontal bedding, as in the paper, one band forms (see "Elongated grains"):
 
 * Flexible lateral boundary ("membrane"): every ``--membrane-period`` steps
   (20) the outermost disk of each side is found in every height bin (bin height
@@ -68,12 +76,13 @@ does both, and adds a small imperfection:
   ``--platen-friction``).
 * Imperfection (``--imperfection 0.13 --imperfection-y 0.8``): the disks within
   0.13 W (5 d50 for 3000 disks) of a point on the left side at 0.8 H are made
-  frictionless (about 80 of 3000 disks). A band
+  frictionless (about 80 of 3000 disks; with clumps, every clump with a member
+  inside: about 35 of 1200). A band
   through the specimen at ~55 deg from there runs corner to corner; it nucleates
   there first and carries most of the shear from about the peak to 10-12 %
   axial strain. ``--imperfection 0`` removes it.
 
-What was measured (3000 disks): this boundary does NOT yet give one dominant
+What was measured with disks (``--grains disks``, 3000 disks): this boundary does NOT give one dominant
 band by 10-15 % axial strain. Plain disks still form an X whose arms start at
 the "dead cones" under the rough platens, and the two platens hardly slide
 relative to each other (< 0.1 mm while the specimen shortens 2.8 mm), i.e. the
@@ -95,6 +104,26 @@ damping, I = 2e-4 (7-10 min a run): one band crossing the specimen in 1 of 4
 packings over 5-15 %, spreading out again by 12.5-15 %; the other packings gave
 an X, a V or diffuse shear. Softer contacts (E = 1e8, the LIGGGHTS value) or
 faster loading (I = 5e-4, 1e-3) gave no band.
+
+Elongated grains (``--grains clumps``, the default): each particle is a YADE clump of ``--clump-n`` equal disks in a
+row (minor diameter drawn as the disk diameters above, length = minor diameter / ``--clump-aspect``),
+long axes uniform within +-``--clump-angle`` deg of horizontal (horizontal bedding, as the paper's
+ellipses), ``blockedDOFs='zXY'`` on clump and members; ``--n`` is then the number of clumps. They are
+placed by random sequential addition at area fraction 0.45 (shrunk) and grown homothetically
+(``growParticles`` scales the member offsets too). Permanent forces on members are NOT passed on to the
+clump, so the membrane forces of the outermost member disks act on their clumps (force + the torque of
+the member offset). Areas/area fractions use the exact union area of each clump. The reftri engine sees
+one particle per clump (its rattler count adds the members' contacts, a clump has none itself); the
+default ``--min-contacts`` keeps every clump as a possible vertex (excluding clumps with fewer than 2
+contacts, which are many in the dilating band, left the band under-covered: the middle-portion D22 read
+0.75-0.89 of -2 v_bc/H at 6 of the steps while the band formed).
+Measured (1200 clumps of 3 disks, aspect 1/2, +-20 deg, with the default imperfection, 1.5-2.5 min on
+one core): one band through the imperfection at about 40-60 deg from horizontal (trace 120-140 deg)
+carrying the shear from about 4-5 % to 15 % in all 5 seeds tried, the platens sliding relative to each
+other by 0.45-0.9 times the shortening (two-block mechanism; disks: < 0.02). Peak sigma1/sigma3 is about
+10-11 at 1.8-3 %, i.e. much stronger and more brittle than disks (3.7). Without the imperfection the
+pattern was an X or diffuse (2 of 2 seeds); with random (isotropic) clump orientations an X in 1 seed
+and a single band with a weaker conjugate arm in another.
 
 Other options: ``--lateral walls`` (rigid side walls, stress servo) and
 ``--platens fixed`` for the rigid configuration; ``--rolling ETA`` adds rolling
@@ -154,7 +183,7 @@ from yade.minieigenHP import Vector3
 # ------------------------------------------------------------------ options
 # (name, type, default, help); every option is also read from REFTRI_<NAME>.
 OPTIONS = [
-    ("n", int, 3000, "number of disks"),
+    ("n", int, 0, "number of grains: clumps with --grains clumps, disks with --grains disks; 0: 1200 clumps or 3000 disks"),
     ("strain", float, 0.15, "axial strain (compression positive) at which shear stops"),
     ("outputs", int, 100, "number of output intervals over the shear phase"),
     ("out", str, "runs/yade_biaxial", "run folder (boundary.csv, summary.json, positions/)"),
@@ -188,6 +217,11 @@ OPTIONS = [
     ("rolling", float, 0.0, "rolling resistance coefficient eta_r (max rolling moment = eta_r min(r1,r2) Fn); "
      "0: none (plain disks)"),
     ("alpha_kr", float, 2.0, "rolling stiffness kr = alpha_kr ks r1 r2 (with --rolling)"),
+    ("grains", str, "clumps", "particle shape: clumps (--clump-n equal disks in a row: elongated grains, the "
+     "analogue of the paper's ellipses; they form one dominant band) or disks (single spheres: an X of two bands)"),
+    ("clump_n", int, 3, "clumps: disks per clump (in a row)"),
+    ("clump_aspect", float, 0.5, "clumps: width/length of a clump (minor diameter = disk diameter, drawn as --d50/--fuzz)"),
+    ("clump_angle", float, 20.0, "clumps: long axes uniform within +-this angle of horizontal [deg]"),
     ("save_positions", "flag", False, "save positions/step_XXXX.npz at every output step"),
     ("prep_cache", str, "", "npz file: load the compacted packing if it exists, else save it there"),
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
@@ -207,6 +241,10 @@ OPTIONS = [
      "under 3 %%"),
     ("persistent_vtu_every", int, 10, "reftri: write the persistent triangles' VTU every this many output steps "
      "(and the last)"),
+    ("min_contacts", int, -1, "reftri: grains with fewer contacts (YADE's real interactions; a clump's members') "
+     "are rattlers and carry no triangle vertex; 0: every grain may; -1: 0 for clumps (elongated grains in the "
+     "dilating band have few contacts: excluding them left the band under-covered and the middle-portion D22 "
+     "read 0.75-0.89 of the boundary value while the band formed), 2 for disks"),
     ("middle", float, 0.5, "reftri: width fraction of the 'middle' statistics region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
     ("quiet", "flag", False, "less printing"),
@@ -232,6 +270,12 @@ def parse_args(argv=None):
         ap.error("--platen-control must be servo or dynamic")
     if a.platens not in ("free", "fixed"):
         ap.error("--platens must be free or fixed")
+    if a.grains not in ("disks", "clumps"):
+        ap.error("--grains must be disks or clumps")
+    if a.n <= 0:
+        a.n = 1200 if a.grains == "clumps" else 3000
+    if a.min_contacts < 0:
+        a.min_contacts = 0 if a.grains == "clumps" else 2
     if a.platen_friction < 0:
         a.platen_friction = a.friction
     if a.bottom_friction < 0:
@@ -251,6 +295,7 @@ class Biaxial:
         self.out = args.out
         self.walls = {}                  # 'left','right','bottom','top' -> body id
         self.grain_ids = []
+        self.owner = None                # clumps: body id of the clump of each grain (member disk)
         self.perm = set()                # ids currently carrying membrane forces
         self.lat_force = [0.0, 0.0]      # applied |Fx| on left, right (membrane)
         self.shearing = False
@@ -297,16 +342,109 @@ class Biaxial:
         r = np.array([s[1] for s in sp])
         return c, r, W, H, 1.0 / shrink
 
-    def add_grains(self, c, r):
-        for (x, y), rad in zip(c, r):
-            b = utils.sphere((float(x), float(y), 0.0), float(rad), material=self.mat_g)
-            b.state.blockedDOFs = "zXY"
-            self.grain_ids.append(O.bodies.append(b))
+    def clump_offsets(self, r, theta):
+        """Member offsets (n,2) of a clump of n disks of radius r in a row at angle theta."""
+        a = self.a
+        n = a.clump_n
+        s = 0.0 if n < 2 else (2.0 * r / a.clump_aspect - 2.0 * r) / (n - 1)
+        k = np.arange(n) - 0.5 * (n - 1)
+        return np.c_[k * s * math.cos(theta), k * s * math.sin(theta)]
+
+    @staticmethod
+    def union_area(r, s, n):
+        """Area of n equal disks of radius r in a row at centre spacing s (exact for any s: the part of disk k+1
+        inside disks k-1, k-2, ... lies inside disk k, so each added disk adds pi r^2 - lens(s))."""
+        a = math.pi * r * r
+        if s < 2 * r:
+            lens = 2 * r * r * math.acos(s / (2 * r)) - 0.5 * s * math.sqrt(4 * r * r - s * s)
+        else:
+            lens = 0.0
+        return n * a - (n - 1) * lens
+
+    def make_clump_cloud(self):
+        """Random sequential addition of shrunk, non-overlapping clumps (long axes within +-clump_angle
+        of horizontal) in a box that full-size clumps fill to PHI_BOX. Returns (member centres (m,2),
+        member radii (m,), owner index (m,), W, H, growth)."""
+        a = self.a
+        rng = np.random.default_rng(a.seed)
+        nc = a.n
+        d = a.d50 * (1.0 + a.fuzz * (2.0 * rng.random(nc) - 1.0))
+        d = d[np.argsort(-d)]                 # large first: RSA places them more easily
+        n = a.clump_n
+        sp = lambda r: 0.0 if n < 2 else (2.0 * r / a.clump_aspect - 2.0 * r) / (n - 1)
+        area = sum(self.union_area(0.5 * x, sp(0.5 * x), n) for x in d) / self.PHI_BOX
+        W = math.sqrt(area / a.aspect)
+        H = a.aspect * W
+        for phi_cloud in (self.PHI_CLOUD, 0.40, 0.35, 0.30):
+            shrink = math.sqrt(phi_cloud / self.PHI_BOX)
+            cell = a.d50 * (1.0 + a.fuzz) * shrink
+            grid = {}
+            cs, rs, ow = [], [], []
+            ok = True
+            for ic, dc in enumerate(d):
+                r = 0.5 * dc * shrink
+                placed = False
+                for _ in range(2000):
+                    th = math.radians(a.clump_angle) * (2.0 * rng.random() - 1.0)
+                    off = self.clump_offsets(r, th)
+                    ext = np.abs(off).max(axis=0) + r
+                    cx = ext[0] + (W - 2 * ext[0]) * rng.random()
+                    cy = ext[1] + (H - 2 * ext[1]) * rng.random()
+                    pts = off + (cx, cy)
+                    clash = False
+                    for (px, py) in pts:
+                        gi, gj = int(px / cell), int(py / cell)
+                        for di in (-1, 0, 1):
+                            for dj in (-1, 0, 1):
+                                for (qx, qy, qr) in grid.get((gi + di, gj + dj), ()):
+                                    if (px - qx) ** 2 + (py - qy) ** 2 < (r + qr) ** 2:
+                                        clash = True
+                                        break
+                                if clash:
+                                    break
+                            if clash:
+                                break
+                        if clash:
+                            break
+                    if not clash:
+                        for (px, py) in pts:
+                            grid.setdefault((int(px / cell), int(py / cell)), []).append((px, py, r))
+                            cs.append((px, py))
+                            rs.append(r)
+                            ow.append(ic)
+                        placed = True
+                        break
+                if not placed:
+                    ok = False
+                    break
+            if ok:
+                break
+            self.log(f"clump cloud at area fraction {phi_cloud} failed at clump {ic}; retrying looser")
+        return np.array(cs), np.array(rs), np.array(ow), W, H, 1.0 / shrink
+
+    def add_grains(self, c, r, owner=None):
+        if owner is None:
+            for (x, y), rad in zip(c, r):
+                b = utils.sphere((float(x), float(y), 0.0), float(rad), material=self.mat_g)
+                b.state.blockedDOFs = "zXY"
+                self.grain_ids.append(O.bodies.append(b))
+        else:
+            owner = np.asarray(owner)
+            self.owner = np.empty(len(owner), dtype=np.int64)
+            self.clump_ids = []
+            for k in np.unique(owner):
+                idx = np.flatnonzero(owner == k)
+                cid, mids = O.bodies.appendClumped(
+                    [utils.sphere((float(c[j, 0]), float(c[j, 1]), 0.0), float(r[j]), material=self.mat_g)
+                     for j in idx])
+                O.bodies[cid].state.blockedDOFs = "zXY"
+                self.clump_ids.append(cid)
+                for j, m in zip(idx, mids):
+                    O.bodies[m].state.blockedDOFs = "zXY"
+                    self.grain_ids.append(m)
+                    self.owner[len(self.grain_ids) - 1] = cid
         self.grains = [O.bodies[i] for i in self.grain_ids]
-        self.radii = np.array([b.shape.radius for b in self.grains])
-        self.rmax = float(self.radii.max())
-        self.disk_area = float(np.sum(math.pi * self.radii ** 2))
-        self.mass = float(sum(b.state.mass for b in self.grains))
+        self.refresh_radii(stiffness=False)
 
     GROW_STEPS = 5000
     PREP_DAMPING = 0.2     # local damping during preparation (shear uses --damping)
@@ -323,13 +461,28 @@ class Biaxial:
         self.grow_left /= m
         O.engines[1].doSort = True        # make the collider see the new radii now
 
-    def refresh_radii(self):
+    def refresh_radii(self, stiffness=True):
         """Update cached radii/areas/masses and reset contact stiffnesses to the final radii."""
         self.radii = np.array([b.shape.radius for b in self.grains])
         self.rmax = float(self.radii.max())
-        self.disk_area = float(np.sum(math.pi * self.radii ** 2))
-        self.mass = float(sum(b.state.mass for b in self.grains))
-        self.reset_stiffness()
+        if self.owner is None:
+            self.disk_area = float(np.sum(math.pi * self.radii ** 2))
+            self.mass = float(sum(b.state.mass for b in self.grains))
+        else:   # union area of each clump (equal disks in a row)
+            xy = self.xy()
+            area, mass = 0.0, 0.0
+            own = self.owner
+            order = np.argsort(own, kind="stable")
+            _, first, cnt = np.unique(own[order], return_index=True, return_counts=True)
+            for f, c in zip(first, cnt):
+                j = order[f:f + c]
+                r = float(self.radii[j[0]])
+                s = float(np.hypot(*(xy[j[1]] - xy[j[0]]))) if c > 1 else 0.0
+                area += self.union_area(r, s, int(c))
+            self.disk_area = area
+            self.mass = float(sum(O.bodies[cid].state.mass for cid in self.clump_ids))
+        if stiffness:
+            self.reset_stiffness()
 
     def reset_stiffness(self):
         """kn = 2 E r1 r2/(r1+r2) (wall: E r, its "radius" is the disk's), ks = poisson kn for all contacts, as Ip2 would
@@ -495,7 +648,14 @@ class Biaxial:
             f[-1] += 0.5 * fseg[-1]
             self.lat_force[side] = abs(float(np.sum(f[:, 0])))
             for j, fi in zip(idx, f):
-                new[self.grain_ids[j]] = fi
+                if self.owner is None:
+                    new[self.grain_ids[j]] = fi
+                else:   # permanent forces on members are not passed to the clump: act on the clump
+                    cid = int(self.owner[j])
+                    cp = O.bodies[cid].state.pos
+                    t = (xy[j, 0] - cp[0]) * fi[1] - (xy[j, 1] - cp[1]) * fi[0]
+                    g = new.get(cid, np.zeros(3))
+                    new[cid] = g + np.array([fi[0], fi[1], t])
             outline.append(pts if sgn > 0 else pts[::-1])
         self.width = self.shoelace(np.vstack([outline[1], outline[0]])) / (yt - yb)
         if self.shearing and self.a.tilt != 0 and self.a.platens == "free":
@@ -507,13 +667,19 @@ class Biaxial:
                 new[wid] = np.array([sgn * t * fy, 0.0])
         for bid in self.perm - set(new):
             O.forces.setPermF(bid, Vector3(0, 0, 0))
+            if self.owner is not None:
+                O.forces.setPermT(bid, Vector3(0, 0, 0))
         for bid, fi in new.items():
             O.forces.setPermF(bid, Vector3(float(fi[0]), float(fi[1]), 0.0))
+            if len(fi) > 2:
+                O.forces.setPermT(bid, Vector3(0.0, 0.0, float(fi[2])))
         self.perm = set(new)
 
     def membrane_off(self):
         for bid in self.perm:
             O.forces.setPermF(bid, Vector3(0, 0, 0))
+            if self.owner is not None:
+                O.forces.setPermT(bid, Vector3(0, 0, 0))
         self.perm = set()
 
     # ---------------------------------------------------------- measurements
@@ -599,13 +765,17 @@ class Biaxial:
         cache = a.prep_cache
         if cache and os.path.exists(cache):
             z = np.load(cache)
-            self.add_grains(z["c"], z["r"])
+            self.add_grains(z["c"], z["r"], z["owner"] if "owner" in z.files else None)
             self.add_walls(*[float(v) for v in z["box"]])
             loaded = True
             self.log(f"loaded compacted packing from {cache}")
         else:
-            c, r, W, H, growth = self.make_cloud()
-            self.add_grains(c, r)
+            if a.grains == "clumps":
+                c, r, own, W, H, growth = self.make_clump_cloud()
+                self.add_grains(c, r, own)
+            else:
+                c, r, W, H, growth = self.make_cloud()
+                self.add_grains(c, r)
             self.add_walls(0.0, W, 0.0, H)
             loaded = False
         # time step of the full-size disks (PWaveTimeStep = r_min sqrt(rho/E))
@@ -636,7 +806,8 @@ class Biaxial:
         if cache and not loaded:
             xl, xr, yb, yt = self.extent()
             os.makedirs(os.path.dirname(os.path.abspath(cache)), exist_ok=True)
-            np.savez(cache, c=self.xy(), r=self.radii, box=np.array([xl, xr, yb, yt]))
+            extra = {} if self.owner is None else {"owner": self.owner}
+            np.savez(cache, c=self.xy(), r=self.radii, box=np.array([xl, xr, yb, yt]), **extra)
         xl, xr, yb, yt = self.extent()
         self.log(f"after compaction: area fraction {self.disk_area / ((xr - xl) * (yt - yb)):.4f}, "
                  f"H/W = {(yt - yb) / (xr - xl):.3f}")
@@ -683,6 +854,8 @@ class Biaxial:
         rad = frac * (xr - xl)
         c = np.array([xl + rad, yb + self.a.imperfection_y * (yt - yb)])
         sel = np.flatnonzero(np.hypot(*(xy - c).T) < rad)
+        if self.owner is not None and len(sel):   # whole clumps
+            sel = np.flatnonzero(np.isin(self.owner, np.unique(self.owner[sel])))
         mat = O.materials.append(FrictMat(young=self.a.young, poisson=self.a.poisson, frictionAngle=0.0,
                                           density=self.a.density, label="weak"))
         weak = set()
@@ -775,6 +948,7 @@ class Biaxial:
             "initial_area_fraction": r[0]["area_fraction"],
             "initial_void_ratio": r[0]["void_ratio"],
             "n_disks": len(self.grains),
+            "n_clumps": 0 if self.owner is None else len(self.clump_ids),
             "H0": self.ref["H0"], "W0": self.ref["A0"] / self.ref["H0"], "A0": self.ref["A0"],
             "v_bc": self.ref["v_bc"], "dt": O.dt, "shear_steps": self.nsteps,
             "output_period": self.period, "depth": self.depth, "d50": self.d50,
@@ -867,6 +1041,7 @@ def add_reftri(scene):
                                      persistent_count=a.persistent_count,
                                      persistent_vtu_every=a.persistent_vtu_every,
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None,
+                                     min_contacts=a.min_contacts,  # 0: none excluded (coordination still recorded)
                                      rattler_every=5)]  # quasi-static: contacts change slowly
     scene.log(f"reftri measurement engine added: {a.count} triangles of edge {a.edge_length} d50, rate {a.rate}, "
               f"mode {a.mode}, middle = central {a.middle:.0%} of the width")
