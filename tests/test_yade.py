@@ -48,6 +48,9 @@ def test_biaxial_writes_valid_series(small_biaxial):
     s = json.loads((out / "summary.json").read_text())
     assert s["n_steps"] >= 12 and s["engine_errors"] == 0
     assert (out / "boundary.csv").exists()
+    # the default grains are clumps of 3 disks: one particle (and VTU point) per clump, at its centre
+    assert s["scene"]["n_clumps"] == 400 and s["scene"]["n_disks"] == 1200
+    assert len(np.unique(mesh.point_data["id"])) == 400
 
 
 def test_biaxial_mean_d22_follows_boundary_estimate(small_biaxial):
@@ -207,3 +210,22 @@ reftri.yade.close()
     assert coord[d["clump"]] == 3  # each member touches one sphere of the right column, the lower one the wall
     assert coord[0] == 3  # corner of the lattice: two neighbours and the wall
     assert coord[6 + 1] == 4  # an inner sphere
+
+
+def test_biaxial_disks_small(tmp_path):
+    """The disk packing (--grains disks), the scene's other grain shape: valid series, D22 near the boundary value."""
+    import pyvista as pv
+
+    out = tmp_path / "disks"
+    p = run_yade(ROOT / "yade_scripts" / "biaxial.py", "--grains", "disks", "--n", "300", "--strain", "0.02",
+                 "--outputs", "8", "--count", "600", "--persistent-count", "0", "--out", str(out), timeout=900)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["scene"]["n_disks"] == 300 and s["scene"]["n_clumps"] == 0
+    mesh = pv.read(read_pvd(out / "reftri.pvd")[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TRIANGLE}
+    assert len(np.unique(mesh.point_data["id"])) == 300  # every disk is a particle
+    c = read_csv(out / "stats.csv")
+    sel = c["axial_strain"] > 0.005
+    r = c["middle_D22_area_mean"][sel] / c["D22_bc"][sel]
+    assert abs(np.median(r) - 1) < 0.15, r
