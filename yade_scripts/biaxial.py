@@ -121,7 +121,9 @@ Measured (1200 clumps of 3 disks, aspect 1/2, +-20 deg, with the default imperfe
 one core): one band through the imperfection at about 40-60 deg from horizontal (trace 120-140 deg)
 carrying the shear from about 4-5 % to 15 % in all 5 seeds tried, the platens sliding relative to each
 other by 0.45-0.9 times the shortening (two-block mechanism; disks: < 0.02). Peak sigma1/sigma3 is about
-10-11 at 1.8-3 %, i.e. much stronger and more brittle than disks (3.7). Without the imperfection the
+10-11 at 1.8-3 %, i.e. much stronger and more brittle than disks (3.7). 2400 clumps (3.5-6 min): one
+clean band in 3 of 5 seeds (cleaner and thinner than with 1200), one dominant band with a weaker
+conjugate arm branching off it in one, an X in one (seed 1). Without the imperfection the
 pattern was an X or diffuse (2 of 2 seeds); with random (isotropic) clump orientations an X in 1 seed
 and a single band with a weaker conjugate arm in another.
 
