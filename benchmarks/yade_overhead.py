@@ -5,18 +5,20 @@ output step and 100 output steps, VTU writing included.
 
 The scene runs alternately without the engine (--no-reftri) and with it, --repeat times each, at -j1 (as
 `scripts/run-biaxial` runs it; --threads 2 lets YADE's second thread share a core with the engine's worker
-process), from the same compacted packing (--prep-cache), and the shear phase's wall time of every run is
-printed with the medians and their difference, and the median of the differences within each pair of
-neighbouring runs (slow drifts of the machine cancel in those). Configurations with the engine: "issue" = --count 3000 --vtu-count 0 --persistent-count 0 (the
-issue's figure) and, with --defaults, the scene's defaults (12,000 triangles for the statistics, 3,000 of them
-in each VTU, 20,000 persistent). Also printed: the engine's own time in YADE's thread and the worker processes'
-CPU time, from summary.json.
+process), from the same compacted packing (--prep-cache). Printed for every run: the shear phase's wall time
+and YADE's own CPU time; at the end the medians, their difference, and the differences within each pair of
+neighbouring runs, taken in the order A B, B A, A B, ... so that a slow drift of the machine cancels.
+Configurations with the engine: "issue" = --count 3000 --vtu-count 0 --persistent-count 0 (the issue's figure)
+and, with --defaults, the scene's defaults (12,000 triangles for the statistics, 3,000 of them in each VTU,
+20,000 persistent). Also printed: the engine's own time in YADE's thread and the worker processes' CPU time,
+from summary.json.
 
     .venv/bin/python benchmarks/yade_overhead.py [--repeat 4] [--defaults] [--threads 1]
 
-YADE runs at -j1 are reproducible; at -j2 they are not bit-reproducible (the order of OpenMP reductions varies), so the runs differ slightly
-in their trajectories as well as in their timings; the spread of the repeats says how far to trust the medians.
-Keep the machine otherwise idle.
+YADE runs at -j1 are reproducible (at -j2 the order of OpenMP reductions varies, so the trajectories differ
+slightly too). Even so, on the 2-vCPU VM this was written on the same run took 57-72 s from one run to the
+next, in CPU time as in wall time (the host's load), so a 1 % effect needs many pairs; the spread of the
+pairs says how far to trust the median. Keep the machine otherwise idle.
 """
 from __future__ import annotations
 
@@ -45,7 +47,7 @@ def run_scene(out: Path, extra, threads: int, cache: Path) -> dict:
     s = json.loads((out / "summary.json").read_text())
     scene = s.get("scene", s)
     row = {"shear": scene["wall_time_s"]["shear"], "engine": s.get("engine_seconds"),
-           "worker_cpu": None}
+           "worker_cpu": None, "cpu": (scene.get("cpu_time_s") or {}).get("shear")}
     cpu = [s.get("worker_cpu_seconds")] + [o.get("worker_cpu_seconds") for o in s.get("also", [])]
     if "engine_seconds" in s and all(c is not None for c in cpu):
         row["worker_cpu"] = sum(cpu)
@@ -66,14 +68,17 @@ def main(argv=None) -> int:
         cache = tmp / "packing.npz"
         run_scene(tmp / "warmup", ["--no-reftri", "--strain", "0.001", "--outputs", "2"], args.threads, cache)
         for k in range(args.repeat):
-            for n in names:
+            # A B, then B A, ...: a machine that speeds up or slows down over the runs (this VM's CPU time per
+            # run drifts by up to 20 %) biases the pairs one way in even rounds and the other way in odd ones
+            for n in (names if k % 2 == 0 else names[::-1]):
                 extra = ["--no-reftri"] if n == "none" else CONFIGS[n]
                 r = run_scene(tmp / f"{n}_{k}", extra, args.threads, cache)
                 times[n].append(r["shear"])
                 extras[n].append(r)
                 eng = "" if r["engine"] is None else (f"; engine {r['engine']:.2f} s in YADE's thread, workers "
                                                       f"{r['worker_cpu']:.1f} s CPU")
-                print(f"run {k + 1} {n:>8}: shear {r['shear']:.1f} s{eng}", flush=True)
+                cpu = "" if r["cpu"] is None else f" (YADE process CPU {r['cpu']:.1f} s)"
+                print(f"run {k + 1} {n:>8}: shear {r['shear']:.1f} s{cpu}{eng}", flush=True)
     base = statistics.median(times["none"])
     print(f"\nshear-phase wall time, median of {args.repeat} at -j{args.threads}: without the engine {base:.1f} s "
           f"(runs {', '.join(f'{t:.1f}' for t in times['none'])})")
@@ -82,6 +87,11 @@ def main(argv=None) -> int:
         eng = statistics.median(r["engine"] for r in extras[n])
         cpu = statistics.median(r["worker_cpu"] for r in extras[n])
         pairs = [100 * (t - t0) / t0 for t, t0 in zip(times[n], times["none"])]
+        cpus = [(r["cpu"], r0["cpu"]) for r, r0 in zip(extras[n], extras["none"])]
+        if all(a is not None and b is not None for a, b in cpus):
+            cp = [100 * (a - b) / b for a, b in cpus]
+            print(f"  YADE process CPU time over the shear ({n} against none, pairs): "
+                  f"{', '.join(f'{d:+.1f}' for d in cp)} %, median {statistics.median(cp):+.1f} %")
         print(f"  with the engine ({n}): {m:.1f} s, {100 * (m - base) / base:+.1f} % "
               f"(runs {', '.join(f'{t:.1f}' for t in times[n])}); paired differences "
               f"{', '.join(f'{d:+.1f}' for d in pairs)} %, median {statistics.median(pairs):+.1f} %; "

@@ -215,3 +215,39 @@ def test_direction_share_tells_one_band_from_an_x():
     assert direction_share({"axial_strain": ea}) is None  # a run without the columns
     assert direction_share({"axial_strain": ea * 0.5, "middle_theta_w_share_lo": x_lo,
                             "middle_theta_w_share_hi": 1 - x_lo}) is None  # never reached 10 %
+
+
+def test_area_weights_tiling_is_reused_until_it_folds():
+    """The area means' Delaunay tiling is re-triangulated every tiling_every steps, or at once when the
+    particles change or the carried tiling folds; in between the carried tiling gives the same means."""
+    x, r = packing(1500, 2)
+    ids = np.arange(len(x)) + 1
+    rng = np.random.default_rng(2)
+    L = np.array([[0.0, 0.02], [0.0, -0.01]])
+
+    def frames(fold_at=None):
+        for k in range(12):
+            xk = x + (x @ L.T) * k * 0.1
+            if fold_at is not None and k >= fold_at:
+                xk = xk + rng.normal(0, 0.8, x.shape)  # particles jump past their neighbours: the tiling folds
+            yield reftri.Frame(ids, xk, None, r, time=float(k), step=k)
+
+    rows = {}
+    for every in (1, 10):
+        tr = reftri.Tracker(edge_length=5.0, count=600, rate="increment", seed=3, tiling_every=every)
+        computed = []
+        rows[every] = []
+        for f in frames():
+            res = tr.step(f)
+            if res is not None:
+                computed.append(tr._tiling[2])
+                rows[every].append(res.row["all_D22_area_mean"])
+        if every == 10:
+            assert computed == [0] * 10 + [10]  # re-triangulated at step 10 only
+    np.testing.assert_allclose(rows[10], rows[1], rtol=1e-6)  # an affine flow: the carried tiling is exact
+    tr = reftri.Tracker(edge_length=5.0, count=600, rate="increment", seed=3, tiling_every=10)
+    computed = []
+    for f in frames(fold_at=5):
+        if tr.step(f) is not None:
+            computed.append(tr._tiling[2])
+    assert computed[:3] == [0, 0, 0] and computed[4] == 4  # the jump at frame 5 (step 4) re-triangulated

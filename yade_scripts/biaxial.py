@@ -961,6 +961,7 @@ class Biaxial:
             "axial_strain_definition": "(H0-H)/H0, compression positive",
             "options": vars(self.a),
             "wall_time_s": timings,
+            "cpu_time_s": getattr(self, "cpu_time", None),
             "threads": O.numThreads,
         }
         with open(os.path.join(self.out, "summary.json"), "w") as f:
@@ -1065,8 +1066,12 @@ def main(argv=None):
                           label="outputRunner")] + O.engines
     with_reftri = add_reftri(s)
     s.t_shear = _time.time()
+    c1 = _time.process_time()
     O.run(s.nsteps + 1, True)          # outputs at iter 0, period, ..., nsteps
     t2 = _time.time()
+    # CPU time of YADE's own process over the shear (all its threads, the engine's included; not the
+    # worker's): less sensitive than wall time to what else the host runs (benchmarks/yade_overhead.py)
+    s.cpu_time = {"shear": _time.process_time() - c1}
     summ = s.summary({"prepare": t1 - t0, "shear": t2 - t1, "total": t2 - t0})
     s.log(f"done: peak sigma1/sigma3 = {summ['peak_stress_ratio']:.3f} at axial strain "
           f"{summ['strain_at_peak']:.4f}; min vol_strain {summ['min_vol_strain']:+.4f} at "

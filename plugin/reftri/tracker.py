@@ -84,7 +84,7 @@ class TrackerConfig:
     ci_method: str = "t"
     area_cell: float = 1.0  #: cell side (edge lengths) of the post-stratified area means ({region}_{Q}_area_*); 0: none
     #: re-triangulate the area means' material tiling every this many steps; in between the same triangles,
-    #: carried by the particles, are measured again (at once anew if one inverts or the particles change)
+    #: carried by the particles, are measured again (at once anew if they fold or the particles change)
     tiling_every: int = 10
     adaptive_tolerance: Optional[float] = None  #: resample until the CI half-width of adaptive_quantity is below
     adaptive_quantity: str = "D22"
