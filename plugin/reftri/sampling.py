@@ -310,7 +310,8 @@ def tiling_measure(x: np.ndarray, s: np.ndarray):
     """Centroids and signed areas (volumes) of tiling simplices `s` at positions `x`.
 
     A tiling computed at an earlier step and carried by the particles stays a tiling of the same material
-    as long as no simplex inverts (negative measure); the caller re-triangulates when one does.
+    as long as it does not fold (simplices of negative measure); the signed sum is the area (volume) of the
+    carried outline. The tracker re-triangulates when the folded part exceeds 0.1 %.
     """
     x = np.asarray(x, dtype=float)
     v = [x[s[:, k]] for k in range(s.shape[1])]

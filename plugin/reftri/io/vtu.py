@@ -121,7 +121,7 @@ def _raw_vtu_chunks(points: np.ndarray, cells: np.ndarray, cell_type: int, point
         "</Piece></UnstructuredGrid>\n"
         '<AppendedData encoding="raw">\n_'
     )
-    return [head.encode("ascii"), *blocks, b"\n</AppendedData>\n</VTKFile>\n"]
+    return [head.encode("utf-8"), *blocks, b"\n</AppendedData>\n</VTKFile>\n"]
 
 
 def write_vtu(
