@@ -227,8 +227,11 @@ OPTIONS = [
     ("save_positions", "flag", False, "save positions/step_XXXX.npz at every output step"),
     ("prep_cache", str, "", "npz file: load the compacted packing if it exists, else save it there"),
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
-    ("edge_length", float, 6.0, "reftri: reference triangle edge length / d50 (method.md sec. 5: 4-6 resolve a band; "
-     "6 lowers the per-step scatter of the middle-portion mean by about a quarter against 5)"),
+    ("edge_length", float, -1.0, "reftri: reference triangle edge length / d50 (the disk diameter); <0: 8 for clumps, "
+     "6 for disks, i.e. about 5.5-6 mean particle diameters either way (a 3-disk clump's equal-volume diameter is "
+     "1.44 d50; method.md sec. 5: 4-6 diameters resolve a band). Disks: 6 lowers the per-step scatter of the "
+     "middle-portion mean by about a quarter against 5. Clumps, default run: with 6, 7, 8 d50 the per-step check "
+     "passed at 93, 94, 94 of 94 steps and eq. 14 at 15 %% was +9.6, +4.6, -0.6 %%"),
     ("count", int, 12000, "reftri: reference triangles per output step for the statistics (with 3000 the "
      "middle-portion mean D22 misses 'within 10 %% of -2 v_bc/H or inside the 95 %% CI' at 1-3 of 94 steps, "
      "with 6000 at about one; see README)"),
@@ -278,6 +281,8 @@ def parse_args(argv=None):
         a.n = 1200 if a.grains == "clumps" else 3000
     if a.min_contacts < 0:
         a.min_contacts = 0 if a.grains == "clumps" else 2
+    if a.edge_length <= 0:
+        a.edge_length = 8.0 if a.grains == "clumps" else 6.0
     if a.platen_friction < 0:
         a.platen_friction = a.friction
     if a.bottom_friction < 0:
