@@ -130,12 +130,33 @@ def test_summarize_columns_equals_the_one_column_functions(case):
     grid = CellGrid.over(x, cell, x, rng.random(n) + 0.5)
     cells = grid.index(x)
     plain, area = summarize_columns(V, ci=0.9, cells=cells, cell_weight=grid.weight)
+
+    def stratified(v):
+        """The post-stratified mean and its standard error, cell by cell (a direct loop, as the docstring says)."""
+        ok = np.isfinite(v)
+        v, c = v[ok], cells[ok]
+        groups = [v[c == k] for k in np.unique(c)]
+        w = np.array([grid.weight[k] for k in np.unique(c)])
+        several = [g for g in groups if g.size > 1]
+        pooled = sum(((g - g.mean()) ** 2).sum() for g in several) / sum(g.size - 1 for g in several)
+        var = np.array([g.var(ddof=1) if g.size > 1 else pooled for g in groups])
+        n_c = np.array([g.size for g in groups])
+        mean = sum(wk * g.mean() for wk, g in zip(w, groups)) / w.sum()
+        return mean, np.sqrt(np.sum((w / w.sum()) ** 2 * var / n_c))
+
     for q in range(Q):
         p1 = summarize(V[:, q], ci=0.9)
-        a1 = area_summary(V[:, q], cells, grid.weight, ci=0.9)
-        for got, want in ((plain[q], p1), (area[q], a1)):
-            assert got.n == want.n and got.n_invalid == want.n_invalid and got.method == want.method
-            np.testing.assert_allclose([got.mean, got.std, got.sem, got.ci_low, got.ci_high],
-                                       [want.mean, want.std, want.sem, want.ci_low, want.ci_high], rtol=1e-10)
+        assert plain[q].n == p1.n and plain[q].n_invalid == p1.n_invalid and plain[q].method == "t"
+        np.testing.assert_allclose([plain[q].mean, plain[q].std, plain[q].sem, plain[q].ci_low, plain[q].ci_high],
+                                   [p1.mean, p1.std, p1.sem, p1.ci_low, p1.ci_high], rtol=1e-10)
+        a = area[q]
+        assert a.n == p1.n and a.n_invalid == p1.n_invalid and a.method == "area"
+        mean, sem = stratified(V[:, q])
+        np.testing.assert_allclose([a.mean, a.sem, a.std], [mean, sem, p1.std], rtol=1e-10)
+        h = a.ci_high - a.mean
+        assert np.isclose(a.mean - a.ci_low, h) and h > 0
+        one = area_summary(V[:, q], cells, grid.weight, ci=0.9)  # the one-column case
+        np.testing.assert_allclose([one.mean, one.sem, one.ci_low, one.ci_high], [a.mean, a.sem, a.ci_low, a.ci_high],
+                                   rtol=1e-12)
     plain_only, none = summarize_columns(V[:, :2])
     assert none is None and plain_only[1].mean == summarize(V[:, 1]).mean

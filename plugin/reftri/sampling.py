@@ -296,14 +296,9 @@ def material_tiling_simplices(x: np.ndarray, radii: np.ndarray, inside: Optional
         for j in range(i + 1, d + 1):
             longest = np.maximum(longest, np.linalg.norm(x[s[:, i]] - x[s[:, j]], axis=1))
     s = s[longest <= max_edge]
-    flip = _signed_measure(x, s) < 0
+    flip = tiling_measure(x, s)[1] < 0
     s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
     return s
-
-
-def _signed_measure(x: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Signed area (2D) or volume (3D) of simplices `s` of points `x`."""
-    return tiling_measure(x, s)[1]
 
 
 def tiling_measure(x: np.ndarray, s: np.ndarray):

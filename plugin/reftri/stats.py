@@ -175,47 +175,17 @@ def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np
     NaN values are left out before the simplices are counted.
     """
     v = np.asarray(values, dtype=float).ravel()
-    cells = np.asarray(cells).ravel()
-    if cells.shape != v.shape:
-        raise ValueError(f"cells has {cells.size} entries for {v.size} values")
-    finite = np.isfinite(v)
-    good, cg = v[finite], cells[finite].astype(np.int64)
-    n, n_bad = int(good.size), int(v.size - good.size)
-    if n and cg.min() < 0:
-        raise ValueError("cell numbers must be non-negative (CellGrid.index)")
-    size = max(int(cg.max()) + 1 if n else 0, 0 if cell_weight is None else len(cell_weight))
-    counts = np.bincount(cg, minlength=size)  # O(n), no sort: cell numbers are small integers
-    occupied = counts > 0
-    W = (np.ones(size) if cell_weight is None else np.asarray(cell_weight, dtype=float))[occupied]
-    counts = counts[occupied]
-    sw = float(W.sum()) if n else 0.0
-    if n == 0 or not sw > 0:
-        return Summary(n, n_bad, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area")
-    cell_mean = np.bincount(cg, weights=good, minlength=size)[occupied] / counts
-    mean = float(np.dot(W, cell_mean) / sw)
-    if n == 1:
-        return Summary(1, n_bad, mean, np.nan, np.nan, np.nan, np.nan, ci, "area")
-    std = float(good.std(ddof=1))
-    full_mean = np.zeros(size)
-    full_mean[occupied] = cell_mean
-    ss = np.bincount(cg, weights=(good - full_mean[cg]) ** 2, minlength=size)[occupied]
-    several = counts > 1
-    pooled = float(ss[several].sum() / (counts[several] - 1).sum()) if several.any() else std * std
-    var_c = np.full(counts.size, pooled)
-    var_c[several] = ss[several] / (counts[several] - 1)
-    sem = float(np.sqrt(np.sum((W / sw) ** 2 * var_c / counts)))
-    h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem
-    return Summary(n, n_bad, mean, std, sem, mean - h, mean + h, ci, "area")
+    return summarize_columns(v[:, None], ci=ci, cells=cells, cell_weight=cell_weight)[1][0]
 
 
 def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[np.ndarray] = None,
                       cell_weight: Optional[np.ndarray] = None) -> Tuple[list, Optional[list]]:
     """`summarize` (method 't') and, with `cells`, `area_summary` of every column of `values` (n, Q) at once.
 
-    The same numbers as the one-column functions, computed with one pass of array operations over all
-    columns (the tracker summarizes 6 quantities in each region at every step). Columns whose NaNs are
-    not in the same rows as the others' (rows of invalid simplices are NaN in every quantity) go through
-    the one-column functions. Returns (plain summaries, area summaries or None).
+    One pass of array operations over all columns (the tracker summarizes 6 quantities in each region at
+    every step); `area_summary` is its one-column case. Columns whose NaNs are not in the same rows as the
+    others' (rows of invalid simplices are NaN in every quantity) are summarized one by one. Returns
+    (plain summaries, area summaries or None).
     """
     V = np.asarray(values, dtype=float)
     if V.ndim != 2:

@@ -29,13 +29,8 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from .io.vtu import read_pvd
-from .sampling import material_tiling
+from .sampling import material_tiling, tiling_measure
 from .stats import CellGrid
-
-
-def _signed_areas(x: np.ndarray, s: np.ndarray) -> np.ndarray:
-    a, b = x[s[:, 1]] - x[s[:, 0]], x[s[:, 2]] - x[s[:, 0]]
-    return 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
 
 
 def _read(path: Path):
@@ -133,7 +128,7 @@ def eq14_material_region(series: Path, *, fx: float = 0.7, fy: float = 0.8, firs
     cen0 = x0[s0[i0]].mean(axis=1)
     sel = np.all(np.abs(cen0 - mid) <= half, axis=1)
     dI = (c1["int_tr_L"][i1] - c0["int_tr_L"][i0])[sel]  # int tr(L) dt between the two frames
-    A1 = np.abs(_signed_areas(x1, s1[i1][sel]))
+    A1 = np.abs(tiling_measure(x1, s1[i1][sel])[1])
     ok = np.isfinite(dI) & (A1 > 0)
     dI, A1 = dI[ok], A1[ok]
     if dI.size < 2:
@@ -170,7 +165,7 @@ def eq14_material_region(series: Path, *, fx: float = 0.7, fy: float = 0.8, firs
         boots[b] = combined(A1[pick], A0[pick], inv[pick])
     a = (1.0 - ci) / 2.0
     lo_ci, hi_ci = (float(q) for q in np.quantile(boots, [a, 1.0 - a]))
-    geometric = combined(A1, np.abs(_signed_areas(x0, s_first)))  # the same combination of vertex areas
+    geometric = combined(A1, np.abs(tiling_measure(x0, s_first)[1]))  # the same combination of vertex areas
     return {
         "series": str(pvd), "time_first": t0, "time_last": t1, "region_fraction": [fx, fy],
         "particles_in_region": int(inside0.sum()), "simplices_in_region": int(dI.size),
