@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 import reftri
-from reftri import kinematics as K
+from reftri.core import kinematics as K
 
 
 def best_of(fn, repeat):

@@ -1,11 +1,11 @@
-"""The band locator (reftri.band): known synthetic bands, parallel bands, no band, 3D, and a demo run."""
+"""The band locator (reftri.analysis.band): known synthetic bands, parallel bands, no band, 3D, and a demo run."""
 import warnings
 
 import numpy as np
 import pytest
 
 import reftri
-from reftri.band import band_polygon, locate_band
+from reftri.analysis.band import band_polygon, locate_band
 
 
 def lattice(n, dims, seed):
@@ -150,7 +150,7 @@ def test_band_polygon_covers_the_middle_of_the_band():
 
 
 def test_band_in_a_demo_run_matches_truth_and_histogram_mean(tmp_path):
-    from reftri.inspect import make_demo_run, read_snapshot
+    from reftri.analysis.inspect_run import make_demo_run, read_snapshot
     from reftri.io.vtu import read_csv, read_pvd
 
     run = make_demo_run(tmp_path / "run", n_particles=2000, n_steps=6, count=1200, seed=2)

@@ -5,10 +5,10 @@ import csv
 
 import numpy as np
 
-from reftri import cases
-from reftri.bench import pareto, score, verdict
+from reftri.analysis import cases
+from reftri.analysis.bench import pareto, score, verdict
 from reftri.cli import main
-from reftri.methods import get_estimator
+from reftri.analysis.methods import get_estimator
 
 
 def test_bench_quick_writes_everything(tmp_path):

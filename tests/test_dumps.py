@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reftri.frame import Frame
+from reftri.core.frame import Frame
 from reftri.io.dumps import (
     Box,
     DumpError,

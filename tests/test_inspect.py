@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import reftri
-from reftri.inspect import RunData, inspect_run, make_demo_run, read_snapshot
+from reftri.analysis.inspect_run import RunData, inspect_run, make_demo_run, read_snapshot
 from reftri.io.vtu import read_csv, read_pvd
 
 
@@ -39,7 +39,7 @@ def inspected(demo):
 
 
 def test_import_does_not_load_plotting_libraries():
-    code = ("import sys, reftri.inspect, reftri.band, reftri.cli; reftri.cli.build_parser(); "
+    code = ("import sys, reftri.analysis.inspect_run, reftri.analysis.band, reftri.cli; reftri.cli.build_parser(); "
             "bad = [m for m in ('matplotlib', 'pyvista', 'vtk', 'vtkmodules', 'paraview') if m in sys.modules]; "
             "print(bad); sys.exit(1 if bad else 0)")
     cp = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
@@ -274,7 +274,7 @@ def test_resample_mode_and_3d_run(tmp_path):
 
 def test_pyvista_three_lines_from_the_docstring(demo, tmp_path):
     """The README lines: load the series with pyvista and plot gdot_max (offscreen here)."""
-    import reftri.inspect as ri
+    import reftri.analysis.inspect_run as ri
 
     ok, why = ri.pyvista_available()
     if not ok:

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import reftri
-from reftri import kinematics as K
+from reftri.core import kinematics as K
 from conftest import packing
 
 

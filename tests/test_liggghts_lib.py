@@ -1,4 +1,4 @@
-"""Tests of reftri.liggghts_lib against the real LIGGGHTS library.
+"""Tests of reftri.sim.liggghts_lib against the real LIGGGHTS library.
 
 Every library session runs in a fresh process (LIGGGHTS calls MPI_Init, allows
 one instance per process and exits the process on an input error): through
@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from reftri.liggghts_lib import (
+from reftri.sim.liggghts_lib import (
     Liggghts,
     LiggghtsError,
     LiggghtsProcess,
@@ -222,7 +222,7 @@ def test_in_process_class_in_fresh_subprocess(tiny, tmp_path):
     script = textwrap.dedent(f"""
         import json, sys
         import numpy as np
-        from reftri.liggghts_lib import Liggghts, LiggghtsError
+        from reftri.sim.liggghts_lib import Liggghts, LiggghtsError
         with Liggghts(screen={str(tmp_path / 's.txt')!r}, log={str(tmp_path / 'l.txt')!r}) as lmp:
             lmp.file({str(tiny)!r})
             lmp.run(20)
@@ -251,7 +251,7 @@ def test_in_process_class_in_fresh_subprocess(tiny, tmp_path):
 def test_in_process_error_exits_with_status_1(tiny, tmp_path):
     """The documented hazard: an input error ends the calling process."""
     script = textwrap.dedent(f"""
-        from reftri.liggghts_lib import Liggghts
+        from reftri.sim.liggghts_lib import Liggghts
         lmp = Liggghts(screen={str(tmp_path / 's.txt')!r}, log={str(tmp_path / 'l.txt')!r})
         lmp.command("this_is_not_a_command")
         print("still alive")
@@ -259,7 +259,7 @@ def test_in_process_error_exits_with_status_1(tiny, tmp_path):
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                        timeout=120, cwd=tmp_path)
     assert r.returncode == 1 and "still alive" not in r.stdout
-    assert "Unknown command" in (tmp_path / "s.txt").read_text()
+    assert "Unknown command" in (tmp_path / "s.txt").read_text(errors="replace")
 
 
 @needs_lib

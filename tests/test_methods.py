@@ -1,4 +1,4 @@
-"""The strain estimators of `reftri.methods` and the cases of `reftri.cases`: exactness, flags, no NaN in means."""
+"""The strain estimators of `reftri.analysis.methods` and the cases of `reftri.analysis.cases`: exactness, flags, no NaN in means."""
 from __future__ import annotations
 
 import math
@@ -7,9 +7,10 @@ import os
 import numpy as np
 import pytest
 
-from reftri import Frame, cases, shear_flow
-from reftri.methods import ESTIMATORS, Estimator, MethodUnavailable, estimate, get_estimator, grid_points
-from reftri.methods._common import inverted_map, motion_data
+from reftri import Frame, shear_flow
+from reftri.analysis import cases
+from reftri.analysis.methods import ESTIMATORS, Estimator, MethodUnavailable, estimate, get_estimator, grid_points
+from reftri.analysis.methods._common import inverted_map, motion_data
 
 #: every in-process estimator configuration that is exact for linear fields
 LINEAR = [

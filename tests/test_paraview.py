@@ -1,4 +1,4 @@
-"""The ParaView script shipped with the package (plugin/reftri/paraview_state.py), run headless by pvpython.
+"""The ParaView script shipped with the package (plugin/reftri/viz/paraview_state.py), run headless by pvpython.
 
 Skipped only when pvpython is absent, or when this ParaView build cannot render
 without a display and no xvfb-run is available (the reason is given).
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import reftri
-from reftri.inspect import make_demo_run, paraview_command, paraview_script, run_paraview
+from reftri.analysis.inspect_run import make_demo_run, paraview_command, paraview_script, run_paraview
 
 PVPYTHON = shutil.which("pvpython")
 pytestmark = [pytest.mark.paraview,
@@ -26,7 +26,7 @@ def run_dir(tmp_path_factory):
 
 def test_script_is_shipped_with_the_package():
     p = paraview_script()
-    assert p.exists() and p.parent == Path(reftri.__file__).resolve().parent
+    assert p.exists() and p.parent == Path(reftri.__file__).resolve().parent / "viz"
     text = p.read_text()
     assert "--screenshot" in text and "--dump-arrays" in text
     # importing the package never imports ParaView: the script is only run by pvpython

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 import reftri
-from reftri.stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
+from reftri.core.stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
 
 
 def test_summary_counts_invalid_and_ci_covers():
@@ -68,7 +68,7 @@ def test_adaptive_sampling_stops_at_tolerance():
 
 def test_area_summary_undoes_uneven_sampling_density():
     """Simplices 4x denser in the left half, value 1 there and 0 on the right: the area average is 1/2."""
-    from reftri.stats import CellGrid, area_summary
+    from reftri.core.stats import CellGrid, area_summary
 
     rng = np.random.default_rng(3)
     material = rng.uniform(0, 1, (20000, 2))  # particles: uniform, the region's area
@@ -87,7 +87,7 @@ def test_area_summary_undoes_uneven_sampling_density():
 
 def test_area_summary_weights_cells_by_their_material():
     """Material in the triangle y > x of the unit square: cells cut by the diagonal count by their particles."""
-    from reftri.stats import CellGrid, area_summary
+    from reftri.core.stats import CellGrid, area_summary
 
     rng = np.random.default_rng(4)
     p = rng.uniform(0, 1, (60000, 2))
@@ -111,7 +111,7 @@ def test_area_summary_weights_cells_by_their_material():
 @pytest.mark.parametrize("case", ["clean", "invalid rows", "odd column", "singletons", "one cell"])
 def test_summarize_columns_equals_the_one_column_functions(case):
     """The tracker's all-quantities-at-once statistics give the numbers of summarize and area_summary."""
-    from reftri.stats import CellGrid, area_summary, summarize_columns
+    from reftri.core.stats import CellGrid, area_summary, summarize_columns
 
     rng = np.random.default_rng(7)
     n, Q = 900, 5

@@ -143,7 +143,7 @@ def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
     assert abs(area - 1) < 0.035 and abs(area - 1) < abs(plain - 1)
     assert row["all_D22_area_ci_lo"] < exact < row["all_D22_area_ci_hi"]
 
-    from reftri.validation import boundary_validation, format_table
+    from reftri.analysis.validation import boundary_validation, format_table
 
     val = boundary_validation(tmp_path / "stats.csv", region="all")
     assert val["estimator"] == "area" and val["steps"] == 3 and val["each_step_ok"] and val["median_ok"]
@@ -184,7 +184,7 @@ def test_vtu_count_writes_a_random_subset_and_keeps_all_for_statistics(tmp_path)
 
 def test_area_means_survive_a_flat_3d_frame(tmp_path):
     """Centres of a 3D frame all in one plane cannot be tetrahedralized: cells then weigh by particle count."""
-    from reftri.sampling import material_tiling
+    from reftri.core.sampling import material_tiling
 
     x, r = packing(400, 2, seed=1)
     x3 = np.c_[x, np.zeros(len(x))]
@@ -200,7 +200,7 @@ def test_area_means_survive_a_flat_3d_frame(tmp_path):
 
 def test_direction_share_tells_one_band_from_an_x():
     """validate's band indicator (fig. 10): about 0.5 for two conjugate bands, near 0.8 for one band family."""
-    from reftri.validation import direction_share
+    from reftri.analysis.validation import direction_share
 
     rng = np.random.default_rng(5)
     ea = np.linspace(0.0, 0.15, 76)

@@ -1,10 +1,10 @@
-"""Eq. 14 on a material region (reftri.volumetric): synthetic motions with a known area change."""
+"""Eq. 14 on a material region (reftri.analysis.volumetric): synthetic motions with a known area change."""
 import numpy as np
 import pytest
 from scipy.special import erf
 
 import reftri
-from reftri.volumetric import eq14_material_region, format_eq14
+from reftri.analysis.volumetric import eq14_material_region, format_eq14
 from conftest import packing
 
 

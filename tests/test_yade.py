@@ -152,7 +152,7 @@ print("ITER", O.iter, "STEPS", s["n_steps"], "ERRORS", s["engine_errors"])
 
 def test_validate_reads_the_run(small_biaxial, tmp_path):
     """`reftri validate` on the YADE run: the boundary table, and eq. 14 on a material box from persistent/."""
-    from reftri.validation import boundary_validation, format_table
+    from reftri.analysis.validation import boundary_validation, format_table
 
     out, _ = small_biaxial
     v = boundary_validation(out / "stats.csv")

@@ -11,8 +11,8 @@ Public interface: `velocity_gradient`, `velocity_gradient_from_positions`,
 """
 __version__ = "0.1.0"
 
-from .frame import Frame, FrameError
-from .kinematics import (
+from .core.frame import Frame, FrameError
+from .core.kinematics import (
     FLAG_DEGENERATE,
     FLAG_FLIPPED,
     FLAG_MISSING,
@@ -31,10 +31,10 @@ from .kinematics import (
     velocity_gradient,
     velocity_gradient_from_positions,
 )
-from .regions import Box, ParticlePolygon, Polygon
-from .sampling import delaunay_simplices, rattler_mask, sample_simplices
-from .stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
-from .tracker import Tracker, TrackerConfig
+from .core.regions import Box, ParticlePolygon, Polygon
+from .core.sampling import delaunay_simplices, rattler_mask, sample_simplices
+from .core.stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
+from .core.tracker import Tracker, TrackerConfig
 
 __all__ = [
     "__version__", "Frame", "FrameError", "FLAG_OK", "FLAG_FLIPPED", "FLAG_DEGENERATE", "FLAG_MISSING",

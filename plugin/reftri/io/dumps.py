@@ -88,7 +88,7 @@ from typing import Callable, Dict, Iterable, Iterator, List, Optional, Tuple, Un
 
 import numpy as np
 
-from ..frame import Frame, FrameError
+from reftri.core.frame import Frame, FrameError
 
 __all__ = [
     "Box",

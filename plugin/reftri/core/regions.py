@@ -11,7 +11,7 @@ from typing import Callable, Optional, Sequence, Union
 
 import numpy as np
 
-from .frame import Frame
+from reftri.core.frame import Frame
 
 
 @dataclass(frozen=True)

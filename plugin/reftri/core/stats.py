@@ -13,7 +13,7 @@ from typing import Callable, Dict, Optional, Tuple
 import numpy as np
 from scipy.special import stdtrit
 
-from .sampling import SeedLike
+from reftri.core.sampling import SeedLike
 
 
 @lru_cache(maxsize=4096)

@@ -44,7 +44,7 @@ from typing import Any, Dict, Optional, Type
 
 import numpy as np
 
-from ..frame import Frame
+from reftri.core.frame import Frame
 from ._common import Estimate, Estimator, MethodUnavailable, MotionData, motion_data
 from .cg import CoarseGraining
 from .lsq import LeastSquares

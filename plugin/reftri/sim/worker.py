@@ -24,10 +24,10 @@ import time
 import traceback
 from typing import Any, BinaryIO, Dict, Mapping, Optional
 
-from .frame import Frame
-from .tracker import Tracker, TrackerConfig
+from reftri.core.frame import Frame
+from reftri.core.tracker import Tracker, TrackerConfig
 
-# The worker is a plain `python -m reftri.worker` subprocess talking length-prefixed pickles over its
+# The worker is a plain `python -m reftri.sim.worker` subprocess talking length-prefixed pickles over its
 # stdin/stdout, not multiprocessing: multiprocessing's spawn re-imports the parent's __main__ file in the
 # child, which inside YADE is /usr/bin/yade itself.
 
@@ -117,7 +117,7 @@ class TrackerWorker:
         pkg_parent = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         env["PYTHONPATH"] = pkg_parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         self._proc = subprocess.Popen(
-            [sys.executable, "-m", "reftri.worker", str(int(nice))], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            [sys.executable, "-m", "reftri.sim.worker", str(int(nice))], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             env=env,
         )
         self._replies: "queue.Queue" = queue.Queue()

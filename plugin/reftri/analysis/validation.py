@@ -25,8 +25,8 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from .io.vtu import read_csv
-from .volumetric import eq14_material_region, format_eq14
+from reftri.io.vtu import read_csv
+from reftri.analysis.volumetric import eq14_material_region, format_eq14
 
 
 def find_stats(run_dir: Path) -> Path:

@@ -40,8 +40,8 @@ from typing import Any, Dict, Optional
 import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
-from ..kinematics import FLAG_DEGENERATE, gradient_and_quality
-from ..sampling import sample_simplices
+from reftri.core.kinematics import FLAG_DEGENERATE, gradient_and_quality
+from reftri.core.sampling import sample_simplices
 from ._common import Estimator, MotionData, accumulate, rattlers_to_exclude, simplex_volume
 
 

@@ -38,7 +38,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.spatial import cKDTree
 
-from .frame import Frame
+from reftri.core.frame import Frame
 
 #: default velocity gradient: pure shear (principal axes at 20 deg) plus a spin W12 = 0.3
 L0_2D = np.array([[0.6, 0.8], [0.2, -0.6]])
@@ -475,7 +475,7 @@ def dem_npz_from_liggghts(dump_dir: str, step0: int, step1: int, out: str) -> st
     (``liggghts_inputs/biaxial.in``), with D22_bc = -2 v_bc / H at the midpoint from ``boundary.txt``."""
     import os
 
-    from .io.dumps import read_dump
+    from reftri.io.dumps import read_dump
 
     bpath = os.path.join(dump_dir, "boundary.txt")
     dt_sim = None

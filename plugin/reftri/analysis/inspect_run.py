@@ -20,7 +20,7 @@ writes PNG figures, ``index.html``, ``inspect.json`` and ``band.csv`` to
 - the band: ``band_evolution.png`` (orientation, thickness, number of parallel bands against
   axial strain) and ``band_profiles.png`` (the gdot_max profiles across it); see `reftri.band`.
 
-Python: ``reftri.inspect.inspect_run(run_dir)`` does the same and returns an
+Python: ``reftri.analysis.inspect_run.inspect_run(run_dir)`` does the same and returns an
 `InspectResult` whose ``data`` holds the arrays every figure plotted.
 ``make_demo_run(out)`` writes a small synthetic biaxial-like run (a band at 55 deg
 nucleating from parallel bands) to try it on. `run_paraview` runs the ParaView
@@ -53,7 +53,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import __version__
+from reftri import __version__
 
 __all__ = [
     "make_demo_run", "RunData", "Snapshot", "InspectResult", "inspect_run", "choose_states",
@@ -144,7 +144,7 @@ def make_demo_run(
     D22_bc and area_fraction are synthetic but shaped like a dense specimen's
     (peak then softening; contraction then dilation).
     """
-    from . import Box, Frame, Tracker
+    from reftri import Box, Frame, Tracker
 
     out = Path(out)
     rng = np.random.default_rng(seed)
@@ -291,7 +291,7 @@ class Snapshot:
 
     def frame(self):
         """The particles as a `reftri.Frame` (for masks and recomputation)."""
-        from .frame import Frame
+        from reftri.core.frame import Frame
 
         v = self.velocity
         if v is not None and not np.all(np.isfinite(v)):
@@ -390,7 +390,7 @@ def _numbers(text: str) -> List[float]:
 
 def parse_region(text: str):
     """A region from its repr in summary.json (Box, Polygon, ParticlePolygon); None if not reconstructable."""
-    from .regions import Box, ParticlePolygon, Polygon
+    from reftri.core.regions import Box, ParticlePolygon, Polygon
 
     text = str(text).strip()
     m = re.match(r"Box\(lo=(.*), hi=(.*)\)$", text, re.S)
@@ -479,7 +479,7 @@ class RunData:
             self.stats = self.stats or None
 
     def _read_series(self, pvd: Optional[Path]) -> None:
-        from .io.vtu import read_pvd
+        from reftri.io.vtu import read_pvd
 
         name = None
         if self.summary and isinstance(self.summary.get("config"), dict):
@@ -689,7 +689,7 @@ def _parse_ints(text: Optional[str]) -> Optional[List[int]]:
 
 def _mask_from_band(snap: Snapshot, band) -> List[int]:
     """Particle ids at the corners of a mask over the middle of a located 2D band (paper fig. 11)."""
-    from .band import band_polygon
+    from reftri.analysis.band import band_polygon
 
     corners = band_polygon(band, snap.x)
     ok = ~snap.excluded
@@ -732,8 +732,8 @@ def inspect_run(
     lengths in mean diameters; count: simplices per size. n_boot: bootstrap resamples
     of the band locator. only: subset of FIGURES.
     """
-    from . import inspect_figures as F
-    from .band import locate_band
+    from reftri.analysis import figures as F
+    from reftri.analysis.band import locate_band
 
     t_start = _time.time()
     run = RunData(run_dir, region=region)
@@ -968,7 +968,7 @@ def inspect_run(
 
 
 def _write_json(path: Path, obj) -> None:
-    from .io.vtu import write_json
+    from reftri.io.vtu import write_json
 
     write_json(path, obj)
 
@@ -1125,8 +1125,8 @@ def pyvista_available() -> Tuple[bool, str]:
 
 
 def paraview_script() -> Path:
-    """Path of the pvpython script shipped with the package (plugin/reftri/paraview_state.py)."""
-    return Path(__file__).resolve().parent / "paraview_state.py"
+    """Path of the pvpython script shipped with the package (plugin/reftri/viz/paraview_state.py)."""
+    return Path(__file__).resolve().parent.parent / "viz" / "paraview_state.py"
 
 
 def paraview_command(*script_args: str, pvpython: Optional[str] = None) -> List[str]:
@@ -1197,7 +1197,7 @@ def run(args: argparse.Namespace) -> int:
         edges = _parse_floats(args.edge_diameters) or [2.0, 4.0, 8.0, 16.0]
         region = None
         if args.region:
-            from .regions import Box
+            from reftri.core.regions import Box
 
             v = _parse_floats(args.region)
             if v is None or len(v) not in (4, 6):

@@ -28,9 +28,9 @@ from typing import Any, Dict, Optional
 import numpy as np
 from scipy.spatial import Delaunay
 
-from .io.vtu import read_pvd
-from .sampling import material_tiling, tiling_measure
-from .stats import CellGrid
+from reftri.io.vtu import read_pvd
+from reftri.core.sampling import material_tiling, tiling_measure
+from reftri.core.stats import CellGrid
 
 
 def _read(path: Path):
@@ -57,7 +57,7 @@ def _increment_dt(pvd: Path, time: float) -> float:
     With rate='increment' a frame's points are the midpoints of an increment and its integrals run to
     the increment's END (eq. 16), so positions are moved on by dt/2 along the increment to match.
     """
-    from .io.vtu import read_csv
+    from reftri.io.vtu import read_csv
 
     csv = pvd.parent / "stats.csv"
     if not csv.exists():

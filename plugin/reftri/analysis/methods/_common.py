@@ -22,8 +22,8 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
-from ..frame import Frame
-from ..sampling import rattler_mask
+from reftri.core.frame import Frame
+from reftri.core.sampling import rattler_mask
 
 
 class MethodUnavailable(RuntimeError):

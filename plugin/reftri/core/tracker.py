@@ -24,9 +24,9 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import __version__
-from .frame import Frame
-from .kinematics import (
+from reftri import __version__
+from reftri.core.frame import Frame
+from reftri.core.kinematics import (
     DEGENERATE_QUALITY,
     FLAG_DEGENERATE,
     FLAG_MISSING,
@@ -34,9 +34,9 @@ from .kinematics import (
     simplex_fields,
     simplex_quality,
 )
-from .regions import RegionLike, resolve_region
-from .sampling import eligible_particles, material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
-from .stats import CellGrid, area_summary, conjugate_direction_means, summarize, summarize_columns
+from reftri.core.regions import RegionLike, resolve_region
+from reftri.core.sampling import eligible_particles, material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
+from reftri.core.stats import CellGrid, area_summary, conjugate_direction_means, summarize, summarize_columns
 
 log = logging.getLogger("reftri")
 
@@ -168,7 +168,7 @@ class Tracker:
         self.writer = None
         self.table = None
         if config.out is not None:
-            from .io.vtu import CsvTable, SeriesWriter
+            from reftri.io.vtu import CsvTable, SeriesWriter
 
             self.out = Path(config.out)
             self.writer = SeriesWriter(self.out, config.name, compression=config.compression)
@@ -305,7 +305,7 @@ class Tracker:
         c = self.config
         if c.adaptive_tolerance is None or c.mode == "persistent":
             return self._sample(points, ref, int(c.count), None)
-        from .stats import adaptive_sample
+        from reftri.core.stats import adaptive_sample
 
         def evaluate(s: np.ndarray) -> np.ndarray:
             return quantity(simplex_fields(points, vel, s, degenerate_quality=c.degenerate_quality),
@@ -425,7 +425,7 @@ class Tracker:
         return tiling_measure(points, s)
 
     def _write_vtu(self, r: StepResult, ref: Frame, radii: np.ndarray, vel: np.ndarray) -> Path:
-        from .io.vtu import pad3
+        from reftri.io.vtu import pad3
 
         f = r.fields
         point_data = {"id": r.point_ids, "radius": radii, "velocity": vel}
@@ -457,7 +457,7 @@ class Tracker:
     # ------------------------------------------------------------------ conclude
     def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
         """Write summary.json (config, counts, last statistics row plus `summary`) and return it."""
-        from .io.vtu import write_json
+        from reftri.io.vtu import write_json
 
         if self._unwritten is not None:  # vtu_every skipped the last step: the series ends there
             r = self._unwritten[0]

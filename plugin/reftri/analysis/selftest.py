@@ -6,8 +6,8 @@ from typing import Callable, List, Tuple
 
 import numpy as np
 
-from . import kinematics as K
-from .sampling import sample_simplices
+from reftri.core import kinematics as K
+from reftri.core.sampling import sample_simplices
 
 
 def _well_shaped(rng: np.random.Generator, d: int, n: int = 400, m: int = 300):

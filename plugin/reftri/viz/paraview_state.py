@@ -7,8 +7,8 @@ under `xvfb-run -a` automatically when there is no display)::
     pvpython paraview_state.py RUN_DIR --dump-arrays arrays.json        # no rendering needed
     pvpython paraview_state.py RUN_DIR --state reftri.pvsm              # then: paraview --state=reftri.pvsm
 
-From Python: ``reftri.inspect.paraview_script()`` is this file's path and
-``reftri.inspect.run_paraview(run_dir, screenshot=...)`` runs it (with xvfb-run when needed).
+From Python: ``reftri.analysis.inspect_run.paraview_script()`` is this file's path and
+``reftri.analysis.inspect_run.run_paraview(run_dir, screenshot=...)`` runs it (with xvfb-run when needed).
 In the ParaView GUI's Python shell: ``exec(open(PATH).read()); load_run("RUN_DIR")``.
 
 What it sets up (the last step by default, `--step N` for another):

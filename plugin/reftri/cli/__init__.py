@@ -9,17 +9,17 @@ import importlib
 import sys
 from typing import List, Optional
 
-from . import __version__
+from reftri import __version__
 
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS = {
-    "selftest": ("reftri.selftest", "check the kernel on analytic cases and print pass/fail"),
-    "liggghts": ("reftri.liggghts", "run a LIGGGHTS input in-process with the reference-simplex hook"),
-    "dumps": ("reftri.dumps_cli", "process LIGGGHTS dump files after the run"),
-    "watch": ("reftri.dumps_cli", "process LIGGGHTS dump files while the run writes them"),
-    "bench": ("reftri.bench", "compare strain estimators: accuracy against time, stability"),
-    "inspect": ("reftri.inspect", "make the paper's figures from a run folder"),
-    "validate": ("reftri.validation", "check a biaxial run against its boundary conditions (eqs. 14, 17)"),
+    "selftest": ("reftri.analysis.selftest", "check the kernel on analytic cases and print pass/fail"),
+    "liggghts": ("reftri.sim.liggghts", "run a LIGGGHTS input in-process with the reference-simplex hook"),
+    "dumps": ("reftri.cli.dumps", "process LIGGGHTS dump files after the run"),
+    "watch": ("reftri.cli.dumps", "process LIGGGHTS dump files while the run writes them"),
+    "bench": ("reftri.analysis.bench", "compare strain estimators: accuracy against time, stability"),
+    "inspect": ("reftri.analysis.inspect_run", "make the paper's figures from a run folder"),
+    "validate": ("reftri.analysis.validation", "check a biaxial run against its boundary conditions (eqs. 14, 17)"),
 }
 
 

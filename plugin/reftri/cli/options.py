@@ -9,9 +9,9 @@ from typing import Dict, List, Optional
 
 import numpy as np
 
-from .frame import Frame
-from .regions import Box
-from .tracker import TrackerConfig
+from reftri.core.frame import Frame
+from reftri.core.regions import Box
+from reftri.core.tracker import TrackerConfig
 
 
 def add_tracker_options(p: argparse.ArgumentParser) -> None:

@@ -2,7 +2,7 @@
 
 Every function writes its PNG(s) and returns a dict of the arrays it plotted
 (under "_paths" the files), so tests and users can check the numbers against
-stats.csv. Functions raise `reftri.inspect.Missing` when the run lacks what they need.
+stats.csv. Functions raise `reftri.analysis.inspect_run.Missing` when the run lacks what they need.
 Units: SI as the simulators write them (positions m, time s, rates 1/s).
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .inspect import Entry, Missing, RunData, Snapshot
+from reftri.analysis.inspect_run import Entry, Missing, RunData, Snapshot
 
 _STATE_MARKS = "①②③④⑤⑥⑦⑧⑨⑩⑪⑫⑬⑭⑮⑯⑰⑱⑲⑳"
 
@@ -166,7 +166,7 @@ def _draw_mask(ax, snap: Snapshot, mask_ids):
         return None
     from matplotlib.patches import Polygon as MplPolygon
 
-    from .regions import ParticlePolygon
+    from reftri.core.regions import ParticlePolygon
 
     try:
         poly = ParticlePolygon(mask_ids).resolve(snap.frame())
@@ -360,7 +360,7 @@ def fig9_pyvista(snap: Snapshot, label: str, path: Path, *, edge_length: float =
 
     pv.OFF_SCREEN = True
     ok, cen, tdir, g, g_ref, length, e_used = _segments(snap, edge_length)
-    from .io.vtu import pad3
+    from reftri.io.vtu import pad3
 
     pts = pad3(snap.x)
     c3 = pad3(cen)
@@ -396,7 +396,7 @@ def fig9_pyvista(snap: Snapshot, label: str, path: Path, *, edge_length: float =
                                  "position_x": 0.86, "position_y": 0.2, "height": 0.6, "width": 0.06,
                                  "fmt": "%.3g"})
     if mask_ids:
-        from .regions import ParticlePolygon
+        from reftri.core.regions import ParticlePolygon
 
         try:
             poly = ParticlePolygon(mask_ids).resolve(snap.frame())
@@ -437,7 +437,7 @@ def fig9_pyvista(snap: Snapshot, label: str, path: Path, *, edge_length: float =
 def fig10_directions(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[str], path: Path, *,
                      bins: int = 36, dpi: int = 110) -> Dict[str, Any]:
     """Histograms of theta_max, unweighted and weighted by gdot_max, weighted means marked (paper fig. 10)."""
-    from .stats import conjugate_direction_means, direction_histogram
+    from reftri.core.stats import conjugate_direction_means, direction_histogram
 
     reg, rname = _region(run)
     nrows, ncols = _grid(len(snaps))
@@ -491,8 +491,8 @@ def fig10_directions(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[s
 # ----------------------------------------------------------------------------- fig. 11
 def mask_statistics(snap: Snapshot, mask_ids: Sequence[int]) -> Dict[str, float]:
     """gdot_max statistics inside the particle-attached mask polygon at one step."""
-    from .regions import ParticlePolygon
-    from .stats import summarize
+    from reftri.core.regions import ParticlePolygon
+    from reftri.core.stats import summarize
 
     try:
         poly = ParticlePolygon(list(mask_ids)).resolve(snap.frame())
@@ -557,9 +557,9 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
     Recomputed from the particle positions and velocities stored in the VTU points:
     random simplices of each edge length (rattlers excluded), Delaunay of all centres.
     """
-    from .kinematics import simplex_fields
-    from .sampling import delaunay_simplices, sample_simplices
-    from .stats import summarize
+    from reftri.core.kinematics import simplex_fields
+    from reftri.core.sampling import delaunay_simplices, sample_simplices
+    from reftri.core.stats import summarize
 
     ci, cj = _component(component)
     reg, rname = _region(run)
@@ -665,8 +665,8 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
 def fig14_symbols(run: RunData, snap: Snapshot, label: str, path: Path, *, component: str = "D22",
                   dpi: int = 110) -> Dict[str, Any]:
     """D22 symbol maps: circles positive, squares negative, area proportional to |D22| (paper fig. 14)."""
-    from .kinematics import simplex_fields
-    from .sampling import delaunay_simplices
+    from reftri.core.kinematics import simplex_fields
+    from reftri.core.sampling import delaunay_simplices
 
     ci, cj = _component(component)
     if "D" not in snap.cell_data:

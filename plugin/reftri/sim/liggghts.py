@@ -33,7 +33,7 @@ from typing import Dict, Optional
 
 import numpy as np
 
-from .cli_options import add_tracker_options, tracker_config
+from reftri.cli.options import add_tracker_options, tracker_config
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -71,11 +71,11 @@ def _vars(args) -> Dict[str, str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from .boundary import BoundaryTable
-    from .frame import Frame
-    from .liggghts_lib import LiggghtsError, LiggghtsProcess, library_available, read_input_variables
-    from .tracker import TrackerConfig
-    from .worker import TrackerWorker
+    from reftri.io.boundary import BoundaryTable
+    from reftri.core.frame import Frame
+    from reftri.sim.liggghts_lib import LiggghtsError, LiggghtsProcess, library_available, read_input_variables
+    from reftri.core.tracker import TrackerConfig
+    from reftri.sim.worker import TrackerWorker
 
     inp = Path(args.input).resolve()
     if not inp.is_file():

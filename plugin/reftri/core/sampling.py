@@ -13,7 +13,7 @@ from typing import Optional, Union
 import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
-from .kinematics import simplex_quality
+from reftri.core.kinematics import simplex_quality
 
 SeedLike = Union[None, int, np.random.Generator]
 

@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Iterable, Optional
 
-from .cli_options import add_tracker_options, tracker_config
+from reftri.cli.options import add_tracker_options, tracker_config
 
 COORDINATION_COLUMNS = ("coordination", "c_contacts", "c_contact", "c_cn", "c_coord")
 
@@ -60,8 +60,8 @@ def _with_coordination(frame, column: Optional[str]):
 
 
 def process(frames: Iterable, args: argparse.Namespace) -> int:
-    from .boundary import BoundaryTable
-    from .tracker import Tracker
+    from reftri.io.boundary import BoundaryTable
+    from reftri.core.tracker import Tracker
 
     table = BoundaryTable.read(Path(args.boundary)) if args.boundary else None
     tracker = None
@@ -103,7 +103,7 @@ def process(frames: Iterable, args: argparse.Namespace) -> int:
 
 def _timestep(args):
     if args.timestep is None and args.boundary:
-        from .boundary import BoundaryTable
+        from reftri.io.boundary import BoundaryTable
 
         table = BoundaryTable.read(Path(args.boundary))
         if "dt" in table.meta:
@@ -117,7 +117,7 @@ def _timestep(args):
 def run_dumps(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from .io.dumps import dump_files, iter_dump_frames
+    from reftri.io.dumps import dump_files, iter_dump_frames
 
     try:
         n_files = len(dump_files(args.pattern, name_pattern=args.name_pattern))
@@ -130,7 +130,7 @@ def run_dumps(args: argparse.Namespace) -> int:
 
 
 def run_watch(args: argparse.Namespace) -> int:
-    from .io.dumps import watch_dumps
+    from reftri.io.dumps import watch_dumps
 
     return process(watch_dumps(args.directory, timestep=_timestep(args), dim=args.dim,
                                name_pattern=args.name_pattern, idle_timeout=args.idle_timeout,

@@ -42,8 +42,8 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from . import cases as C
-from .methods import Estimate, MethodUnavailable, get_estimator
+from reftri.analysis import cases as C
+from reftri.analysis.methods import Estimate, MethodUnavailable, get_estimator
 
 
 # ----------------------------------------------------------------------------- what is run

@@ -12,7 +12,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from .frame import nonfinite_rows
+from reftri.core.frame import nonfinite_rows
 
 #: Flag bits per simplex (OVITO habit: invalid items are flagged, never given a made-up value).
 FLAG_OK = 0
