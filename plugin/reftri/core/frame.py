@@ -162,3 +162,74 @@ class Frame:
             source=self.source,
             extra=dict(self.extra),
         )
+
+
+# ---------------------------------------------------------------------------------------------- shared rules
+def is_planar(x: np.ndarray, v: Optional[np.ndarray] = None) -> bool:
+    """Whether 3D particle data is one flat layer: every z equal and (when known) every vz zero.
+
+    The one rule for deciding that a run is quasi-2D (spheres in one layer at constant z, as the shipped
+    LIGGGHTS biaxial and YADE scenes with ``blockedDOFs`` z are); `choose_dim` applies it.
+    """
+    x = np.asarray(x)
+    if x.ndim != 2 or x.shape[1] < 3 or x.shape[0] == 0:
+        return x.ndim == 2 and x.shape[1] == 2
+    z = x[:, 2]
+    if not bool(z.min() == z.max()):
+        return False
+    return v is None or np.asarray(v).shape[1] < 3 or not np.asarray(v)[:, 2].any()
+
+
+def choose_dim(frame: "Frame", requested: Optional[int] = None, *, planar: Optional[bool] = None) -> "Frame":
+    """The frame in the dimension of the analysis: `requested` (2 or 3), or 2 when the frame is planar.
+
+    `planar` overrides the test on the data (the YADE adapter knows it from ``blockedDOFs``). A 3D request
+    on a 2D frame is an error; every adapter decides the dimension through this function.
+    """
+    if requested not in (None, 2, 3):
+        raise ValueError(f"dim must be 2, 3 or None (automatic), got {requested!r}")
+    if requested == 3 and frame.dim == 2:
+        raise FrameError(f"dim=3 asked for, but {frame.source or 'the frame'} has 2D positions")
+    if frame.dim == 2:
+        return frame
+    if requested == 2:
+        return frame.as_2d()
+    if requested is None and (planar if planar is not None else is_planar(frame.x, frame.v)):
+        return frame.as_2d()
+    return frame
+
+
+@dataclass
+class Increment:
+    """Two frames as one increment (method.md sec. 2, eq. 7): the central difference of positions.
+
+    `ref` holds the particles present in both frames (in the later frame's order, its ids, radii and extras);
+    `points` are the midpoint positions, `velocities` the increments over `dt`, `time` the midpoint time.
+    """
+
+    ref: "Frame"
+    points: np.ndarray
+    velocities: np.ndarray
+    dt: float
+    time: float
+    x0: np.ndarray
+    x1: np.ndarray
+
+
+def central_difference(prev: "Frame", frame: "Frame") -> Increment:
+    """The increment from `prev` to `frame` (eq. 7): x_mid = (x0 + x1)/2, v = (x1 - x0)/dt, t_mid.
+
+    The one implementation of the central difference: the Tracker's rate='increment' and the strain
+    estimators of `reftri.analysis.methods` both use it. Raises ValueError unless time advances.
+    """
+    dt = float(frame.time - prev.time)
+    if not dt > 0:
+        raise ValueError(f"frames must advance in time: {prev.time} then {frame.time}"
+                         f"{' in ' + frame.source if frame.source else ''}")
+    j = prev.index_of(frame.ids)
+    both = j >= 0
+    ref = frame if bool(both.all()) else frame.subset(both)
+    x0 = prev.x[j[both]]
+    x1 = ref.x
+    return Increment(ref=ref, points=0.5 * (x0 + x1), velocities=(x1 - x0) / dt, dt=dt,
+                     time=0.5 * (prev.time + frame.time), x0=x0, x1=x1)

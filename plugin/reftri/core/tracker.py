@@ -25,7 +25,7 @@ from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from reftri import __version__
-from reftri.core.frame import Frame
+from reftri.core.frame import Frame, central_difference
 from reftri.core.kinematics import (
     DEGENERATE_QUALITY,
     FLAG_DEGENERATE,
@@ -230,20 +230,9 @@ class Tracker:
             self.previous = frame
             if prev is None:
                 return None
-            dt = frame.time - prev.time
-            if not dt > 0:
-                raise ValueError(f"frames must advance in time: {prev.time} then {frame.time}"
-                                 f"{' in ' + frame.source if frame.source else ''}")
-            # particles present in both frames, in the order of this frame
-            j = prev.index_of(frame.ids)
-            both = j >= 0
-            ref = frame.subset(both)
-            x0 = prev.x[j[both]]
-            x1 = ref.x
-            points = 0.5 * (x0 + x1)
-            vel = (x1 - x0) / dt
+            inc = central_difference(prev, frame)  # particles present in both frames, in this frame's order
+            ref, points, vel, dt, t = inc.ref, inc.points, inc.velocities, inc.dt, inc.time
             point_ids, radii = ref.ids, ref.radii
-            t = 0.5 * (prev.time + frame.time)
 
         d = self.dim
         n_replaced = 0
