@@ -1,0 +1,242 @@
+"""The run folder's schema: every name a run folder holds, built and parsed here and nowhere else.
+
+A run folder (what the YADE engine, `reftri liggghts`, `reftri dumps` and `reftri watch` write) holds
+
+- ``reftri.pvd`` and ``reftri_<step>.vtu``: the simplices of each output step (`CELL_ARRAYS`, `POINT_ARRAYS`);
+- ``stats.csv``: one row per output step. Columns: the step columns (`STEP_COLUMNS`), the statistics
+  ``<region>_<quantity>_<stat>`` (plain mean over the simplices, method.md sec. 4) and
+  ``<region>_<quantity>_area_<stat>`` (post-stratified area mean), the counts ``<region>_n``, the
+  gdot_max-weighted direction means ``<region>_theta_w_<key>`` (paper fig. 10), and boundary scalars;
+- ``summary.json`` (`SUMMARY_KEYS`), with the regions stored as data (`region_to_json`);
+- ``persistent/``: the same for simplices attached to the same particles, with their integrals.
+
+Readers (validate, volumetric, inspect) go through `parse_stat_column`, `boundary_column` and
+`region_from_json`; writers through `stat_column` and `region_to_json`.
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+import numpy as np
+
+from reftri.core.regions import Box, ParticlePolygon, Polygon
+
+# ----------------------------------------------------------------------------------------------- files
+PVD_NAME = "reftri.pvd"
+STATS_NAME = "stats.csv"
+SUMMARY_NAME = "summary.json"
+PERSISTENT_DIR = "persistent"
+ERROR_LOG_NAME = "error.log"
+
+
+def vtu_name(base: str, step: int) -> str:
+    """File name of one output step's VTU (``reftri_000001200.vtu``)."""
+    return f"{base}_{int(step):09d}.vtu"
+
+
+# ------------------------------------------------------------------------------------------ stats.csv
+#: columns every statistics row starts with (dt only in rate='increment')
+STEP_COLUMNS = ("step", "time", "dt", "n_simplices", "n_invalid", "n_flipped", "n_replaced", "edge_length")
+#: statistics of the plain mean over the simplices (method.md sec. 4)
+PLAIN_STATS = ("mean", "std", "sem", "ci_lo", "ci_hi")
+#: statistics of the post-stratified area mean (cells weighted by their area of material)
+AREA_STATS = ("mean", "sem", "ci_lo", "ci_hi")
+#: keys of the gdot_max-weighted direction means of the two conjugate families (paper fig. 10)
+DIRECTION_KEYS = ("mean_lo", "sem_lo", "share_lo", "mean_hi", "sem_hi", "share_hi")
+ESTIMATORS = ("plain", "area")
+#: quantities with a fixed name; tensor components are L11..L33, D11..D33, W11..W33
+NAMED_QUANTITIES = ("tr_L", "gdot_max", "int_tr_L", "gamma_max")
+_TENSOR = re.compile(r"^[LDW][1-3][1-3]$")
+
+
+def is_quantity(name: str) -> bool:
+    """Whether `name` is a quantity the statistics know (L11..W33, tr_L, gdot_max, int_tr_L, gamma_max)."""
+    return name in NAMED_QUANTITIES or bool(_TENSOR.match(name))
+
+
+def stat_column(region: str, quantity: str, stat: str, estimator: str = "plain") -> str:
+    """The stats.csv column of one statistic: ``all_D22_mean``, ``middle_D22_area_ci_lo``."""
+    if estimator == "plain":
+        if stat not in PLAIN_STATS:
+            raise ValueError(f"plain statistic must be one of {PLAIN_STATS}, got {stat!r}")
+        return f"{region}_{quantity}_{stat}"
+    if estimator == "area":
+        if stat not in AREA_STATS:
+            raise ValueError(f"area statistic must be one of {AREA_STATS}, got {stat!r}")
+        return f"{region}_{quantity}_area_{stat}"
+    raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
+
+
+def count_column(region: str) -> str:
+    """The column counting the simplices of a region at a step (``middle_n``)."""
+    return f"{region}_n"
+
+
+def direction_column(region: str, key: str) -> str:
+    """A column of the gdot_max-weighted direction means (``all_theta_w_share_hi``)."""
+    if key not in DIRECTION_KEYS:
+        raise ValueError(f"direction key must be one of {DIRECTION_KEYS}, got {key!r}")
+    return f"{region}_theta_w_{key}"
+
+
+@dataclass(frozen=True)
+class StatColumn:
+    """A parsed statistics column."""
+
+    region: str
+    quantity: str
+    estimator: str  #: 'plain' or 'area'
+    stat: str  #: one of PLAIN_STATS / AREA_STATS
+
+    @property
+    def name(self) -> str:
+        return stat_column(self.region, self.quantity, self.stat, self.estimator)
+
+
+_STAT_RE = re.compile(
+    r"^(?P<region>.+?)_(?P<quantity>[LDW][1-3][1-3]|tr_L|gdot_max|int_tr_L|gamma_max)_"
+    r"(?:(?P<area>area)_)?(?P<stat>mean|std|sem|ci_lo|ci_hi)$"
+)
+
+
+def parse_stat_column(name: str) -> Optional[StatColumn]:
+    """The parts of a statistics column, or None if `name` is not one (a step or boundary column)."""
+    m = _STAT_RE.match(name)
+    if m is None:
+        return None
+    est = "area" if m.group("area") else "plain"
+    if est == "area" and m.group("stat") == "std":
+        return None
+    return StatColumn(m.group("region"), m.group("quantity"), est, m.group("stat"))
+
+
+def stats_regions(columns: Iterable[str]) -> List[str]:
+    """The regions with statistics in a table's columns, 'all' first."""
+    names = {p.region for p in map(parse_stat_column, columns) if p is not None}
+    return sorted(names, key=lambda s: (s != "all", s))
+
+
+def stats_quantities(columns: Iterable[str], region: str = "all") -> List[str]:
+    """The quantities with a plain mean for `region`."""
+    out = []
+    for c in columns:
+        p = parse_stat_column(c)
+        if p is not None and p.region == region and p.estimator == "plain" and p.stat == "mean":
+            out.append(p.quantity)
+    return out
+
+
+# --------------------------------------------------------------------------------------- boundary columns
+#: the common name of a boundary quantity -> (name in a scene's table, factor to the common name's sign).
+#: volumetric_strain is compaction positive (geomechanics); YADE's biaxial scene writes vol_strain = A/A0 - 1,
+#: dilation positive, hence the factor -1. The first name present wins.
+BOUNDARY_ALIASES: Dict[str, Tuple[Tuple[str, float], ...]] = {
+    "axial_strain": (("axial_strain", 1.0), ("eps_a", 1.0)),
+    "volumetric_strain": (("volumetric_strain", 1.0), ("eps_v", 1.0), ("vol_strain", -1.0)),
+    "stress_ratio": (("stress_ratio", 1.0), ("sigma_ratio", 1.0), ("ratio", 1.0)),
+}
+
+
+def boundary_column(columns: Mapping[str, Any], name: str) -> Tuple[Optional[np.ndarray], Optional[str]]:
+    """A boundary quantity under its common name: (values in the common sign, the column used), or (None, None).
+
+    Columns that are all NaN count as absent.
+    """
+    for alias, factor in BOUNDARY_ALIASES.get(name, ((name, 1.0),)):
+        if alias in columns:
+            v = np.asarray(columns[alias], dtype=float)
+            if v.size and np.isfinite(v).any():
+                return (v * factor if factor != 1.0 else v), alias
+    return None, None
+
+
+def with_common_boundary_names(row: Mapping[str, Any]) -> Dict[str, Any]:
+    """A row (or table of columns) with the common boundary names added where only an alias is present."""
+    out = dict(row)
+    for name in BOUNDARY_ALIASES:
+        if name in out:
+            continue
+        for alias, factor in BOUNDARY_ALIASES[name]:
+            if alias in out:
+                v = out[alias]
+                out[name] = v * factor if factor != 1.0 else v
+                break
+    return out
+
+
+# ----------------------------------------------------------------------------------------------- regions
+def region_to_json(region: Any) -> Any:
+    """A region as JSON data: {"type": "Box", "lo": [...], "hi": [...]} and likewise; None stays None."""
+    if region is None:
+        return None
+    if isinstance(region, Box):
+        return {"type": "Box", "lo": [float(v) for v in region.lo], "hi": [float(v) for v in region.hi]}
+    if isinstance(region, Polygon):
+        return {"type": "Polygon", "vertices": np.asarray(region.vertices, dtype=float).tolist()}
+    if isinstance(region, ParticlePolygon):
+        return {"type": "ParticlePolygon", "ids": [int(i) for i in region.ids]}
+    return {"type": "unknown", "repr": repr(region)}
+
+
+def region_from_json(data: Any):
+    """The region stored by `region_to_json`; None for None or a region that cannot be rebuilt."""
+    if data is None or not isinstance(data, Mapping):
+        return None
+    kind = data.get("type")
+    if kind == "Box":
+        return Box(tuple(data["lo"]), tuple(data["hi"]))
+    if kind == "Polygon":
+        return Polygon(np.asarray(data["vertices"], dtype=float))
+    if kind == "ParticlePolygon":
+        return ParticlePolygon(tuple(int(i) for i in data["ids"]))
+    return None
+
+
+# ------------------------------------------------------------------------------------------ VTU arrays
+#: cell arrays of every step's VTU (2D runs add theta, theta_deg; persistent runs add the integrals)
+CELL_ARRAYS = ("L", "D", "W", "tr_L", "gdot_max", "quality", "flag", "simplex_id", "plane_normal",
+               "shear_direction")
+CELL_ARRAYS_2D = ("theta", "theta_deg")
+CELL_ARRAYS_PERSISTENT = ("int_tr_L", "int_D", "gamma_max", "born")
+#: point arrays (coordination where the source knows contact counts)
+POINT_ARRAYS = ("id", "radius", "velocity", "excluded")
+POINT_ARRAY_COORDINATION = "coordination"
+
+# --------------------------------------------------------------------------------------- summary.json
+#: keys every summary.json holds (adapters add their own: engine_seconds, hook_seconds, ...)
+SUMMARY_KEYS = ("reftri_version", "config", "edge_length", "n_steps", "n_replaced_total", "last_row")
+
+
+def summary_regions(summary: Mapping[str, Any]) -> Dict[str, Any]:
+    """The regions of a run from its summary.json (stored as data; older runs stored repr strings)."""
+    regs = (summary.get("config") or {}).get("regions") or {}
+    out = {}
+    for name, data in regs.items():
+        r = region_from_json(data) if isinstance(data, Mapping) else _region_from_repr(str(data))
+        if r is not None:
+            out[name] = r
+    return out
+
+
+_NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?inf|nan"
+
+
+def _region_from_repr(text: str):
+    """Regions of run folders written before regions were stored as data (their repr)."""
+    def numbers(s: str) -> Sequence[float]:
+        s = re.sub(r"\b[A-Za-z_][\w.]*(?=\()", "", s)
+        return [float(v) for v in re.findall(_NUM, s)]
+
+    text = text.strip()
+    m = re.match(r"Box\(lo=(.*), hi=(.*)\)$", text, re.S)
+    if m:
+        return Box(tuple(numbers(m.group(1))), tuple(numbers(m.group(2))))
+    m = re.match(r"ParticlePolygon\(ids=(.*)\)$", text, re.S)
+    if m:
+        return ParticlePolygon(tuple(int(v) for v in numbers(m.group(1))))
+    m = re.match(r"Polygon\(vertices=(.*)\)$", text, re.S)
+    if m:
+        return Polygon(np.array(numbers(m.group(1)), dtype=float).reshape(-1, 2))
+    return None

@@ -1,0 +1,74 @@
+"""Ctrl-C and SIGTERM (a batch scheduler's time limit) end a command cleanly.
+
+Inside `stop_on_signals()`, SIGINT and SIGTERM raise `Interrupted` in the main thread at the next Python
+instruction, once; a second signal while the command is shutting down is ignored, so that summary.json is
+still written. The command catches `Interrupted`, closes its Tracker (the files written so far stay valid,
+summary.json records ``"interrupted": "SIGTERM"``), prints one line and exits with `Interrupted.exit_status`
+(128 + the signal number: 130 for SIGINT, 143 for SIGTERM, as a shell reports it).
+
+The worker process ignores both signals (`ignore_in_worker`): it finishes the file it is writing and stops when
+its parent tells it to, or when its input ends.
+"""
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from typing import Iterator
+
+
+class Interrupted(Exception):
+    """A command was stopped by a signal."""
+
+    def __init__(self, signum: int):
+        self.signum = int(signum)
+        super().__init__(f"stopped by {self.name}")
+
+    @property
+    def name(self) -> str:
+        try:
+            return signal.Signals(self.signum).name
+        except ValueError:
+            return f"signal {self.signum}"
+
+    @property
+    def exit_status(self) -> int:
+        return 128 + self.signum
+
+
+@contextlib.contextmanager
+def stop_on_signals(*signums: int) -> Iterator[None]:
+    """SIGINT and SIGTERM (or `signums`) raise `Interrupted` inside the block; the old handlers come back after.
+
+    Outside the main thread (where Python cannot install handlers) the block runs unchanged.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signums = signums or (signal.SIGINT, signal.SIGTERM)
+    fired = []
+
+    def handler(signum, _frame):
+        if fired:  # already shutting down: let it finish writing
+            return
+        fired.append(signum)
+        raise Interrupted(signum)
+
+    old = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def ignore_after_first(*signums: int) -> None:
+    """Ignore further SIGINT/SIGTERM while an interrupted command writes its summary."""
+    for s in signums or (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
+
+
+def ignore_in_worker() -> None:
+    """In the worker process: SIGINT and SIGTERM are the parent's to handle; the parent closes the worker."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
