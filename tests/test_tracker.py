@@ -5,6 +5,8 @@ import numpy as np
 import pytest
 
 import reftri
+from reftri.io.schema import stats_row
+from reftri.io.sinks import run_folder_tracker
 from reftri.io.vtu import read_csv, read_pvd
 from conftest import packing
 
@@ -27,7 +29,7 @@ def deforming_frames(L0, steps, dt=1.0, n=3000, d=2, seed=0, drop=None):
 @pytest.mark.parametrize("rate", ["velocity", "increment"])
 def test_persistent_integrals_match_exact_volume_change(rate, tmp_path):
     L0 = np.array([[0.004, 0.003], [0.001, -0.01]])
-    tr = reftri.Tracker(edge_length=4.0, count=500, rate=rate, mode="persistent", seed=1, out=tmp_path)
+    tr = run_folder_tracker(edge_length=4.0, count=500, rate=rate, mode="persistent", seed=1, out=tmp_path)
     for f in deforming_frames(L0, 21, dt=1.0):
         res = tr.step(f)
     tr.close()
@@ -56,7 +58,7 @@ def test_persistent_replaces_lost_simplices_keeping_others(tmp_path):
     f3 = frames[3]
     keep = f3.ids != lost_id
     r = tr.step(f3.subset(keep))
-    assert r.row["n_replaced"] >= 1 and len(r.simplex_ids) == 400
+    assert stats_row(r)["n_replaced"] >= 1 and len(r.simplex_ids) == 400
     assert lost_id not in r.simplex_ids
     after = dict(zip(r.simplex_index.tolist(), r.integrals["gamma_max"].tolist()))
     survivors = set(before) & set(after)
@@ -70,14 +72,14 @@ def test_persistent_replaces_lost_simplices_keeping_others(tmp_path):
 def test_resample_velocity_statistics_and_regions(tmp_path):
     L0 = np.array([[0.01, 0.0], [0.0, -0.02]])
     box = reftri.Box([10, 10], [40, 40])
-    tr = reftri.Tracker(edge_length=4.0, count=1000, out=tmp_path, regions={"middle": box}, seed=3)
+    tr = run_folder_tracker(edge_length=4.0, count=1000, out=tmp_path, regions={"middle": box}, seed=3)
     frames = list(deforming_frames(L0, 3))
     for f in frames:
         r = tr.step(f, scalars={"D22_bc": -0.02, "H": 55.0})
     summ = tr.close({"note": "test"})
-    assert abs(r.row["all_D22_mean"] + 0.02) < 1e-12 and r.row["all_D22_std"] < 1e-12
-    assert r.row["middle_n"] < r.row["all_n"] and r.row["middle_n"] > 50
-    assert r.row["D22_bc"] == -0.02
+    assert abs(stats_row(r)["all_D22_mean"] + 0.02) < 1e-12 and stats_row(r)["all_D22_std"] < 1e-12
+    assert stats_row(r)["middle_n"] < stats_row(r)["all_n"] and stats_row(r)["middle_n"] > 50
+    assert stats_row(r)["D22_bc"] == -0.02
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["n_steps"] == 3 and s["note"] == "test"
     entries = read_pvd(tmp_path / "reftri.pvd")
@@ -112,7 +114,7 @@ def test_adaptive_tracker_uses_fewer_simplices_on_uniform_field():
     L0 = np.array([[0.01, 0.0], [0.0, -0.02]])
     tr = reftri.Tracker(edge_length=4.0, count=3000, adaptive_tolerance=1e-6, adaptive_batch=200, seed=4)
     r = tr.step(next(deforming_frames(L0, 1)))
-    assert r.row["n_simplices"] == 200  # exact field: CI collapses after one batch
+    assert stats_row(r)["n_simplices"] == 200  # exact field: CI collapses after one batch
 
 
 def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
@@ -132,10 +134,10 @@ def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
     G = 0.5 * (1 + erf((y - 27.0) / 4.0))
     v = np.stack([np.zeros_like(y), -c * G], axis=1)
     exact = -c * (G.max() - G.min()) / H
-    tr = reftri.Tracker(edge_length=5.0, count=3000, seed=3, out=tmp_path, rate="velocity")
+    tr = run_folder_tracker(edge_length=5.0, count=3000, seed=3, out=tmp_path, rate="velocity")
     for k in range(3):
-        row = tr.step(reftri.Frame(np.arange(len(x)), x, v, r, time=float(k), step=k),
-                      scalars={"axial_strain": 0.02 * (k + 1), "D22_bc": exact}).row
+        row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r, time=float(k), step=k),
+                                scalars={"axial_strain": 0.02 * (k + 1), "D22_bc": exact}))
     tr.close()
     plain, area = row["all_D22_mean"] / exact, row["all_D22_area_mean"] / exact
     # over seeds 0-5: plain 1.051 +- 0.013, area 0.990 +- 0.008 (this seed: 1.036, 0.978)
@@ -154,7 +156,7 @@ def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
 
 def test_vtu_every_still_ends_the_series_with_the_last_step(tmp_path):
     L0 = np.array([[0.0, 0.01], [0.0, 0.0]])
-    tr = reftri.Tracker(edge_length=4.0, count=200, mode="persistent", seed=2, out=tmp_path, vtu_every=3)
+    tr = run_folder_tracker(edge_length=4.0, count=200, mode="persistent", seed=2, out=tmp_path, vtu_every=3)
     frames = list(deforming_frames(L0, 5, n=800))
     for f in frames:
         tr.step(f)
@@ -168,7 +170,7 @@ def test_vtu_count_writes_a_random_subset_and_keeps_all_for_statistics(tmp_path)
     import meshio
 
     L0 = np.array([[0.0, 0.01], [0.0, 0.0]])
-    tr = reftri.Tracker(edge_length=4.0, count=600, seed=2, out=tmp_path, vtu_count=150)
+    tr = run_folder_tracker(edge_length=4.0, count=600, seed=2, out=tmp_path, vtu_count=150)
     for f in deforming_frames(L0, 2, n=2000):
         res = tr.step(f)
     tr.close()
@@ -190,10 +192,10 @@ def test_area_means_survive_a_flat_3d_frame(tmp_path):
     x3 = np.c_[x, np.zeros(len(x))]
     assert material_tiling(x3, r) is None
     assert material_tiling(x3[:3], r[:3]) is None
-    tr = reftri.Tracker(edge_length=4.0, count=50, seed=1, out=tmp_path)
+    tr = run_folder_tracker(edge_length=4.0, count=50, seed=1, out=tmp_path)
     v = np.zeros_like(x3)
     with pytest.warns(RuntimeWarning):  # flat: no tetrahedron passes the quality test
-        row = tr.step(reftri.Frame(np.arange(len(x)), x3, v, r, time=0.0, step=0)).row
+        row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x3, v, r, time=0.0, step=0)))
     tr.close()
     assert "all_D22_area_mean" in row
 
@@ -241,7 +243,7 @@ def test_area_weights_tiling_is_reused_until_it_folds():
             res = tr.step(f)
             if res is not None:
                 computed.append(tr._tiling[2])
-                rows[every].append(res.row["all_D22_area_mean"])
+                rows[every].append(stats_row(res)["all_D22_area_mean"])
         if every == 10:
             assert computed == [0] * 10 + [10]  # re-triangulated at step 10 only
     np.testing.assert_allclose(rows[10], rows[1], rtol=1e-6)  # an affine flow: the carried tiling is exact

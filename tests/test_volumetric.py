@@ -4,6 +4,8 @@ import pytest
 from scipy.special import erf
 
 import reftri
+from reftri.io.schema import stats_row
+from reftri.io.sinks import run_folder_tracker
 from reftri.analysis.volumetric import eq14_material_region, format_eq14
 from conftest import packing
 
@@ -22,7 +24,7 @@ def dilating_band_frames(n=3025, steps=11, a=8.0, width=6.0, seed=0):
 
 
 def test_area_weighted_int_tr_L_matches_the_material_region(tmp_path):
-    tr = reftri.Tracker(edge_length=5.0, count=1500, rate="increment", mode="persistent", seed=4, out=tmp_path)
+    tr = run_folder_tracker(edge_length=5.0, count=1500, rate="increment", mode="persistent", seed=4, out=tmp_path)
     for f in dilating_band_frames():
         tr.step(f)
     tr.close()
@@ -45,7 +47,7 @@ def test_area_weighted_int_tr_L_matches_the_material_region(tmp_path):
 
 
 def test_eq14_region_refuses_a_resampled_series(tmp_path):
-    tr = reftri.Tracker(edge_length=5.0, count=300, rate="increment", mode="resample", seed=1, out=tmp_path)
+    tr = run_folder_tracker(edge_length=5.0, count=300, rate="increment", mode="resample", seed=1, out=tmp_path)
     for f in dilating_band_frames(steps=3):
         tr.step(f)
     tr.close()

@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 import reftri
+from reftri.io.schema import stats_row
+from reftri.io.sinks import run_folder_tracker
 from reftri.io.vtu import read_pvd
 from conftest import PVPYTHON, packing
 
@@ -19,7 +21,7 @@ def make_run(tmp_path, d=2, steps=3):
     rng = np.random.default_rng(0)
     L0 = rng.normal(size=(d, d)) * 0.01
     ids = np.arange(len(x)) + 1
-    tr = reftri.Tracker(edge_length=4.0, count=300, mode="persistent", out=tmp_path, seed=1)
+    tr = run_folder_tracker(edge_length=4.0, count=300, mode="persistent", out=tmp_path, seed=1)
     for k in range(steps):
         xk = x + (x @ L0.T) * k
         v = x @ L0.T + rng.normal(0, 1e-3, x.shape)
@@ -97,7 +99,10 @@ def test_interrupted_write_leaves_valid_files(tmp_path, monkeypatch):
 
     import reftri.io.vtu as vtu
 
-    make_run(tmp_path, 2, steps=2)
+    x, r = packing(1500, 2)
+    tr = run_folder_tracker(edge_length=4.0, count=100, out=tmp_path, seed=2)
+    for k in range(2):  # two complete steps
+        tr.step(reftri.Frame(np.arange(len(x)) + 1, x, np.zeros_like(x), r, time=float(k), step=k))
     real = vtu._raw_vtu_chunks
 
     def broken(*a, **k):
@@ -107,9 +112,6 @@ def test_interrupted_write_leaves_valid_files(tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(vtu, "_raw_vtu_chunks", broken)
-    x, r = packing(1500, 2)
-    tr = reftri.Tracker(edge_length=4.0, count=100, out=tmp_path, seed=2)
-    tr.writer.entries = [(t, p.name) for t, p in read_pvd(tmp_path / "reftri.pvd")]
     with pytest.raises(KeyboardInterrupt):
         tr.step(reftri.Frame(np.arange(len(x)) + 1, x, np.zeros_like(x), r, time=9.0, step=99))
     monkeypatch.setattr(vtu, "_raw_vtu_chunks", real)

@@ -144,7 +144,8 @@ def make_demo_run(
     D22_bc and area_fraction are synthetic but shaped like a dense specimen's
     (peak then softening; contraction then dilation).
     """
-    from reftri import Box, Frame, Tracker
+    from reftri import Box, Frame
+    from reftri.io.sinks import run_folder_tracker
 
     out = Path(out)
     rng = np.random.default_rng(seed)
@@ -165,8 +166,8 @@ def make_demo_run(
     p = {"T": T, "H0": H0, "W0": W0, "v_bc": v_bc, "centre": (0.5 * W0, 0.5 * H0, 0.5 * Z0),
          "angle": band_angle, "thickness": band_thickness_d * d_mean}
     regions = {"middle": Box((0.15 * W0, 0.25 * H0), (0.85 * W0, 0.75 * H0))}
-    tracker = Tracker(edge_length=edge_diameters * d_mean, count=count, out=str(out), regions=regions, mode=mode,
-                      seed=seed)
+    tracker = run_folder_tracker(edge_length=edge_diameters * d_mean, count=count, out=str(out), regions=regions,
+                                 mode=mode, seed=seed, overwrite=True)
     times = np.linspace(0.0, T, n_steps)
     it = range(n_steps)
     if progress:
@@ -538,8 +539,10 @@ class RunData:
         regs = cfg.get("regions") if isinstance(cfg, dict) else None
         if isinstance(regs, dict):
             for k, v in regs.items():
+                from reftri.io.schema import region_from_json
+
                 try:
-                    r = parse_region(v)
+                    r = region_from_json(v) if isinstance(v, dict) else parse_region(v)
                 except Exception:
                     r = None
                 if r is None:

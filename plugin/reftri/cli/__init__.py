@@ -31,12 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"reftri {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (module, help_text) in SUBCOMMANDS.items():
-        try:
-            mod = importlib.import_module(module)
-        except ImportError as exc:  # a subcommand still being built must not break the others
-            p = sub.add_parser(name, help=f"{help_text} (unavailable: {exc})")
-            p.set_defaults(_unavailable=str(exc))
-            continue
+        mod = importlib.import_module(module)  # an import error is a bug: it must show, not hide the command
         p = sub.add_parser(name, help=help_text, description=help_text)
         configure = getattr(mod, f"configure_{name}", None) or mod.configure_parser
         configure(p)
@@ -50,9 +45,6 @@ def main(argv: Optional[List[str]] = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    if getattr(args, "_unavailable", None):
-        print(f"reftri {args.command}: unavailable: {args._unavailable}", file=sys.stderr)
-        return 2
     return int(args._run(args) or 0)
 
 

@@ -16,7 +16,7 @@ from typing import Iterable, Optional
 
 from reftri.cli.options import add_tracker_options, tracker_config
 
-COORDINATION_COLUMNS = ("coordination", "c_contacts", "c_contact", "c_cn", "c_coord")
+from reftri.io.sources import COORDINATION_COLUMNS
 
 
 def configure_common(p: argparse.ArgumentParser) -> None:
@@ -47,56 +47,75 @@ def configure_watch(p: argparse.ArgumentParser) -> None:
     configure_common(p)
 
 
-def _with_coordination(frame, column: Optional[str]):
-    names = [column] if column else list(COORDINATION_COLUMNS)
-    for name in names:
-        if name in frame.extra:
-            frame.extra["coordination"] = frame.extra[name]
-            break
-    else:
-        if column:
-            raise SystemExit(f"{frame.source}: no column {column!r} in the dump")
-    return frame
-
-
-def process(frames: Iterable, args: argparse.Namespace) -> int:
-    from reftri.io.boundary import BoundaryTable
+def _tracker_for(first, args: argparse.Namespace):
     from reftri.core.tracker import Tracker
+    from reftri.io.sinks import run_folder_sinks
 
-    table = BoundaryTable.read(Path(args.boundary)) if args.boundary else None
+    config = tracker_config(args, has_velocities=first.v is not None, first=first)
+    return Tracker(config, sinks=run_folder_sinks(config))
+
+
+def process(items: Iterable, args: argparse.Namespace, *, progress=None) -> int:
+    """Run (frame, scalars) items through a Tracker writing `args.out`; the exit status of the command.
+
+    0: at least one step with simplices; 1: an error (the steps before it stay written, summary.json says
+    what happened), or no frame, or no simplex at any step; 130/143: stopped by SIGINT/SIGTERM.
+    """
+    from reftri.core.frame import FrameError
+    from reftri.io.sinks import RunFolderError
+    from reftri.io.schema import stats_row
+    from reftri.sim.signals import Interrupted, ignore_after_first, stop_on_signals
+
     tracker = None
-    n = 0
-    try:
-        for frame in frames:
-            if frame.n == 0:
-                continue
-            if args.dim == 2 and frame.dim == 3:
-                frame = frame.as_2d()
-            frame = _with_coordination(frame, args.coordination_column)
-            if tracker is None:
-                tracker = Tracker(tracker_config(args, has_velocities=frame.v is not None, first=frame))
-            scalars = None
-            if table is not None:
-                if tracker.config.rate == "increment" and tracker.previous is not None:
-                    t_mid = 0.5 * (tracker.previous.time + frame.time)
-                    scalars = table.at(time=t_mid)
-                else:
-                    scalars = table.at(step=frame.step, time=frame.time)
-            res = tracker.step(frame, scalars=scalars)
-            n += res is not None
-            if res is not None and args.verbose:
-                print(f"reftri: step {frame.step} ({frame.source}): {res.row['n_simplices']} simplices, "
-                      f"mean D22 {res.row.get('all_D22_mean', float('nan')):.4g}", flush=True)
-    except (ValueError, OSError) as exc:
-        print(f"reftri: error: {exc}", file=sys.stderr)
+    n = n_with_simplices = 0
+    what = "dumps" if getattr(args, "pattern", None) is not None else "watch"
+
+    def finish(extra):
         if tracker is not None:
-            tracker.close({"error": str(exc)})
-            print(f"reftri: {n} steps written to {args.out} before the error", file=sys.stderr)
+            try:
+                tracker.close(extra)
+            except OSError as exc:
+                print(f"reftri {what}: error: cannot write the summary: {exc}", file=sys.stderr)
+
+    try:
+        with stop_on_signals():
+            for frame, scalars in items:
+                if tracker is None:
+                    tracker = _tracker_for(frame, args)
+                res = tracker.step(frame, scalars=scalars)
+                if res is None:
+                    continue
+                n += 1
+                n_with_simplices += res.counts["n_simplices"] > 0
+                if progress is not None:
+                    progress(res)
+                if args.verbose:
+                    row = stats_row(res)
+                    print(f"reftri: step {frame.step} ({frame.source}): {row['n_simplices']} simplices, "
+                          f"mean D22 {row.get('all_D22_mean', float('nan')):.4g}", flush=True)
+    except Interrupted as exc:
+        ignore_after_first()
+        finish({"interrupted": exc.name})
+        print(f"reftri {what}: stopped by {exc.name} after {n} output steps; the files in {args.out} are complete "
+              "(summary.json written)", file=sys.stderr)
+        return exc.exit_status
+    except (RunFolderError, FrameError, ValueError, OSError) as exc:
+        print(f"reftri {what}: error: {exc}", file=sys.stderr)
+        if tracker is not None:
+            finish({"error": str(exc)})
+            print(f"reftri {what}: {n} steps written to {args.out} before the error", file=sys.stderr)
         return 1
     if tracker is None:
-        print("reftri: no frames with particles found", file=sys.stderr)
+        print(f"reftri {what}: no frames with particles found", file=sys.stderr)
         return 1
-    tracker.close()
+    if n_with_simplices == 0:
+        reason = (f"no simplex at any of the {n} output steps: is the edge length "
+                  f"({tracker.edge_length:.4g}) larger than the specimen, or are all particles excluded?"
+                  if n else "only one frame: rate='increment' needs two")
+        finish({"error": reason})
+        print(f"reftri {what}: error: {reason}", file=sys.stderr)
+        return 1
+    finish(None)
     print(f"reftri: {n} output steps written to {args.out} (reftri.pvd, stats.csv, summary.json)")
     return 0
 
@@ -114,24 +133,50 @@ def _timestep(args):
     return args.timestep
 
 
-def run_dumps(args: argparse.Namespace) -> int:
+def _progress_bar(total, desc: str):
+    """A tqdm bar on stderr (off when stderr is not a terminal); returns (callback, close)."""
     from tqdm import tqdm
 
-    from reftri.io.dumps import dump_files, iter_dump_frames
+    bar = tqdm(total=total, unit="step", desc=desc, disable=None)
+
+    def update(res):
+        bar.set_postfix_str(f"step {res.step} t={res.time:.4g}", refresh=False)
+        bar.update(1)
+
+    return update, bar.close
+
+
+def run_dumps(args: argparse.Namespace) -> int:
+    from reftri.io.sources import DumpSource
 
     try:
-        n_files = len(dump_files(args.pattern, name_pattern=args.name_pattern))
-    except (ValueError, OSError):
-        n_files = None
-    frames = iter_dump_frames(args.pattern, timestep=_timestep(args), dim=args.dim, name_pattern=args.name_pattern)
-    if n_files and n_files > 1:  # one frame per file: a progress bar over the files (stderr)
-        frames = tqdm(frames, total=n_files, unit="frame", desc="reftri dumps", disable=None)
-    return process(frames, args)
+        source = DumpSource(args.pattern, timestep=_timestep(args), dim=args.dim, name_pattern=args.name_pattern,
+                            boundary=Path(args.boundary) if args.boundary else None,
+                            coordination_column=args.coordination_column)
+        n_files = len(source.files())
+    except (ValueError, OSError) as exc:
+        print(f"reftri dumps: error: {exc}", file=sys.stderr)
+        return 1
+    update, close = _progress_bar(n_files if n_files > 1 else None, "reftri dumps")
+    try:
+        return process(source, args, progress=update)
+    finally:
+        close()
 
 
 def run_watch(args: argparse.Namespace) -> int:
-    from reftri.io.dumps import watch_dumps
+    from reftri.io.sources import WatchSource
 
-    return process(watch_dumps(args.directory, timestep=_timestep(args), dim=args.dim,
-                               name_pattern=args.name_pattern, idle_timeout=args.idle_timeout,
-                               interval=args.interval, stop_file=args.stop_file), args)
+    try:
+        source = WatchSource(args.directory, timestep=_timestep(args), dim=args.dim, name_pattern=args.name_pattern,
+                             boundary=Path(args.boundary) if args.boundary else None,
+                             coordination_column=args.coordination_column, idle_timeout=args.idle_timeout,
+                             interval=args.interval, stop_file=args.stop_file)
+    except (ValueError, OSError) as exc:
+        print(f"reftri watch: error: {exc}", file=sys.stderr)
+        return 1
+    update, close = _progress_bar(None, "reftri watch")
+    try:
+        return process(source, args, progress=update)
+    finally:
+        close()

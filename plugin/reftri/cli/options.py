@@ -1,51 +1,70 @@
-"""Command-line options shared by the simulator adapters (`reftri liggghts`, `reftri dumps`, `reftri watch`).
+"""Command-line options of the simulator adapters (`reftri liggghts`, `reftri dumps`, `reftri watch`).
 
-All of them end in a `TrackerConfig`, so every adapter offers the same choices.
+The flags are made from `reftri.core.config.TrackerConfig`'s fields (help, unit, default, choices), so every
+adapter offers the same choices and each option is defined once. A few flags map to an option in their own
+way: ``--region`` and ``--middle`` (regions), ``--keep-rattlers`` (exclude_rattlers off), ``--dim``.
 """
 from __future__ import annotations
 
 import argparse
-from typing import Dict, List, Optional
+import dataclasses
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from reftri.core.config import GROUPS, TrackerConfig, default_text, iter_options
 from reftri.core.frame import Frame
 from reftri.core.regions import Box
-from reftri.core.tracker import TrackerConfig
+
+#: flags that are not a field of TrackerConfig of the same name (the lead sets them from the parsed args)
+_SPECIAL = ("--region", "--middle", "--keep-rattlers", "--dim")
+
+
+def _type_of(f: dataclasses.Field):
+    d = f.default
+    t = str(f.type)
+    if "int" in t and "float" not in t:
+        return int
+    if "float" in t:
+        return float
+    if isinstance(d, bool) or "bool" in t:
+        return None
+    return str
 
 
 def add_tracker_options(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("reference simplices")
-    g.add_argument("--out", required=True, help="run folder for the VTU/PVD series, stats.csv and summary.json")
-    g.add_argument("--edge-length", type=float, default=None,
-                   help="simplex edge length in length units (default: --edge-diameters mean diameters)")
-    g.add_argument("--edge-diameters", type=float, default=5.0, help="edge length in mean diameters (default 5)")
-    g.add_argument("--count", type=int, default=3000, help="simplices per output step (default 3000)")
-    g.add_argument("--rate", choices=["velocity", "increment"], default=None,
-                   help="L from velocities, or from position increments between output steps "
-                        "(central difference, method.md sec. 2). Default: velocity when available")
-    g.add_argument("--mode", choices=["resample", "persistent"], default="resample",
-                   help="fresh simplices each step, or simplices attached to the same particles with integrals")
-    g.add_argument("--region", action="append", default=[], metavar="NAME=X0,Y0,X1,Y1",
-                   help="a statistics window (axis-aligned box); repeatable")
-    g.add_argument("--middle", nargs=2, type=float, default=None, metavar=("FX", "FY"),
+    """The options of TrackerConfig that have a flag, grouped as in the README's table."""
+    groups = {g: p.add_argument_group(title) for g, title in GROUPS.items()}
+    for f in iter_options():
+        m = f.metadata
+        flag = m.get("cli")
+        if not flag:
+            continue
+        g = groups[m["group"]]
+        unit = f" [{m['unit']}]" if m.get("unit") else ""
+        default = default_text(f)
+        if f.name == "rate":  # the adapters choose velocity when the frames have velocities
+            g.add_argument(flag, choices=m["choices"], default=None,
+                           help=f"{m['help']} (default: velocity when the frames have velocities)")
+            continue
+        kind = _type_of(f)
+        if kind is None:
+            g.add_argument(flag, dest=f.name, action="store_true", help=f"{m['help']}{unit}")
+            continue
+        req = f.name == "out"
+        g.add_argument(flag, dest=f.name, type=kind, default=None if req else f.default, required=req,
+                       choices=m.get("choices"),
+                       help=f"{m['help']}{unit}" + ("" if req or f.default is None else f" (default {default})"))
+    s = groups["statistics"]
+    s.add_argument("--region", action="append", default=[], metavar="NAME=X0,Y0,X1,Y1",
+                   help="a statistics window (axis-aligned box; 6 numbers in 3D); repeatable")
+    s.add_argument("--middle", nargs=2, type=float, default=None, metavar=("FX", "FY"),
                    help="add a region 'middle': the central FX x FY fraction of the first frame's particle "
                         "bounding box (a fixed window away from bulging sides, paper fig. 8b)")
-    g.add_argument("--radius-quantile", type=float, default=0.0,
-                   help="only particles at or above this radius quantile are vertices")
-    g.add_argument("--prefer-large", type=float, default=0.0, help="weight of radius when snapping vertices")
-    g.add_argument("--keep-rattlers", action="store_true",
-                   help="do not exclude particles with fewer than d contacts (needs a contact count)")
-    g.add_argument("--min-contacts", type=int, default=None, help="rattler threshold (default: d)")
-    g.add_argument("--area-cell", type=float, default=1.0,
-                   help="cell side, in edge lengths, of the post-stratified area means written beside the plain "
-                        "means ({region}_{Q}_area_mean ...; 0: none; default 1)")
-    g.add_argument("--seed", type=int, default=None)
-    g.add_argument("--vtu-every", type=int, default=1, help="write a VTU every N output steps (0: never)")
-    g.add_argument("--vtu-count", type=int, default=None,
-                   help="write only the first N simplices of each step to the VTU (a random subset; the statistics "
-                        "use all --count of them)")
-    g.add_argument("--dim", type=int, choices=[2, 3], default=None,
+    v = groups["vertices"]
+    v.add_argument("--keep-rattlers", action="store_true",
+                   help="do not exclude particles with fewer than --min-contacts contacts (needs a contact count)")
+    v.add_argument("--dim", type=int, choices=[2, 3], default=None,
                    help="2 for quasi-2D scenes (one layer of spheres at z = 0), 3, or automatic")
 
 
@@ -74,7 +93,8 @@ def middle_box(frame: Frame, fx: float, fy: float) -> Box:
 
 
 def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Optional[Frame] = None,
-                   **overrides) -> TrackerConfig:
+                   **overrides: Any) -> TrackerConfig:
+    """The TrackerConfig of parsed arguments (every flagged field by name, plus the special flags)."""
     regions = parse_regions(args.region)
     if args.middle is not None:
         if first is None:
@@ -83,11 +103,11 @@ def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Opt
     rate = args.rate or ("velocity" if has_velocities else "increment")
     if rate == "velocity" and not has_velocities:
         raise SystemExit("--rate velocity: the frames have no velocities (dump vx vy vz, or use --rate increment)")
-    kw = dict(
-        edge_length=args.edge_length, edge_diameters=args.edge_diameters, count=args.count, rate=rate,
-        mode=args.mode, regions=regions, radius_quantile=args.radius_quantile, prefer_large=args.prefer_large,
-        exclude_rattlers=not args.keep_rattlers, min_contacts=args.min_contacts, seed=args.seed, out=args.out,
-        vtu_every=args.vtu_every, vtu_count=args.vtu_count, area_cell=args.area_cell,
-    )
+    kw: Dict[str, Any] = {f.name: getattr(args, f.name) for f in iter_options()
+                          if f.metadata.get("cli") and f.name != "rate" and hasattr(args, f.name)}
+    kw.update(rate=rate, regions=regions, exclude_rattlers=not args.keep_rattlers)
     kw.update(overrides)
-    return TrackerConfig(**kw)
+    try:
+        return TrackerConfig(**kw)
+    except ValueError as exc:
+        raise SystemExit(f"error: {exc}")

@@ -44,7 +44,8 @@ class Frame:
     ----------
     ids : (N,) int64, unique particle ids (the simulator's own: YADE body ids,
         LIGGGHTS atom ids); simplices that persist across frames store these.
-    x : (N, d) float64 positions, d = 2 or 3 (unwrapped across periodic cells).
+    x : (N, d) float64 positions, d = 2 or 3, as the source gives them: a source that knows periodic
+        images (dumps with image flags or unwrapped columns) unwraps them; the Frame itself does not.
     v : (N, d) float64 velocities, or None for position-only sources.
     radii : (N,) float64 radii.
     time : simulation time.

@@ -1,299 +1,262 @@
-"""The per-step pipeline: Frame -> simplices -> fields -> statistics and files (design.md).
+"""The per-step pipeline: Frame -> simplices -> fields -> statistics (design.md), computing only.
 
-One simulator-agnostic `Tracker` takes a `Frame` per output step. The YADE
-engine, the LIGGGHTS library hook and the dump post-hook only turn their
-simulator's state into Frames and call `Tracker.step`.
+One simulator-agnostic `Tracker` takes a `Frame` per output step and returns a `StepResult`; files are
+*sinks* the caller attaches (`reftri.io.sinks`: VTU/PVD series, stats.csv, summary.json), and every sink
+receives every result. The YADE engine, the LIGGGHTS hook and the dump post-hook are frame sources: they
+turn their simulator's state into `(Frame, scalars)` and hand them over (`Tracker.run` over any iterable).
 
 Modes (method.md secs. 2, 4, 5):
 - rate='velocity': L from positions and velocities of the frame (eq. 1);
-  rate='increment': L at the midpoint between the previous and this frame from
-  the position increments (central difference, eq. 7). The first frame then only
-  primes the tracker.
+  rate='increment': L at the midpoint between the previous and this frame from the position increments
+  (central difference, eq. 7, `reftri.core.frame.central_difference`). The first frame then only primes.
 - mode='resample': fresh random simplices every step (independent queries);
-  mode='persistent': simplices stay attached to the same particle ids, carrying
-  the time integrals int tr(L) dt, int D dt and gamma_max = int gdot_max dt (eqs. 14-16);
-  simplices that lose a vertex particle or become poorly shaped are replaced
-  without touching the totals of the others.
+  mode='persistent': simplices stay attached to the same particle ids (`PersistentSimplices`), carrying the
+  time integrals int tr(L) dt, int D dt and gamma_max = int gdot_max dt (eqs. 14-16); simplices that lose a
+  vertex particle or become poorly shaped are replaced without touching the totals of the others.
+
+Boundary scalars (platen positions, stresses) given with a frame are referred to the row's time by
+`reftri.core.boundary.BoundaryAligner` (the increment's midpoint in rate='increment'), and D22_bc (eq. 17)
+is derived there.
 """
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict, dataclass, field, replace
-from pathlib import Path
-from typing import Any, Callable, Dict, Mapping, Optional, Sequence, Tuple
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Protocol, Sequence, Tuple, Union
 
 import numpy as np
 
 from reftri import __version__
+from reftri.core.boundary import BoundaryAligner
+from reftri.core.config import TrackerConfig, config_to_data
 from reftri.core.frame import Frame, central_difference
-from reftri.core.kinematics import (
-    DEGENERATE_QUALITY,
-    FLAG_DEGENERATE,
-    FLAG_MISSING,
-    SimplexFields,
-    simplex_fields,
-    simplex_quality,
-)
-from reftri.core.regions import RegionLike, resolve_region
-from reftri.core.sampling import eligible_particles, material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
-from reftri.core.stats import CellGrid, area_summary, conjugate_direction_means, summarize, summarize_columns
+from reftri.core.kinematics import SimplexFields, simplex_fields, simplex_quality
+from reftri.core.persistent import PersistentSimplices
+from reftri.core.quantities import QUANTITIES, quantity
+from reftri.core.region_stats import MIN_SIMPLICES_FOR_CI, RegionStatistics, region_statistics
+from reftri.core.regions import resolve_region
+from reftri.core.sampling import material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
 
 log = logging.getLogger("reftri")
 
-#: quantity name -> function of (fields) giving one value per simplex
-_QUANTITIES: Dict[str, Callable[[SimplexFields], np.ndarray]] = {
-    "tr_L": lambda f: f.tr_L,
-    "gdot_max": lambda f: f.gdot_max,
-}
-for _i in range(3):
-    for _j in range(3):
-        _QUANTITIES[f"L{_i + 1}{_j + 1}"] = (lambda i, j: lambda f: f.L[:, i, j])(_i, _j)
-        _QUANTITIES[f"D{_i + 1}{_j + 1}"] = (lambda i, j: lambda f: f.D[:, i, j])(_i, _j)
-        _QUANTITIES[f"W{_i + 1}{_j + 1}"] = (lambda i, j: lambda f: f.W[:, i, j])(_i, _j)
-
-
-def quantity(fields: SimplexFields, name: str) -> np.ndarray:
-    """Per-simplex values of a named quantity (L11.., D11.., W12.., tr_L, gdot_max), NaN where invalid."""
-    if name not in _QUANTITIES:
-        raise KeyError(f"unknown quantity {name!r}; known: {sorted(_QUANTITIES)}")
-    vals = np.array(_QUANTITIES[name](fields), dtype=float)
-    vals[~fields.valid] = np.nan
-    return vals
-
-
-@dataclass
-class TrackerConfig:
-    """Options of a `Tracker`; every adapter passes its options through to this."""
-
-    edge_length: Optional[float] = None  #: absolute edge length; None: edge_diameters x mean diameter
-    count: int = 3000  #: simplices per step (the cap when adaptive_tolerance is set)
-    edge_diameters: float = 5.0
-    rate: str = "velocity"  #: 'velocity' or 'increment'
-    mode: str = "resample"  #: 'resample' or 'persistent'
-    regions: Mapping[str, RegionLike] = field(default_factory=dict)  #: statistics regions besides 'all'
-    sample_region: RegionLike = None  #: restrict sampling to this region
-    radius_quantile: float = 0.0
-    prefer_large: float = 0.0
-    exclude_rattlers: bool = True  #: uses frame.extra['coordination'] when present
-    min_contacts: Optional[int] = None  #: rattler if fewer contacts (default: d)
-    min_quality: float = 0.6
-    degenerate_quality: float = DEGENERATE_QUALITY
-    replace_quality: float = 0.2  #: persistent: replace simplices whose |quality| fell below this
-    quantities: Sequence[str] = ("D11", "D22", "D12", "W12", "tr_L", "gdot_max")
-    ci: float = 0.95
-    ci_method: str = "t"
-    area_cell: float = 1.0  #: cell side (edge lengths) of the post-stratified area means ({region}_{Q}_area_*); 0: none
-    #: re-triangulate the area means' material tiling every this many steps; in between the same triangles,
-    #: carried by the particles, are measured again (at once anew if they fold or the particles change)
-    tiling_every: int = 10
-    adaptive_tolerance: Optional[float] = None  #: resample until the CI half-width of adaptive_quantity is below
-    adaptive_quantity: str = "D22"
-    adaptive_batch: int = 500
-    seed: Optional[int] = None
-    out: Optional[str] = None
-    name: str = "reftri"
-    vtu_every: int = 1  #: write a VTU every this many output steps, and the last one (0: never)
-    vtu_count: Optional[int] = None  #: write only the first vtu_count simplices of a step (a random subset); stats use all
-    compression: Optional[str] = None  #: meshio VTU compression (None is ~7x faster than 'zlib')
-
-    def __post_init__(self) -> None:
-        if self.rate not in ("velocity", "increment"):
-            raise ValueError(f"rate must be 'velocity' or 'increment', got {self.rate!r}")
-        if self.mode not in ("resample", "persistent"):
-            raise ValueError(f"mode must be 'resample' or 'persistent', got {self.mode!r}")
-        if self.edge_length is not None and not (self.edge_length > 0):
-            raise ValueError(f"edge_length must be positive, got {self.edge_length}")
-        if int(self.count) <= 0:
-            raise ValueError(f"count must be positive, got {self.count}")
-        if int(self.tiling_every) < 1:
-            raise ValueError(f"tiling_every must be >= 1, got {self.tiling_every}")
-        if self.vtu_count is not None and int(self.vtu_count) <= 0:
-            raise ValueError(f"vtu_count must be positive or None, got {self.vtu_count}")
-        for q in self.quantities:
-            if q not in _QUANTITIES:
-                raise ValueError(f"unknown quantity {q!r}; known: {sorted(_QUANTITIES)}")
-        if "all" in self.regions:
-            raise ValueError("region name 'all' is reserved for the whole specimen")
+__all__ = ["Tracker", "TrackerConfig", "StepResult", "Sink", "CollectingSink", "quantity", "QUANTITIES"]
 
 
 @dataclass
 class StepResult:
-    """What one output step produced."""
+    """What one output step produced (the data every sink receives)."""
 
-    time: float
+    time: float  #: the row's time (the increment's midpoint in rate='increment')
     step: int
-    dt: Optional[float]
+    dt: Optional[float]  #: the increment's length (rate='increment'), else None
     simplex_ids: np.ndarray  #: (M, d+1) particle ids of the vertices
-    simplex_index: np.ndarray  #: (M,) persistent simplex serial numbers
+    simplex_index: np.ndarray  #: (M,) simplex serial numbers (persistent across steps in mode='persistent')
     simplices: np.ndarray  #: (M, d+1) vertex row indices into `points`
-    points: np.ndarray  #: (N, d) positions the simplices refer to (midpoint in increment mode)
-    point_ids: np.ndarray
+    points: np.ndarray  #: (N, d) positions the simplices refer to (midpoints in rate='increment')
+    point_ids: np.ndarray  #: (N,) particle ids of `points`
+    radii: np.ndarray  #: (N,)
+    velocities: np.ndarray  #: (N, d) velocities (increments over dt in rate='increment')
+    excluded: np.ndarray  #: (N,) bool: not a vertex (rattler, or excluded by the source)
     fields: SimplexFields
-    centroids: np.ndarray
-    row: Dict[str, Any]  #: the statistics row written to the CSV
-    integrals: Dict[str, np.ndarray]
-    vtu: Optional[Path] = None
+    centroids: np.ndarray  #: (M, d)
+    statistics: Dict[str, RegionStatistics]  #: region ('all' first) -> its statistics
+    counts: Dict[str, Any]  #: n_simplices, n_invalid, n_flipped, n_replaced, edge_length
+    scalars: Dict[str, Any]  #: boundary scalars referred to this row's time (D22_bc derived)
+    integrals: Dict[str, np.ndarray]  #: persistent: int_tr_L, int_D, gamma_max, born per simplex
+    persistent: bool = False
+    point_extra: Dict[str, np.ndarray] = field(default_factory=dict)  #: per-point arrays (coordination)
+    files: Dict[str, str] = field(default_factory=dict)  #: what sinks wrote for this step (e.g. 'vtu')
+
+
+class Sink(Protocol):
+    """Where results go: `write` gets every StepResult, `close` the run's summary (a dict it may add to)."""
+
+    def write(self, result: StepResult) -> None: ...
+
+    def close(self, summary: Dict[str, Any]) -> None: ...
+
+
+class CollectingSink:
+    """Keeps every StepResult in memory (`results`): the pipeline without files."""
+
+    def __init__(self) -> None:
+        self.results: List[StepResult] = []
+
+    def write(self, result: StepResult) -> None:
+        self.results.append(result)
+
+    def close(self, summary: Dict[str, Any]) -> None:
+        pass
+
+
+FrameItem = Union[Frame, Tuple[Frame, Optional[Mapping[str, Any]]]]
 
 
 class Tracker:
     """Reference simplices through a run (MDAnalysis habit: prepare / per-frame / conclude).
 
-    >>> tr = Tracker(TrackerConfig(edge_length=5e-3, count=3000, out="run/"))
-    >>> for frame in frames: tr.step(frame, scalars={"H": ..., "D22_bc": ...})
+    >>> tr = Tracker(TrackerConfig(edge_length=5e-3, count=3000), sinks=run_folder_sinks("run/"))
+    >>> for frame in frames: tr.step(frame, scalars={"H": ..., "v_bc": ...})
     >>> tr.close()
+
+    or ``Tracker(config, sinks=...).run(frames)`` over frames or (frame, scalars) pairs. Without sinks it
+    writes nothing (`CollectingSink` keeps the results in memory); `reftri.io.sinks.run_folder_sinks(config)`
+    are the files of a run folder.
     """
 
-    def __init__(self, config: Optional[TrackerConfig] = None, **options: Any):
+    def __init__(self, config: Optional[TrackerConfig] = None, *, sinks: Optional[Sequence[Sink]] = None,
+                 **options: Any):
         if config is None:
             config = TrackerConfig(**options)
         elif options:
-            config = replace(config, **options)  # (asdict would turn Box regions into dicts)
+            config = config.replace(**options)
         self.config = config
+        if sinks is None:
+            sinks = default_sinks(config)
+        self.sinks: List[Sink] = list(sinks)
         self.rng = np.random.default_rng(config.seed)
         self.previous: Optional[Frame] = None
         self.dim: Optional[int] = None
         self.edge_length: Optional[float] = config.edge_length
-        # persistent state, all indexed like the simplices
-        self.ids: Optional[np.ndarray] = None
-        self.serial: Optional[np.ndarray] = None
-        self.next_serial = 0
-        self.integrals: Dict[str, np.ndarray] = {}
-        self.previous_rates: Optional[Dict[str, np.ndarray]] = None
-        self.previous_rate_time = 0.0
+        self.simplices = PersistentSimplices()
+        self.aligner = BoundaryAligner(increment=config.rate == "increment")
         self.n_steps = 0
-        self._unwritten = None  # (result, frame, radii, velocities) of a step vtu_every skipped
         self._tiling = None  # (particle ids, tiling simplices, step computed) of the area means
-        self.n_replaced_total = 0
         self.last: Optional[StepResult] = None
-        self.writer = None
-        self.table = None
-        if config.out is not None:
-            from reftri.io.vtu import CsvTable, SeriesWriter
-
-            self.out = Path(config.out)
-            self.writer = SeriesWriter(self.out, config.name, compression=config.compression)
-            self.table = CsvTable(self.out / "stats.csv")
-        else:
-            self.out = None
+        self.assumptions: Dict[str, str] = {}  #: what the run assumed (key -> message), in summary.json
+        self.closed = False
 
     # ------------------------------------------------------------------ helpers
+    @property
+    def n_replaced_total(self) -> int:
+        return self.simplices.n_replaced_total
+
+    def assume(self, key: str, message: str) -> None:
+        """Record an assumption of the run once: a warning on stderr now, a line in summary.json at the end."""
+        if key in self.assumptions:
+            return
+        self.assumptions[key] = message
+        log.warning(message)
+        print(f"reftri: warning: {message}", file=sys.stderr, flush=True)
+
     def _exclude_mask(self, frame: Frame) -> np.ndarray:
         excl = np.zeros(frame.n, dtype=bool)
         if "exclude" in frame.extra:
             excl |= np.asarray(frame.extra["exclude"], dtype=bool)
-        if self.config.exclude_rattlers and "coordination" in frame.extra:
-            excl |= rattler_mask(frame.extra["coordination"], frame.dim, self.config.min_contacts)
+        if self.config.exclude_rattlers:
+            if "coordination" in frame.extra:
+                excl |= rattler_mask(frame.extra["coordination"], frame.dim, self.config.min_contacts)
+            else:
+                self.assume("rattlers_not_excluded",
+                            f"no contact counts in {frame.source or 'the frames'}: rattlers cannot be excluded, "
+                            "every particle may be a vertex")
         return excl
 
-    def _sample(self, x: np.ndarray, frame: Frame, count: int, avoid_idx: Optional[np.ndarray]) -> np.ndarray:
+    def _sample(self, x: np.ndarray, frame: Frame, count: int, avoid_idx: Optional[np.ndarray],
+                exclude: np.ndarray) -> np.ndarray:
         c = self.config
         region = resolve_region(c.sample_region, frame)
         return sample_simplices(
             x, frame.radii, self.edge_length, count, seed=self.rng, region=region,
-            exclude=self._exclude_mask(frame), radius_quantile=c.radius_quantile,
+            exclude=exclude, radius_quantile=c.radius_quantile,
             prefer_large=c.prefer_large, min_quality=c.min_quality, avoid=avoid_idx,
         )
 
-    def _new_serials(self, k: int) -> np.ndarray:
-        s = np.arange(self.next_serial, self.next_serial + k)
-        self.next_serial += k
-        return s
-
-    def _zero_integrals(self, k: int, d: int, born: float) -> Dict[str, np.ndarray]:
-        return {
-            "int_tr_L": np.zeros(k),
-            "int_D": np.zeros((k, d, d)),
-            "gamma_max": np.zeros(k),
-            "born": np.full(k, float(born)),
-        }
-
-    # ------------------------------------------------------------------ one step
-    def step(self, frame: Frame, scalars: Optional[Mapping[str, Any]] = None) -> Optional[StepResult]:
-        """Process one output step. Returns None for the priming frame of rate='increment'."""
-        c = self.config
+    def _check_dimension(self, frame: Frame) -> None:
         if self.dim is None:
             self.dim = frame.dim
         elif frame.dim != self.dim:
             raise ValueError(f"frame{' ' + frame.source if frame.source else ''} has dimension {frame.dim}, "
                              f"earlier frames {self.dim}")
         if self.edge_length is None:
-            self.edge_length = float(c.edge_diameters * 2.0 * frame.radii.mean())
+            self.edge_length = float(self.config.edge_diameters * 2.0 * frame.radii.mean())
 
+    def _for_assumptions(self, frame: Frame) -> None:
+        for item in frame.extra.get("assumptions", ()) or ():
+            key, message = item if isinstance(item, (tuple, list)) else (str(item), str(item))
+            self.assume(str(key), str(message))
+
+    # ------------------------------------------------------------------ one step
+    def step(self, frame: Frame, scalars: Optional[Mapping[str, Any]] = None) -> Optional[StepResult]:
+        """Process one output step; the sinks get the result. None for the priming frame of rate='increment'.
+
+        `scalars`: boundary quantities sampled at this frame's time (the Tracker refers them to the row's
+        time and derives D22_bc, `reftri.core.boundary`).
+        """
+        if self.closed:
+            raise RuntimeError("the tracker is closed")
+        c = self.config
+        self._check_dimension(frame)
+        self._for_assumptions(frame)
+        row_scalars = self.aligner.row_scalars(scalars)
         if c.rate == "velocity":
             if frame.v is None:
                 raise ValueError(f"frame{' ' + frame.source if frame.source else ''} has no velocities; "
                                  "use rate='increment' (central difference of positions)")
-            points, vel, ref, dt, t = frame.x, frame.v, frame, None, frame.time
-            point_ids, radii = frame.ids, frame.radii
+            ref, points, vel, dt, t = frame, frame.x, frame.v, None, frame.time
         else:
-            prev = self.previous
-            self.previous = frame
+            prev, self.previous = self.previous, frame
             if prev is None:
                 return None
             inc = central_difference(prev, frame)  # particles present in both frames, in this frame's order
             ref, points, vel, dt, t = inc.ref, inc.points, inc.velocities, inc.dt, inc.time
-            point_ids, radii = ref.ids, ref.radii
-
-        d = self.dim
-        n_replaced = 0
-        if c.mode == "resample" or self.ids is None:
-            idx = self._choose(points, ref, vel)
-            self.ids = point_ids[idx]
-            self.serial = self._new_serials(idx.shape[0])
-            self.integrals = self._zero_integrals(idx.shape[0], d, t if c.rate == "velocity" else t - 0.5 * dt)
-            self.previous_rates = None
-        else:
-            idx = ref.index_of(self.ids)
-            missing = (idx < 0).any(axis=1)
-            q = np.full(idx.shape[0], np.nan)
-            if (~missing).any():
-                q[~missing] = simplex_quality(points, idx[~missing])
-            bad = missing | ~(np.abs(q) >= c.replace_quality)
-            if bad.any():
-                keep = ~bad
-                n_replaced = int(bad.sum())
-                new = self._sample(points, ref, n_replaced, idx[keep])
-                born = t if c.rate == "velocity" else t - 0.5 * dt
-                idx = np.concatenate([idx[keep], new])
-                self.ids = point_ids[idx]
-                self.serial = np.concatenate([self.serial[keep], self._new_serials(new.shape[0])])
-                fresh = self._zero_integrals(new.shape[0], d, born)
-                self.integrals = {k: np.concatenate([v[keep], fresh[k]]) for k, v in self.integrals.items()}
-                if self.previous_rates is not None:
-                    self.previous_rates = {
-                        k: np.concatenate([v[keep], np.full((new.shape[0],) + v.shape[1:], np.nan)])
-                        for k, v in self.previous_rates.items()
-                    }
-                self.n_replaced_total += n_replaced
+        born = t if c.rate == "velocity" else t - 0.5 * dt
+        exclude = self._exclude_mask(ref)
+        idx, n_replaced = self._simplices_for(points, ref, vel, born, exclude)
         fields = simplex_fields(points, vel, idx, degenerate_quality=c.degenerate_quality)
+        P = self.simplices
         if c.mode == "persistent":
-            self._integrate(fields, dt, t)
+            P.integrate(fields, c.rate, dt, t)
         centroids = points[idx].mean(axis=1)
-
-        row = self._statistics(fields, centroids, points, ref, t, frame.step, dt, idx.shape[0], n_replaced)
-        if scalars:
-            for k, v in scalars.items():
-                row.setdefault(k, v)
+        statistics = self._statistics(fields, centroids, points, ref)
+        counts = {
+            "n_simplices": int(idx.shape[0]), "n_invalid": int((~fields.valid).sum()),
+            "n_flipped": int(((fields.flags & 1) != 0).sum()), "n_replaced": int(n_replaced),
+            "edge_length": float(self.edge_length),
+        }
+        point_extra = {}
+        if "coordination" in ref.extra:
+            point_extra["coordination"] = np.asarray(ref.extra["coordination"])
         result = StepResult(
-            time=t, step=frame.step, dt=dt, simplex_ids=self.ids, simplex_index=self.serial, simplices=idx,
-            points=points,
-            point_ids=point_ids, fields=fields, centroids=centroids, row=row, integrals=dict(self.integrals),
+            time=t, step=frame.step, dt=dt, simplex_ids=P.ids, simplex_index=P.serial, simplices=idx,
+            points=points, point_ids=ref.ids, radii=ref.radii, velocities=vel, excluded=exclude,
+            fields=fields, centroids=centroids, statistics=statistics, counts=counts,
+            scalars=row_scalars or {}, integrals=dict(P.integrals), persistent=c.mode == "persistent",
+            point_extra=point_extra,
         )
-        if self.writer is not None:
-            if c.vtu_every and self.n_steps % c.vtu_every == 0:
-                result.vtu = self._write_vtu(result, ref, radii, vel)
-                self._unwritten = None
-            elif c.vtu_every:
-                self._unwritten = (result, ref, radii, vel)  # close() writes the last step if it was skipped
-            self.table.append(row)
+        for sink in self.sinks:
+            sink.write(result)
         self.n_steps += 1
         self.last = result
         return result
 
-    def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray) -> np.ndarray:
+    def _simplices_for(self, points: np.ndarray, ref: Frame, vel: np.ndarray, born: float,
+                       exclude: np.ndarray) -> Tuple[np.ndarray, int]:
+        """Vertex row indices of this step's simplices: fresh ones, or the persistent set with replacements."""
+        c, P, d = self.config, self.simplices, self.dim
+        if c.mode == "resample" or P.empty:
+            idx = self._choose(points, ref, vel, exclude)
+            P.reset(ref.ids[idx], d, born)
+            return idx, 0
+        idx = ref.index_of(P.ids)
+        missing = (idx < 0).any(axis=1)
+        q = np.full(idx.shape[0], np.nan)
+        if (~missing).any():
+            q[~missing] = simplex_quality(points, idx[~missing])
+        bad = missing | ~(np.abs(q) >= c.replace_quality)
+        if not bad.any():
+            return idx, 0
+        keep = ~bad
+        new = self._sample(points, ref, int(bad.sum()), idx[keep], exclude)
+        idx = np.concatenate([idx[keep], new])
+        P.replace(keep, ref.ids[new], d, born)
+        return idx, int(bad.sum())
+
+    def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray, exclude: np.ndarray) -> np.ndarray:
         c = self.config
         if c.adaptive_tolerance is None or c.mode == "persistent":
-            return self._sample(points, ref, int(c.count), None)
+            return self._sample(points, ref, int(c.count), None, exclude)
         from reftri.core.stats import adaptive_sample
 
         def evaluate(s: np.ndarray) -> np.ndarray:
@@ -301,94 +264,35 @@ class Tracker:
                             c.adaptive_quantity)
 
         res = adaptive_sample(
-            lambda k, taken: self._sample(points, ref, k, taken), evaluate,
+            lambda k, taken: self._sample(points, ref, k, taken, exclude), evaluate,
             tolerance=c.adaptive_tolerance, batch=c.adaptive_batch, cap=int(c.count), ci=c.ci,
         )
         return res.simplices if res.simplices.size else np.empty((0, self.dim + 1), dtype=np.int64)
 
-    def _integrate(self, fields: SimplexFields, dt: Optional[float], t: float) -> None:
-        """Accumulate eqs. 14-16 per simplex.
-
-        increment rate: L dt over the step is the exact increment dU X_mid^-1 (eq. 16);
-        velocity rate: trapezoid between the previous and this output step, from the
-        rates kept per simplex (a newly sampled simplex starts integrating at its first step).
-        """
-        I = self.integrals
-        cur = {"int_tr_L": fields.tr_L, "int_D": fields.D, "gamma_max": fields.gdot_max}
-        if self.config.rate == "increment":
-            ok = fields.valid
-            for k, v in cur.items():
-                I[k][ok] += v[ok] * dt
-        else:
-            prev = self.previous_rates
-            if prev is not None:
-                h = t - self.previous_rate_time
-                for k, v in cur.items():
-                    both = np.isfinite(prev[k]) & np.isfinite(v)
-                    if both.ndim > 1:
-                        both = both.reshape(both.shape[0], -1).all(axis=1)
-                    I[k][both] += 0.5 * (prev[k][both] + v[both]) * h
-            self.previous_rates = {k: np.array(v, copy=True) for k, v in cur.items()}
-            self.previous_rate_time = t
-
-    def _statistics(self, fields, centroids, points, ref, t, step, dt, m, n_replaced) -> Dict[str, Any]:
+    def _statistics(self, fields: SimplexFields, centroids: np.ndarray, points: np.ndarray,
+                    ref: Frame) -> Dict[str, RegionStatistics]:
         c = self.config
-        row: Dict[str, Any] = {"step": int(step), "time": float(t)}
-        if dt is not None:
-            row["dt"] = float(dt)
-        row["n_simplices"] = int(m)
-        row["n_invalid"] = int((~fields.valid).sum())
-        row["n_flipped"] = int(((fields.flags & 1) != 0).sum())
-        row["n_replaced"] = int(n_replaced)
-        row["edge_length"] = float(self.edge_length)
-        regions = {"all": None}
+        regions: Dict[str, Any] = {"all": None}
         for name, reg in c.regions.items():
             regions[name] = resolve_region(reg, ref)
         values = {q: quantity(fields, q) for q in c.quantities}
         if c.mode == "persistent":
             for k in ("int_tr_L", "gamma_max"):
-                v = self.integrals[k].copy()
+                v = self.simplices.integrals[k].copy()
                 v[~fields.valid] = np.nan
                 values[k] = v
-        whole_tiling = None
-        for rname, reg in regions.items():
-            inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
-            row[f"{rname}_n"] = int(inside.sum())
-            grid = cells = None
-            if c.area_cell > 0:
-                # cells weigh by their area of material: the tiling of all centres, the part inside the region
-                if whole_tiling is None:
-                    whole_tiling = self._material_tiling(points, ref)
-                tc, ta = whole_tiling  # None: no tiling possible (flat point set), cells weigh by particle count
-                if reg is not None and tc is not None:
-                    keep = reg.contains(tc)
-                    tc, ta = tc[keep], ta[keep]
-                grid = CellGrid.over(points if reg is None else points[reg.contains(points)],
-                                     c.area_cell * self.edge_length, tc, ta)
-                cells = grid.index(centroids[inside])
-            names = list(values)
-            V = np.stack([values[q][inside] for q in names], axis=1)
-            if c.ci_method == "t":  # all quantities at once
-                plain, area = summarize_columns(V, ci=c.ci, cells=cells, cell_weight=None if grid is None else grid.weight)
-            else:
-                plain = [summarize(V[:, j], ci=c.ci, method=c.ci_method) for j in range(len(names))]
-                area = None if cells is None else [area_summary(V[:, j], cells, grid.weight, ci=c.ci)
-                                                   for j in range(len(names))]
-            for j, q in enumerate(names):
-                s = plain[j]
-                for k, v in (("mean", s.mean), ("std", s.std), ("sem", s.sem), ("ci_lo", s.ci_low),
-                             ("ci_hi", s.ci_high)):
-                    row[f"{rname}_{q}_{k}"] = v
-                if area is not None:
-                    a = area[j]
-                    for k, v in (("mean", a.mean), ("sem", a.sem), ("ci_lo", a.ci_low), ("ci_hi", a.ci_high)):
-                        row[f"{rname}_{q}_area_{k}"] = v
-            if fields.theta is not None:
-                ok = inside & fields.valid
-                dm = conjugate_direction_means(fields.theta[ok], fields.gdot_max[ok])
-                for k in ("mean_lo", "sem_lo", "share_lo", "mean_hi", "sem_hi", "share_hi"):
-                    row[f"{rname}_theta_w_{k}"] = dm[k]
-        return row
+        stats = region_statistics(
+            values, centroids, fields, regions, ci=c.ci, ci_method=c.ci_method,
+            cell_size=c.area_cell * self.edge_length if c.area_cell > 0 else None, points=points,
+            tiling=lambda: self._material_tiling(points, ref),
+        )
+        for rname, s in stats.items():
+            if s.n_valid < MIN_SIMPLICES_FOR_CI:
+                self.assume(f"few_simplices_{rname}",
+                            f"region {rname!r} has {s.n_valid} valid simplices at step {ref.step} (fewer than "
+                            f"{MIN_SIMPLICES_FOR_CI}): its confidence intervals are not to be trusted "
+                            "(NaN below 2)")
+        return stats
 
     def _material_tiling(self, points: np.ndarray, ref: Frame):
         """(centroids, areas) of the tiling of all centres that weighs the area means' cells, or (None, None).
@@ -413,58 +317,57 @@ class Tracker:
         self._tiling = (ref.ids.copy(), s, self.n_steps)
         return tiling_measure(points, s)
 
-    def _write_vtu(self, r: StepResult, ref: Frame, radii: np.ndarray, vel: np.ndarray) -> Path:
-        from reftri.io.vtu import pad3
+    # ------------------------------------------------------------------ a whole run
+    def run(self, frames: Iterable[FrameItem], *, close: bool = True,
+            summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+        """Step through `frames` (Frames, or (Frame, scalars) pairs: any frame source), then close.
 
-        f = r.fields
-        point_data = {"id": r.point_ids, "radius": radii, "velocity": vel}
-        if "coordination" in ref.extra:
-            point_data["coordination"] = np.asarray(ref.extra["coordination"])
-        point_data["excluded"] = self._exclude_mask(ref).astype(np.int8)
-        cell_data = {
-            "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
-            "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
-        }
-        if f.theta is not None:
-            cell_data["theta"] = f.theta
-            cell_data["theta_deg"] = np.degrees(f.theta)
-            cell_data["plane_normal"] = pad3(np.stack([np.cos(f.theta), np.sin(f.theta)], axis=1))
-            cell_data["shear_direction"] = pad3(np.stack([np.sin(f.theta), -np.cos(f.theta)], axis=1))
-        else:
-            cell_data["plane_normal"] = f.normal
-            cell_data["shear_direction"] = f.tangent
-        if self.config.mode == "persistent":
-            for k, v in self.integrals.items():
-                cell_data[k] = v
-        cells = r.simplices
-        k = self.config.vtu_count
-        if k is not None and cells.shape[0] > k:  # the sample is in random order: the first k are a random subset
-            cells = cells[:k]
-            cell_data = {name: a[:k] for name, a in cell_data.items()}
-        return self.writer.write(r.time, r.step, r.points, cells, point_data, cell_data)
+        Returns the summary (`close`); with close=False the tracker stays open and the summary so far
+        is returned without closing the sinks.
+        """
+        for item in frames:
+            frame, scalars = item if isinstance(item, tuple) else (item, None)
+            self.step(frame, scalars)
+        return self.close(summary) if close else self.summary(summary)
 
     # ------------------------------------------------------------------ conclude
-    def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
-        """Write summary.json (config, counts, last statistics row plus `summary`) and return it."""
-        from reftri.io.vtu import write_json
-
-        if self._unwritten is not None:  # vtu_every skipped the last step: the series ends there
-            r = self._unwritten[0]
-            r.vtu = self._write_vtu(*self._unwritten)
-            self._unwritten = None
-        c = asdict(self.config)
-        c["regions"] = {k: repr(v) for k, v in self.config.regions.items()}
-        c["sample_region"] = repr(self.config.sample_region)
-        out = {
+    def summary(self, extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+        """The run's summary: version, options, edge length, counts, assumptions, plus `extra`."""
+        out: Dict[str, Any] = {
             "reftri_version": __version__,
-            "config": c,
+            "config": config_to_data(self.config),
             "edge_length": self.edge_length,
             "n_steps": self.n_steps,
             "n_replaced_total": self.n_replaced_total,
-            "last_row": self.last.row if self.last is not None else None,
         }
-        if summary:
-            out.update(summary)
-        if self.out is not None:
-            write_json(self.out / "summary.json", out)
+        if self.assumptions:
+            out["assumptions"] = dict(self.assumptions)
+        if extra:
+            out.update(extra)
         return out
+
+    def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+        """Close every sink with the run's summary (summary.json is one of them) and return the summary."""
+        out = self.summary(summary)
+        if self.closed:
+            return out
+        self.closed = True
+        errors = []
+        for sink in self.sinks:
+            try:
+                sink.close(out)
+            except Exception as exc:  # noqa: BLE001 - close the others, then report
+                errors.append(exc)
+        if errors:
+            raise errors[0]
+        return out
+
+
+def default_sinks(config: TrackerConfig) -> List[Sink]:
+    """No sinks: the Tracker computes only. A config that names a run folder needs its sinks attached."""
+    if config.out is not None:
+        raise ValueError(
+            f"TrackerConfig(out={config.out!r}): the Tracker computes only; attach the run folder's sinks, "
+            "Tracker(config, sinks=reftri.io.sinks.run_folder_sinks(config)), or run it through "
+            "reftri.sim.worker.TrackerWorker(config), which does")
+    return []

@@ -240,3 +240,31 @@ def _region_from_repr(text: str):
     if m:
         return Polygon(np.array(numbers(m.group(1)), dtype=float).reshape(-1, 2))
     return None
+
+
+# ------------------------------------------------------------------------------------------- rows
+def stats_row(result: Any) -> Dict[str, Any]:
+    """The stats.csv row of a `reftri.core.tracker.StepResult`: step columns, statistics, boundary scalars.
+
+    Per region, in this order: ``<region>_n``; per quantity the plain statistics then the area ones; the
+    direction means. Boundary scalars follow and never replace a statistics column.
+    """
+    row: Dict[str, Any] = {"step": int(result.step), "time": float(result.time)}
+    if result.dt is not None:
+        row["dt"] = float(result.dt)
+    row.update(result.counts)
+    for rname, s in result.statistics.items():
+        row[count_column(rname)] = int(s.n)
+        for q, p in s.plain.items():
+            for k, v in zip(PLAIN_STATS, (p.mean, p.std, p.sem, p.ci_low, p.ci_high)):
+                row[stat_column(rname, q, k)] = v
+            if s.area is not None:
+                a = s.area[q]
+                for k, v in zip(AREA_STATS, (a.mean, a.sem, a.ci_low, a.ci_high)):
+                    row[stat_column(rname, q, k, "area")] = v
+        if s.directions is not None:
+            for k in DIRECTION_KEYS:
+                row[direction_column(rname, k)] = s.directions[k]
+    for k, v in (result.scalars or {}).items():
+        row.setdefault(k, v)
+    return row

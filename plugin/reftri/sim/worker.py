@@ -14,6 +14,7 @@ atomically by the Tracker's writers).
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import pickle
 import queue
 import struct
@@ -26,6 +27,8 @@ from typing import Any, BinaryIO, Dict, Mapping, Optional
 
 from reftri.core.frame import Frame
 from reftri.core.tracker import Tracker, TrackerConfig
+from reftri.io.schema import stats_row
+from reftri.io.sinks import prepare_run_folder, run_folder_sinks
 
 # The worker is a plain `python -m reftri.sim.worker` subprocess talking length-prefixed pickles over its
 # stdin/stdout, not multiprocessing: multiprocessing's spawn re-imports the parent's __main__ file in the
@@ -58,7 +61,7 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
     """The worker loop: a TrackerConfig first, then ('frame', (frame, scalars)) items, then ('close', summary)."""
     config = _recv(inp)
     try:
-        tracker = Tracker(config)
+        tracker = Tracker(config, sinks=run_folder_sinks(config, prepared=True))
     except BaseException as exc:  # noqa: BLE001
         _send(out, ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
         return
@@ -71,7 +74,7 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
             if kind == "frame":
                 frame, scalars = payload
                 res = tracker.step(frame, scalars=scalars)
-                _send(out, ("row", None if res is None else res.row))
+                _send(out, ("row", None if res is None else stats_row(res)))
             elif kind == "close":
                 summary = dict(payload or {})
                 # this process's CPU time (imports included): what it took from the other core
@@ -105,8 +108,10 @@ class TrackerWorker:
         self.n_done = 0
         self.max_pending = max(1, int(max_pending))
         self._closed = False
+        if config.out is not None:  # a folder holding an earlier run is refused here, in the caller
+            prepare_run_folder(Path(config.out), config.name, overwrite=config.overwrite)
         if inline:
-            self._tracker = Tracker(config)
+            self._tracker = Tracker(config, sinks=run_folder_sinks(config, prepared=True))
             return
         try:
             pickle.dumps(config)
@@ -182,7 +187,7 @@ class TrackerWorker:
             res = self._tracker.step(frame, scalars=scalars)
             self.n_done += 1
             if res is not None:
-                self.last_row = res.row
+                self.last_row = stats_row(res)
             return
         self._drain()
         if self._send_error is not None:

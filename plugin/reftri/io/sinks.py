@@ -1,0 +1,192 @@
+"""The run folder's sinks: what a Tracker's results become on disk (`reftri.io.schema` names them).
+
+- `VtuSeriesSink`: ``<name>_<step>.vtu`` per output step (every `vtu_every`, and the last), ``<name>.pvd``;
+- `StatsCsvSink`: ``stats.csv``, one row per step (`schema.stats_row`);
+- `SummaryJsonSink`: ``summary.json`` at the end (options with regions as data, counts, the last row).
+
+Every file is replaced atomically (`reftri.io.vtu`), so an interrupted run leaves valid files, and
+`run_folder_sinks` refuses a folder that holds an earlier run unless `overwrite` (which removes the old run's
+files, and only those).
+"""
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from reftri.core.config import TrackerConfig, config_to_data
+from reftri.core.tracker import StepResult
+from reftri.io import schema
+from reftri.io.vtu import CsvTable, SeriesWriter, pad3, write_json
+
+
+class RunFolderError(ValueError):
+    """The run folder cannot be used (it holds an earlier run, or cannot be written)."""
+
+
+def earlier_run_files(out: Path, name: str = "reftri") -> List[Path]:
+    """Files of an earlier run of series `name` in `out` (its PVD, VTUs, stats.csv, summary.json, error.log)."""
+    out = Path(out)
+    if not out.is_dir():
+        return []
+    found = [out / n for n in (f"{name}.pvd", schema.STATS_NAME, schema.SUMMARY_NAME, schema.ERROR_LOG_NAME)
+             if (out / n).exists()]
+    found += sorted(out.glob(f"{name}_[0-9]*.vtu"))
+    found += sorted(out.glob(f".{name}_*.tmp*")) + sorted(out.glob(".stats.csv.tmp*")) \
+        + sorted(out.glob(".summary.json.tmp*")) + sorted(out.glob(f".{name}.pvd.tmp*"))
+    return found
+
+
+def prepare_run_folder(out: Path, name: str = "reftri", *, overwrite: bool = False) -> Path:
+    """Create `out`, or check that it holds no earlier run (removing that run's files with `overwrite`)."""
+    out = Path(out)
+    old = earlier_run_files(out, name)
+    if old:
+        if not overwrite:
+            raise RunFolderError(
+                f"{out} holds an earlier run ({len(old)} files: {', '.join(p.name for p in old[:3])}"
+                f"{', ...' if len(old) > 3 else ''}); choose another folder, or overwrite it "
+                "(--overwrite, or overwrite=True)")
+        for p in old:
+            p.unlink(missing_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise RunFolderError(f"cannot create the run folder {out}: {exc.strerror or exc}") from exc
+    probe = out / f".{name}.write-test"
+    try:
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise RunFolderError(f"cannot write in the run folder {out}: {exc.strerror or exc}") from exc
+    return out
+
+
+class VtuSeriesSink:
+    """The simplices of each output step as a VTU series with its PVD (cell and point arrays: schema)."""
+
+    def __init__(self, out: Path, name: str = "reftri", *, every: int = 1, count: Optional[int] = None,
+                 compression: Optional[str] = None):
+        self.writer = SeriesWriter(Path(out), name, compression=compression)
+        self.every = int(every)
+        self.count = count
+        self.n_seen = 0
+        self._unwritten: Optional[StepResult] = None
+
+    def write(self, result: StepResult) -> None:
+        if not self.every:
+            return
+        if self.n_seen % self.every == 0:
+            self._write(result)
+            self._unwritten = None
+        else:
+            self._unwritten = result  # close() writes the last step if it was skipped
+        self.n_seen += 1
+
+    def _write(self, r: StepResult) -> Path:
+        f = r.fields
+        point_data: Dict[str, Any] = {"id": r.point_ids, "radius": r.radii, "velocity": r.velocities}
+        if "coordination" in r.point_extra:
+            point_data[schema.POINT_ARRAY_COORDINATION] = r.point_extra["coordination"]
+        point_data["excluded"] = np.asarray(r.excluded).astype(np.int8)
+        cell_data: Dict[str, Any] = {
+            "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
+            "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
+        }
+        if f.theta is not None:
+            cell_data["theta"] = f.theta
+            cell_data["theta_deg"] = np.degrees(f.theta)
+            cell_data["plane_normal"] = pad3(np.stack([np.cos(f.theta), np.sin(f.theta)], axis=1))
+            cell_data["shear_direction"] = pad3(np.stack([np.sin(f.theta), -np.cos(f.theta)], axis=1))
+        else:
+            cell_data["plane_normal"] = f.normal
+            cell_data["shear_direction"] = f.tangent
+        if r.persistent:
+            for k, v in r.integrals.items():
+                cell_data[k] = v
+        cells = r.simplices
+        k = self.count
+        if k is not None and cells.shape[0] > k:  # the sample is in random order: the first k are a random subset
+            cells = cells[:k]
+            cell_data = {name: a[:k] for name, a in cell_data.items()}
+        path = self.writer.write(r.time, r.step, r.points, cells, point_data, cell_data)
+        r.files["vtu"] = str(path)
+        return path
+
+    def close(self, summary: Dict[str, Any]) -> None:
+        if self._unwritten is not None:  # vtu_every skipped the last step: the series ends there
+            self._write(self._unwritten)
+            self._unwritten = None
+
+
+class StatsCsvSink:
+    """stats.csv: a row per step, rewritten atomically after each (`reftri.io.vtu.CsvTable`)."""
+
+    def __init__(self, path: Path):
+        self.table = CsvTable(Path(path))
+        self.last_row: Optional[Dict[str, Any]] = None
+
+    def write(self, result: StepResult) -> None:
+        row = schema.stats_row(result)
+        self.table.append(row)
+        self.last_row = row
+
+    def close(self, summary: Dict[str, Any]) -> None:
+        summary["last_row"] = self.last_row
+
+
+class SummaryJsonSink:
+    """summary.json, written when the run closes: the summary with the options' regions as data."""
+
+    def __init__(self, path: Path, config: TrackerConfig):
+        self.path = Path(path)
+        self.config = config
+        self.last_row: Optional[Dict[str, Any]] = None
+
+    def write(self, result: StepResult) -> None:
+        self.last_row = None  # the stats sink, when attached before, puts last_row into the summary
+
+    def close(self, summary: Dict[str, Any]) -> None:
+        summary["config"] = config_to_data(self.config, schema.region_to_json)
+        summary.setdefault("last_row", None)
+        write_json(self.path, summary)
+
+
+def run_folder_sinks(config: TrackerConfig, *, overwrite: Optional[bool] = None, prepared: bool = False) -> List[Any]:
+    """The sinks of a run folder `config.out`: the VTU series, stats.csv, summary.json (in this order).
+
+    The folder is checked first (`prepare_run_folder`) unless `prepared` says the caller did (the worker
+    process: its parent checked before starting it).
+    """
+    if config.out is None:
+        return []
+    ow = config.overwrite if overwrite is None else overwrite
+    out = Path(config.out)
+    if not prepared:
+        prepare_run_folder(out, config.name, overwrite=ow)
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+    return [
+        VtuSeriesSink(out, config.name, every=config.vtu_every, count=config.vtu_count,
+                      compression=config.compression),
+        StatsCsvSink(out / schema.STATS_NAME),
+        SummaryJsonSink(out / schema.SUMMARY_NAME, config),
+    ]
+
+
+def config_without_output(config: TrackerConfig) -> TrackerConfig:
+    """The same options with no run folder (for a Tracker whose sinks are attached by hand)."""
+    return dataclasses.replace(config, out=None)
+
+
+def run_folder_tracker(config: Optional[TrackerConfig] = None, **options: Any):
+    """A Tracker writing the run folder `config.out` (`run_folder_sinks`): the pipeline with files in one call."""
+    from reftri.core.tracker import Tracker
+
+    if config is None:
+        config = TrackerConfig(**options)
+    elif options:
+        config = config.replace(**options)
+    return Tracker(config, sinks=run_folder_sinks(config))
