@@ -19,6 +19,7 @@ SUBCOMMANDS = {
     "watch": ("reftri.cli.dumps", "process LIGGGHTS dump files while the run writes them"),
     "bench": ("reftri.analysis.bench", "compare strain estimators: accuracy against time, stability"),
     "inspect": ("reftri.analysis.inspect_run", "make the paper's figures from a run folder"),
+    "options": ("reftri.cli.options", "list every option of the engine, the hook and the dump post-hook"),
     "validate": ("reftri.analysis.validation", "check a biaxial run against its boundary conditions (eqs. 14, 17)"),
 }
 

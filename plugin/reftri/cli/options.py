@@ -111,3 +111,15 @@ def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Opt
         return TrackerConfig(**kw)
     except ValueError as exc:
         raise SystemExit(f"error: {exc}")
+
+
+# ------------------------------------------------------------------------------- `reftri options`
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--markdown", action="store_true", help="the README's Markdown table")
+
+
+def run(args: argparse.Namespace) -> int:
+    from reftri.core.config import options_table
+
+    print(options_table(markdown=args.markdown), end="")
+    return 0

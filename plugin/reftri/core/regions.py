@@ -28,6 +28,8 @@ class Box:
             raise ValueError(f"Box needs lo and hi of equal length 2 or 3, got {self.lo} and {self.hi}")
         if np.any(hi <= lo) or not np.all(np.isfinite(np.r_[lo, hi])):
             raise ValueError(f"Box needs finite lo < hi in every axis, got lo={self.lo}, hi={self.hi}")
+        object.__setattr__(self, "lo", tuple(float(v) for v in lo))  # tuples: equal boxes compare equal
+        object.__setattr__(self, "hi", tuple(float(v) for v in hi))
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=float)
