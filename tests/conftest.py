@@ -13,6 +13,41 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 YADE = shutil.which("yade") or ("/usr/bin/yade" if os.path.exists("/usr/bin/yade") else None)
 PVPYTHON = shutil.which("pvpython")
+LIGGGHTS = shutil.which("liggghts") or ("/usr/bin/liggghts" if os.path.exists("/usr/bin/liggghts") else None)
+
+#: With CI set (as .ci/run runs) or REFTRI_REQUIRE_TOOLS=1, a test that would skip fails instead, and a missing
+#: YADE, LIGGGHTS or pvpython stops the run at once: a machine where the install half failed must not go green.
+REQUIRE_TOOLS = bool(os.environ.get("CI")) or os.environ.get("REFTRI_REQUIRE_TOOLS", "") not in ("", "0")
+
+
+def missing_tools() -> list:
+    return [name for name, path in (("yade (/usr/bin/yade)", YADE), ("liggghts", LIGGGHTS), ("pvpython", PVPYTHON))
+            if path is None]
+
+
+def pytest_sessionstart(session):
+    if REQUIRE_TOOLS and missing_tools():
+        pytest.exit(f"REFTRI_REQUIRE_TOOLS/CI: missing {', '.join(missing_tools())}; install them "
+                    "(scripts/setup.sh) or unset CI and REFTRI_REQUIRE_TOOLS to skip their tests", returncode=1)
+
+
+def _fail_skip(report):
+    if REQUIRE_TOOLS and report.skipped and not hasattr(report, "wasxfail"):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = f"skipped, which CI/REFTRI_REQUIRE_TOOLS does not allow: {reason}"
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _fail_skip(outcome.get_result())
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    outcome = yield
+    _fail_skip(outcome.get_result())
 
 
 def packing(n: int, d: int, seed: int = 0, spacing: float = 1.0):

@@ -11,9 +11,10 @@ from typing import Dict, Optional
 
 import numpy as np
 
+from reftri.core.boundary import platen_rate
+from reftri.io.schema import with_common_boundary_names
 
-#: column names of the scenes' own tables -> the common names used in statistics and figures
-ALIASES = {"eps_a": "axial_strain", "eps_v": "volumetric_strain", "ratio": "stress_ratio"}
+
 
 
 class BoundaryTable:
@@ -61,11 +62,9 @@ class BoundaryTable:
                 raise ValueError(f"{path}, line {k}: non-numeric field in {ln!r}")
         arr = np.array(rows, dtype=float).reshape(-1, len(header))
         cols = {h: arr[:, i] for i, h in enumerate(header)}
-        for alias, name in ALIASES.items():
-            if alias in cols and name not in cols:
-                cols[name] = cols[alias]
+        cols = with_common_boundary_names(cols)  # the scenes' own names -> the common ones (schema's one table)
         if "D22_bc" not in cols and "H" in cols and "v_bc" in cols:
-            cols["D22_bc"] = -2.0 * cols["v_bc"] / cols["H"]  # method.md eq. 17
+            cols["D22_bc"] = np.array([platen_rate(v, h) for v, h in zip(cols["v_bc"], cols["H"])])  # eq. 17
         return cls(cols, str(path), meta)
 
     def __len__(self) -> int:

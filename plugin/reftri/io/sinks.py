@@ -17,6 +17,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from reftri.core.config import TrackerConfig, config_to_data
+from reftri.core.kinematics import shear_direction_2d
 from reftri.core.tracker import StepResult
 from reftri.io import schema
 from reftri.io.vtu import CsvTable, SeriesWriter, pad3, write_json
@@ -99,7 +100,7 @@ class VtuSeriesSink:
             cell_data["theta"] = f.theta
             cell_data["theta_deg"] = np.degrees(f.theta)
             cell_data["plane_normal"] = pad3(np.stack([np.cos(f.theta), np.sin(f.theta)], axis=1))
-            cell_data["shear_direction"] = pad3(np.stack([np.sin(f.theta), -np.cos(f.theta)], axis=1))
+            cell_data["shear_direction"] = pad3(shear_direction_2d(f.theta))
         else:
             cell_data["plane_normal"] = f.normal
             cell_data["shear_direction"] = f.tangent
