@@ -210,3 +210,74 @@ def test_principal_rates(rng):
     assert np.all(np.diff(w, axis=1) <= 1e-12)
     for m in range(20):
         np.testing.assert_allclose(D[m] @ vec[m], vec[m] * w[m], atol=1e-10)
+
+
+def special_gradients(d, rng):
+    """Gradients with no distinguished shear plane (zero deviatoric D), with the expected gdot_max."""
+    W = rng.normal(size=(d, d))
+    W = W - W.T
+    a = rng.normal()
+    omega = np.abs(W[0, 1]) if d == 2 else np.linalg.norm([W[2, 1], W[0, 2], W[1, 0]])
+    gd = omega  # 2D eq. 11: |v12 - v21|/2 = |W12|; 3D: |omega| on any plane containing the axis
+    return [("zero", np.zeros((d, d)), 0.0), ("rigid rotation", W, gd), ("isotropic", a * np.eye(d), 0.0),
+            ("isotropic + rotation", a * np.eye(d) + W, gd)]
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_every_path_gives_the_same_numbers(d, rng):
+    """simplex_fields, velocity_gradient + shear_flow, the position forms: same L, same gdot_max and direction,
+    and the direction NaN exactly where FLAG_NO_SHEAR_PLANE is set (issue 16, item 7)."""
+    x, s = well_shaped(d, rng, m=200)
+    flipped = s.copy()
+    flipped[::2, [1, 2]] = flipped[::2, [2, 1]]  # signed zeros from both orientations
+    gradients = [("random", rng.normal(size=(d, d)), None) for _ in range(4)] + special_gradients(d, rng)
+    dt = 1e-3
+    for name, L0, expected in gradients:
+        v = x @ L0.T + rng.normal(size=d)
+        # no translation in the position form: differences of rounded positions would make L noise of
+        # order 1e-16 |x| / (dt |edge|), whose direction no relative threshold can tell from a real one
+        x1 = x + (x @ L0.T) * dt
+        # x1 = (I + L0 dt) x is a rigid motion only without the rotation (the midpoint L is then isotropic)
+        exact_position_form = "rotation" not in name
+        for f, L, exact in ((reftri.simplex_fields(x, v, flipped), reftri.velocity_gradient(x, v, flipped), True),
+                            (reftri.simplex_fields_from_positions(x, x1, dt, flipped),
+                             reftri.velocity_gradient_from_positions(x, x1, dt, flipped), exact_position_form)):
+            np.testing.assert_array_equal(L, f.L)
+            no_plane = (f.flags & reftri.FLAG_NO_SHEAR_PLANE) != 0
+            assert f.valid.all()
+            if d == 2:
+                g, th = reftri.shear_flow(L)
+                g2, th2 = reftri.shear_flow_2d(np.ascontiguousarray(f.L))
+                for a, b in ((g, f.gdot_max), (th, f.theta), (g2, g), (th2, th)):
+                    np.testing.assert_array_equal(a, b)
+                np.testing.assert_array_equal(np.isnan(f.theta), no_plane)
+                direction = K.shear_direction_2d(f.theta)
+                np.testing.assert_array_equal(np.isnan(direction).any(axis=1), no_plane)
+            else:
+                g, n, t = reftri.shear_flow_3d(L)
+                g2, n2 = reftri.shear_flow(np.ascontiguousarray(f.L))
+                for a, b in ((g, f.gdot_max), (n, f.normal), (t, f.tangent), (g2, g), (n2, n)):
+                    np.testing.assert_array_equal(a, b)
+                np.testing.assert_array_equal(np.isnan(f.normal).any(axis=1), no_plane)
+                np.testing.assert_array_equal(np.isnan(f.tangent).any(axis=1), no_plane)
+                ok = ~no_plane
+                assert np.abs(np.einsum("mi,mi->m", n[ok], t[ok])).max(initial=0) <= 1e-15
+            if expected is None:
+                assert not no_plane.any(), name
+            elif exact:
+                assert no_plane.all(), name
+                np.testing.assert_allclose(f.gdot_max, expected, rtol=1e-9, atol=1e-9 * np.abs(L0).max())
+
+
+def test_no_shear_plane_for_special_matrices_directly(rng):
+    """shear_flow on exact special matrices: 45 deg or 135 deg is no answer for L = 0 (any signed zeros)."""
+    for d in (2, 3):
+        for name, L0, expected in special_gradients(d, rng):
+            Ls = np.stack([L0, np.where(L0 == 0, -0.0, L0), L0 * 1e-150, L0 * 1e150])
+            g, direction = reftri.shear_flow(Ls)
+            assert np.isnan(direction).all(), (d, name)
+            np.testing.assert_allclose(g[:2], expected, rtol=1e-14, atol=0)
+    # just above the threshold the direction is reported
+    L = np.array([[1e-8, 1.0], [-1.0, 0.0]])
+    g, th = reftri.shear_flow(L[None])
+    assert np.isfinite(th).all()

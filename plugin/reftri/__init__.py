@@ -16,6 +16,7 @@ from .core.kinematics import (
     FLAG_DEGENERATE,
     FLAG_FLIPPED,
     FLAG_MISSING,
+    FLAG_NO_SHEAR_PLANE,
     FLAG_OK,
     SimplexFields,
     principal_rates,
@@ -37,7 +38,7 @@ from .core.stats import adaptive_sample, bootstrap_ci, conjugate_direction_means
 from .core.tracker import Tracker, TrackerConfig
 
 __all__ = [
-    "__version__", "Frame", "FrameError", "FLAG_OK", "FLAG_FLIPPED", "FLAG_DEGENERATE", "FLAG_MISSING",
+    "__version__", "Frame", "FrameError", "FLAG_OK", "FLAG_FLIPPED", "FLAG_DEGENERATE", "FLAG_MISSING", "FLAG_NO_SHEAR_PLANE",
     "SimplexFields", "principal_rates", "rate_of_deformation", "shear_flow", "shear_flow_2d", "shear_flow_3d",
     "simplex_fields", "simplex_fields_from_positions", "simplex_quality", "spin", "trace", "velocity_gradient",
     "velocity_gradient_from_positions", "Box", "ParticlePolygon", "Polygon", "delaunay_simplices",

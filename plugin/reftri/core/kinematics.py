@@ -2,11 +2,25 @@
 
 Everything here is vectorized over M simplices: positions `x` (N, d), velocities
 `v` (N, d) and vertex indices `simplices` (M, d+1); no Python loop over
-simplices. The 2D and 3D inverses are written out (adjugate over determinant),
-which is several times faster than `np.linalg.inv` on (M, d, d) stacks.
+simplices. 2D works on contiguous component arrays (one `take` per vertex and
+coordinate, the inverse written out as adjugate over determinant); 3D runs the
+compiled kernels of `reftri.core.kernel3d` (numba, loaded on first 3D use), which also find the 3D
+shear plane (a certified maximization, see there).
+
+Flag bits per simplex (`SimplexFields.flags`, int8, OR-ed together):
+
+- FLAG_FLIPPED (1): negative orientation; L is still right.
+- FLAG_DEGENERATE (2): |quality| below the threshold (or not finite); L and every rate are NaN and
+  never averaged in.
+- FLAG_MISSING (4): a vertex particle is absent from the frame (persistent simplices, set by the tracker).
+- FLAG_NO_SHEAR_PLANE (8): no shear plane is distinguished: the deviatoric rate of deformation is zero,
+  |dev D|_F <= SHEAR_PLANE_RTOL |L|_F (zero field, rigid rotation, isotropic L = aI, or any sum of these;
+  2D: R = 0 in eqs. 9-11). gdot_max is still defined (|v12 - v21|/2 in 2D, |omega| in 3D) and the simplex
+  stays valid, but theta (2D) and normal, tangent (3D) are NaN there, from every code path.
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Optional, Tuple
 
@@ -19,12 +33,24 @@ FLAG_OK = 0
 FLAG_FLIPPED = 1  #: negative orientation (still valid: L is right).
 FLAG_DEGENERATE = 2  #: |quality| below threshold: L is NaN and never averaged in.
 FLAG_MISSING = 4  #: a vertex particle is absent from the frame (persistent simplices).
+FLAG_NO_SHEAR_PLANE = 8  #: zero deviatoric D: gdot_max defined, shear plane direction NaN (still valid).
 
 #: Default |quality| below which a simplex is degenerate (1 = equilateral, 0 = flat).
 DEGENERATE_QUALITY = 1e-2
 
+#: |dev D|_F <= SHEAR_PLANE_RTOL |L|_F means no distinguished shear plane (FLAG_NO_SHEAR_PLANE): below
+#: this the direction would be set by the rounding of L (relative error ~1e-15 times the condition of X).
+SHEAR_PLANE_RTOL = 1e-10
+
 _SQRT3 = np.sqrt(3.0)
 _SQRT2 = np.sqrt(2.0)
+
+
+def _kernel3d():
+    """The compiled 3D kernels, imported on first use (loading numba takes a few tenths of a second)."""
+    from reftri.core import kernel3d
+
+    return kernel3d
 
 
 # ----------------------------------------------------------------------------- checks
@@ -97,7 +123,7 @@ def _edges(xs: np.ndarray) -> np.ndarray:
 
 
 def _gradient_from_edges(E: np.ndarray, F: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """L = V X^-1 (eq. 1, 5) from edge vectors E of positions and F of velocities.
+    """L = V X^-1 (eq. 1, 5) from edge vectors E of positions and F of velocities (3D without numba).
 
     E, F have shape (M, d, d) with E[:, k] the k-th edge (so X = E^T per simplex).
     Returns (L, det) where det = det X (signed: 2A in 2D, 6V in 3D).
@@ -180,96 +206,13 @@ def simplex_quality(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     return _quality_from_edges(E, det)
 
 
-def gradient_and_quality(
-    x: np.ndarray,
-    v: np.ndarray,
-    simplices: np.ndarray,
-    *,
-    degenerate_quality: float = DEGENERATE_QUALITY,
-) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Velocity gradient L = V X^-1 (method.md eq. 1, 5) with quality and flags.
+def _gradient_2d(x: np.ndarray, v: np.ndarray, s: np.ndarray, degenerate_quality: float):
+    """L = V X^-1 (eqs. 1, 5) of triangles with quality and flags, on component arrays.
 
-    Returns (L, quality, flags). Degenerate simplices (|quality| below
-    `degenerate_quality`) get L = NaN and the DEGENERATE flag; flipped ones keep
-    their (correct) L and get the FLIPPED flag. Raises ValueError naming the
-    particle indices if a vertex has a non-finite position or velocity.
-    """
-    x, v, s = _velocity_inputs(x, v, simplices)
-    E = _edges(x[s])
-    F = _edges(v[s])
-    L, det = _gradient_from_edges(E, F)
-    return _flag_degenerate(L, E, det, degenerate_quality)
-
-
-def velocity_gradient(
-    x: np.ndarray,
-    v: np.ndarray,
-    simplices: np.ndarray,
-    *,
-    degenerate_quality: float = DEGENERATE_QUALITY,
-) -> np.ndarray:
-    """Velocity gradient L_ij = dv_i/dx_j of each simplex, L = V X^-1 (method.md eq. 1, 5).
-
-    Parameters
-    ----------
-    x, v : (N, d) positions and velocities, d = 2 or 3.
-    simplices : (M, d+1) integer vertex indices into x and v.
-    degenerate_quality : simplices with |quality| below this get L = NaN.
-
-    Returns
-    -------
-    L : (M, d, d). Exact (to rounding) for a linear field v = L0 x + c.
-    """
-    return gradient_and_quality(x, v, simplices, degenerate_quality=degenerate_quality)[0]
-
-
-def increment_gradient_and_quality(
-    x0: np.ndarray,
-    x1: np.ndarray,
-    dt: float,
-    simplices: np.ndarray,
-    *,
-    degenerate_quality: float = DEGENERATE_QUALITY,
-) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """L at t + dt/2 by the central difference (method.md eq. 7), with quality and flags.
-
-    X is evaluated at the midpoint configuration (x0 + x1)/2, dU from the
-    displacements u = x1 - x0, and L = dU X_mid^-1 / dt. Quality and flags refer
-    to the midpoint configuration. `L * dt` is the increment of eq. 16.
-    """
-    x0, x1, s = _position_inputs(x0, x1, dt, simplices)
-    a = x0[s]
-    b = x1[s]
-    E = _edges(0.5 * (a + b))
-    dU = _edges(b - a)
-    L, det = _gradient_from_edges(E, dU)
-    L /= dt
-    return _flag_degenerate(L, E, det, degenerate_quality)
-
-
-def velocity_gradient_from_positions(
-    x0: np.ndarray,
-    x1: np.ndarray,
-    dt: float,
-    simplices: np.ndarray,
-    *,
-    degenerate_quality: float = DEGENERATE_QUALITY,
-) -> np.ndarray:
-    """L at t + dt/2 from positions at t and t + dt: L = dU X_mid^-1 / dt (method.md eq. 7).
-
-    Positions must be unwrapped across periodic boundaries. For an exactly linear
-    motion x1 = (I + L0 dt) x0 this gives L0 (I + L0 dt/2)^-1.
-    """
-    return increment_gradient_and_quality(x0, x1, dt, simplices, degenerate_quality=degenerate_quality)[0]
-
-
-# ----------------------------------------------------------------------------- fused fields
-def _fields_2d(x: np.ndarray, v: np.ndarray, s: np.ndarray, degenerate_quality: float) -> dict:
-    """All per-triangle fields in one pass (eqs. 1-3, 8-11), on component arrays.
-
-    Gathers each coordinate component with `take` on contiguous 1D arrays, works in
-    place, and stores L, D and W component-major, shape (2, 2, M), returning the
-    (M, 2, 2) transposed views: no (M, 3, 2) intermediates and no strided copies.
+    Gathers each coordinate component with `take` on contiguous 1D arrays and works in place: no
+    (M, 3, 2) intermediates and no strided copies. The rows of X^-1 are (e2y, -e2x)/det and
+    (-e1y, e1x)/det (paper eq. 16 form). Returns (L component-major (2, 2, M), quality, flags, scratch):
+    scratch holds nine free (M,) buffers for the caller.
     """
     X = np.ascontiguousarray(x.T)
     V = np.ascontiguousarray(v.T)
@@ -306,21 +249,147 @@ def _fields_2d(x: np.ndarray, v: np.ndarray, s: np.ndarray, degenerate_quality: 
     degenerate = (flags & FLAG_DEGENERATE) != 0
     if degenerate.any():
         Lc[:, :, degenerate] = np.nan
-    l11, l12, l21, l22 = Lc[0, 0], Lc[0, 1], Lc[1, 0], Lc[1, 1]
-    a = np.subtract(l11, l22, out=e1x)
-    b = np.add(l12, l21, out=e1y)  # 2 D12
-    w = np.subtract(l12, l21, out=e2x)  # 2 W12 (sign of the spin, eq. 9)
+    return Lc, quality, flags, [e1x, e1y, e2x, f1x, f1y, f2x, ax, ay, e2y]
+
+
+def _gradient(x: np.ndarray, v: np.ndarray, s: np.ndarray, degenerate_quality: float):
+    """(L (M, d, d), quality, flags) of checked inputs: 2D on component arrays, 3D by the compiled kernel."""
+    if x.shape[1] == 2:
+        Lc, q, flags, _ = _gradient_2d(x, v, s, degenerate_quality)
+        return Lc.transpose(2, 0, 1), q, flags
+    k3 = _kernel3d()
+    if k3.HAVE_NUMBA:
+        return k3.gradient_and_quality(x, v, s, degenerate_quality)
+    E = _edges(x[s])
+    L, det = _gradient_from_edges(E, _edges(v[s]))
+    return _flag_degenerate(L, E, det, degenerate_quality)
+
+
+def gradient_and_quality(
+    x: np.ndarray,
+    v: np.ndarray,
+    simplices: np.ndarray,
+    *,
+    degenerate_quality: float = DEGENERATE_QUALITY,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Velocity gradient L = V X^-1 (method.md eq. 1, 5) with quality and flags.
+
+    Returns (L, quality, flags). Degenerate simplices (|quality| below
+    `degenerate_quality`) get L = NaN and the DEGENERATE flag; flipped ones keep
+    their (correct) L and get the FLIPPED flag. Raises ValueError naming the
+    particle indices if a vertex has a non-finite position or velocity.
+    In 2D, L is a (M, 2, 2) view of component-major storage (not C-contiguous).
+    """
+    x, v, s = _velocity_inputs(x, v, simplices)
+    return _gradient(x, v, s, degenerate_quality)
+
+
+def velocity_gradient(
+    x: np.ndarray,
+    v: np.ndarray,
+    simplices: np.ndarray,
+    *,
+    degenerate_quality: float = DEGENERATE_QUALITY,
+) -> np.ndarray:
+    """Velocity gradient L_ij = dv_i/dx_j of each simplex, L = V X^-1 (method.md eq. 1, 5).
+
+    Parameters
+    ----------
+    x, v : (N, d) positions and velocities, d = 2 or 3.
+    simplices : (M, d+1) integer vertex indices into x and v.
+    degenerate_quality : simplices with |quality| below this get L = NaN.
+
+    Returns
+    -------
+    L : (M, d, d). Exact (to rounding) for a linear field v = L0 x + c.
+    """
+    return gradient_and_quality(x, v, simplices, degenerate_quality=degenerate_quality)[0]
+
+
+def increment_gradient_and_quality(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    dt: float,
+    simplices: np.ndarray,
+    *,
+    degenerate_quality: float = DEGENERATE_QUALITY,
+) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """L at t + dt/2 by the central difference (method.md eq. 7), with quality and flags.
+
+    X is evaluated at the midpoint configuration (x0 + x1)/2 and the velocities are
+    the mean ones (x1 - x0)/dt, so L = (dU / dt) X_mid^-1 = dU X_mid^-1 / dt: the
+    velocity form of the midpoint positions (as `simplex_fields_from_positions`).
+    Quality and flags refer to the midpoint configuration. `L * dt` is the increment of eq. 16.
+    """
+    x0, x1, s = _position_inputs(x0, x1, dt, simplices)
+    return _gradient(0.5 * (x0 + x1), (x1 - x0) / dt, s, degenerate_quality)
+
+
+def velocity_gradient_from_positions(
+    x0: np.ndarray,
+    x1: np.ndarray,
+    dt: float,
+    simplices: np.ndarray,
+    *,
+    degenerate_quality: float = DEGENERATE_QUALITY,
+) -> np.ndarray:
+    """L at t + dt/2 from positions at t and t + dt: L = dU X_mid^-1 / dt (method.md eq. 7).
+
+    Positions must be unwrapped across periodic boundaries. For an exactly linear
+    motion x1 = (I + L0 dt) x0 this gives L0 (I + L0 dt/2)^-1.
+    """
+    return increment_gradient_and_quality(x0, x1, dt, simplices, degenerate_quality=degenerate_quality)[0]
+
+
+# ----------------------------------------------------------------------------- fused fields
+def _shear_2d(l11: np.ndarray, l12: np.ndarray, l21: np.ndarray, l22: np.ndarray, buf: list):
+    """2D shear flow from the components of L (eqs. 8-11), the one implementation of every 2D path.
+
+    With a = v11 - v22, b = v12 + v21, w = v12 - v21: gdot_max = (sqrt(a^2 + b^2) + |w|)/2 (eq. 11,
+    R = sqrt(a^2 + b^2)/2), theta = atan2(b, a)/2 + (pi/4 if w >= 0 else -pi/4) modulo pi, in [0, pi)
+    (eqs. 9, 10). No shear plane (FLAG_NO_SHEAR_PLANE) where |dev D|_F^2 = (a^2 + b^2)/2 is at most
+    SHEAR_PLANE_RTOL^2 |L|_F^2 = SHEAR_PLANE_RTOL^2 (tr^2 + a^2 + b^2 + w^2)/2: theta is NaN there.
+    `buf` holds eight scratch arrays of the components' shape (overwritten). Returns
+    (a, b, w, gdot_max, theta, tr L, no_plane) with the arrays living in `buf`.
+    """
+    a = np.subtract(l11, l22, out=buf[0])
+    b = np.add(l12, l21, out=buf[1])  # 2 D12
+    w = np.subtract(l12, l21, out=buf[2])  # 2 W12 (sign of the spin, eq. 9)
     w += 0.0  # turns -0.0 into +0.0 so that copysign below matches "v12 >= v21"
-    gdot = np.multiply(a, a, out=f1x)
-    gdot += np.multiply(b, b, out=tmp)
+    tmp = buf[6]
+    gdot = np.multiply(a, a, out=buf[3])
+    gdot += np.multiply(b, b, out=tmp)  # (2R)^2
+    tr = np.add(l11, l22, out=buf[5])
+    limit = np.multiply(tr, tr, out=buf[7])
+    limit += gdot
+    limit += np.multiply(w, w, out=tmp)
+    limit *= SHEAR_PLANE_RTOL * SHEAR_PLANE_RTOL
+    no_plane = gdot <= limit  # NaN rows (degenerate) compare False
     np.sqrt(gdot, out=gdot)
     gdot += np.abs(w, out=tmp)
     gdot *= 0.5  # eq. 11: R + |v12 - v21|/2
-    theta = np.arctan2(b, a, out=f1y)
+    theta = np.arctan2(b, a, out=buf[4])
     theta *= 0.5
     theta += np.copysign(0.25 * np.pi, w, out=tmp)  # eqs. 9, 10
     theta += np.multiply(np.pi, theta < 0, out=tmp)
     theta[theta >= np.pi] = 0.0  # rounding of the wrap
+    if no_plane.any():
+        theta[no_plane] = np.nan
+    return a, b, w, gdot, theta, tr, no_plane
+
+
+def _fields_2d(x: np.ndarray, v: np.ndarray, s: np.ndarray, degenerate_quality: float) -> dict:
+    """All per-triangle fields in one pass (eqs. 1-3, 8-11), on component arrays.
+
+    `_gradient_2d` then `_shear_2d` on its free buffers; L, D and W are stored
+    component-major, shape (2, 2, M), and returned as (M, 2, 2) transposed views.
+    """
+    Lc, quality, flags, buf = _gradient_2d(x, v, s, degenerate_quality)
+    l11, l12, l21, l22 = Lc[0, 0], Lc[0, 1], Lc[1, 0], Lc[1, 1]
+    _, b, w, gdot, theta, tr, no_plane = _shear_2d(l11, l12, l21, l22, buf)
+    if no_plane.any():
+        flags[no_plane] |= FLAG_NO_SHEAR_PLANE
+    M = s.shape[0]
     Dc = np.empty((2, 2, M))
     Wc = np.zeros((2, 2, M))
     Dc[0, 0] = l11
@@ -329,9 +398,9 @@ def _fields_2d(x: np.ndarray, v: np.ndarray, s: np.ndarray, degenerate_quality: 
     Dc[1, 0] = Dc[0, 1]
     np.multiply(w, 0.5, out=Wc[0, 1])
     np.negative(Wc[0, 1], out=Wc[1, 0])
+    degenerate = (flags & FLAG_DEGENERATE) != 0
     if degenerate.any():
         Wc[:, :, degenerate] = np.nan
-    tr = np.add(l11, l22, out=f2x)
     return dict(
         L=Lc.transpose(2, 0, 1), D=Dc.transpose(2, 0, 1), W=Wc.transpose(2, 0, 1),
         tr_L=tr, gdot_max=gdot, theta=theta, quality=quality, flags=flags,
@@ -376,200 +445,53 @@ def shear_flow_2d(L: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
 
     With R = sqrt((v11 - v22)^2 + (v12 + v21)^2)/2 and alpha = atan2(v12 + v21, v11 - v22):
     theta = alpha/2 + pi/4 if v12 >= v21 else alpha/2 - pi/4, modulo pi (eq. 9, 10);
-    gdot_max = R + |v12 - v21|/2 (eq. 11). Returns (gdot_max, theta), theta in [0, pi).
+    gdot_max = R + |v12 - v21|/2 (eq. 11). Returns (gdot_max, theta), theta in [0, pi),
+    NaN where no plane is distinguished (R = 0 to SHEAR_PLANE_RTOL |L|: zero field, rigid
+    rotation, isotropic L; FLAG_NO_SHEAR_PLANE in `simplex_fields`). Same numbers as
+    `simplex_fields` for the same L (one implementation, `_shear_2d`).
     """
-    v11 = L[..., 0, 0]
-    v12 = L[..., 0, 1]
-    v21 = L[..., 1, 0]
-    v22 = L[..., 1, 1]
-    a = v11 - v22
-    b = v12 + v21
-    s = v12 - v21
-    gdot = 0.5 * (np.hypot(a, b) + np.abs(s))
-    theta = 0.5 * np.arctan2(b, a) + np.where(s >= 0, 0.25 * np.pi, -0.25 * np.pi)
-    theta = np.mod(theta, np.pi)
-    theta = np.where(theta >= np.pi, 0.0, theta)  # mod can round up to pi
-    theta[np.isnan(gdot)] = np.nan
+    L = np.asarray(L, dtype=np.float64)
+    if L.shape[-2:] != (2, 2):
+        raise ValueError(f"L must have shape (..., 2, 2), got {L.shape}")
+    shape = L.shape[:-2]
+    buf = [np.empty(shape) for _ in range(8)]
+    _, _, _, gdot, theta, _, _ = _shear_2d(L[..., 0, 0], L[..., 0, 1], L[..., 1, 0], L[..., 1, 1], buf)
     return gdot, theta
 
 
-def _fibonacci_hemisphere(k: int) -> np.ndarray:
-    i = np.arange(k) + 0.5
-    z = i / k  # z in (0, 1): n and -n give the same shear magnitude
-    phi = i * np.pi * (3.0 - np.sqrt(5.0))
-    r = np.sqrt(1.0 - z * z)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+_warned_no_numba = False
 
 
-_GRID_3D = _fibonacci_hemisphere(400)
-_IU = np.triu_indices(3)
-#: monomials n_i n_j (i <= j) of the grid, doubled off the diagonal: a symmetric A gives n.A n = A6 . mono
-_GRID_MONO = (_GRID_3D[:, _IU[0]] * _GRID_3D[:, _IU[1]] * np.where(_IU[0] == _IU[1], 1.0, 2.0)).T.copy()
+def _shear_flow_3d(L: np.ndarray):
+    """(gdot, normal, tangent, no_plane, gap, iterations) of L (M, 3, 3) by the compiled kernel."""
+    global _warned_no_numba
+    L = np.asarray(L, dtype=np.float64)
+    k3 = _kernel3d()
+    if not k3.HAVE_NUMBA and not _warned_no_numba and L.shape[0] > 1000:
+        _warned_no_numba = True
+        warnings.warn("numba is not installed: the 3D shear kernel runs as plain Python (about 100x slower); "
+                      "install python3-numba (scripts/setup.sh does)", RuntimeWarning, stacklevel=3)
+    return k3.shear_flow(L, SHEAR_PLANE_RTOL)
 
 
-def _tangent_basis(n: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors orthogonal to each unit n (M, 3) and to each other."""
-    helper = np.zeros_like(n)
-    use_x = np.abs(n[:, 0]) < 0.9
-    helper[use_x, 0] = 1.0
-    helper[~use_x, 1] = 1.0
-    e1 = np.cross(n, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(n, e1)
-    return e1, e2
-
-
-def _shear_sq(L: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """f(n) = |P_n L n|^2 = |L n|^2 - (n . L n)^2: the squared max of t.L n over t orthogonal to n."""
-    Ln = np.einsum("mij,mj->mi", L, n)
-    return np.einsum("mi,mi->m", Ln, Ln) - np.einsum("mi,mi->m", n, Ln) ** 2
-
-
-def _pattern_refine(L: np.ndarray, n: np.ndarray, step: float = 0.2, tol: float = 1e-7) -> np.ndarray:
-    """Compass search of f(n) on the unit sphere in local tangent coordinates (robust, derivative-free).
-
-    Tries 8 moves of size h per iteration, keeps the best improving one, halves h
-    when none improves; stops when h < tol (value error ~ h^2 |L|^2).
-    """
-    M = n.shape[0]
-    h = np.full(M, step)
-    fn = _shear_sq(L, n)
-    dirs = np.array([[1, 0], [-1, 0], [0, 1], [0, -1], [1, 1], [1, -1], [-1, 1], [-1, -1]], float)
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    active = np.arange(M)
-    for _ in range(200):
-        if active.size == 0:
-            break
-        na = n[active]
-        e1, e2 = _tangent_basis(na)
-        best_f = fn[active].copy()
-        best_n = na.copy()
-        ha = h[active]
-        La = L[active]
-        for a, b in dirs:
-            cand = na + (ha * a)[:, None] * e1 + (ha * b)[:, None] * e2
-            cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-            fc = _shear_sq(La, cand)
-            better = fc > best_f
-            best_f = np.where(better, fc, best_f)
-            best_n = np.where(better[:, None], cand, best_n)
-        moved = best_f > fn[active]
-        n[active] = best_n
-        fn[active] = best_f
-        h[active] = np.where(moved, ha, 0.5 * ha)
-        active = active[h[active] >= tol]
-    return n
-
-
-def _newton_refine(L: np.ndarray, n: np.ndarray, iterations: int = 10) -> Tuple[np.ndarray, np.ndarray]:
-    """Riemannian Newton ascent of f(n) = n.Bn - (n.Dn)^2 on the unit sphere, B = L^T L.
-
-    Steps are limited to 0.3 rad and kept only if they improve f; rows leave the
-    iteration once converged. Returns the directions and a mask of those that
-    converged (Riemannian gradient below 1e-10 |B|).
-    """
-    B_all = np.einsum("mki,mkj->mij", L, L)
-    D_all = rate_of_deformation(L)
-    converged = np.zeros(n.shape[0], dtype=bool)
-    active = np.arange(n.shape[0])
-    for _ in range(iterations):
-        B, D, La, na = B_all[active], D_all[active], L[active], n[active]
-        scale = np.einsum("mii->m", B) + 1e-300
-        Dn = np.einsum("mij,mj->mi", D, na)
-        nDn = np.einsum("mi,mi->m", na, Dn)
-        grad = 2.0 * np.einsum("mij,mj->mi", B, na) - 4.0 * nDn[:, None] * Dn
-        hess = 2.0 * B - 8.0 * Dn[:, :, None] * Dn[:, None, :] - 4.0 * nDn[:, None, None] * D
-        ng = np.einsum("mi,mi->m", na, grad)
-        e1, e2 = _tangent_basis(na)
-        g1 = np.einsum("mi,mi->m", e1, grad)
-        g2 = np.einsum("mi,mi->m", e2, grad)
-        he1 = np.einsum("mij,mj->mi", hess, e1)
-        h11 = np.einsum("mi,mi->m", e1, he1) - ng
-        h12 = np.einsum("mi,mi->m", e2, he1)
-        h22 = np.einsum("mi,mij,mj->m", e2, hess, e2) - ng
-        det = h11 * h22 - h12 * h12
-        concave = (h11 < -1e-8 * scale) & (det > 1e-16 * scale * scale)
-        # a stationary point reached by improving steps from the best grid direction: a maximum, or a
-        # point of a flat ridge of maxima (planar motion), where the Hessian is singular
-        done = np.hypot(g1, g2) < 1e-10 * scale
-        converged[active[done]] = True
-        with np.errstate(divide="ignore", invalid="ignore"):
-            # Newton step where the Hessian is negative definite, a gradient step elsewhere
-            d1 = np.where(concave, -(h22 * g1 - h12 * g2) / det, g1 / (2.0 * scale))
-            d2 = np.where(concave, -(h11 * g2 - h12 * g1) / det, g2 / (2.0 * scale))
-        step = np.hypot(d1, d2)
-        limit = np.minimum(1.0, 0.3 / np.maximum(step, 1e-300))
-        cand = na + (limit * d1)[:, None] * e1 + (limit * d2)[:, None] * e2
-        cand /= np.linalg.norm(cand, axis=1, keepdims=True)
-        better = ~done & (_shear_sq(La, cand) >= _shear_sq(La, na))
-        n[active[better]] = cand[better]
-        active = active[~done]
-        if active.size == 0:
-            break
-    return n, converged
-
-
-def _refine(L: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Newton from each start; a compass search for the starts where Newton did not converge."""
-    n, ok = _newton_refine(L, n, iterations=15)
-    if not ok.all():
-        bad = np.flatnonzero(~ok)
-        n[bad] = _pattern_refine(L[bad], n[bad].copy(), step=0.1)
-    return n
-
-
-def shear_flow_3d(L: np.ndarray, *, chunk: int = 20000) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
+def shear_flow_3d(L: np.ndarray, *, chunk: Optional[int] = None) -> Tuple[np.ndarray, np.ndarray, np.ndarray]:
     """3D maximum shear flow rate: max of t.L n over orthonormal (n, t) (method.md sec. 3, 3D).
 
-    For a fixed normal n the best tangent is t = P_n L n / |P_n L n| with
-    P_n = I - n n^T, so gdot_max = max_n |P_n L n|. The maximum over the sphere is
-    found from the best of 400 hemisphere directions and the best one at least
-    0.4 rad away from it (another basin), each refined by a
-    Riemannian Newton ascent (a compass search where Newton does not converge, e.g. on
-    the flat ridges of planar motion). Returns (gdot_max (M,), normal (M, 3), tangent (M, 3));
-    the normal is signed so that its largest component is positive (t flips with it).
-    NaN rows of L give NaN results.
+    For a fixed normal n the best tangent is t = P_n L n / |P_n L n| with P_n = I - n n^T, so
+    gdot_max = max_n |P_n L n| = min_s ||L - sI||_2 (a convex problem in one variable; see
+    `reftri.core.kernel3d`). Each result carries a certificate (weak duality): it is below the true
+    maximum by at most about 1e-13 |L|, and gdot_max = |P_n L n| at the returned normal (to rounding). Returns
+    (gdot_max (M,), normal (M, 3), tangent (M, 3)); the normal is signed so that its largest
+    component is positive (t flips with it) and t is orthogonal to n. Where no plane is
+    distinguished (|dev D|_F <= SHEAR_PLANE_RTOL |L|_F: L = aI, rigid rotation; FLAG_NO_SHEAR_PLANE)
+    normal and tangent are NaN; gdot_max is still defined. NaN rows of L give NaN results.
+    `chunk` is ignored (kept for callers of the earlier grid search).
     """
     L = np.asarray(L, dtype=np.float64)
-    M = L.shape[0]
-    gdot = np.full(M, np.nan)
-    normal = np.full((M, 3), np.nan)
-    tangent = np.full((M, 3), np.nan)
-    good = np.flatnonzero(np.isfinite(L).all(axis=(1, 2)))
-    for start in range(0, good.size, chunk):
-        idx = good[start:start + chunk]
-        Lc = L[idx]
-        # f(n) = n.B n - (n.D n)^2 on the grid as two (m, 6) x (6, K) products
-        B6 = np.einsum("mki,mkj->mij", Lc, Lc)[:, _IU[0], _IU[1]]
-        D6 = rate_of_deformation(Lc)[:, _IU[0], _IU[1]]
-        f = B6 @ _GRID_MONO
-        f -= np.square(D6 @ _GRID_MONO)
-        first = np.argmax(f, axis=1)
-        # second start: the best grid direction away from the first (another basin, e.g. the conjugate plane)
-        cosang = np.abs(_GRID_3D @ _GRID_3D.T)[first]  # (m, K)
-        f[cosang > np.cos(0.4)] = -np.inf
-        second = np.argmax(f, axis=1)
-        best_n = None
-        best_f = None
-        for start in (first, second):
-            n = _refine(Lc, _GRID_3D[start].copy())
-            fn = _shear_sq(Lc, n)
-            if best_n is None:
-                best_n, best_f = n, fn
-            else:
-                better = fn > best_f
-                best_n = np.where(better[:, None], n, best_n)
-                best_f = np.where(better, fn, best_f)
-        Ln = np.einsum("mij,mj->mi", Lc, best_n)
-        t = Ln - np.einsum("mi,mi->m", best_n, Ln)[:, None] * best_n
-        tn = np.linalg.norm(t, axis=1)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = np.where(tn[:, None] > 0, t / tn[:, None], _tangent_basis(best_n)[0])
-        sign = np.sign(best_n[np.arange(len(idx)), np.argmax(np.abs(best_n), axis=1)])
-        gdot[idx] = tn
-        normal[idx] = best_n * sign[:, None]
-        tangent[idx] = t * sign[:, None]
-    return gdot, normal, tangent
+    if L.shape[-2:] != (3, 3):
+        raise ValueError(f"L must have shape (M, 3, 3), got {L.shape}")
+    g, n, t, _, _, _ = _shear_flow_3d(L.reshape(-1, 3, 3))
+    return g.reshape(L.shape[:-2]), n.reshape(L.shape[:-2] + (3,)), t.reshape(L.shape[:-2] + (3,))
 
 
 def shear_flow(L: np.ndarray):
@@ -579,19 +501,27 @@ def shear_flow(L: np.ndarray):
     angle of the shear plane's normal (eqs. 8-11).
     3D, L of shape (M, 3, 3): returns (gdot_max, normal), the maximum of t.L n over
     orthonormal n, t and the plane's unit normal (see `shear_flow_3d` for the tangent).
+    The direction is NaN where no plane is distinguished (FLAG_NO_SHEAR_PLANE).
     """
     L = np.asarray(L, dtype=np.float64)
     if L.shape[-2:] == (2, 2):
         return shear_flow_2d(L)
     if L.shape[-2:] == (3, 3):
-        g, n, _ = shear_flow_3d(L.reshape(-1, 3, 3))
-        return g.reshape(L.shape[:-2]), n.reshape(L.shape[:-2] + (3,))
+        g, n, _ = shear_flow_3d(L)
+        return g, n
     raise ValueError(f"L must have shape (M, 2, 2) or (M, 3, 3), got {L.shape}")
 
 
 def shear_direction_2d(theta: np.ndarray) -> np.ndarray:
-    """Unit vector along the shear plane (the flow direction t = (sin th, -cos th), eq. 8)."""
+    """Unit vector along the shear plane, the flow direction t = (sin th, -cos th) (eq. 8); NaN where theta is."""
+    theta = np.asarray(theta, dtype=np.float64)
     return np.stack([np.sin(theta), -np.cos(theta)], axis=-1)
+
+
+def shear_plane_normal_2d(theta: np.ndarray) -> np.ndarray:
+    """Unit normal of the shear plane, n = (cos th, sin th) (eq. 8); NaN where theta is."""
+    theta = np.asarray(theta, dtype=np.float64)
+    return np.stack([np.cos(theta), np.sin(theta)], axis=-1)
 
 
 # ----------------------------------------------------------------------------- all fields
@@ -603,9 +533,10 @@ class SimplexFields:
     tr_L : (M,) volumetric rate tr L.
     gdot_max : (M,) maximum shear flow rate (eq. 11; 3D: max of t.L n).
     theta : (M,) 2D shear plane normal angle in [0, pi) (eqs. 9, 10); None in 3D.
-    normal, tangent : (M, 3) 3D shear plane normal and flow direction; None in 2D.
-    quality : (M,) signed quality (1 equilateral); flags : (M,) int8 FLAG_* bits.
-    Degenerate simplices hold NaN in every rate field.
+    normal, tangent : (M, 3) 3D shear plane normal and flow direction (orthogonal); None in 2D.
+    quality : (M,) signed quality (1 equilateral); flags : (M,) int8 FLAG_* bits (module docstring).
+    Degenerate simplices hold NaN in every rate field; where FLAG_NO_SHEAR_PLANE is set, theta,
+    normal and tangent are NaN (no distinguished plane) while the rates are valid.
     """
 
     L: np.ndarray
@@ -642,13 +573,17 @@ def simplex_fields(
     """L, D, W, tr L, gdot_max and its direction, quality and flags for every simplex.
 
     Velocity form (method.md sec. 1, eqs. 1-3, 8-11). 2D runs a fused kernel (one
-    pass, component arrays); 3D uses the cofactor inverse and `shear_flow_3d`.
+    pass, component arrays); 3D the compiled cofactor inverse and shear kernel
+    (`reftri.core.kernel3d`). The same L gives the same gdot_max and direction
+    as `shear_flow`.
     """
     x, v, s = _velocity_inputs(x, v, simplices)
     if x.shape[1] == 2:
         return SimplexFields(**_fields_2d(x, v, s, degenerate_quality))
-    L, q, flags = gradient_and_quality(x, v, s, degenerate_quality=degenerate_quality)
-    g, n, t = shear_flow_3d(L)
+    L, q, flags = _gradient(x, v, s, degenerate_quality)
+    g, n, t, no_plane, _, _ = _shear_flow_3d(L)
+    if no_plane.any():
+        flags[no_plane] |= FLAG_NO_SHEAR_PLANE
     return SimplexFields(
         L=L, D=rate_of_deformation(L), W=spin(L), tr_L=trace(L), gdot_max=g,
         quality=q, flags=flags, normal=n, tangent=t,
