@@ -45,17 +45,37 @@ def case_shear_band() -> Tuple[bool, str]:
     return ok, f"{b.size} angles: max |theta - b| {dth.max():.1e} rad, max |gdot - lam| {np.abs(g - lam).max():.1e}"
 
 
+def _upper_bound_3d(L: np.ndarray) -> float:
+    """min over s of ||L - sI||_2 (golden section): >= |P_n L n| for every unit n (weak duality)."""
+    w = np.linalg.eigvalsh(0.5 * (L + L.T))
+    lo, hi = w[0], w[-1]
+    phi = lambda s: np.linalg.norm(L - s * np.eye(3), 2)  # noqa: E731
+    r = (np.sqrt(5.0) - 1.0) / 2.0
+    best = min(phi(lo), phi(hi))
+    for _ in range(80):
+        c, d = hi - r * (hi - lo), lo + r * (hi - lo)
+        fc, fd = phi(c), phi(d)
+        best = min(best, fc, fd)
+        if fc < fd:
+            hi = d
+        else:
+            lo = c
+    return best
+
+
 def case_3d_brute_force() -> Tuple[bool, str]:
     rng = np.random.default_rng(3)
     L = rng.normal(size=(20, 3, 3))
-    g, n = K.shear_flow(L)
+    g, n, t = K.shear_flow_3d(L)
     G = rng.normal(size=(100000, 3))
     G /= np.linalg.norm(G, axis=1, keepdims=True)
     worst = 0.0
+    below = 0.0
     for m in range(L.shape[0]):
         LG = G @ L[m].T
         f = np.sqrt(np.maximum(np.einsum("ki,ki->k", LG, LG) - np.einsum("ki,ki->k", G, LG) ** 2, 0))
         worst = max(worst, f.max() - g[m])  # the grid can only be below the true maximum
+        below = max(below, _upper_bound_3d(L[m]) - g[m])  # nor can the kernel be below the upper bound
     planar = np.zeros((50, 3, 3))
     planar[:, :2, :2] = rng.normal(size=(50, 2, 2))
     tr = np.trace(planar, axis1=1, axis2=2)
@@ -64,7 +84,29 @@ def case_3d_brute_force() -> Tuple[bool, str]:
     g3, _ = K.shear_flow(planar)
     g2, _ = K.shear_flow(planar[:, :2, :2])
     dp = np.abs(g3 - g2).max()
-    return worst <= 1e-9 and dp < 1e-9, f"grid exceeds kernel by {worst:.1e}; planar 3D vs 2D {dp:.1e}"
+    nt = np.abs(np.einsum("mi,mi->m", n, t)).max()
+    ok = worst <= 1e-9 and below <= 1e-9 and dp < 1e-9 and nt < 1e-12
+    return ok, (f"grid exceeds kernel by {worst:.1e}, kernel below the bound min_s ||L - sI|| by {below:.1e}; "
+                f"planar 3D vs 2D {dp:.1e}; |n.t| {nt:.0e}")
+
+
+def case_no_shear_plane() -> Tuple[bool, str]:
+    """Zero field, rigid rotation, isotropic L: NaN direction and FLAG_NO_SHEAR_PLANE from every path."""
+    rng = np.random.default_rng(4)
+    bad = []
+    for d in (2, 3):
+        x, s = _well_shaped(rng, d, m=50)
+        W = rng.normal(size=(d, d))
+        W = W - W.T
+        for name, L0 in (("zero", np.zeros((d, d))), ("rotation", W), ("isotropic", 0.3 * np.eye(d))):
+            f = K.simplex_fields(x, x @ L0.T + 1.0, s)
+            direction = f.theta if d == 2 else f.normal
+            _, direct = K.shear_flow(L0[None])
+            flagged = (f.flags & K.FLAG_NO_SHEAR_PLANE) != 0
+            if not (flagged.all() and np.isnan(direction).all() and np.isnan(direct).all() and f.valid.all()):
+                bad.append(f"{d}D {name}")
+    return not bad, "NaN direction and flag 8 for zero, rigid rotation, isotropic L in 2D and 3D" + (
+        f"; failed: {', '.join(bad)}" if bad else "")
 
 
 def case_degenerate() -> Tuple[bool, str]:
@@ -81,6 +123,7 @@ CASES: List[Tuple[str, Callable[[], Tuple[bool, str]]]] = [
     ("homogeneous field 3D (eq. 1, 7)", case_homogeneous(3)),
     ("idealized shear band (eqs. 12-13)", case_shear_band),
     ("3D max shear vs brute force", case_3d_brute_force),
+    ("no shear plane where dev D = 0", case_no_shear_plane),
     ("degenerate and flipped simplices", case_degenerate),
 ]
 
