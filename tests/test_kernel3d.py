@@ -11,6 +11,9 @@ The kernel must never be more than 1e-9 |L| below U (so never more than that bel
 must be attained (|P_n L n| at the returned normal, t.L n with the returned tangent), and the grids must
 never beat it.
 """
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 
@@ -225,3 +228,32 @@ def test_nan_rows_stay_nan():
     g, n, t = K.shear_flow_3d(L)
     assert np.isnan(g[2]) and np.isnan(n[2]).all() and np.isnan(t[2]).all()
     assert np.isfinite(g[[0, 1, 3, 4]]).all() and np.isfinite(n[[0, 1, 3, 4]]).all()
+
+
+def test_without_numba_the_same_results(tmp_path):
+    """numba absent (its import blocked): L from numpy, the shear kernel as plain Python, the same numbers."""
+    code = "\n".join([
+        "import sys",
+        "sys.modules['numba'] = None",
+        "import numpy as np",
+        "from reftri.core import kernel3d, kinematics as K",
+        "assert not kernel3d.HAVE_NUMBA",
+        "rng = np.random.default_rng(7)",
+        "x = rng.random((60, 3)); v = rng.normal(size=(60, 3))",
+        "s = np.array([rng.choice(60, 4, replace=False) for _ in range(40)])",
+        "f = K.simplex_fields(x, v, s)",
+        "np.savez(sys.argv[1], L=f.L, g=f.gdot_max, n=f.normal, t=f.tangent, flags=f.flags)",
+    ])
+    out = tmp_path / "plain.npz"
+    subprocess.run([sys.executable, "-c", code, str(out)], check=True, timeout=300)
+    plain = np.load(out)
+    rng = np.random.default_rng(7)
+    x = rng.random((60, 3))
+    v = rng.normal(size=(60, 3))
+    s = np.array([rng.choice(60, 4, replace=False) for _ in range(40)])
+    f = K.simplex_fields(x, v, s)
+    np.testing.assert_array_equal(plain["flags"], f.flags)
+    np.testing.assert_allclose(plain["L"], f.L, rtol=1e-12, atol=1e-12 * np.nanmax(np.abs(f.L)))
+    np.testing.assert_allclose(plain["g"], f.gdot_max, rtol=1e-11)
+    np.testing.assert_allclose(plain["n"], f.normal, atol=1e-7)
+    np.testing.assert_allclose(plain["t"], f.tangent, atol=1e-7)
