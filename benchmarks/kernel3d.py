@@ -134,9 +134,10 @@ def main() -> None:
         print(f"   {k:38s} {((U - gp) / scale)[sl].max():9.1e} {((U - g) / scale)[sl].max():9.1e} "
               f"{(gap / scale)[sl].max():9.1e} {attained[sl][ok].max(initial=0):9.1e} "
               f"{nt[sl][ok].max(initial=0):8.1e} {its[sl].mean():5.2f} {int((~ok).sum()):8d}")
-    print(f"   all: new kernel at most {((U - g) / scale).max():.1e} |L| below U (target 1e-9), at most "
-          f"{((g - U) / scale).max():.1e} above it (rounding); previous kernel up to {((U - gp) / scale).max():.1e} "
-          f"below; a 3000-normal grid never beats the new kernel by more than {((grid - g) / scale).max():.1e} |L|")
+    worst_new, worst_prev = ((U - g) / scale).max(), ((U - gp) / scale).max()
+    print(f"   all: new kernel at most {worst_new:.1e} |L| below U (target 1e-9), at most "
+          f"{((g - U) / scale).max():.1e} above it (rounding); previous kernel up to {worst_prev:.1e} below; "
+          f"max over a 3000-normal grid minus the new kernel: {((grid - g) / scale).max():.1e} |L| (never above)")
     print("   ('new cert.' is the kernel's own bound on the shortfall; 'no plane': FLAG_NO_SHEAR_PLANE, "
           "direction NaN)")
 
@@ -173,11 +174,15 @@ def main() -> None:
           f"edge 3 radii): simplex_fields {t_step * 1e3:.2f} ms CPU (before: {t_step_before * 1e3:.1f} ms); "
           "sampling not included")
 
-    print("\nChoice: the certified dual kernel, compiled with numba. The dual min_s ||L - sI||_2 turns the search into a")
-    print("one-variable convex problem with a cheap optimality certificate, so accuracy is proven per matrix; but it")
-    print("needs 3x3 eigen-decompositions with branches (well separated or not, certificate met or not), and numpy's")
-    print("LAPACK eigh alone costs more per matrix than the whole 1 us budget, while the previous vectorized grid")
-    print("search is both slower and 1e4 times less accurate. Without numba the same code runs as plain Python.")
+    print(f"\nChoice: the certified dual kernel, compiled with numba ({t_new * 1e6:.2f} us per tetrahedron, at most "
+          f"{worst_new:.0e} |L| below the maximum).")
+    print("The dual min_s ||L - sI||_2 makes the search a convex problem in one variable with a cheap optimality")
+    print("certificate (its start s0 = (d_max + d_min)/2 is exact for symmetric L), so the accuracy is proven per")
+    print("matrix. It needs 3x3 eigen-decompositions with branches (well separated or not, certified or not): one")
+    print(f"numpy LAPACK eigh of the stack costs {t_eigh * 1e6:.2f} us per matrix, so a vectorized numpy version")
+    print("needing two or more cannot meet 1 us; the previous vectorized grid search costs "
+          f"{t_prev * 1e6:.0f} us and stops up to {worst_prev:.0e} |L| short.")
+    print(f"Without numba the same code runs as plain Python ({t_py * 1e6:.0f} us per tetrahedron).")
 
 
 if __name__ == "__main__":
