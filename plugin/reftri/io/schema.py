@@ -11,13 +11,15 @@ A run folder (what the YADE engine, `reftri liggghts`, `reftri dumps` and `reftr
 - ``persistent/``: the same for simplices attached to the same particles, with their integrals.
 
 Readers (validate, volumetric, inspect) go through `parse_stat_column`, `boundary_column` and
-`region_from_json`; writers through `stat_column` and `region_to_json`.
+`region_from_json` (`summary_regions`), find the files with `run_folder` and `vtu_step`; writers go through
+`stat_column` and `region_to_json`.
 """
 from __future__ import annotations
 
 import re
 from dataclasses import dataclass
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -31,9 +33,47 @@ PERSISTENT_DIR = "persistent"
 ERROR_LOG_NAME = "error.log"
 
 
+#: the subfolder a simulator's own output folder keeps the tracker's files in (the YADE scene's ``reftri/``)
+TRACKER_SUBFOLDER = "reftri"
+#: the series name (``<name>.pvd``, ``<name>_<step>.vtu``) when summary.json does not say
+DEFAULT_SERIES_NAME = "reftri"
+
+
 def vtu_name(base: str, step: int) -> str:
     """File name of one output step's VTU (``reftri_000001200.vtu``)."""
     return f"{base}_{int(step):09d}.vtu"
+
+
+_VTU_STEP = re.compile(r"_(\d+)\.vtu$")
+
+
+def vtu_step(name: Union[str, Path]) -> Optional[int]:
+    """The step number in a VTU file name (`vtu_name`'s inverse), None if the name carries none."""
+    m = _VTU_STEP.search(Path(name).name)
+    return int(m.group(1)) if m else None
+
+
+def holds_series(folder: Path) -> bool:
+    """Whether `folder` holds a tracker's files: a .pvd, stats.csv or VTU files (temporary files aside)."""
+    folder = Path(folder)
+    return (any(p for p in folder.glob("*.pvd") if not p.name.startswith("."))
+            or (folder / STATS_NAME).exists()
+            or any(p for p in folder.glob("*.vtu") if not p.name.startswith(".")))
+
+
+def run_folder(path: Union[str, Path], skip: Sequence[str] = ()) -> Optional[Path]:
+    """The folder holding a run's files: `path` itself, else its `TRACKER_SUBFOLDER`, else its only
+    subfolder that holds a series (subfolders named in `skip` aside); None if there is none."""
+    path = Path(path)
+    if not path.is_dir():
+        return None
+    if holds_series(path):
+        return path
+    subs = [p for p in sorted(path.iterdir()) if p.is_dir() and p.name not in skip and holds_series(p)]
+    pref = [p for p in subs if p.name == TRACKER_SUBFOLDER]
+    if pref:
+        return pref[0]
+    return subs[0] if len(subs) == 1 else None
 
 
 # ------------------------------------------------------------------------------------------ stats.csv
@@ -209,15 +249,43 @@ POINT_ARRAY_COORDINATION = "coordination"
 SUMMARY_KEYS = ("reftri_version", "config", "edge_length", "n_steps", "n_replaced_total", "last_row")
 
 
-def summary_regions(summary: Mapping[str, Any]) -> Dict[str, Any]:
-    """The regions of a run from its summary.json (stored as data; older runs stored repr strings)."""
-    regs = (summary.get("config") or {}).get("regions") or {}
+def summary_regions(summary: Mapping[str, Any], problems: Optional[List[str]] = None) -> Dict[str, Any]:
+    """The regions of a run from its summary.json (stored as data; older runs stored repr strings).
+
+    A region that cannot be rebuilt is left out; with `problems`, a line saying so is appended to it.
+    """
+    cfg = summary.get("config") if isinstance(summary, Mapping) else None
+    regs = (cfg.get("regions") if isinstance(cfg, Mapping) else None) or {}
     out = {}
+    if not isinstance(regs, Mapping):
+        return out
     for name, data in regs.items():
-        r = region_from_json(data) if isinstance(data, Mapping) else _region_from_repr(str(data))
+        try:
+            r = region_from_json(data) if isinstance(data, Mapping) else _region_from_repr(str(data))
+        except (KeyError, TypeError, ValueError):
+            r = None
         if r is not None:
             out[name] = r
+        elif problems is not None:
+            problems.append(f"region {name!r} ({str(data)[:60]}) cannot be rebuilt from {SUMMARY_NAME}")
     return out
+
+
+def summary_edge_length(summary: Optional[Mapping[str, Any]]) -> Optional[float]:
+    """The run's simplex edge length (length units) from summary.json, None if it does not say."""
+    v = summary.get("edge_length") if isinstance(summary, Mapping) else None
+    try:
+        v = float(v) if v else None
+    except (TypeError, ValueError):
+        return None
+    return v if v is not None and np.isfinite(v) and v > 0 else None
+
+
+def summary_series_name(summary: Optional[Mapping[str, Any]]) -> str:
+    """The series name (``<name>.pvd``) from summary.json's config, `DEFAULT_SERIES_NAME` if it does not say."""
+    cfg = summary.get("config") if isinstance(summary, Mapping) else None
+    name = cfg.get("name") if isinstance(cfg, Mapping) else None
+    return str(name) if name else DEFAULT_SERIES_NAME
 
 
 _NUM = r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?inf|nan"
