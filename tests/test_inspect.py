@@ -287,7 +287,10 @@ def test_pyvista_three_lines_from_the_docstring(demo, tmp_path):
 
 
 def test_simulator_folder_layout_and_column_aliases(demo, tmp_path):
-    """A YADE run folder keeps the tracker's files in reftri/ and names its columns sigma_ratio, vol_strain."""
+    """A YADE run folder keeps the tracker's files in reftri/ and names its columns sigma_ratio, vol_strain.
+
+    vol_strain is A/A0 - 1 (dilation positive), volumetric_strain compaction positive: read through the
+    schema's one alias table, the column comes back with its sign flipped (the old table of inspect did not)."""
     import csv
 
     outer = tmp_path / "yade_run"
@@ -305,7 +308,59 @@ def test_simulator_folder_layout_and_column_aliases(demo, tmp_path):
     assert run.root == outer / "reftri" and len(run.entries) == 8
     st = read_csv(outer / "reftri" / "stats.csv")
     np.testing.assert_array_equal(run.column("stress_ratio"), st["sigma_ratio"])
-    np.testing.assert_array_equal(run.column("volumetric_strain"), st["vol_strain"])
+    np.testing.assert_array_equal(run.column("volumetric_strain"), -st["vol_strain"])
     assert any("sigma_ratio" in i for i in run.info)
+    assert any("vol_strain" in i and "sign flipped" in i for i in run.info)
     res = inspect_run(outer, only=["fig6"], progress=False, dpi=60)
     assert res.out == outer / "reftri" / "inspect" and res.data["fig6"]["missing"] == []
+
+
+def test_one_pass_over_the_series_and_the_mask_fallback(demo, tmp_path, monkeypatch):
+    """Every VTU is read once, also when the last step has no dominant band and an earlier one draws the mask."""
+    from reftri.analysis import figures as F
+    from reftri.analysis.series_pass import mask_from_band
+
+    dst = tmp_path / "fallback"
+    shutil.copytree(demo, dst)
+    files = [p for _, p in read_pvd(dst / "reftri.pvd")]
+    shutil.copy(files[0], files[-1])  # the last step now holds the elastic start: no band there
+    loads = []
+    real_load = RunData.load
+    monkeypatch.setattr(RunData, "load", lambda self, e: loads.append(e.step) or real_load(self, e))
+    res = inspect_run(dst, n_states=3, count=300, n_boot=5, use_pyvista=False, progress=False, dpi=60)
+    assert sorted(loads) == sorted(e for e in range(0, 8000, 1000)), loads  # one read per step
+    assert not [p for p in res.problems if "failed" in p], res.problems
+    assert any("the mask follows the band of step 6000" in p for p in res.problems), res.problems
+    assert not res.bands[-1]["detected"] and res.bands[-2]["dominant"]
+    d = res.data["fig11"]
+    assert list(d["steps"]) == list(range(0, 8000, 1000))
+    # the mask is the one drawn on step 6000's band, and its statistics are those of every step's VTU
+    snap6 = read_snapshot(files[6])
+    from reftri.analysis.band import locate_band
+
+    monkeypatch.undo()
+    run = RunData(dst)
+    b6 = locate_band(snap6.centroids, snap6.gdot, mean_diameter=snap6.mean_diameter, valid=snap6.valid, n_boot=5,
+                     seed=0, margin=0.5 * run.edge_length(), hull_points=snap6.x)
+    assert res.data["mask_ids"] == mask_from_band(snap6, b6)
+    for k, f in enumerate(files):
+        row = F.mask_statistics(read_snapshot(f), res.data["mask_ids"])
+        assert d["mean"][k] == row["mean"] and d["n"][k] == row["n"]
+
+
+def test_registry_names_every_output():
+    """The registry: a selector per --only name, the files it writes today, needs the pass knows."""
+    from reftri.analysis import figure_registry as R
+    from reftri.analysis.series_pass import NEEDS
+
+    assert R.FIGURES == ("fig6", "fig8b", "fig9", "fig10", "fig11", "fig13", "fig14", "band")
+    keys = [s.key for s in R.REGISTRY]
+    assert keys == ["fig6", "fig8b", "fig9", "fig9_pyvista", "fig10", "fig11", "fig13", "fig14", "band", "paraview"]
+    for s in R.REGISTRY:
+        assert s.needs <= NEEDS | {"stats"} and s.caption
+    opts = R.InspectOptions(only=["fig6", "fig10"], use_pyvista=True)
+    assert [s.key for s in R.chosen(opts)] == ["fig6", "fig10"]
+    assert R.series_needs(R.chosen(opts)) == {"states"}
+    assert R.series_needs(R.chosen(R.InspectOptions(only=["fig11"]))) == {"mask"}
+    every = R.chosen(R.InspectOptions(use_pyvista=False, paraview=True))
+    assert "fig9_pyvista" not in [s.key for s in every] and every[-1].key == "paraview"

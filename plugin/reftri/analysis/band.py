@@ -48,6 +48,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from reftri.core.kinematics import _fibonacci_hemisphere  # the kernel's grid of 3D normals (one definition)
+from reftri.core.kinematics import shear_direction_2d
+
 __all__ = ["Band", "locate_band", "band_profile", "band_polygon", "scan_strength", "candidate_normals"]
 
 
@@ -94,8 +97,7 @@ class Band:
     def direction(self) -> np.ndarray:
         """Unit vector along the band (2D: the flow direction t = (sin th, -cos th))."""
         if self.dim == 2:
-            th = np.radians(self.angle_deg)
-            return np.array([np.sin(th), -np.cos(th)])
+            return shear_direction_2d(np.radians(self.angle_deg))
         a, b = self.plane_axes
         t = np.zeros(3)
         t[a], t[b] = self.normal[b], -self.normal[a]
@@ -124,14 +126,6 @@ class Band:
 def _angle_normals(angles_deg: np.ndarray) -> np.ndarray:
     a = np.radians(angles_deg)
     return np.stack([np.cos(a), np.sin(a)], axis=1)
-
-
-def _fibonacci_hemisphere(k: int) -> np.ndarray:
-    i = np.arange(k) + 0.5
-    z = i / k
-    phi = i * np.pi * (3.0 - np.sqrt(5.0))
-    r = np.sqrt(1.0 - z * z)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
 def _cap(n0: np.ndarray, radius_deg: float, step_deg: float) -> np.ndarray:

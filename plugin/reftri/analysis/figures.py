@@ -2,7 +2,9 @@
 
 Every function writes its PNG(s) and returns a dict of the arrays it plotted
 (under "_paths" the files), so tests and users can check the numbers against
-stats.csv. Functions raise `reftri.analysis.inspect_run.Missing` when the run lacks what they need.
+stats.csv. Functions raise `reftri.analysis.rundata.Missing` when the run lacks what they need.
+Columns are looked up through `RunData` (`reftri.io.schema` names); `reftri.analysis.figure_registry`
+says which function draws which figure and what it needs.
 Units: SI as the simulators write them (positions m, time s, rates 1/s).
 """
 from __future__ import annotations
@@ -13,7 +15,8 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from reftri.analysis.inspect_run import Entry, Missing, RunData, Snapshot
+from reftri.analysis.rundata import Entry, Missing, RunData, Snapshot
+from reftri.io.schema import direction_column, stat_column
 
 _STATE_MARKS = "①②③④⑤⑥⑦⑧⑨⑩⑪⑫⑬⑭⑮⑯⑰⑱⑲⑳"
 
@@ -241,7 +244,7 @@ def fig8b_d22(run: RunData, path: Path, dpi: int = 110, component: str = "D22") 
     t = run.column("time")
     if t is None:
         raise Missing("stats.csv has no time column")
-    regions = [r for r in run.stats_regions if run.column(f"{r}_{component}_mean") is not None]
+    regions = [r for r in run.stats_regions if run.stat(r, component, "mean") is not None]
     if not regions:
         raise Missing(f"stats.csv has no <region>_{component}_mean columns")
     bc, bc_name = boundary_d22(run)
@@ -254,14 +257,14 @@ def fig8b_d22(run: RunData, path: Path, dpi: int = 110, component: str = "D22") 
     out: Dict[str, Any] = {"time": t, "regions": regions, "boundary": bc}
     names = {"all": "whole specimen", "middle": "middle portion"}
     for k, r in enumerate(regions):
-        m = run.column(f"{r}_{component}_mean")
-        sd = run.column(f"{r}_{component}_std")
-        lo = run.column(f"{r}_{component}_ci_lo")
-        hi = run.column(f"{r}_{component}_ci_hi")
+        m = run.stat(r, component, "mean")
+        sd = run.stat(r, component, "std")
+        lo = run.stat(r, component, "ci_lo")
+        hi = run.stat(r, component, "ci_hi")
         col = f"C{k}"
         lab = names.get(r, r)
         ax1.plot(t, m, "o-", color=col, ms=3, lw=1.4, label=f"mean, {lab}")
-        am = run.column(f"{r}_{component}_area_mean")
+        am = run.stat(r, component, "mean", "area")
         if am is not None:  # stats.area_summary: the region's area average
             ax1.plot(t, am, ":", color=col, lw=1.6, label=f"area mean (post-stratified), {lab}")
         if lo is not None and hi is not None:
@@ -474,8 +477,8 @@ def fig10_directions(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[s
         e = run.entry_for(snap.step)
         per.append({"step": snap.step, "unweighted": hu, "weighted": hw, "edges": edges, "means": dm,
                     "n": int(ok.sum()),
-                    "csv_mean_lo": run.value(f"{rname}_theta_w_mean_lo", e),
-                    "csv_mean_hi": run.value(f"{rname}_theta_w_mean_hi", e)})
+                    "csv_mean_lo": run.value(direction_column(rname, "mean_lo"), e),
+                    "csv_mean_hi": run.value(direction_column(rname, "mean_hi"), e)})
     for ax in axes[len(snaps):]:
         ax.set_visible(False)
     where = "middle portion" if reg is not None else "whole specimen"
@@ -549,16 +552,44 @@ def _component(name: str) -> Tuple[int, int]:
     return int(name[1]) - 1, int(name[2]) - 1
 
 
+def _tracker_statistics(frame, edge: float, count: int, rng: np.random.Generator, region, rname: str,
+                        component: str) -> Dict[str, float]:
+    """One step of a file-less `Tracker` at edge length `edge`: the statistics of `component` in the region.
+
+    The Tracker samples `count` simplices (the frame's ``extra['exclude']`` particles are no vertices),
+    computes their fields and summarizes them (method.md secs. 4-5), as it does for the run itself; the
+    generator `rng` is shared, so successive calls draw fresh simplices.
+    """
+    import warnings
+
+    from reftri.core.tracker import Tracker, TrackerConfig, quantity
+
+    regions = {rname: region} if region is not None else {}
+    tracker = Tracker(TrackerConfig(edge_length=edge, count=int(count), regions=regions, quantities=(component,),
+                                    area_cell=0.0, seed=rng, out=None))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # fewer simplices than asked: n_simplices says so
+        r = tracker.step(frame)
+    inside = region.contains(r.centroids) if region is not None else np.ones(r.centroids.shape[0], dtype=bool)
+    n = int(np.isfinite(quantity(r.fields, component)[inside]).sum())
+    out = {"n_simplices": int(r.simplices.shape[0]), "n": n}
+    for k in ("mean", "std", "ci_lo", "ci_hi"):
+        out[k] = float(r.row[stat_column(rname, component, k)])
+    return out
+
+
 def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[str], path: Path, *,
                       edge_diameters: Sequence[float] = (2.0, 4.0, 8.0, 16.0), count: int = 2000, seed: int = 0,
                       component: str = "D22", dpi: int = 110) -> Dict[str, Any]:
     """Mean and standard deviation of D22 against simplex edge length, and Delaunay (paper fig. 13).
 
-    Recomputed from the particle positions and velocities stored in the VTU points:
-    random simplices of each edge length (rattlers excluded), Delaunay of all centres.
+    Recomputed from the particle positions and velocities stored in the VTU points: random simplices of
+    each edge length (rattlers excluded) by one step of a file-less `reftri.Tracker` (the run's own
+    pipeline, `_tracker_statistics`), Delaunay of all centres.
     """
+    from reftri.core.frame import Frame
     from reftri.core.kinematics import simplex_fields
-    from reftri.core.sampling import delaunay_simplices, sample_simplices
+    from reftri.core.sampling import delaunay_simplices
     from reftri.core.stats import summarize
 
     ci, cj = _component(component)
@@ -571,6 +602,8 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
             raise Missing(f"{snap.path.name} has no usable particle velocities")
         x, v = snap.x, snap.velocity
         radii = np.where(np.isfinite(snap.radii), snap.radii, np.nanmedian(snap.radii))
+        frame = Frame(snap.ids, x, v, radii, time=snap.time, step=snap.step, source=snap.path.name,
+                      extra={"exclude": snap.excluded})
         d = snap.mean_diameter
         a, b = snap.plane_axes()
         min_ext = float(np.min(np.ptp(x[:, [a, b]], axis=0)))
@@ -580,17 +613,12 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
             if edge > 0.5 * min_ext:
                 notes.append(f"{k:g} d is more than half the specimen: skipped")
                 continue
-            s = sample_simplices(x, radii, edge, count, seed=rng, exclude=snap.excluded, warn=False)
-            if s.shape[0] < 10:
-                notes.append(f"{k:g} d: only {s.shape[0]} simplices")
+            st = _tracker_statistics(frame, edge, count, rng, reg, rname, component)
+            if st["n_simplices"] < 10:
+                notes.append(f"{k:g} d: only {st['n_simplices']} simplices")
                 continue
-            f = simplex_fields(x, v, s)
-            vals = np.where(f.valid, f.D[:, ci, cj], np.nan)
-            cen = x[s].mean(axis=1)
-            inside = reg.contains(cen) if reg is not None else np.ones(len(cen), dtype=bool)
-            sm = summarize(vals[inside])
-            rows.append({"kind": "random", "edge_d": float(k), "edge": edge, "mean": sm.mean, "std": sm.std,
-                         "ci_lo": sm.ci_low, "ci_hi": sm.ci_high, "n": sm.n})
+            rows.append({"kind": "random", "edge_d": float(k), "edge": edge, "mean": st["mean"], "std": st["std"],
+                         "ci_lo": st["ci_lo"], "ci_hi": st["ci_hi"], "n": st["n"]})
         # Delaunay of all centres (rattlers included: that is the point, paper sec. 5)
         s = delaunay_simplices(x)
         f = simplex_fields(x, v, s)
@@ -610,8 +638,8 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
             el = run.edge_length()
             own = {"kind": "run", "edge_d": float(el / d) if np.isfinite(el) else float("nan"), "edge": el,
                    "mean": sm.mean, "std": sm.std, "ci_lo": sm.ci_low, "ci_hi": sm.ci_high, "n": sm.n,
-                   "csv_mean": run.value(f"{rname}_{component}_mean", run.entry_for(snap.step)),
-                   "csv_std": run.value(f"{rname}_{component}_std", run.entry_for(snap.step))}
+                   "csv_mean": run.value(stat_column(rname, component, "mean"), run.entry_for(snap.step)),
+                   "csv_std": run.value(stat_column(rname, component, "std"), run.entry_for(snap.step))}
         results.append({"step": snap.step, "random": rows, "delaunay": dl, "run": own, "mean_diameter": d})
     fig = _figure(7.0, 7.4)
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
@@ -747,12 +775,12 @@ def fig_band(run: RunData, bands: Dict[int, Any], labels: Dict[int, str], out: P
     conj = np.array([b.conjugate_angle_deg if b.detected and b.conjugate_strength > max(3 * b.null_strength, 0.05)
                      else np.nan for b in B])
     reg_name = run.stat_region
-    lo = np.array([run.value(f"{reg_name}_theta_w_mean_lo", e) for e in E])
-    hi = np.array([run.value(f"{reg_name}_theta_w_mean_hi", e) for e in E])
+    lo = np.array([run.value(direction_column(reg_name, "mean_lo"), e) for e in E])
+    hi = np.array([run.value(direction_column(reg_name, "mean_hi"), e) for e in E])
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()) and reg_name != "all":
         reg_name = "all"
-        lo = np.array([run.value("all_theta_w_mean_lo", e) for e in E])
-        hi = np.array([run.value("all_theta_w_mean_hi", e) for e in E])
+        lo = np.array([run.value(direction_column("all", "mean_lo"), e) for e in E])
+        hi = np.array([run.value(direction_column("all", "mean_hi"), e) for e in E])
 
     if not (np.isfinite(lo).any() or np.isfinite(hi).any()) and B and B[0].dim == 2:
         run.note("band figure: no theta_w_mean columns in stats.csv (no histogram means to compare with)")
