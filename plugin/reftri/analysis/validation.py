@@ -14,6 +14,11 @@ Reads the run's stats.csv (statistics and boundary columns) and reports:
   the share of the gdot_max-weighted shear directions that falls in the stronger half, [0, 90) or
   [90, 180) deg (`direction_share`). Two conjugate bands of equal activity (an X) give about 0.5; one band
   (with its parallel bands) that carries the shear while the conjugate direction dies out gives 0.75-0.9.
+
+The exit status says whether the run passed (`verdict`): 0 when the judged mean D22 meets both criteria over
+at least one step, 1 when a criterion fails (``--report-only``: 0 either way), 2 when the run folder cannot be
+read. The other figures are reported, not judged. Every column is looked up through `reftri.io.schema`
+(boundary columns under their common names and signs, statistics by `stat_column`).
 """
 from __future__ import annotations
 
@@ -21,20 +26,26 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any, Dict, Optional
+from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from reftri.io.vtu import read_csv
 from reftri.analysis.volumetric import eq14_material_region, format_eq14
+from reftri.io import schema
+from reftri.io.vtu import read_csv
 
 
 def find_stats(run_dir: Path) -> Path:
-    run_dir = Path(run_dir)
-    for cand in (run_dir / "stats.csv", run_dir / "reftri" / "stats.csv"):
-        if cand.exists():
-            return cand
-    raise FileNotFoundError(f"no stats.csv in {run_dir}")
+    """stats.csv of a run folder (or of the tracker's subfolder of a simulator's folder, `schema.run_folder`)."""
+    folder = schema.run_folder(run_dir)
+    if folder is None or not (folder / schema.STATS_NAME).exists():
+        raise FileNotFoundError(f"no {schema.STATS_NAME} in {run_dir}")
+    return folder / schema.STATS_NAME
+
+
+def _column(c: Dict[str, np.ndarray], name: str) -> Optional[np.ndarray]:
+    """A column under its common name and sign (`schema.boundary_column`; statistics columns as they are)."""
+    return schema.boundary_column(c, name)[0]
 
 
 def _criteria(bc, m, lo, hi, sel) -> Dict[str, Any]:
@@ -66,14 +77,15 @@ def direction_share(c: Dict[str, np.ndarray], *, region: str = "middle", strain_
     share is at least `one_band` (0.7) and the same half leads in at least 90 % of the steps. None when
     the run has no such columns or no step in the range.
     """
-    klo, khi = f"{region}_theta_w_share_lo", f"{region}_theta_w_share_hi"
-    if klo not in c or khi not in c or "axial_strain" not in c:
+    klo, khi = _column(c, schema.direction_column(region, "share_lo")), _column(c, schema.direction_column(region,
+                                                                                                          "share_hi"))
+    ea = _column(c, "axial_strain")
+    if klo is None or khi is None or ea is None:
         return None
-    ea = c["axial_strain"]
-    sel = (ea >= strain_range[0]) & (ea <= strain_range[1]) & np.isfinite(c[klo]) & np.isfinite(c[khi])
+    sel = (ea >= strain_range[0]) & (ea <= strain_range[1]) & np.isfinite(klo) & np.isfinite(khi)
     if not sel.any():
         return None
-    lo, hi = c[klo][sel], c[khi][sel]
+    lo, hi = klo[sel], khi[sel]
     half = "lo" if lo.mean() >= hi.mean() else "hi"
     share = lo if half == "lo" else hi
     leads = float(np.mean(share >= 0.5))
@@ -95,67 +107,88 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
     (`volumetric.eq14_material_region`), None to skip it.
     """
     c = read_csv(stats_csv)
-    for col in ("axial_strain", "D22_bc", f"{region}_D22_mean"):
-        if col not in c:
+    ea, bc = _column(c, "axial_strain"), _column(c, "D22_bc")
+    for col, val in (("axial_strain", ea), ("D22_bc", bc), (schema.stat_column(region, "D22", "mean"),
+                                                             _column(c, schema.stat_column(region, "D22", "mean")))):
+        if val is None:
             raise ValueError(f"{stats_csv}: no column {col!r} (a run without boundary records?)")
-    has_area = f"{region}_D22_area_mean" in c
+    has_area = _column(c, schema.stat_column(region, "D22", "mean", "area")) is not None
     if estimator == "auto":
         estimator = "area" if has_area else "plain"
     if estimator == "area" and not has_area:
-        raise ValueError(f"{stats_csv}: no column {region}_D22_area_mean (a run with area_cell = 0?)")
+        raise ValueError(f"{stats_csv}: no column {schema.stat_column(region, 'D22', 'mean', 'area')} "
+                         "(a run with area_cell = 0?)")
     if estimator not in ("area", "plain"):
         raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
-    ea = c["axial_strain"]
-    bc = c["D22_bc"]
-    key = "area_" if estimator == "area" else ""
-    m = c[f"{region}_D22_{key}mean"]
-    lo, hi = c[f"{region}_D22_{key}ci_lo"], c[f"{region}_D22_{key}ci_hi"]
-    whole_m = c[f"all_D22_{key}mean"] if f"all_D22_{key}mean" in c else c["all_D22_mean"]
+
+    def d22(reg: str, stat: str, est: str = estimator) -> Optional[np.ndarray]:
+        return _column(c, schema.stat_column(reg, "D22", stat, est))
+
+    m, lo, hi = d22(region, "mean"), d22(region, "ci_lo"), d22(region, "ci_hi")
+    plain_m = d22(region, "mean", "plain")
+    whole_plain = d22("all", "mean", "plain")
+    whole_m = d22("all", "mean") if d22("all", "mean") is not None else whole_plain
     sel = (ea > after) & np.isfinite(bc) & np.isfinite(m)
     out: Dict[str, Any] = {"stats": str(stats_csv), "steps": int(sel.sum()), "estimator": estimator}
     out.update(_criteria(bc, m, lo, hi, sel))
     out["whole_median_ratio"] = float(np.median(whole_m[sel] / bc[sel])) if sel.any() else float("nan")
     if estimator == "area":
-        out["plain"] = _criteria(bc, c[f"{region}_D22_mean"], c[f"{region}_D22_ci_lo"],
-                                 c[f"{region}_D22_ci_hi"], sel)
-        out["plain"]["whole_median_ratio"] = float(np.median(c["all_D22_mean"][sel] / bc[sel])) if sel.any() \
+        out["plain"] = _criteria(bc, plain_m, d22(region, "ci_lo", "plain"), d22(region, "ci_hi", "plain"), sel)
+        out["plain"]["whole_median_ratio"] = float(np.median(whole_plain[sel] / bc[sel])) if sel.any() \
             else float("nan")
     rows = []
     for k in np.linspace(0, max(sel.sum() - 1, 0), min(10, int(sel.sum()))).astype(int):
         i = np.flatnonzero(sel)[k]
         rows.append({"axial_strain": float(ea[i]), "D22_bc": float(bc[i]), "middle_mean": float(m[i]),
                      "ci_lo": float(lo[i]), "ci_hi": float(hi[i]), "ratio": float(m[i] / bc[i]),
-                     "whole_mean": float(whole_m[i]), "middle_plain_mean": float(c[f"{region}_D22_mean"][i])})
+                     "whole_mean": float(whole_m[i]), "middle_plain_mean": float(plain_m[i])})
     out["table"] = rows
     share = direction_share(c, region=region)
     if share is not None:
         out["direction_share"] = share
-    pers = Path(stats_csv).parent / "persistent" / "stats.csv"
-    if "all_int_tr_L_mean" not in c and pers.exists():
+    folder = Path(stats_csv).parent
+    pers = folder / schema.PERSISTENT_DIR / schema.STATS_NAME
+    int_mean = schema.stat_column("all", "int_tr_L", "mean")
+    if _column(c, int_mean) is None and pers.exists():
         c = read_csv(pers)  # the integrals live with the persistent simplices
-        ea = c["axial_strain"]
+        ea = _column(c, "axial_strain")
         out["eq14_source"] = str(pers)
-    if "all_int_tr_L_mean" in c:
-        if "ln_area_ratio" in c:
-            ref = c["ln_area_ratio"]
-        elif "volumetric_strain" in c:
-            ref = np.log(1.0 - c["volumetric_strain"])  # compaction positive: A/A0 = 1 - eps_v
-        else:
-            ref = None
+    integral = _column(c, int_mean)
+    if integral is not None:
+        ref = _column(c, "ln_area_ratio")
+        if ref is None:
+            eps_v = _column(c, "volumetric_strain")  # compaction positive: A/A0 = 1 - eps_v
+            ref = np.log(1.0 - eps_v) if eps_v is not None else None
         if ref is not None:
-            i = int(np.flatnonzero(np.isfinite(c["all_int_tr_L_mean"]) & np.isfinite(ref))[-1])
-            out["eq14"] = {"axial_strain": float(ea[i]), "mean_int_tr_L": float(c["all_int_tr_L_mean"][i]),
-                           "int_tr_L_ci": [float(c["all_int_tr_L_ci_lo"][i]), float(c["all_int_tr_L_ci_hi"][i])],
-                           "ln_area_ratio": float(ref[i])}
-    pvd = Path(stats_csv).parent / "persistent" / "reftri.pvd"
+            i = int(np.flatnonzero(np.isfinite(integral) & np.isfinite(ref))[-1])
+            ci_lo, ci_hi = (_column(c, schema.stat_column("all", "int_tr_L", k)) for k in ("ci_lo", "ci_hi"))
+            out["eq14"] = {"axial_strain": float(ea[i]), "mean_int_tr_L": float(integral[i]),
+                           "int_tr_L_ci": [float(ci_lo[i]), float(ci_hi[i])], "ln_area_ratio": float(ref[i])}
+    pvd = folder / schema.PERSISTENT_DIR / schema.PVD_NAME
     if not pvd.exists():
-        pvd = Path(stats_csv).parent / "reftri.pvd"
-    if eq14_region is not None and "all_int_tr_L_mean" in c and pvd.exists():
+        pvd = folder / schema.PVD_NAME
+    if eq14_region is not None and integral is not None and pvd.exists():
         try:
             out["eq14_region"] = eq14_material_region(pvd, fx=eq14_region[0], fy=eq14_region[1])
         except ValueError as exc:  # a 3D or velocity-only series: say why, keep the rest
             out["eq14_region_error"] = str(exc)
+    out["failures"] = verdict(out)
+    out["passed"] = not out["failures"]
     return out
+
+
+def verdict(v: Dict[str, Any]) -> List[str]:
+    """The criteria the judged mean D22 fails (empty: the run passes): at least one step after `after`,
+    median ratio within 5 % of 1, every step within 10 % or the boundary value inside its 95 % CI."""
+    if not v["steps"]:
+        return ["no output step after the --after axial strain to judge"]
+    fails = []
+    if not v["median_ok"]:
+        fails.append(f"median middle-D22 / D22_bc = {v['median_ratio']:.4f} is not within 5% of 1")
+    if not v["each_step_ok"]:
+        fails.append(f"{100 * (1 - v['frac_pass_each_step']):.1f}% of the steps are neither within 10% nor "
+                     "inside their 95% CI")
+    return fails
 
 
 def format_table(v: Dict[str, Any]) -> str:
@@ -195,6 +228,9 @@ def format_table(v: Dict[str, Any]) -> str:
         lines.append(format_eq14(v["eq14_region"]))
     elif "eq14_region_error" in v:
         lines.append(f"  eq. 14 on a material region: not checked ({v['eq14_region_error']})")
+    fails = v.get("failures", verdict(v))
+    lines.append("validation PASSED (median within 5%, every step within 10% or inside its 95% CI)" if not fails
+                 else "validation FAILED: " + "; ".join(fails))
     return "\n".join(lines)
 
 
@@ -208,6 +244,8 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                    help="material region of the eq. 14 check: the central FX x FY of the first persistent frame "
                         "(default 0.7 0.8: away from the platens' dead zones and the free sides)")
     p.add_argument("--json", default=None, help="also write the numbers to this file")
+    p.add_argument("--report-only", action="store_true",
+                   help="exit 0 even when a criterion fails (default: exit 1 then, 2 when the run cannot be read)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -220,4 +258,4 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(v))
     if args.json:
         Path(args.json).write_text(json.dumps(v, indent=2) + "\n")
-    return 0
+    return 0 if v["passed"] or args.report_only else 1

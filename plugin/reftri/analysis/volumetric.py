@@ -18,7 +18,8 @@ fraction (the solid area inside does not change). The persistent simplices whose
 region at the first frame are combined as above, with a bootstrap confidence interval over simplices.
 
 Input: the persistent simplices' VTU/PVD series (`persistent/reftri.pvd`, written by the YADE engine
-with persistent_count, or by any tracker in mode='persistent').
+with persistent_count, or by any tracker in mode='persistent'), read with `reftri.analysis.rundata.read_snapshot`
+and the names of `reftri.io.schema`.
 """
 from __future__ import annotations
 
@@ -28,27 +29,27 @@ from typing import Any, Dict, Optional
 import numpy as np
 from scipy.spatial import Delaunay
 
-from reftri.io.vtu import read_pvd
+from reftri.analysis.rundata import read_snapshot
 from reftri.core.sampling import material_tiling, tiling_measure
 from reftri.core.stats import CellGrid
+from reftri.io import schema
+from reftri.io.vtu import read_pvd
 
 
 def _read(path: Path):
-    import meshio
-
-    m = meshio.read(path)
-    if "triangle" not in m.cells_dict:
+    """Points (N, 2), ids, triangles, cell arrays, radii and velocities of one step of a persistent 2D series."""
+    snap = read_snapshot(path)
+    if snap.dim != 2 or not snap.cells.size:
         raise ValueError(f"{path}: no triangle cells (eq. 14 check is 2D)")
-    cd = {k: v[0] for k, v in m.cell_data.items()}
     for k in ("simplex_id", "int_tr_L"):
-        if k not in cd:
+        if k not in snap.cell_data:
             raise ValueError(f"{path}: no cell array {k!r} (not a persistent-simplex series?)")
-    if "id" not in m.point_data:
+    if "id" not in snap.point_data:
         raise ValueError(f"{path}: no point array 'id'")
-    radius = np.asarray(m.point_data.get("radius", np.zeros(len(m.points))), dtype=float)
-    velocity = np.asarray(m.point_data.get("velocity", np.zeros((len(m.points), 3))), dtype=float)[:, :2]
-    return (m.points[:, :2], np.asarray(m.point_data["id"]).astype(np.int64), m.cells_dict["triangle"], cd,
-            radius, velocity)
+    n = snap.x.shape[0]
+    radius = snap.radii if "radius" in snap.point_data else np.zeros(n)
+    velocity = snap.velocity if snap.velocity is not None else np.zeros((n, 2))
+    return snap.x, snap.ids, snap.cells, snap.cell_data, radius, velocity
 
 
 def _increment_dt(pvd: Path, time: float) -> float:
@@ -59,7 +60,7 @@ def _increment_dt(pvd: Path, time: float) -> float:
     """
     from reftri.io.vtu import read_csv
 
-    csv = pvd.parent / "stats.csv"
+    csv = pvd.parent / schema.STATS_NAME
     if not csv.exists():
         return 0.0
     c = read_csv(csv)
@@ -107,7 +108,7 @@ def eq14_material_region(series: Path, *, fx: float = 0.7, fy: float = 0.8, firs
                          cell: float = 1.0) -> Dict[str, Any]:
     """The numbers of the eq. 14 check between two frames of a persistent-simplex series (module docstring)."""
     series = Path(series)
-    pvd = series if series.suffix == ".pvd" else series / "reftri.pvd"
+    pvd = series if series.suffix == ".pvd" else series / schema.PVD_NAME
     entries = read_pvd(pvd)
     if len(entries) < 2:
         raise ValueError(f"{pvd}: needs at least two frames, has {len(entries)}")

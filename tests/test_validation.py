@@ -1,0 +1,100 @@
+"""`reftri validate`: its exit status says whether the run passed (issue #14, item 4), and it reads the run
+folder through the schema (boundary columns under their common names and signs)."""
+from __future__ import annotations
+
+import csv
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reftri.analysis.validation import boundary_validation, find_stats, format_table
+from reftri.cli import main as reftri_main
+
+DATA = Path(__file__).parent / "data" / "biaxial_small"
+
+
+@pytest.fixture(scope="module")
+def dumps_run(tmp_path_factory):
+    """The small LIGGGHTS biaxial series through `reftri dumps`, persistent simplices, position increments."""
+    out = tmp_path_factory.mktemp("validate") / "run"
+    rc = reftri_main(["dumps", str(DATA / "dump.*.liggghts"), "--out", str(out), "--boundary",
+                      str(DATA / "boundary.txt"), "--dim", "2", "--mode", "persistent", "--rate", "increment",
+                      "--seed", "7", "--count", "600", "--middle", "0.5", "1.0", "--edge-diameters", "4"])
+    assert rc == 0
+    return out
+
+
+def rewrite_stats(src: Path, dst: Path, change) -> None:
+    """Copy a run folder, then rewrite its stats.csv row by row through `change(row) -> row`."""
+    shutil.copytree(src, dst)
+    with open(dst / "stats.csv", newline="") as fh:
+        rows = [change(r) for r in csv.DictReader(fh)]
+    with open(dst / "stats.csv", "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def test_exit_status_follows_the_criteria(dumps_run, tmp_path, capsys):
+    v = boundary_validation(find_stats(dumps_run))
+    assert v["steps"] == 7 and v["passed"] and v["failures"] == []
+    assert reftri_main(["validate", str(dumps_run)]) == 0
+    assert "validation PASSED" in capsys.readouterr().out
+
+    # the boundary estimate 20 % larger: the median ratio is about 0.83, so the run must fail
+    def scaled(r):
+        r["D22_bc"] = repr(1.2 * float(r["D22_bc"]))
+        return r
+
+    bad = tmp_path / "bad"
+    rewrite_stats(dumps_run, bad, scaled)
+    vb = boundary_validation(find_stats(bad))
+    assert not vb["median_ok"] and not vb["passed"]
+    assert vb["median_ratio"] == pytest.approx(v["median_ratio"] / 1.2, rel=1e-9)
+    assert reftri_main(["validate", str(bad)]) == 1
+    text = capsys.readouterr().out
+    assert "NOT within 5%" in text and "validation FAILED" in text and "not within 5% of 1" in text
+    assert reftri_main(["validate", str(bad), "--report-only"]) == 0  # the report, and no verdict in the status
+    assert "validation FAILED" in capsys.readouterr().out
+    # no step to judge is a failure, not a pass
+    assert reftri_main(["validate", str(dumps_run), "--after", "0.5"]) == 1
+    assert "no output step" in capsys.readouterr().out
+    # an unreadable run folder: 2
+    assert reftri_main(["validate", str(tmp_path / "absent")]) == 2
+
+
+def test_boundary_columns_through_the_schema(dumps_run, tmp_path):
+    """A scene's own column names (eps_a, vol_strain = A/A0 - 1, dilation positive) give the same figures."""
+    base = boundary_validation(find_stats(dumps_run), eq14_region=None)
+
+    def renamed(r):
+        r["eps_a"] = r.pop("axial_strain")
+        r["vol_strain"] = repr(-float(r.pop("volumetric_strain")))  # the YADE scene's sign
+        r.pop("eps_v")
+        return r
+
+    alias = tmp_path / "alias"
+    rewrite_stats(dumps_run, alias, renamed)
+    assert "volumetric_strain" not in open(alias / "stats.csv").readline()
+    got = boundary_validation(find_stats(alias), eq14_region=None)
+    for k in ("steps", "median_ratio", "frac_pass_each_step", "whole_median_ratio"):
+        assert got[k] == base[k], k
+    # eq. 14 needs ln(A/A0) = ln(1 - volumetric_strain): right only if vol_strain's sign is flipped
+    assert got["eq14"]["ln_area_ratio"] == pytest.approx(base["eq14"]["ln_area_ratio"], rel=1e-12)
+    assert base["eq14"]["ln_area_ratio"] < 0  # the specimen compacts over these 3 %
+    assert format_table(got).splitlines()[1:] == format_table(base).splitlines()[1:]  # the first names the file
+
+
+def test_simulator_folder(dumps_run, tmp_path):
+    """A simulator's folder with the tracker's files in reftri/ is validated the same."""
+    outer = tmp_path / "yade_like"
+    shutil.copytree(dumps_run, outer / "reftri")
+    (outer / "boundary.csv").write_text("time,H\n0,1\n")
+    assert find_stats(outer) == outer / "reftri" / "stats.csv"
+    a = boundary_validation(find_stats(outer), eq14_region=None)
+    b = boundary_validation(find_stats(dumps_run), eq14_region=None)
+    assert a["median_ratio"] == b["median_ratio"] and not math.isnan(a["median_ratio"])
+    assert np.isfinite(a["eq14"]["mean_int_tr_L"])
