@@ -60,3 +60,44 @@ def test_pareto_and_scoring():
     assert s["frac_invalid"] == 1.0 and np.isnan(s["rms"])
     assert verdict(dict(status="ok", **s), "stability", expect_flag=True) == "flagged all"
     assert verdict(dict(status="exception", note="ValueError: x"), "stability").startswith("exception")
+
+
+BLOCK_MATPLOTLIB = """
+import sys
+
+class HideMatplotlib:
+    '''The base install: no matplotlib (the view extra is not installed).'''
+    def find_spec(self, name, path=None, target=None):
+        if name == "matplotlib" or name.startswith("matplotlib."):
+            raise ModuleNotFoundError(f"No module named {name!r}")
+        return None
+
+sys.meta_path.insert(0, HideMatplotlib())
+from reftri.cli import main
+rc = main(sys.argv[1:])
+assert not [m for m in sys.modules if m.split(".")[0] == "matplotlib"]
+sys.exit(rc)
+"""
+
+
+def test_bench_runs_without_matplotlib(tmp_path):
+    """`reftri bench` on the base install: the tables, and a word that the charts need the view extra."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "b"
+    cp = subprocess.run([sys.executable, "-c", BLOCK_MATPLOTLIB, "bench", "--quick", "--cases",
+                         "homogeneous,collinear", "--sizes", "400", "--series", "reftri,lsq", "--out", str(out),
+                         "--no-progress"], capture_output=True, text=True, timeout=300)
+    assert cp.returncode == 0, cp.stdout[-2000:] + cp.stderr[-3000:]
+    assert "pip install 'reftri[view]'" in cp.stdout
+    assert "| case |" in cp.stdout and "collinear" in cp.stdout  # the stability table on the console
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert {r["case"] for r in rows} == {"homogeneous", "collinear"} and all(r["status"] == "ok" for r in rows)
+    assert not list(out.glob("chart_*.png"))
+    assert "No charts" in (out / "summary.md").read_text()
+    # the blocker does hide matplotlib (the test would pass vacuously otherwise)
+    cp = subprocess.run([sys.executable, "-c", BLOCK_MATPLOTLIB.replace("from reftri.cli import main",
+                                                                        "import matplotlib")],
+                        capture_output=True, text=True, timeout=60)
+    assert cp.returncode != 0 and "No module named 'matplotlib'" in cp.stderr

@@ -22,7 +22,9 @@ Errors are relative: |L_est - L_exact|_F / scale with scale = |L0|_F (or the
 band's lam). Invalid points are counted, never scored (so NaN cannot leak into
 a mean). Timings are wall-clock on a shared machine: noisy; medians are used.
 
-This module imports neither pyvista nor vtk; matplotlib is imported lazily (Agg).
+This module imports neither pyvista nor vtk; matplotlib is imported lazily (Agg) and only for the charts:
+on the base install (without the ``view`` extra) the bench runs, writes every table and says that the
+charts need ``pip install 'reftri[view]'``.
 """
 from __future__ import annotations
 
@@ -320,7 +322,20 @@ def pareto(points: Sequence[Tuple[float, float]]) -> List[Tuple[float, float]]:
     return front
 
 
+CHARTS_NEED = "the charts need matplotlib: pip install 'reftri[view]' (the view extra)"
+
+
+def matplotlib_available() -> bool:
+    """Whether matplotlib can be imported (the ``view`` extra); the bench draws its charts only then."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def chart(rows: List[Dict[str, Any]], case: str, path: Path, *, metric: str = "rms") -> Optional[Path]:
+    """accuracy against time for one case (`matplotlib_available` must be true)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -629,7 +644,7 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--series", default=None, help="comma-separated series labels or method names (default: all)")
     p.add_argument("--dem-frames", action="append", default=None, metavar="PATH",
                    help=".npz with ids, x0, x1 (or v), radii, dt, D22_bc: DEM frames scored on mean D22 in the "
-                        "middle portion (repeatable; see reftri.cases.dem_npz_from_run / dem_npz_from_liggghts)")
+                        "middle portion (repeatable; see reftri.analysis.cases.dem_npz_from_run)")
     p.add_argument("--no-yade", action="store_true", help="skip YADE's TesselationWrapper")
     p.add_argument("--yade", action="store_true", help="run YADE even with --quick")
     p.add_argument("--yade-n", type=int, default=3500,
@@ -744,7 +759,8 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
     write_csv(rows, out / "results.csv")
     charts = []
-    for name in plan.accuracy + dem_names:
+    can_chart = matplotlib_available()
+    for name in plan.accuracy + dem_names if can_chart else ():
         p = chart(rows, name, out / f"chart_{name}.png", metric="err_mean" if name.startswith("dem") else "rms")
         if p:
             charts.append(p)
@@ -780,9 +796,14 @@ def run(args: argparse.Namespace) -> int:
                     "sampling noise of the mean.", ""]
         summary += dem_summary(rows, dem_names, plan.series)
     summary += ["## Files", ""] + [f"- {p.name}" for p in charts] + ["- results.csv", "- stability.md", ""]
+    if not can_chart:
+        summary += [f"No charts: {CHARTS_NEED}.", ""]
     (out / "summary.md").write_text("\n".join(summary) + "\n")
     (out / "machine.json").write_text(json.dumps(machine, indent=1) + "\n")
     print("\n".join(tg))
     print(f"reftri bench: {len(rows)} runs in {wall:.0f} s; wrote {out / 'results.csv'}, {len(charts)} charts, "
           f"{out / 'stability.md'}, {out / 'summary.md'}")
+    if not can_chart:  # the tables on the console instead
+        print(stab_md)
+        print(f"reftri bench: no charts: {CHARTS_NEED}")
     return 0

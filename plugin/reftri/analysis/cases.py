@@ -24,8 +24,8 @@ which is only used to score. About 3 % of other particles also have fewer than
 Accuracy cases: `homogeneous` (pure shear plus spin, exact for every linear
 method), `shear_band` (method.md eqs. 12-13 inside a band, continuous velocity),
 `rattlers`, `noisy`. Stability cases: `collinear`, `coplanar`, `duplicates`,
-`flipped`, `large_increment`, `missing`, `sparse_region`. DEM frames: `dem_frames` (converters: `dem_npz_from_run` for a YADE
-``yade_scripts/biaxial.py`` run folder, `dem_npz_from_liggghts` for ``liggghts_inputs/biaxial.in`` dumps).
+`flipped`, `large_increment`, `missing`, `sparse_region`. DEM frames: `dem_frames` (converter: `dem_npz_from_run` for a YADE
+``yade_scripts/biaxial.py`` run folder with ``--save-positions``).
 """
 from __future__ import annotations
 
@@ -468,40 +468,6 @@ def dem_frames(path: str, *, window: float = 0.5) -> Case:
     return Case("dem", frame, np.full((n, d_, d_), np.nan), {"evaluate": middle, "middle": middle}, abs(D22_bc),
                 f"DEM frames {path}: mean D22 in the middle portion vs the boundary estimate",
                 frame1=frame1, dt=dt, kind="dem", meta={"D22_bc": D22_bc, "path": str(path)})
-
-
-def dem_npz_from_liggghts(dump_dir: str, step0: int, step1: int, out: str) -> str:
-    """Write a `dem_frames` .npz from two ``dump.<step>.liggghts`` files of a LIGGGHTS biaxial run
-    (``liggghts_inputs/biaxial.in``), with D22_bc = -2 v_bc / H at the midpoint from ``boundary.txt``."""
-    import os
-
-    from reftri.io.dumps import read_dump
-
-    bpath = os.path.join(dump_dir, "boundary.txt")
-    dt_sim = None
-    table = {}
-    with open(bpath) as f:
-        for line in f:
-            if line.startswith("#"):
-                toks = line[1:].split()
-                if "dt" in toks and toks.index("dt") + 1 < len(toks) and dt_sim is None:
-                    try:
-                        dt_sim = float(toks[toks.index("dt") + 1])
-                    except ValueError:
-                        pass
-                continue
-            if line.strip():
-                cols = line.split()
-                table[int(cols[0])] = (float(cols[1]), float(cols[2]), float(cols[4]))
-    a = read_dump(os.path.join(dump_dir, f"dump.{step0}.liggghts"), timestep=dt_sim, dim=2)[0]
-    b = read_dump(os.path.join(dump_dir, f"dump.{step1}.liggghts"), timestep=dt_sim, dim=2)[0]
-    idx = b.index_of(a.ids)
-    if (idx < 0).any():
-        raise ValueError("particles missing from the second dump")
-    (t0, H0, v0), (t1, H1, _) = table[step0], table[step1]
-    np.savez(out, ids=a.ids, x0=a.x, x1=b.x[idx], radii=a.radii, dt=t1 - t0, D22_bc=-2.0 * v0 / (0.5 * (H0 + H1)),
-             v=0.5 * (a.v + b.v[idx]) if a.v is not None and b.v is not None else np.zeros_like(a.x))
-    return out
 
 
 def dem_npz_from_run(run_dir: str, step0: int, step1: int, out: str) -> str:

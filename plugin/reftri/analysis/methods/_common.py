@@ -16,13 +16,13 @@ never reach a mean, and the bench can still report the estimator's slip.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
-from reftri.core.frame import Frame
+from reftri.core.frame import Frame, central_difference
 from reftri.core.sampling import rattler_mask
 
 
@@ -119,7 +119,9 @@ def motion_data(frame: Frame, frame1: Optional[Frame] = None, dt: Optional[float
 
     Returns (data over all particles of `frame`, present mask). Particles of
     `frame` absent from `frame1` (matched by id) are not present: they may not
-    serve as neighbours or vertices and their query points are invalid.
+    serve as neighbours or vertices and their query points are invalid. Two frames
+    go through `reftri.core.frame.central_difference` (midpoint positions, mean
+    velocities over `dt`, method.md sec. 2), kept in `frame`'s particle order.
     """
     coord = frame.extra.get("coordination")
     mass = frame.extra.get("mass")
@@ -142,15 +144,19 @@ def motion_data(frame: Frame, frame1: Optional[Frame] = None, dt: Optional[float
         dt = float(frame1.time - frame.time)
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt must be finite and positive (give dt=, or frames with increasing time), got {dt}")
-    idx = frame1.index_of(frame.ids)
-    present = idx >= 0
+    if float(frame1.time - frame.time) != dt:  # an interval given apart from the frames' times
+        frame, frame1 = replace(frame, time=0.0), replace(frame1, time=dt)
+    inc = central_difference(frame, frame1)  # the one central difference (eq. 7), in frame1's order
+    # every particle of `frame` keeps its row: absent from frame1 means NaN position and velocity
+    j = inc.ref.index_of(frame.ids)
+    present = j >= 0
     x0 = frame.x
     x1 = np.full_like(x0, np.nan)
-    x1[present] = frame1.x[idx[present]]
+    x1[present] = inc.x1[j[present]]
     x = x0.copy()
-    x[present] = 0.5 * (x0[present] + x1[present])
+    x[present] = inc.points[j[present]]
     v = np.full_like(x0, np.nan)
-    v[present] = (x1[present] - x0[present]) / dt
+    v[present] = inc.velocities[j[present]]
     data = MotionData(x=x, v=v, radii=frame.radii, ids=frame.ids, coordination=coord, mass=mass, x0=x0, x1=x1, dt=dt)
     return data, present
 
@@ -357,17 +363,6 @@ def solve_right(
 def simplex_volume(d: int, edge: float) -> float:
     """Area (2D) or volume (3D) of the regular simplex of edge `edge`."""
     return math.sqrt(3.0) / 4.0 * edge ** 2 if d == 2 else edge ** 3 / (6.0 * math.sqrt(2.0))
-
-
-def pairs_within(tree: cKDTree, r: float) -> Tuple[np.ndarray, np.ndarray]:
-    """All ordered pairs (i, j), i != j, with |x_i - x_j| <= r, both directions."""
-    p = tree.query_pairs(r, output_type="ndarray")
-    if p.size == 0:
-        e = np.empty(0, dtype=np.intp)
-        return e, e
-    i = np.concatenate([p[:, 0], p[:, 1]])
-    j = np.concatenate([p[:, 1], p[:, 0]])
-    return i, j
 
 
 def points_near(points: np.ndarray, tree: cKDTree, r: float) -> Tuple[np.ndarray, np.ndarray]:
