@@ -556,26 +556,24 @@ def _tracker_statistics(frame, edge: float, count: int, rng: np.random.Generator
                         component: str) -> Dict[str, float]:
     """One step of a file-less `Tracker` at edge length `edge`: the statistics of `component` in the region.
 
-    The Tracker samples `count` simplices (the frame's ``extra['exclude']`` particles are no vertices),
+    The Tracker samples `count` simplices (the frame's ``extra['exclude']`` particles, the run's own
+    exclusions as its VTU recorded them, are no vertices; no contact counts are looked for),
     computes their fields and summarizes them (method.md secs. 4-5), as it does for the run itself; the
     generator `rng` is shared, so successive calls draw fresh simplices.
     """
     import warnings
 
-    from reftri.core.tracker import Tracker, TrackerConfig, quantity
+    from reftri.core.tracker import Tracker, TrackerConfig
 
     regions = {rname: region} if region is not None else {}
     tracker = Tracker(TrackerConfig(edge_length=edge, count=int(count), regions=regions, quantities=(component,),
-                                    area_cell=0.0, seed=rng, out=None))
+                                    area_cell=0.0, seed=rng, exclude_rattlers=False), sinks=[])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # fewer simplices than asked: n_simplices says so
         r = tracker.step(frame)
-    inside = region.contains(r.centroids) if region is not None else np.ones(r.centroids.shape[0], dtype=bool)
-    n = int(np.isfinite(quantity(r.fields, component)[inside]).sum())
-    out = {"n_simplices": int(r.simplices.shape[0]), "n": n}
-    for k in ("mean", "std", "ci_lo", "ci_hi"):
-        out[k] = float(r.row[stat_column(rname, component, k)])
-    return out
+    s = r.statistics[rname].plain[component]
+    return {"n_simplices": int(r.simplices.shape[0]), "n": int(s.n), "mean": s.mean, "std": s.std,
+            "ci_lo": s.ci_low, "ci_hi": s.ci_high}
 
 
 def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[str], path: Path, *,
