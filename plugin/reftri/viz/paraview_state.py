@@ -13,11 +13,17 @@ In the ParaView GUI's Python shell: ``exec(open(PATH).read()); load_run("RUN_DIR
 
 What it sets up (the last step by default, `--step N` for another):
 - `reftri.pvd` (the whole time series; a folder without one: its VTU files);
-- 2D: the simplices as cells coloured by gdot_max (viridis, scalar bar), the
-  particles as points (Point Gaussian, scaled by their radius) on top, and the
-  fig. 9 segments (cell centres glyphed as lines along shear_direction, length
-  proportional to gdot_max), hidden in the screenshot but ready in a saved state;
-- 3D: the cell centres as points coloured by gdot_max and the particles as small points.
+- gdot_max in viridis over a robust range: 0 to its 99th percentile (`robust_range`; a few extreme values,
+  such as the fast patch at the imperfection of the default 2D run, would otherwise take the whole colour
+  map); the range stays fixed over the time steps;
+- with a per-particle field (a point array gdot_max: the mean over the simplices incident to each
+  particle) the particles are coloured by it; without one the simplices are, translucent, so that
+  overlapping simplices blend into the field instead of the last drawn hiding the others;
+- 2D: the simplices as cells, the particles as discs (Point Gaussian, scaled by their radius) on top, and
+  the fig. 9 segments (cell centres glyphed as lines along shear_direction, length proportional to
+  gdot_max), hidden in the screenshot but ready in a saved state;
+- 3D: a slice through the middle across the axis of smallest extent (point field interpolated, or the
+  cut simplices), inside the specimen's outline, seen along the slice normal.
 `--dump-arrays` writes the names, component counts, first values and sums of every
 point and cell array of one step, as ParaView reads them (the test compares them
 with pyvista's reading of the same file).
@@ -113,8 +119,86 @@ def dump_arrays(vtu_path, out_json):
     return out
 
 
+def robust_range(values, lo_pct=1.0, hi_pct=99.0):
+    """The colour range of a field: (0 or the lo_pct percentile, the hi_pct percentile) of its finite values.
+
+    The full range would let a few extreme values take the whole colour map (on the default 2D run a
+    1.9e3 1/s patch at the imperfection, against a band of a few hundred): values above the hi_pct
+    percentile take the top colour, like the pyvista figures of `reftri inspect` (99th percentile). A field
+    without negative values starts at 0. None when there is no finite value.
+    """
+    import numpy as np
+
+    a = np.asarray(values, dtype=float).ravel()
+    a = a[np.isfinite(a)]
+    if a.size == 0:
+        return None
+    lo = 0.0 if a.min() >= 0 else float(np.percentile(a, lo_pct))
+    hi = float(np.percentile(a, hi_pct))
+    if not hi > lo:
+        hi = float(a.max()) if a.max() > lo else lo + 1.0
+    return lo, hi
+
+
+def _values(source, assoc, name):
+    """The values of one array of a pipeline object at the current time (numpy)."""
+    from paraview import servermanager as sm
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    data = sm.Fetch(source)
+    if data.IsA("vtkMultiBlockDataSet"):
+        data = data.GetBlock(0)
+    arrays = data.GetCellData() if assoc == "CELLS" else data.GetPointData()
+    arr = arrays.GetArray(name)
+    return None if arr is None else vtk_to_numpy(arr)
+
+
+def _mean_radius(reader):
+    import numpy as np
+
+    r = _values(reader, "POINTS", "radius")
+    r = np.asarray(r, dtype=float) if r is not None else np.empty(0)
+    r = r[np.isfinite(r) & (r > 0)]
+    return float(r.mean()) if r.size else 0.0
+
+
+#: a ProgrammableFilter: the particles whose centres lie within `half` of the slice, with their point arrays
+_SLAB_SCRIPT = """
+import numpy as np
+from vtkmodules.numpy_interface import dataset_adapter as dsa
+from vtkmodules.vtkCommonDataModel import vtkCellArray
+src = dsa.WrapDataObject(self.GetInputDataObject(0, 0))
+x = np.asarray(src.Points)
+keep = np.flatnonzero(np.abs(x[:, {axis}] - {centre!r}) <= {half!r})
+out = self.GetPolyDataOutput()
+res = dsa.WrapDataObject(out)
+res.Points = x[keep]
+for name in src.PointData.keys():
+    res.PointData.append(np.asarray(src.PointData[name])[keep], name)
+verts = vtkCellArray()
+for i in range(keep.size):
+    verts.InsertNextCell(1)
+    verts.InsertCellPoint(i)
+out.SetVerts(verts)
+"""
+
+
+#: opacity of the simplices when they are coloured by their own (cell) values: overlapping simplices blend,
+#: so a place reads as the mix of the simplices covering it rather than as the one drawn last
+CELL_OPACITY = 0.35
+
+
 def load_run(run_dir, step=None, view=None, show_segments=False):
-    """Build the pipeline and the view for a run folder; returns (view, reader, time)."""
+    """Build the pipeline and the view for a run folder; returns (view, reader, time).
+
+    gdot_max is coloured over a robust range (`robust_range`, 0 to the 99th percentile). With a per-particle
+    field (a point array gdot_max, the mean over the simplices incident to each particle) the particles are
+    coloured by it; otherwise the simplices are, translucent (`CELL_OPACITY`) so that overlapping ones blend.
+    3D: a slice through the middle, across the axis of smallest extent, inside the specimen's outline.
+    """
+    # local names: a ProgrammableFilter runs its script in this (__main__) module's globals and star-imports
+    # numpy_interface.algorithms there, whose max/min/abs replace the builtins
+    from builtins import abs, max, min  # noqa: A004
     from paraview import simple as pvs
 
     pvd, vtus = _series(run_dir)
@@ -147,60 +231,98 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
     reader.UpdatePipeline(t)
     info = reader.GetDataInformation()
     bounds = info.GetBounds()
-    flat = abs(bounds[5] - bounds[4]) <= 1e-12 * max(1.0, abs(bounds[1] - bounds[0]))
+    ext = [bounds[1] - bounds[0], bounds[3] - bounds[2], bounds[5] - bounds[4]]
+    flat = abs(ext[2]) <= 1e-12 * max(1.0, abs(ext[0]))
     cell_names = reader.CellData.keys()
     point_names = reader.PointData.keys()
+    point_field = "gdot_max" in point_names  # per-particle means, when the run wrote them
     view.Background = [1.0, 1.0, 1.0]
     try:
         view.UseColorPaletteForBackground = 0
     except AttributeError:
         pass
     view.OrientationAxesVisibility = 0
+    ranges = {}
 
-    def colour(display, assoc, name, title):
+    def colour(display, source, assoc, name, title):
+        """Colour a display by an array over its robust range (fixed: time steps do not rescale it)."""
         pvs.ColorBy(display, (assoc, name))
         lut = pvs.GetColorTransferFunction(name)
         lut.ApplyPreset("Viridis (matplotlib)", True)
-        display.RescaleTransferFunctionToDataRange(True, False)
+        lut.NanColor = [0.82, 0.82, 0.82]  # a particle no simplex uses (a rattler): light grey, not red
+        rng = robust_range(_values(source, assoc, name))
+        if rng is not None:
+            lut.AutomaticRescaleRangeMode = "Never"
+            lut.RescaleTransferFunction(*rng)
+            pvs.GetOpacityTransferFunction(name).RescaleTransferFunction(*rng)
+            ranges[name] = rng
+        else:
+            display.RescaleTransferFunctionToDataRange(True, False)
         display.SetScalarBarVisibility(view, True)
         bar = pvs.GetScalarBar(lut, view)
         bar.Title = title
         bar.ComponentTitle = ""
         bar.TitleColor = [0, 0, 0]
         bar.LabelColor = [0, 0, 0]
+        bar.RangeLabelFormat = "%-#6.3g"
         return lut
 
-    radius = "radius" in point_names
+    def translucent(display, source, assoc, name, away):
+        """Overlapping simplices blend in drawing order (random): every layer counts, the top few most. Depth
+        peeling would keep only a few layers of these coplanar polygons and let the background through. An
+        opaque copy just behind (`away`: a shift away from the camera) gives places one simplex covers
+        their full colour instead of a pale one."""
+        display.Opacity = CELL_OPACITY
+        view.DepthPeeling = 0
+        base = pvs.Transform(registrationName="opaque base", Input=source)
+        base.Transform = "Transform"
+        base.Transform.Translate = list(away)
+        bdisp = pvs.Show(base, view)
+        bdisp.SetRepresentationType("Surface")
+        pvs.ColorBy(bdisp, (assoc, name))  # the same colour map and bar
+
+    def plain(display, rgb):
+        display.ColorArrayName = ["POINTS", ""]
+        display.AmbientColor = display.DiffuseColor = list(rgb)
+
+    shown = "none"
     if flat:
         cells = pvs.Show(reader, view)
         cells.SetRepresentationType("Surface")
-        if "gdot_max" in cell_names:
-            colour(cells, "CELLS", "gdot_max", "gdot_max (1/s)")
         # the particles, lifted a little towards the camera so that they stay on top of the cells
         particles = pvs.Transform(registrationName="particles", Input=reader)
         particles.Transform = "Transform"
-        particles.Transform.Translate = [0.0, 0.0, 1e-3 * max(bounds[1] - bounds[0], bounds[3] - bounds[2])]
+        particles.Transform.Translate = [0.0, 0.0, 1e-3 * max(ext[0], ext[1])]
         pdisp = pvs.Show(particles, view)
         pdisp.SetRepresentationType("Point Gaussian")
-        pvs.ColorBy(pdisp, None)
-        pdisp.AmbientColor = pdisp.DiffuseColor = [0.25, 0.25, 0.25]
         pdisp.ShaderPreset = "Sphere"
-        if radius:
+        if point_field:
+            colour(pdisp, reader, "POINTS", "gdot_max", "gdot_max (1/s), per particle")
+            pvs.Hide(reader, view)  # the simplices the particles' values average, kept in the state
+            shown = "particles"
+        else:
+            plain(pdisp, (0.25, 0.25, 0.25))
+            if "gdot_max" in cell_names:
+                colour(cells, reader, "CELLS", "gdot_max", "gdot_max (1/s), simplices")
+                translucent(cells, reader, "CELLS", "gdot_max", [0.0, 0.0, -1e-3 * max(ext[0], ext[1])])
+                shown = "cells"
+        if "radius" in point_names:
             pdisp.ScaleByArray = 1
             pdisp.SetScaleArray = ["POINTS", "radius"]
-            pdisp.GaussianRadius = 0.4  # 0.4 x radius: the cells stay visible between the particles
+            # the whole disc when it carries the field; else 0.4 x radius, the cells visible between the particles
+            pdisp.GaussianRadius = 1.0 if point_field else 0.4
             pdisp.ScaleTransferFunction.RescaleTransferFunction(0.0, 1.0)
             pdisp.ScaleTransferFunction.Points = [0.0, 0.0, 0.5, 0.0, 1.0, 1.0, 0.5, 0.0]
         else:
-            pdisp.GaussianRadius = 0.002 * max(bounds[1] - bounds[0], bounds[3] - bounds[2])
+            pdisp.GaussianRadius = 0.002 * max(ext[0], ext[1])
         if "shear_direction" in cell_names and "gdot_max" in cell_names:
             centres = pvs.CellCenters(registrationName="simplex centres", Input=reader)
             seg = pvs.Glyph(registrationName="fig9 segments", Input=centres, GlyphType="Line")
             seg.OrientationArray = ["POINTS", "shear_direction"]
             seg.ScaleArray = ["POINTS", "gdot_max"]
-            rng = reader.CellData["gdot_max"].GetRange()
-            size = 0.05 * max(bounds[1] - bounds[0], bounds[3] - bounds[2])
-            seg.ScaleFactor = size / rng[1] if rng[1] > 0 else 1.0
+            top = ranges.get("gdot_max", reader.CellData["gdot_max"].GetRange())[1]
+            size = 0.05 * max(ext[0], ext[1])
+            seg.ScaleFactor = size / top if top > 0 else 1.0
             seg.GlyphMode = "All Points"
             sdisp = pvs.Show(seg, view)
             pvs.ColorBy(sdisp, ("POINTS", "gdot_max"))
@@ -208,39 +330,81 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
                 pvs.Hide(seg, view)
         view.InteractionMode = "2D"
         cx, cy = 0.5 * (bounds[0] + bounds[1]), 0.5 * (bounds[2] + bounds[3])
-        view.CameraPosition = [cx, cy, 10.0 * max(bounds[1] - bounds[0], bounds[3] - bounds[2])]
+        view.CameraPosition = [cx, cy, 10.0 * max(ext[0], ext[1])]
         view.CameraFocalPoint = [cx, cy, 0.0]
         view.CameraViewUp = [0.0, 1.0, 0.0]
         view.CameraParallelProjection = 1
+        across = None
     else:
+        across = min(range(3), key=lambda k: ext[k])  # the slice is normal to the axis of smallest extent
+        centre = [0.5 * (bounds[2 * k] + bounds[2 * k + 1]) for k in range(3)]
+        normal = [1.0 if k == across else 0.0 for k in range(3)]
+        cut = pvs.Slice(registrationName="middle slice", Input=reader)
+        cut.SliceType = "Plane"
+        cut.SliceType.Origin = centre
+        cut.SliceType.Normal = normal
+        cdisp = pvs.Show(cut, view)
+        cdisp.SetRepresentationType("Surface")
+        if point_field:
+            # the particles of a slab about the slice, coloured by their own values (as in 2D)
+            half = 1.5 * _mean_radius(reader) if "radius" in point_names else 0.05 * ext[across]
+            slab = pvs.ProgrammableFilter(registrationName="particles in the slab", Input=reader)
+            slab.OutputDataSetType = "vtkPolyData"
+            slab.Script = _SLAB_SCRIPT.format(axis=across, centre=centre[across], half=half)
+            sdisp = pvs.Show(slab, view)
+            sdisp.SetRepresentationType("Point Gaussian")
+            sdisp.ShaderPreset = "Sphere"
+            colour(sdisp, slab, "POINTS", "gdot_max", "gdot_max (1/s), per particle")
+            if "radius" in point_names:
+                sdisp.ScaleByArray = 1
+                sdisp.SetScaleArray = ["POINTS", "radius"]
+                sdisp.GaussianRadius = 1.0
+                sdisp.ScaleTransferFunction.RescaleTransferFunction(0.0, 1.0)
+                sdisp.ScaleTransferFunction.Points = [0.0, 0.0, 0.5, 0.0, 1.0, 1.0, 0.5, 0.0]
+            pvs.ColorBy(cdisp, ("POINTS", "gdot_max"))
+            pvs.Hide(cut, view)  # the slice through the simplices, interpolated, kept in the state
+            shown = "particles"
+        elif "gdot_max" in cell_names:
+            colour(cdisp, cut, "CELLS", "gdot_max", "gdot_max (1/s), simplices")
+            translucent(cdisp, cut, "CELLS", "gdot_max", [-1e-3 * max(ext) * n for n in normal])
+            shown = "cells"
+        outline = pvs.Outline(registrationName="outline", Input=reader)
+        odisp = pvs.Show(outline, view)
+        plain(odisp, (0.3, 0.3, 0.3))
         centres = pvs.CellCenters(registrationName="simplex centres", Input=reader)
-        cdisp = pvs.Show(centres, view)
-        cdisp.SetRepresentationType("Points")
-        cdisp.PointSize = 4
-        cdisp.RenderPointsAsSpheres = 1
-        if "gdot_max" in cell_names:
-            colour(cdisp, "POINTS", "gdot_max", "gdot_max (1/s)")
-        particles = pvs.PassArrays(registrationName="particles", Input=reader)
-        pdisp = pvs.Show(particles, view)
-        pdisp.SetRepresentationType("Point Gaussian")
-        pvs.ColorBy(pdisp, None)
-        pdisp.AmbientColor = pdisp.DiffuseColor = [0.6, 0.6, 0.6]
-        pdisp.GaussianRadius = 0.003 * max(bounds[1] - bounds[0], bounds[3] - bounds[2], bounds[5] - bounds[4])
-        pdisp.Opacity = 0.5
-        view.CameraPosition = [bounds[1] * 3, -bounds[3] * 3, bounds[5] * 2]
+        pvs.Hide(centres, view)  # every simplex centre, ready in a saved state
+        up = [0.0, 0.0, 0.0]
+        up[max((k for k in range(3) if k != across), key=lambda k: ext[k])] = 1.0  # the longer in-plane axis up
+        dist = 4.0 * max(ext)
+        view.CameraFocalPoint = centre
+        view.CameraPosition = [centre[k] + dist * normal[k] for k in range(3)]
+        view.CameraViewUp = up
+        view.CameraParallelProjection = 1
+    for name, rng in ranges.items():  # other displays of the same array (the segments) must not rescale it
+        pvs.GetColorTransferFunction(name).RescaleTransferFunction(*rng)
+        pvs.GetOpacityTransferFunction(name).RescaleTransferFunction(*rng)
     view.ResetCamera()
     pvs.Render(view)
-    if flat:  # fill the view (the scalar bar sits on the right)
-        w, h = bounds[1] - bounds[0], bounds[3] - bounds[2]
+    if flat or across is not None:  # fill the view (the scalar bar sits on the right)
+        a, b = [k for k in range(3) if k != (2 if flat else across)]
+        w, h = (ext[a], ext[b]) if (flat or view.CameraViewUp[b] == 1.0) else (ext[b], ext[a])
         vw, vh = view.ViewSize if view.ViewSize[0] > 0 else (900, 1200)
         view.CameraParallelScale = 0.55 * max(h, 1.25 * w * vh / vw)
     title = pvs.Text(registrationName="title")
-    title.Text = f"reftri: {os.path.basename(os.path.abspath(run_dir))}, t = {t:.4g} s" + (
-        f", step {step}" if step is not None else "")
+    rng = ranges.get("gdot_max")
+    what = {"particles": "colour: gdot_max per particle (mean over its simplices; grey: none)",
+            "cells": f"colour: gdot_max of the simplices, translucent (opacity {CELL_OPACITY:g}) where they overlap",
+            "none": "no gdot_max array"}[shown]
+    if rng is not None:
+        what += f"; range {rng[0]:.3g} - {rng[1]:.3g} 1/s (99th percentile; above: top colour)"
+    where = "" if flat else (f"; {'particles within 1.5 radii of' if point_field else 'slice'} "
+                             f"{'xyz'[across]} = {0.5 * (bounds[2 * across] + bounds[2 * across + 1]):.4g}")
+    title.Text = (f"reftri: {os.path.basename(os.path.abspath(run_dir))}, t = {t:.4g} s"
+                  + (f", step {step}" if step is not None else "") + where + "\n" + what)
     tdisp = pvs.Show(title, view)
     tdisp.WindowLocation = "Upper Center"
     tdisp.Color = [0, 0, 0]
-    tdisp.FontSize = 18
+    tdisp.FontSize = 13
     pvs.SetActiveSource(reader)
     return view, reader, t
 
