@@ -181,3 +181,51 @@ def test_margin_ignores_a_sheared_edge_strip():
     assert abs(plain.angle_deg % 180.0) < 5 or abs(plain.angle_deg - 180.0) < 5  # the strip (normal along x)
     assert abs(trimmed.angle_deg - 55.0) < 2.0 and trimmed.dominant
     assert trimmed.n_simplices < plain.n_simplices
+
+
+def test_plane_attitude():
+    from reftri.analysis.band import horizontal_axes, plane_attitude
+
+    assert horizontal_axes(2) == (0, 1) and horizontal_axes(1) == (2, 0) and horizontal_axes(0) == (1, 2)
+    dip, az = plane_attitude(np.array([0.0, 0.0, 1.0]))
+    assert dip == pytest.approx(0.0)
+    dip, az = plane_attitude(np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]))
+    np.testing.assert_allclose(dip, [90.0, 90.0])
+    a, b = np.radians(55.0), np.radians(30.0)
+    n = np.array([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)])
+    for sign in (1.0, -1.0):  # n and -n are one plane
+        dip, az = plane_attitude(sign * n)
+        assert dip == pytest.approx(55.0) and az == pytest.approx(30.0)
+    # the same plane with y up: the normal's y component is the vertical one
+    dip, az = plane_attitude(n[[2, 0, 1]] * [1, 1, 1], vertical=0)
+    assert dip == pytest.approx(55.0)
+
+
+def test_band_3d_plane_with_confidence_intervals():
+    """A band dipping 55 deg towards azimuth 30 deg (z up): the located plane's dip, azimuth, position and
+    thickness, each with a bootstrap interval."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        x, r, rng = lattice(7000, (1.0, 1.0, 1.6), seed=8)
+        d = 2 * r.mean()
+        a, b = np.radians(55.0), np.radians(30.0)
+        n = np.array([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)])
+        centre = np.array([0.5, 0.5, 0.8])
+        T = 7 * d
+        v = band_field(x, n, centre, T, 2.0, rng, noise=0.01)
+        cen, f = measured(x, r, v, 3 * d, 3000)
+    band = locate_band(cen, f.gdot_max, mean_diameter=d, valid=f.valid, n_boot=20, vertical=2)
+    assert band.detected and band.vertical_axis == 2
+    assert abs(band.dip_deg - 55.0) < 4.0 and abs((band.azimuth_deg - 30.0 + 180) % 360 - 180) < 6.0, \
+        (band.dip_deg, band.azimuth_deg)
+    for k in ("dip", "azimuth", "offset", "thickness"):
+        lo, hi, est = getattr(band, f"{k}_ci_lo"), getattr(band, f"{k}_ci_hi"), getattr(band, f"{k}_deg" if k in
+                                                                                          ("dip", "azimuth") else k)
+        assert lo <= est <= hi and hi - lo > 0, (k, lo, est, hi)
+    assert band.dip_ci_hi - band.dip_ci_lo < 15.0 and band.boot_normals.shape[1] == 3
+    assert abs(band.thickness / T - 1.0) < 0.25
+    # the plane passes through the band's centre: its distance to the located plane is small
+    assert abs((centre - band.point) @ band.normal) < 0.5 * T
+    assert np.all(np.abs(band.boot_normals @ band.normal) > np.cos(np.radians(12.0)))  # oriented alike
+    row = band.as_dict()
+    assert {"dip_deg", "dip_ci_lo", "azimuth_ci_hi", "thickness_ci_lo"} <= set(row)

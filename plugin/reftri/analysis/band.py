@@ -22,9 +22,11 @@ explains most. Then, on the smoothed profile of mean gdot_max along that normal:
   stops at the valleys towards its neighbours. conjugate: the best local maximum
   of the orientation scan at least 20 deg away (the other band family);
 - uncertainties: standard deviations over bootstrap resamples of the simplices
-  (each resample repeats the whole scan, a little coarser). Overlapping simplices
-  are correlated, so these are lower bounds, like every standard error of
-  overlapping queries;
+  (each resample repeats the whole scan, a little coarser), and 95 % intervals from
+  their spread (`*_ci_lo`, `*_ci_hi`). Overlapping simplices are correlated, so these
+  are lower bounds, like every standard error of overlapping queries;
+- 3D: the band is a plane, its normal `normal`; `dip_deg` and `azimuth_deg` give its
+  attitude about a vertical axis (`plane_attitude`), with bootstrap intervals;
 - detected / dominant: `detected` when the strength is well above that of shuffled
   gdot_max values and the peak well above the background; `dominant` when, in
   addition, >= 80 % of the resamples find the same orientation (within 10 deg) and
@@ -51,7 +53,8 @@ import numpy as np
 from reftri.core.kinematics import _fibonacci_hemisphere  # the kernel's grid of 3D normals (one definition)
 from reftri.core.kinematics import shear_direction_2d
 
-__all__ = ["Band", "locate_band", "band_profile", "band_polygon", "scan_strength", "candidate_normals"]
+__all__ = ["Band", "locate_band", "band_profile", "band_polygon", "scan_strength", "candidate_normals",
+           "plane_attitude", "horizontal_axes"]
 
 
 @dataclass
@@ -86,12 +89,29 @@ class Band:
     n_simplices: int = 0
     n_boot: int = 0
     plane_axes: Tuple[int, int] = (0, 1)
+    #: 95 % bootstrap percentile intervals (over the resamples that find this band, within 10 deg)
+    angle_ci_lo: float = float("nan")
+    angle_ci_hi: float = float("nan")
+    offset_ci_lo: float = float("nan")
+    offset_ci_hi: float = float("nan")
+    thickness_ci_lo: float = float("nan")
+    thickness_ci_hi: float = float("nan")
+    #: 3D: the plane's attitude about `vertical_axis` (`plane_attitude`): dip of the plane from the horizontal
+    #: (0-90 deg) and azimuth of its dip direction (0-360 deg, from the first horizontal axis towards the second)
+    vertical_axis: int = -1
+    dip_deg: float = float("nan")
+    dip_ci_lo: float = float("nan")
+    dip_ci_hi: float = float("nan")
+    azimuth_deg: float = float("nan")
+    azimuth_ci_lo: float = float("nan")
+    azimuth_ci_hi: float = float("nan")
     # the evidence, for plots
     scan_angles_deg: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     scan_strength: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     profile_s: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     profile: np.ndarray = field(default_factory=lambda: np.empty(0), repr=False)
     half_interval: Tuple[float, float] = (float("nan"), float("nan"))
+    boot_normals: np.ndarray = field(default_factory=lambda: np.empty((0, 3)), repr=False)  #: 3D, oriented as normal
 
     @property
     def direction(self) -> np.ndarray:
@@ -278,6 +298,37 @@ def _evaluate(c, g, normals, bin_width, sigma):
     return i, st, grid, prof, _fwhm(grid, prof)
 
 
+def horizontal_axes(vertical: int) -> Tuple[int, int]:
+    """The horizontal axes (h1, h2) of a vertical axis, (h1, h2, vertical) in cyclic order (z: x, y; y: z, x)."""
+    return (vertical + 1) % 3, (vertical + 2) % 3
+
+
+def plane_attitude(normal: np.ndarray, vertical: int = 2) -> Tuple[np.ndarray, np.ndarray]:
+    """Dip (deg, 0-90: the plane's angle from the horizontal) and dip azimuth (deg, 0-360: the horizontal
+    direction the plane descends towards, from the first horizontal axis towards the second) of planes
+    with unit normals `normal` (..., 3); `vertical` is the axis pointing up (`horizontal_axes`)."""
+    n = np.asarray(normal, dtype=float)
+    n = np.where((n[..., vertical] < 0)[..., None], -n, n)  # the upward normal points down-dip horizontally
+    h1, h2 = horizontal_axes(vertical)
+    dip = np.degrees(np.arccos(np.clip(n[..., vertical], -1.0, 1.0)))
+    az = np.degrees(np.arctan2(n[..., h2], n[..., h1])) % 360.0
+    return dip, az
+
+
+def _interval(v, estimate: float, period: Optional[float] = None) -> Tuple[float, float]:
+    """A 95 % bootstrap interval about `estimate`: the 2.5-97.5 % spread of the bootstrap values about their
+    median, placed about the estimate (the resamples scan a coarser grid of normals, so their values are
+    offset by up to a grid step; the spread is what they measure). Circular values with `period`."""
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size < 2 or not np.isfinite(estimate):
+        return float("nan"), float("nan")
+    if period is not None:
+        v = estimate + (v - estimate + 0.5 * period) % period - 0.5 * period
+    lo, med, hi = np.percentile(v, [2.5, 50.0, 97.5])
+    return float(estimate + lo - med), float(estimate + hi - med)
+
+
 def locate_band(
     centroids: np.ndarray,
     gdot_max: np.ndarray,
@@ -293,6 +344,7 @@ def locate_band(
     plane_axes: Optional[Sequence[int]] = None,
     margin: float = 0.0,
     hull_points: Optional[np.ndarray] = None,
+    vertical: Optional[int] = None,
 ) -> Band:
     """Locate the dominant shear band from per-simplex gdot_max at their centroids (2D or 3D).
 
@@ -313,6 +365,8 @@ def locate_band(
         to the convex hull of `hull_points` (default: of the centroids). Flexible
         (membrane) boundaries shear fast along the specimen edge; this keeps the
         edge strip from being taken for a band.
+    vertical : 3D only, the axis pointing up for the plane's dip and azimuth (default:
+        the axis of largest extent).
 
     Returns a `Band`. `detected`: the field has band-like structure (strength well
     above the shuffled null, peak well above background); `dominant`: moreover the
@@ -424,7 +478,7 @@ def locate_band(
 
     # bootstrap over simplices
     # (each resample repeats the whole scan, coarser: a resample may prefer another orientation)
-    b_ang, b_off, b_th = [], [], []
+    b_ang, b_off, b_th, b_ang_ok, b_normals = [], [], [], [], []
     if d == 2:
         boot_coarse = candidate_normals(2, 2.0 * angle_step)
         b_rad, b_step = 2.0 * angle_step, 0.2 * angle_step
@@ -451,6 +505,9 @@ def locate_band(
         if abs(dev) > 10.0:
             continue  # another band: its position and thickness say nothing about this one
         agree += 1
+        b_ang_ok.append(dev)
+        if d == 3:
+            b_normals.append(sign * nb)
         lo_b, hi_b = fwb["lo"], fwb["hi"]
         if np.isfinite(lo_b) and np.isfinite(hi_b):
             b_off.append(sign * 0.5 * (lo_b + hi_b))
@@ -475,6 +532,20 @@ def locate_band(
     dominant = bool(detected and (not n_boot or agreement >= 0.8)
                     and not (np.isfinite(conj_s) and conj_s >= 0.7 * strength))
     trace = (ang - 90.0) % 180.0
+    ci = {}
+    ci["angle_ci_lo"], ci["angle_ci_hi"] = _interval(ang + np.asarray(b_ang_ok, dtype=float), ang, 180.0)
+    ci["offset_ci_lo"], ci["offset_ci_hi"] = _interval(b_off, offset)
+    ci["thickness_ci_lo"], ci["thickness_ci_hi"] = _interval(b_th, thickness)
+    boot_n = np.asarray(b_normals, dtype=float).reshape(-1, 3) if d == 3 else np.empty((0, 3))
+    if d == 3:
+        if vertical is None:
+            vertical = int(np.argmax(np.ptp(c, axis=0)))
+        dip, az = plane_attitude(n_best, vertical)
+        ci["vertical_axis"], ci["dip_deg"], ci["azimuth_deg"] = int(vertical), float(dip), float(az)
+        if boot_n.size:
+            bd, baz = plane_attitude(boot_n, vertical)
+            ci["dip_ci_lo"], ci["dip_ci_hi"] = _interval(bd, float(dip))
+            ci["azimuth_ci_lo"], ci["azimuth_ci_hi"] = _interval(baz, float(az), 360.0)
     return Band(
         dim=d, detected=detected, normal=n_best, angle_deg=ang, angle_std=ang_std, trace_deg=float(trace),
         offset=offset, offset_std=sd(b_off), point=point, thickness=thickness, thickness_std=th_std,
@@ -488,6 +559,7 @@ def locate_band(
         scan_angles_deg=(np.degrees(np.arctan2(coarse[:, 1], coarse[:, 0])) % 180.0 if d == 2
                          else _plane_angle(coarse, plane_axes)),
         scan_strength=st, profile_s=grid, profile=prof, half_interval=(float(lo), float(hi)),
+        boot_normals=boot_n, **ci,
     )
 
 
