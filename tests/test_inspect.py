@@ -270,6 +270,25 @@ def test_resample_mode_and_3d_run(tmp_path):
             assert_png(p)
     assert res.bands[-1]["dim"] == 3 and res.bands[-1]["detected"]
     assert abs(res.bands[-1]["angle_deg"] - 55.0) < 4.0
+    # the band as a plane: the demo loads along y (the most compressive axis: 'up'), its band normal is at
+    # 55 deg in the x-y plane, so the plane dips 35 deg towards +x (azimuth 90 deg: from z towards x)
+    b = res.bands[-1]
+    assert b["vertical_axis"] == 1
+    assert abs(b["dip_deg"] - 35.0) < 4.0 and abs(b["azimuth_deg"] - 90.0) < 8.0, (b["dip_deg"], b["azimuth_deg"])
+    assert b["dip_ci_lo"] <= b["dip_deg"] <= b["dip_ci_hi"]
+    for name in ("band3d_slices.png", "band3d_stereonet.png", "band3d_D.png"):
+        assert name in [p.name for p in res.figures["band3d"]]
+    d3 = res.data["band3d"]
+    assert d3["slices"]["n_along"] > 50 and d3["slices"]["dip_deg"] == pytest.approx(b["dip_deg"])
+    # the gdot_max-weighted normals gather about the located pole
+    assert d3["stereonet"]["states"][-1]["angle_mean_to_pole_deg"] < 5.0
+    # mean D of the regions from the VTU simplices is what stats.csv recorded (the VTU holds every simplex)
+    st = read_csv(run3 / "stats.csv")
+    md = d3["mean_D"]
+    assert md["regions"] == ["all", "middle"]
+    np.testing.assert_allclose(md["all"]["D22"], st["all_D22_mean"], rtol=1e-9)
+    np.testing.assert_allclose(md["middle"]["D11"], st["middle_D11_mean"], rtol=1e-9)
+    assert np.all(np.abs(md["all"]["D33"]) < 0.05 * np.abs(md["all"]["D22"]))  # the demo's z motion is nil
 
 
 def test_pyvista_three_lines_from_the_docstring(demo, tmp_path):
@@ -355,7 +374,8 @@ def test_registry_names_every_output():
 
     assert R.FIGURES == ("fig6", "fig8b", "fig9", "fig10", "fig11", "fig13", "fig14", "band")
     keys = [s.key for s in R.REGISTRY]
-    assert keys == ["fig6", "fig8b", "fig9", "fig9_pyvista", "fig10", "fig11", "fig13", "fig14", "band", "paraview"]
+    assert keys == ["fig6", "fig8b", "fig9", "fig9_pyvista", "fig10", "fig11", "fig13", "fig14", "band", "band3d",
+                    "paraview"]
     for s in R.REGISTRY:
         assert s.needs <= NEEDS | {"stats"} and s.caption
     opts = R.InspectOptions(only=["fig6", "fig10"], use_pyvista=True)

@@ -176,6 +176,40 @@ def _band(ctx: Context):
     return F.fig_band(ctx.run, bands, {i: ctx.labels[i] for i in ctx.shown}, ctx.out, dpi=ctx.dpi)
 
 
+def _band3d(ctx: Context):
+    """3D: the band plane (slices along and across), the stereonet of normals, mean D (`figures3d`)."""
+    import numpy as np
+
+    from reftri.analysis import figures3d as F3
+
+    s, shown = ctx.series, ctx.shown
+    if not shown or s.snaps[shown[0]].dim != 3:
+        return None  # a 2D run: the band figures say it all
+    vertical = s.vertical if s.vertical is not None else int(np.argmax(np.ptp(s.snaps[shown[-1]].x, axis=0)))
+    with_band = [i for i in shown if s.bands.get(i) is not None and s.bands[i].detected]
+    out: Dict[str, Any] = {"vertical": vertical, "_paths": []}
+    parts = []
+    if with_band:
+        j = with_band[-1]
+        parts.append(("slices", lambda: F3.fig_band3d_slices(
+            ctx.run, s.snaps[j], s.bands[j], ctx.labels[j], vertical, ctx.out / "band3d_slices.png", dpi=ctx.dpi)))
+        last3 = with_band[-3:]
+        region = ctx.run.regions.get("middle") if ctx.run.stat_region == "middle" else None
+        parts.append(("stereonet", lambda: F3.fig_band3d_stereonet(
+            ctx.run, [(s.snaps[i], s.bands[i]) for i in last3], [ctx.labels[i] for i in last3], vertical,
+            ctx.out / "band3d_stereonet.png", region=region if hasattr(region, "contains") else None,
+            dpi=ctx.dpi)))
+    else:
+        ctx.run.note("3D band figures: no chosen state has a located band (slices and stereonet skipped)")
+    parts.append(("mean_D", lambda: F3.fig_mean_D(ctx.run, s.mean_D, ctx.out / "band3d_D.png", dpi=ctx.dpi)))
+    for name, fn in parts:
+        r = ctx.attempt(f"3D band figures ({name})", fn)
+        if r is not None:
+            out["_paths"].extend(r.pop("_paths", []))
+            out[name] = r
+    return out if out["_paths"] else None
+
+
 def _paraview(ctx: Context):
     """pvpython on the run folder: a screenshot of the last step (`reftri.viz.paraview_state`)."""
     from reftri.viz.offscreen import run_paraview
@@ -227,6 +261,11 @@ REGISTRY: Tuple[FigureSpec, ...] = (
                "Fig. 14: D22 symbol maps (circle: positive, square: negative, area proportional to |D22|, scale "
                "per panel) for the run's simplices and for Delaunay triangles; red dots: rattlers."),
     FigureSpec("band", "band", "band figures", frozenset({"bands"}), _band, _BAND_CAPTION),
+    FigureSpec("band3d", "band", "3D band figures", frozenset({"states", "bands", "mean_D"}), _band3d,
+               "The band in 3D: gdot_max in a slab along the located plane and in a vertical section across it "
+               "(dip and azimuth about the loading axis, with 95 % bootstrap intervals); an equal-area "
+               "(lower hemisphere) net of the shear-plane normals weighted by gdot_max, the band's pole and its "
+               "bootstrap poles marked (the 3D fig. 10); the mean D of the regions against time."),
     FigureSpec("paraview", "paraview", "ParaView", frozenset(), _paraview,
                "ParaView: pvpython, offscreen, screenshot of the last step from paraview_state.py.",
                enabled=lambda o: o.paraview),

@@ -121,19 +121,26 @@ def write_index(res: InspectResult, run: RunData, mask_source: Optional[str] = N
         parts.append(f"<div{cls}>" + "".join(
             f"<a href='{e(p.name)}'><img src='{e(p.name)}' alt='{e(p.name)}'></a>" for p in paths) + "</div>")
     if res.bands:
+        three = any(b.get("dim") == 3 for b in res.bands)
+        extra = "<th>dip (deg)</th><th>dip azimuth (deg)</th>" if three else ""
         parts.append("<h2>Band per step</h2><table><tr><th>step</th><th>axial strain</th><th>band</th>"
-                     "<th>normal angle (deg)</th><th>thickness (d)</th><th>parallel bands</th>"
+                     "<th>normal angle (deg)</th>" + extra + "<th>thickness (d)</th><th>parallel bands</th>"
                      "<th>strength</th></tr>")
         for b in res.bands:
             eps = b.get("axial_strain", float("nan"))
+            att = (f"<td>{b['dip_deg']:.1f} [{b['dip_ci_lo']:.1f}, {b['dip_ci_hi']:.1f}]</td>"
+                   f"<td>{b['azimuth_deg']:.0f} [{b['azimuth_ci_lo']:.0f}, {b['azimuth_ci_hi']:.0f}]</td>"
+                   if three else "")
             parts.append(
                 f"<tr><td>{b['step']}</td><td>{_pct_text(eps)}</td>"
                 f"<td>{'dominant' if b['dominant'] else ('competing' if b['detected'] else 'none')}</td>"
-                f"<td>{b['angle_deg']:.1f} ± {b['angle_std']:.1f}</td>"
+                f"<td>{b['angle_deg']:.1f} ± {b['angle_std']:.1f}</td>{att}"
                 f"<td>{b['thickness_d']:.1f} ± {b['thickness_d_std']:.1f}</td><td>{b['n_bands']}</td>"
                 f"<td>{b['strength']:.2f}</td></tr>")
-        parts.append("</table><p>Numbers: <a href='band.csv'>band.csv</a>, <a href='inspect.json'>inspect.json</a>."
-                     "</p>")
+        note = ("<p>3D: dip of the band plane from the horizontal and azimuth of its dip direction about the "
+                "loading axis (the most compressive mean D_ii), 95 % bootstrap intervals.</p>" if three else "")
+        parts.append("</table>" + note + "<p>Numbers: <a href='band.csv'>band.csv</a>, "
+                     "<a href='inspect.json'>inspect.json</a>.</p>")
     parts.append("</body></html>")
     path = res.out / "index.html"
     path.write_text("\n".join(parts))

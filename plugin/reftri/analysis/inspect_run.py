@@ -292,6 +292,11 @@ def run(args: argparse.Namespace) -> int:
             print(f"{kind} at step {r['step']}: normal {r['angle_deg']:.1f} ± {r['angle_std']:.1f} deg "
                   f"(trace {r['trace_deg']:.1f} deg), thickness {r['thickness_d']:.1f} ± "
                   f"{r['thickness_d_std']:.1f} mean diameters")
+            if r.get("dim") == 3:
+                print(f"  the plane: normal ({', '.join(f'{v:.3f}' for v in r['normal'])}), dip {r['dip_deg']:.1f} deg "
+                      f"[{r['dip_ci_lo']:.1f}, {r['dip_ci_hi']:.1f}] towards azimuth {r['azimuth_deg']:.0f} deg "
+                      f"[{r['azimuth_ci_lo']:.0f}, {r['azimuth_ci_hi']:.0f}] ({'xyz'[r['vertical_axis']]} up), "
+                      f"through ({', '.join(f'{v:.4g}' for v in r['point'])}), 95 % bootstrap intervals")
         else:
             print(f"no band at the last step ({r['step']})")
     if res.index is not None:

@@ -5,6 +5,8 @@ collects only that:
 
 - ``states``: the snapshots of the chosen states (figs. 9, 10, 13, 14);
 - ``bands``: the band located at every step (`reftri.analysis.band.locate_band`; the band figures, fig. 9);
+- ``mean_D``: 3D, the mean rate of deformation D of every region at every step, from the VTU simplices
+  (`mean_D_rows`);
 - ``mask``: the particle-attached mask of fig. 11 and its gdot_max statistics at every step. Without
   ``--mask-ids`` the mask is drawn around the middle of the last step's band (the paper's steady-state band),
   so that step is read first; when it has no single dominant band, the latest step that has one draws it,
@@ -21,7 +23,9 @@ import numpy as np
 from reftri.analysis.rundata import Missing, RunData, Snapshot
 
 #: what a figure may need from the series
-NEEDS = frozenset({"states", "bands", "mask"})
+NEEDS = frozenset({"states", "bands", "mask", "mean_D"})
+#: the independent components of D, 0-based (i, j)
+D_COMPONENTS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
 @dataclass
@@ -33,6 +37,8 @@ class SeriesProducts:
     mask: Optional[List[int]] = None  #: particle ids of the fig. 11 mask polygon
     mask_source: Optional[str] = None
     mask_rows: List[Dict[str, float]] = field(default_factory=list)  #: `figures.mask_statistics` per step
+    mean_D: List[Dict[str, Any]] = field(default_factory=list)  #: `mean_D_rows` per 3D step
+    vertical: Optional[int] = None  #: 3D: the axis taken as up for the bands' dip (the most compressive)
 
     def shown(self, sel: Sequence[int]) -> List[int]:
         """The chosen states that could be read."""
@@ -53,6 +59,39 @@ def mask_from_band(snap: Snapshot, band) -> List[int]:
     if len(set(ids)) < 3:
         raise Missing("the band is too small for a mask polygon")
     return ids
+
+
+def loading_axis(s: Snapshot) -> Optional[int]:
+    """3D: the axis of the most negative mean D_ii over the valid simplices (the loading axis of a triaxial
+    compression, the 'up' of a band's dip); None without D."""
+    if s.dim != 3 or "D" not in s.cell_data or not s.cells.size:
+        return None
+    ok = s.valid
+    diag = [np.nanmean(s.tensor("D", k, k)[ok]) if ok.any() else np.nan for k in range(3)]
+    return int(np.nanargmin(diag)) if np.isfinite(diag).any() else None
+
+
+def mean_D_rows(i: int, s: Snapshot, regions: Dict[str, Any]) -> List[Dict[str, Any]]:
+    """The mean of each independent component of D over the valid simplices of each region ('all' first)
+    whose centroid is inside, at one 3D step."""
+    from reftri.core.regions import resolve_region
+
+    if s.dim != 3 or "D" not in s.cell_data or not s.cells.size:
+        return []
+    ok = s.valid
+    cen = s.centroids
+    comps = {f"D{a + 1}{b + 1}": s.tensor("D", a, b) for a, b in D_COMPONENTS}
+    rows = []
+    for name, reg in [("all", None)] + list(regions.items()):
+        try:
+            inside = ok if reg is None else ok & resolve_region(reg, s.frame()).contains(cen)
+        except (ValueError, KeyError):  # a particle-attached region whose particles are gone
+            continue
+        row: Dict[str, Any] = {"index": i, "step": s.step, "time": s.time, "region": name, "n": int(inside.sum())}
+        for k, v in comps.items():
+            row[k] = float(np.mean(v[inside])) if inside.any() else float("nan")
+        rows.append(row)
+    return rows
 
 
 class _Pass:
@@ -81,8 +120,11 @@ class _Pass:
         from reftri.analysis.band import locate_band
 
         margin = 0.5 * (self.edge if self.edge is not None else 4.0 * s.mean_diameter)
+        if s.dim == 3 and self.out.vertical is None:
+            self.out.vertical = loading_axis(s)
         return locate_band(s.centroids, s.gdot, mean_diameter=s.mean_diameter, valid=s.valid, n_boot=self.n_boot,
-                           seed=self.seed, margin=margin if np.isfinite(margin) else 0.0, hull_points=s.x)
+                           seed=self.seed, margin=margin if np.isfinite(margin) else 0.0, hull_points=s.x,
+                           vertical=self.out.vertical if s.dim == 3 else None)
 
     def locate(self, i: int, s: Snapshot) -> None:
         if i in self.out.bands or "gdot_max" not in s.cell_data or not s.cells.size:
@@ -115,6 +157,8 @@ class _Pass:
             self.out.snaps[i] = s
         if self.need_bands:
             self.locate(i, s)
+        if "mean_D" in self.needs:
+            self.out.mean_D.extend(mean_D_rows(i, s, self.run.regions))
         if "mask" in self.needs:
             if self.out.mask is not None:
                 self.mask_row(i, s)
