@@ -85,8 +85,8 @@ def make_demo_run(
     approach is shared between the bands and a homogeneous compression, so the
     whole-specimen mean D22 follows -2 v_bc/H; the 'middle' window, crossed by the
     band, is more compressive (the demo has no bulging sides). With `scalars`,
-    the boundary columns axial_strain, volumetric_strain, stress_ratio, H, W, v_bc,
-    D22_bc and area_fraction are synthetic but shaped like a dense specimen's
+    the boundary columns axial_strain, volumetric_strain, stress_ratio, H, W, v_bc
+    and area_fraction (and D22_bc, which the Tracker derives) are synthetic but shaped like a dense specimen's
     (peak then softening; contraction then dilation, volumetric_strain compaction positive as
     in `reftri.io.schema`; axial_strain is negative in compression).
     """
@@ -133,7 +133,7 @@ def make_demo_run(
             Wt = float(np.ptp(x[:, 0]) + 2 * radii.mean())
             area = float(np.sum(np.pi * radii ** 2)) if dim == 2 else float(np.sum(4.0 / 3.0 * np.pi * radii ** 3))
             sc = {"axial_strain": -e, "volumetric_strain": ev, "stress_ratio": ratio, "H": H, "W": Wt,
-                  "v_bc": v_bc, "D22_bc": -2.0 * v_bc / H,
+                  "v_bc": v_bc,  # the Tracker adds D22_bc = -2 v_bc/H (eq. 17, reftri.core.boundary)
                   "area_fraction": area / (Wt * H * (Z0 if dim == 3 else 1.0))}
         frame = Frame(ids, x.copy(), v, radii, time=t, step=k * 1000, source=f"demo step {k}",
                       extra={"coordination": coordination})

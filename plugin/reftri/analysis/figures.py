@@ -232,8 +232,10 @@ def boundary_d22(run: RunData) -> Tuple[Optional[np.ndarray], str]:
     if bc is not None:
         return bc, "D22_bc"
     v, H = run.column("v_bc"), run.column("H")
-    if v is not None and H is not None:
-        return -2.0 * v / H, "-2 v_bc/H"
+    if v is not None and H is not None:  # a run written before the Tracker derived D22_bc
+        from reftri.core.boundary import platen_rate
+
+        return np.vectorize(platen_rate, otypes=[float])(v, H), "-2 v_bc/H"
     return None, ""
 
 
