@@ -218,7 +218,7 @@ def test_3d_run_middle_slice_and_slab(run_3d, tmp_path):
     from reftri.viz.paraview_state import CELL_OPACITY, robust_range
 
     lut, shown, coloured, spread = _render(run_3d, tmp_path, "cells3d")
-    assert ("middle slice", "CELLS", "gdot_max", CELL_OPACITY) in shown
+    assert ("slice", "CELLS", "gdot_max", CELL_OPACITY) in shown
     assert any(s[0] == "outline" for s in shown)
     lo, hi = lut
     assert lo == 0.0 and 0 < hi < np.nanmax(_last_values(run_3d, "CELLS"))  # clipped (the slice's values)
@@ -228,3 +228,27 @@ def test_3d_run_middle_slice_and_slab(run_3d, tmp_path):
     assert ("particles in the slab", "POINTS", "gdot_max", 1.0) in shown
     assert lut[0] == 0.0 and lut[1] <= np.nanmax(_last_values(run, "POINTS"))
     assert coloured > 0.15, coloured
+
+
+def test_3d_slice_along_the_located_band(tmp_path):
+    """`--plane auto` (the default) slices a 3D run along the band `reftri inspect` located (its inspect.json)."""
+    from reftri.analysis.inspect_run import inspect_run
+
+    run = make_demo_run(tmp_path / "located", dim=3, n_particles=2500, n_steps=2, count=700, seed=4)
+    res = inspect_run(run, only=["band"], n_states=2, n_boot=5, use_pyvista=False, progress=False, dpi=50)
+    band = res.bands[-1]
+    assert band["dim"] == 3 and band["detected"]
+    lut, shown, coloured, spread = _render(run, tmp_path, "located")
+    assert any(s[0] == "slice" and s[1] == "CELLS" for s in shown), shown
+    root = ET.parse(tmp_path / "located.pvsm").getroot()
+    planes = []
+    for p in root.iter("Proxy"):
+        if p.get("type") == "Plane":
+            props = {q.get("name"): [float(e.get("value")) for e in q.iter("Element")] for q in p.findall("Property")
+                     if q.get("name") in ("Normal", "Origin")}
+            planes.append(props)
+    n = np.asarray(band["normal"]) / np.linalg.norm(band["normal"])
+    match = [p for p in planes if abs(abs(np.dot(p["Normal"], n)) / np.linalg.norm(p["Normal"]) - 1.0) < 1e-6]
+    assert match, planes
+    np.testing.assert_allclose(match[0]["Origin"], band["point"], rtol=1e-6)
+    assert coloured > 0.05

@@ -211,14 +211,21 @@ def _band3d(ctx: Context):
 
 
 def _paraview(ctx: Context):
-    """pvpython on the run folder: a screenshot of the last step (`reftri.viz.paraview_state`)."""
+    """pvpython on the run folder: a screenshot of the last step (`reftri.viz.paraview_state`); a 3D run is
+    sliced along the band located at its last step."""
     from reftri.viz.offscreen import run_paraview
 
     shot = ctx.out / "paraview.png"
+    extra: List[str] = []
+    bands = ctx.series.bands
+    if bands:  # 3D: slice along the band located at the last step (paraview_state --plane)
+        b = bands[max(bands)]
+        if b.dim == 3 and b.detected:
+            extra = ["--plane", ",".join(f"{v:.9g}" for v in list(b.point) + list(b.normal))]
     try:
-        cp = run_paraview(ctx.run.root, screenshot=shot)
+        cp = run_paraview(ctx.run.root, screenshot=shot, extra=extra)
         if cp.returncode != 0:  # once more: xvfb-run -a can race with another X server starting
-            cp = run_paraview(ctx.run.root, screenshot=shot)
+            cp = run_paraview(ctx.run.root, screenshot=shot, extra=extra)
     except Exception as exc:
         ctx.run.problems.append(f"ParaView screenshot failed: {exc}")
         return None

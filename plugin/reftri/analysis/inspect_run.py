@@ -18,7 +18,10 @@ writes PNG figures, ``index.html``, ``inspect.json`` and ``band.csv`` to
   length (and Delaunay), recomputed from the particles stored in the VTU, at two states;
 - fig. 14 ``fig14_D22_symbols.png``: D22 symbol maps for the run's simplices and Delaunay;
 - the band: ``band_evolution.png`` (orientation, thickness, number of parallel bands against
-  axial strain) and ``band_profiles.png`` (the gdot_max profiles across it); see `reftri.band`.
+  axial strain) and ``band_profiles.png`` (the gdot_max profiles across it); see `reftri.analysis.band`;
+  3D runs also get the band as a plane (dip and azimuth about the loading axis, position, thickness,
+  bootstrap intervals) and ``band3d_slices.png``, ``band3d_stereonet.png``, ``band3d_D.png``
+  (`reftri.analysis.figures3d`); ``--paraview`` slices a 3D run along the located plane.
 
 Python: ``reftri.analysis.inspect_run.inspect_run(run_dir)`` does the same and returns an
 `InspectResult` whose ``data`` holds the arrays every figure plotted.

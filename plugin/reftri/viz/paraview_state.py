@@ -22,8 +22,9 @@ What it sets up (the last step by default, `--step N` for another):
 - 2D: the simplices as cells, the particles as discs (Point Gaussian, scaled by their radius) on top, and
   the fig. 9 segments (cell centres glyphed as lines along shear_direction, length proportional to
   gdot_max), hidden in the screenshot but ready in a saved state;
-- 3D: a slice through the middle across the axis of smallest extent (point field interpolated, or the
-  cut simplices), inside the specimen's outline, seen along the slice normal.
+- 3D: a slice along the band plane `reftri inspect` located (``--plane auto``, from its inspect.json), else
+  through the middle across the axis of smallest extent (the cut simplices, or with a point field the
+  particles of a slab about it), inside the specimen's outline, seen along the slice normal.
 `--dump-arrays` writes the names, component counts, first values and sums of every
 point and cell array of one step, as ParaView reads them (the test compares them
 with pyvista's reading of the same file).
@@ -162,14 +163,14 @@ def _mean_radius(reader):
     return float(r.mean()) if r.size else 0.0
 
 
-#: a ProgrammableFilter: the particles whose centres lie within `half` of the slice, with their point arrays
+#: a ProgrammableFilter: the particles whose centres lie within `half` of the slice plane, with their point arrays
 _SLAB_SCRIPT = """
 import numpy as np
 from vtkmodules.numpy_interface import dataset_adapter as dsa
 from vtkmodules.vtkCommonDataModel import vtkCellArray
 src = dsa.WrapDataObject(self.GetInputDataObject(0, 0))
 x = np.asarray(src.Points)
-keep = np.flatnonzero(np.abs(x[:, {axis}] - {centre!r}) <= {half!r})
+keep = np.flatnonzero(np.abs((x - np.array({origin!r})) @ np.array({normal!r})) <= {half!r})
 out = self.GetPolyDataOutput()
 res = dsa.WrapDataObject(out)
 res.Points = x[keep]
@@ -188,13 +189,47 @@ out.SetVerts(verts)
 CELL_OPACITY = 0.35
 
 
-def load_run(run_dir, step=None, view=None, show_segments=False):
+def located_plane(run_dir, step=None):
+    """The band plane `reftri inspect` located at a step (the last one by default) of a 3D run, as (point,
+    normal), from ``inspect.json`` in the run folder's ``inspect/`` or ``figures/``; None without one."""
+    for sub in ("inspect", "figures"):
+        path = os.path.join(run_dir, sub, "inspect.json")
+        if not os.path.exists(path):
+            continue
+        try:
+            with open(path) as fh:
+                rows = json.load(fh).get("band") or []
+        except (OSError, ValueError):
+            continue
+        rows = [r for r in rows if r.get("dim") == 3 and r.get("detected") and r.get("normal") and r.get("point")]
+        if step is not None:
+            rows = [r for r in rows if r.get("step") == step]
+        if rows:
+            return rows[-1]["point"], rows[-1]["normal"]
+    return None
+
+
+def parse_plane(text, run_dir, step=None):
+    """--plane: 'auto' (the located band plane if inspect.json has one, else the middle), 'middle', or
+    'X,Y,Z,NX,NY,NZ' (a point and a normal)."""
+    if text in (None, "auto"):
+        return located_plane(run_dir, step)
+    if text == "middle":
+        return None
+    v = [float(x) for x in str(text).split(",")]
+    if len(v) != 6 or not any(v[3:]):
+        raise SystemExit(f"paraview_state: --plane needs auto, middle or X,Y,Z,NX,NY,NZ, got {text!r}")
+    return v[:3], v[3:]
+
+
+def load_run(run_dir, step=None, view=None, show_segments=False, plane=None):
     """Build the pipeline and the view for a run folder; returns (view, reader, time).
 
     gdot_max is coloured over a robust range (`robust_range`, 0 to the 99th percentile). With a per-particle
     field (a point array gdot_max, the mean over the simplices incident to each particle) the particles are
     coloured by it; otherwise the simplices are, translucent (`CELL_OPACITY`) so that overlapping ones blend.
-    3D: a slice through the middle, across the axis of smallest extent, inside the specimen's outline.
+    3D: a slice through `plane` ((point, normal); None: the middle, across the axis of smallest extent),
+    inside the specimen's outline, seen along its normal.
     """
     # local names: a ProgrammableFilter runs its script in this (__main__) module's globals and star-imports
     # numpy_interface.algorithms there, whose max/min/abs replace the builtins
@@ -334,12 +369,20 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
         view.CameraFocalPoint = [cx, cy, 0.0]
         view.CameraViewUp = [0.0, 1.0, 0.0]
         view.CameraParallelProjection = 1
-        across = None
     else:
-        across = min(range(3), key=lambda k: ext[k])  # the slice is normal to the axis of smallest extent
-        centre = [0.5 * (bounds[2 * k] + bounds[2 * k + 1]) for k in range(3)]
-        normal = [1.0 if k == across else 0.0 for k in range(3)]
-        cut = pvs.Slice(registrationName="middle slice", Input=reader)
+        import numpy as np
+
+        if plane is None:  # the middle, across the axis of smallest extent
+            across = min(range(3), key=lambda k: ext[k])
+            centre = [0.5 * (bounds[2 * k] + bounds[2 * k + 1]) for k in range(3)]
+            normal = [1.0 if k == across else 0.0 for k in range(3)]
+            where = f"slice {'xyz'[across]} = {centre[across]:.4g}"
+        else:
+            centre = [float(v) for v in plane[0]]
+            normal = list(np.asarray(plane[1], dtype=float) / np.linalg.norm(plane[1]))
+            where = ("the located band plane through (" + ", ".join(f"{v:.4g}" for v in centre) + "), normal ("
+                     + ", ".join(f"{v:.3f}" for v in normal) + ")")
+        cut = pvs.Slice(registrationName="slice", Input=reader)
         cut.SliceType = "Plane"
         cut.SliceType.Origin = centre
         cut.SliceType.Normal = normal
@@ -347,10 +390,10 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
         cdisp.SetRepresentationType("Surface")
         if point_field:
             # the particles of a slab about the slice, coloured by their own values (as in 2D)
-            half = 1.5 * _mean_radius(reader) if "radius" in point_names else 0.05 * ext[across]
+            half = 1.5 * _mean_radius(reader) if "radius" in point_names else 0.02 * max(ext)
             slab = pvs.ProgrammableFilter(registrationName="particles in the slab", Input=reader)
             slab.OutputDataSetType = "vtkPolyData"
-            slab.Script = _SLAB_SCRIPT.format(axis=across, centre=centre[across], half=half)
+            slab.Script = _SLAB_SCRIPT.format(origin=list(centre), normal=list(normal), half=half)
             sdisp = pvs.Show(slab, view)
             sdisp.SetRepresentationType("Point Gaussian")
             sdisp.ShaderPreset = "Sphere"
@@ -364,6 +407,7 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
             pvs.ColorBy(cdisp, ("POINTS", "gdot_max"))
             pvs.Hide(cut, view)  # the slice through the simplices, interpolated, kept in the state
             shown = "particles"
+            where = "particles within 1.5 radii of " + where
         elif "gdot_max" in cell_names:
             colour(cdisp, cut, "CELLS", "gdot_max", "gdot_max (1/s), simplices")
             translucent(cdisp, cut, "CELLS", "gdot_max", [-1e-3 * max(ext) * n for n in normal])
@@ -373,23 +417,31 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
         plain(odisp, (0.3, 0.3, 0.3))
         centres = pvs.CellCenters(registrationName="simplex centres", Input=reader)
         pvs.Hide(centres, view)  # every simplex centre, ready in a saved state
-        up = [0.0, 0.0, 0.0]
-        up[max((k for k in range(3) if k != across), key=lambda k: ext[k])] = 1.0  # the longer in-plane axis up
+        n = np.asarray(normal)
+        up = None
+        for k in sorted(range(3), key=lambda k: -ext[k]):  # the longest axis, projected on the plane, up
+            u = np.eye(3)[k] - n[k] * n
+            if np.linalg.norm(u) > 0.2:
+                up = u / np.linalg.norm(u)
+                break
+        right = np.cross(up, n)
+        corners = np.array([[bounds[i], bounds[2 + j], bounds[4 + k]] for i in (0, 1) for j in (0, 1)
+                            for k in (0, 1)]) - np.asarray(centre)
+        in_plane = (float(np.ptp(corners @ right)), float(np.ptp(corners @ up)))
         dist = 4.0 * max(ext)
         view.CameraFocalPoint = centre
         view.CameraPosition = [centre[k] + dist * normal[k] for k in range(3)]
-        view.CameraViewUp = up
+        view.CameraViewUp = list(up)
         view.CameraParallelProjection = 1
     for name, rng in ranges.items():  # other displays of the same array (the segments) must not rescale it
         pvs.GetColorTransferFunction(name).RescaleTransferFunction(*rng)
         pvs.GetOpacityTransferFunction(name).RescaleTransferFunction(*rng)
     view.ResetCamera()
     pvs.Render(view)
-    if flat or across is not None:  # fill the view (the scalar bar sits on the right)
-        a, b = [k for k in range(3) if k != (2 if flat else across)]
-        w, h = (ext[a], ext[b]) if (flat or view.CameraViewUp[b] == 1.0) else (ext[b], ext[a])
-        vw, vh = view.ViewSize if view.ViewSize[0] > 0 else (900, 1200)
-        view.CameraParallelScale = 0.55 * max(h, 1.25 * w * vh / vw)
+    # fill the view (the scalar bar sits on the right)
+    w, h = (ext[0], ext[1]) if flat else in_plane
+    vw, vh = view.ViewSize if view.ViewSize[0] > 0 else (900, 1200)
+    view.CameraParallelScale = 0.55 * max(h, 1.25 * w * vh / vw)
     title = pvs.Text(registrationName="title")
     rng = ranges.get("gdot_max")
     what = {"particles": "colour: gdot_max per particle (mean over its simplices; grey: none)",
@@ -397,10 +449,8 @@ def load_run(run_dir, step=None, view=None, show_segments=False):
             "none": "no gdot_max array"}[shown]
     if rng is not None:
         what += f"; range {rng[0]:.3g} - {rng[1]:.3g} 1/s (99th percentile; above: top colour)"
-    where = "" if flat else (f"; {'particles within 1.5 radii of' if point_field else 'slice'} "
-                             f"{'xyz'[across]} = {0.5 * (bounds[2 * across] + bounds[2 * across + 1]):.4g}")
     title.Text = (f"reftri: {os.path.basename(os.path.abspath(run_dir))}, t = {t:.4g} s"
-                  + (f", step {step}" if step is not None else "") + where + "\n" + what)
+                  + (f", step {step}" if step is not None else "") + ("" if flat else "; " + where) + "\n" + what)
     tdisp = pvs.Show(title, view)
     tdisp.WindowLocation = "Upper Center"
     tdisp.Color = [0, 0, 0]
@@ -442,6 +492,9 @@ def main(argv=None):
     p.add_argument("--dump-arrays", help="write the arrays ParaView reads from one step as JSON")
     p.add_argument("--step", type=int, help="the step (default: the last)")
     p.add_argument("--segments", action="store_true", help="show the fig. 9 segments in the screenshot")
+    p.add_argument("--plane", default="auto",
+                   help="3D: the slice: auto (the band plane reftri inspect located, from RUN_DIR/inspect/inspect.json "
+                        "or figures/inspect.json, else the middle), middle, or X,Y,Z,NX,NY,NZ")
     args = p.parse_args(argv)
     if not (args.screenshot or args.state or args.dump_arrays):
         p.error("nothing to do: give --screenshot, --state and/or --dump-arrays")
@@ -454,7 +507,8 @@ def main(argv=None):
 
         view = pvs.GetActiveViewOrCreate("RenderView")
         view.ViewSize = list(args.size)
-        view, reader, t = load_run(args.run_dir, args.step, view=view, show_segments=args.segments)
+        plane = parse_plane(args.plane, args.run_dir, args.step)
+        view, reader, t = load_run(args.run_dir, args.step, view=view, show_segments=args.segments, plane=plane)
         if args.state:
             pvs.SaveState(args.state)
             print(f"paraview_state: state written to {args.state}")
