@@ -110,6 +110,7 @@ class _Pass:
             self.out.mask_source = "given (--mask-ids)"
         self.need_bands = bool(needs & {"bands", "mask"})
         self.slims: Dict[int, Snapshot] = {}  # kept while the mask is unknown
+        self.first: Optional[tuple] = None  # (index, snapshot) of the step read ahead of the pass
         edge = run.edge_length()
         self.edge = edge if np.isfinite(edge) and edge > 0 else None
 
@@ -178,7 +179,6 @@ class _Pass:
     def run_pass(self, progress: bool) -> SeriesProducts:
         run, out = self.run, self.out
         entries = run.entries
-        self.first = None
         if "mask" in self.needs and out.mask is None:
             last = self.last_readable()
             if last is not None and "gdot_max" in self.first[1].cell_data:
