@@ -50,7 +50,6 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from reftri.core.kinematics import _fibonacci_hemisphere  # the kernel's grid of 3D normals (one definition)
 from reftri.core.kinematics import shear_direction_2d
 
 __all__ = ["Band", "locate_band", "band_profile", "band_polygon", "scan_strength", "candidate_normals",
@@ -146,6 +145,15 @@ class Band:
 def _angle_normals(angles_deg: np.ndarray) -> np.ndarray:
     a = np.radians(angles_deg)
     return np.stack([np.cos(a), np.sin(a)], axis=1)
+
+
+def _fibonacci_hemisphere(k: int) -> np.ndarray:
+    """k nearly evenly spread unit normals with z > 0 (a Fibonacci lattice; n and -n are one band plane)."""
+    i = np.arange(k) + 0.5
+    z = i / k
+    phi = i * np.pi * (3.0 - np.sqrt(5.0))
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
 
 
 def _cap(n0: np.ndarray, radius_deg: float, step_deg: float) -> np.ndarray:
