@@ -1,21 +1,41 @@
 """Choosing reference simplices (method.md sec. 5).
 
-`sample_simplices` places random, randomly oriented regular simplices of the
-requested edge length and snaps their vertices to nearby eligible particles
-(large ones preferred, rattlers excluded), rejecting poor, duplicate and
-out-of-region results. `delaunay_simplices` is the smallest-possible baseline.
+`sample_simplices` places random, randomly oriented regular simplices of the requested edge length and snaps
+their vertices to nearby eligible particles (large ones preferred, rattlers excluded), rejecting poor,
+duplicate and out-of-region results. `delaunay_simplices` is the smallest-possible baseline.
+
+Where centres are proposed. A centre can give a simplex only if every vertex, at the circumradius R_c from it,
+finds an eligible particle within the snap distance r_s = snap_tolerance * edge: so only within R_c + r_s of an
+eligible particle. Centres are uniform over the sampling box (the region's bounds, else the eligible
+particles' bounding box), but drawn only in the cells of side R_c + r_s that hold an eligible particle and in
+their neighbours (`_Support`): a superset of where a centre can succeed, so the simplices accepted have the
+distribution of uniform centres over the whole box, while nothing is spent on empty space. (A particle flung
+to x = 1e10 used to stretch the box and the work with it; it now adds a few empty cells, and, having no
+neighbours, is never a vertex.) The first round is stratified, one uniform point in each cell of a grid over
+the box with as many cells as centres wanted (counting only the support); refills are uniform.
+
+Snapping asks `neighbours.SnapIndex` for the nearest eligible particle within r_s of each ideal vertex (a
+cell list, compiled with numba where available; else scipy's cKDTree, with the same answers).
 """
 from __future__ import annotations
 
+import math
+import numbers
+import operator
 import warnings
-from typing import Optional, Union
+from typing import Optional, Tuple, Union
 
 import numpy as np
-from scipy.spatial import Delaunay, cKDTree
+from scipy.spatial import Delaunay, QhullError
 
 from reftri.core.kinematics import simplex_quality
+from reftri.core.neighbours import SnapIndex, grid_dims, numba_kernels
 
 SeedLike = Union[None, int, np.random.Generator]
+
+#: a refill round that finds fresh simplices for fewer than this share of its accepted ones ends the sampling:
+#: the particles support hardly any simplex not drawn yet (e.g. count = 10^6 on 400 particles)
+SATURATED_SHARE = 0.02
 
 
 def rattler_mask(coordination: np.ndarray, dim: int, min_contacts: Optional[int] = None) -> np.ndarray:
@@ -59,22 +79,6 @@ def _random_rotations(rng: np.random.Generator, count: int, d: int) -> np.ndarra
     )
 
 
-def _jittered_grid(rng: np.random.Generator, lo: np.ndarray, hi: np.ndarray, count: int):
-    """About `count` points, one uniform random point in each cell of a grid over [lo, hi].
-
-    Returns (points in grid order, a random permutation of them): the caller queries the KD-tree in
-    grid order (neighbouring queries walk the same branches: about a fifth faster) and then puts the
-    results in the permuted order, so that any first k of them are a random subset.
-    """
-    span = np.maximum(hi - lo, 1e-300)
-    d = span.size
-    cell = (np.prod(span) / count) ** (1.0 / d)
-    shape = np.maximum(1, np.round(span / cell)).astype(int)
-    idx = np.stack(np.meshgrid(*[np.arange(k) for k in shape], indexing="ij"), -1).reshape(-1, d)
-    pts = lo + (idx + rng.random(idx.shape)) * (span / shape)
-    return pts, rng.permutation(len(pts))
-
-
 def eligible_particles(
     radii: np.ndarray,
     *,
@@ -94,6 +98,253 @@ def eligible_particles(
     if radius_quantile > 0 and ok.any():
         ok &= radii >= np.quantile(radii[ok], radius_quantile)
     return ok
+
+
+# ---------------------------------------------------------------------------------------------- input checks
+def _whole_count(count, name: str = "count") -> int:
+    """`count` as an int; a fractional, infinite, NaN, boolean or non-numeric count is an error (2.7 is not 2)."""
+    if isinstance(count, (bool, np.bool_)) or not isinstance(count, numbers.Real):
+        raise ValueError(f"{name} must be a whole number, got {count!r}")
+    if isinstance(count, numbers.Integral):
+        return operator.index(count)
+    f = float(count)
+    if not (math.isfinite(f) and f == math.floor(f)):
+        raise ValueError(f"{name} must be a whole number, got {count!r}")
+    return int(f)
+
+
+def _name_particles(indices: np.ndarray, values: Optional[np.ndarray] = None, limit: int = 10) -> str:
+    shown = [f"index {int(i)}" + ("" if values is None else f" ({values[i]:g})") for i in indices[:limit]]
+    more = len(indices) - limit
+    return ", ".join(shown) + (f" and {more} more" if more > 0 else "")
+
+
+def _check_radii(radii: np.ndarray, n: int) -> np.ndarray:
+    """Radii as floats, each finite and positive (as `Frame` requires), else ValueError naming the particles."""
+    radii = np.asarray(radii, dtype=float)
+    if radii.shape != (n,):
+        raise ValueError(f"radii must have shape ({n},), got {radii.shape}")
+    bad = np.flatnonzero(~np.isfinite(radii))
+    if bad.size:
+        raise ValueError(f"sample_simplices: non-finite radius for particle {_name_particles(bad, radii)}")
+    bad = np.flatnonzero(radii <= 0)
+    if bad.size:
+        raise ValueError(f"sample_simplices: non-positive radius for particle {_name_particles(bad, radii)}")
+    return radii
+
+
+def _column_bounds(x: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """Per-axis minimum and maximum (column by column: 10x faster than x.min(axis=0) on (N, 3) arrays)."""
+    return (np.array([x[:, a].min() for a in range(x.shape[1])]),
+            np.array([x[:, a].max() for a in range(x.shape[1])]))
+
+
+def _flatness(points: np.ndarray) -> Tuple[float, str]:
+    """(thickness, 'a point' / 'a line' / 'a plane' / ''): the spread of `points` across their flattest direction.
+
+    For messages only (a failure path): singular values of the centred points (of 10^5 of them at most).
+    """
+    p = points[:: max(1, len(points) // 100000)]
+    p = p - p.mean(axis=0)
+    w = np.linalg.svd(p, compute_uv=False) / np.sqrt(max(len(p), 1))  # descending standard deviations
+    scale = float(w[0]) if w.size else 0.0
+    rank = int(np.sum(w > 1e-9 * scale)) if scale > 0 else 0
+    names = {0: "a point", 1: "a line", 2: "a plane"}
+    return float(w[-1]), (names.get(rank, "") if rank < points.shape[1] else "")
+
+
+# --------------------------------------------------------------------------------------------- where centres go
+class _Support:
+    """Cells of side `side` (>= R_c + r_s) holding an eligible particle, and their neighbours, cut by the box.
+
+    Dense grid over the eligible particles' bounding box when that takes at most a few cells per particle;
+    otherwise the occupied cells are listed (`np.unique`), relative to a typical particle. `cell_lo`,
+    `cell_hi`, `volume`: each supported cell's part of the sampling box [lo, hi].
+    """
+
+    def __init__(self, x: np.ndarray, cand: np.ndarray, blo: np.ndarray, bhi: np.ndarray, side: float,
+                 lo: np.ndarray, hi: np.ndarray):
+        d = x.shape[1]
+        self.d, self.side, self.lo, self.hi = d, float(side), lo, hi
+        n = cand.size
+        dims = grid_dims(blo, bhi, side, limit=max(4 * n, 1 << 16))
+        self._dense = None
+        if dims is not None:
+            self.anchor = np.asarray(blo, dtype=float)
+            occ = np.zeros(int(np.prod(dims)), dtype=bool)
+            kern = numba_kernels()
+            if kern is not None:
+                lo3 = np.zeros(3)
+                lo3[:d] = blo
+                kern.mark_cells(x, cand, lo3, 1.0 / side, dims, occ)
+            else:
+                c = np.floor((x[cand] - blo) / side).astype(np.int64)
+                np.clip(c, 0, dims[:d] - 1, out=c)
+                occ[np.ravel_multi_index(tuple(c.T), tuple(dims[:d]))] = True
+            grid = occ.reshape(tuple(dims[:d]))
+            for a in range(d):  # dilation by one cell, axis by axis: the 3^d neighbourhood
+                g = grid.copy()
+                lead = [slice(None)] * d
+                trail = [slice(None)] * d
+                lead[a], trail[a] = slice(1, None), slice(None, -1)
+                g[tuple(lead)] |= grid[tuple(trail)]
+                g[tuple(trail)] |= grid[tuple(lead)]
+                grid = g
+            self._dense = grid
+            coords = np.argwhere(grid).astype(np.int64)
+        else:
+            sub = x[cand[:: max(1, n // 4096)]]
+            self.anchor = np.median(sub, axis=0)
+            self._limit = (1 << 19) - 4 if d == 3 else (1 << 29) - 4
+            c = self._coords(x[cand])
+            occupied = np.unique(self._pack(c))
+            c = self._unpack(occupied)
+            offs = np.stack(np.meshgrid(*[np.arange(-1, 2)] * d, indexing="ij"), -1).reshape(-1, d)
+            near = (c[:, None, :] + offs[None]).reshape(-1, d)
+            self._keys = np.unique(self._pack(near))
+            coords = self._unpack(self._keys)
+        cl = self.anchor + coords * side
+        a = np.maximum(cl, lo)
+        b = np.minimum(cl + side, hi)
+        ext = b - a
+        keep = np.all(ext >= 0, axis=1)
+        vol = np.prod(ext[keep], axis=1)
+        self.cell_lo, self.cell_hi, self.volume = a[keep], b[keep], vol
+
+    # sparse representation: cell coordinates relative to `anchor`, clipped, packed into one int64
+    def _coords(self, p: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = np.floor((p - self.anchor) / self.side)
+        return np.clip(t, -self._limit, self._limit).astype(np.int64)
+
+    def _pack(self, c: np.ndarray) -> np.ndarray:
+        base = 2 * self._limit + 4
+        u = c + (self._limit + 2)
+        key = u[:, 0].copy()
+        for a in range(1, c.shape[1]):
+            key = key * base + u[:, a]
+        return key
+
+    def _unpack(self, key: np.ndarray) -> np.ndarray:
+        base = 2 * self._limit + 4
+        out = np.empty((key.size, self.d), dtype=np.int64)
+        k = key.copy()
+        for a in range(self.d - 1, -1, -1):
+            out[:, a] = k % base
+            k //= base
+        return out - (self._limit + 2)
+
+    @property
+    def total(self) -> float:
+        return float(self.volume.sum())
+
+    def contains(self, p: np.ndarray) -> np.ndarray:
+        """Whether points lie in a supported cell and in the box."""
+        inbox = np.all((p >= self.lo) & (p <= self.hi), axis=1)
+        if self._dense is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                c = np.floor((p - self.anchor) / self.side)
+            dims = np.asarray(self._dense.shape)
+            ok = inbox & np.all((c >= 0) & (c < dims), axis=1)
+            c = np.where(ok[:, None], c, 0).astype(np.int64)
+            return ok & self._dense[tuple(c.T)]
+        key = self._pack(self._coords(p))
+        pos = np.minimum(np.searchsorted(self._keys, key), self._keys.size - 1)
+        return inbox & (self._keys[pos] == key)
+
+    def stratified(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """About `batch` centres, one uniform point in each cell of a grid over the box, kept where supported.
+
+        The grid is the one a grid of `batch` cells over the whole box would be, with cells of the same size:
+        side s with (supported volume) / s^d = batch, axes narrower than s taking one cell. Only the grid
+        cells meeting the support are visited. Returned in grid order (neighbours together).
+        """
+        d = self.d
+        span = self.hi - self.lo
+        V = self.total
+        active = span > 0
+        s = np.inf
+        for _ in range(d + 1):
+            if not active.any():
+                break
+            thin = float(np.prod(span[~active]))
+            s = (V / (batch * thin)) ** (1.0 / active.sum())
+            now = active & (span >= s)
+            if np.array_equal(now, active):
+                break
+            active = now
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            n_axis = np.maximum(1.0, np.round(span / s))
+        # the grid tiles the box exactly (as many cells per axis as fit); along an axis of the box so long that
+        # it would need more than 2^40 cells (a stray particle at 1e300), cells of side s from a typical particle
+        far = ~np.isfinite(n_axis) | (n_axis > 2.0 ** 40)
+        n_axis = np.where(far, 1.0, n_axis)
+        start = np.where(far, self.anchor, self.lo)
+        step = np.where(far, s, span / n_axis)
+        flat = ~(step > 0)
+        safe = np.where(flat, 1.0, step)
+        i0 = np.floor((self.cell_lo - start) / safe)
+        i1 = np.maximum(np.ceil((self.cell_hi - start) / safe) - 1, i0)
+        bottom = np.where(far, -np.inf, 0.0)
+        top = np.where(far, np.inf, n_axis - 1)
+        i0 = np.where(flat, 0.0, np.clip(i0, bottom, top)).astype(np.int64)
+        i1 = np.where(flat, 0.0, np.clip(i1, bottom, top)).astype(np.int64)
+        step = np.where(flat, 0.0, step)
+        if not far.any() and float(np.prod(n_axis)) <= 4.0 * batch:
+            # the support fills most of the box (a compact specimen): every cell of the grid, then the test
+            grid = np.stack(np.meshgrid(*[np.arange(int(k)) for k in n_axis], indexing="ij"), -1).reshape(-1, d)
+            pts = start + (grid + rng.random(grid.shape)) * step
+            return pts[self.contains(pts)]
+        width = i1 - i0 + 1
+        cnt = np.prod(width, axis=1)
+        total = int(cnt.sum())
+        if total == 0:
+            return np.empty((0, d))
+        cell = np.repeat(np.arange(cnt.size), cnt)
+        local = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        idx = np.empty((total, d), dtype=np.int64)
+        for a in range(d - 1, -1, -1):
+            w = width[cell, a]
+            idx[:, a] = i0[cell, a] + local % w
+            local //= w
+        idx = _unique_rows(idx)
+        pts = start + (idx + rng.random(idx.shape)) * step
+        return pts[self.contains(pts)]
+
+    def uniform(self, rng: np.random.Generator, batch: int) -> np.ndarray:
+        """`batch` independent uniform points over the supported part of the box (sorted by cell)."""
+        cum = np.cumsum(self.volume)
+        c = np.sort(np.minimum(np.searchsorted(cum, rng.random(batch) * cum[-1], side="right"), cum.size - 1))
+        lo = self.cell_lo[c]
+        return lo + rng.random((batch, self.d)) * (self.cell_hi[c] - lo)
+
+
+def _unique_rows(a: np.ndarray) -> np.ndarray:
+    """Distinct rows of an int64 array, in sorted order (packed into one key when the ranges allow)."""
+    if a.shape[0] == 0:
+        return a
+    lo = a.min(axis=0)
+    rng = a.max(axis=0) - lo + 1
+    if float(np.prod(rng.astype(float))) < 2.0 ** 62:
+        key = a[:, 0] - lo[0]
+        for k in range(1, a.shape[1]):
+            key = key * rng[k] + (a[:, k] - lo[k])
+        _, first = np.unique(key, return_index=True)
+        return a[first]
+    return np.unique(a, axis=0)
+
+
+def _canonical(s: np.ndarray, n: int) -> np.ndarray:
+    """One key per simplex for duplicate tests: sorted vertex indices packed into an int64 when n^(d+1) fits,
+    else the sorted rows viewed as one opaque byte string each."""
+    srt = np.sort(s, axis=1).astype(np.int64)
+    d1 = srt.shape[1]
+    if float(n) ** d1 < 2.0 ** 62:
+        key = srt[:, 0].copy()
+        for k in range(1, d1):
+            key = key * n + srt[:, k]
+        return key
+    return np.ascontiguousarray(srt).view(np.dtype((np.void, 8 * d1))).ravel()
 
 
 def sample_simplices(
@@ -118,9 +369,9 @@ def sample_simplices(
 
     Parameters
     ----------
-    x : (N, d) particle centres; radii : (N,) radii.
+    x : (N, d) particle centres; radii : (N,) radii, finite and positive.
     edge_length : requested edge length (the resolution knob: 4-6 mean diameters resolve a band).
-    count : number of simplices wanted.
+    count : number of simplices wanted (a whole number).
     seed : int or Generator, for reproducible samples.
     region : Box or Polygon (or anything with `contains`): all vertices must lie inside it.
     exclude : (N,) bool, particles that may not be vertices (e.g. rattlers, `rattler_mask`).
@@ -130,6 +381,8 @@ def sample_simplices(
     min_quality : reject simplices below this quality (1 = equilateral).
     snap_tolerance : reject if a vertex had to move more than this fraction of the edge.
     avoid : (K, d+1) simplices to treat as already taken (no duplicates of them are returned).
+    max_rounds : at most this many rounds of proposals (each at most 32 per eligible particle); sampling also
+        ends when a round finds almost only simplices already drawn (`SATURATED_SHARE`).
     stratified : the first round's centres are jittered-grid (one uniform point per cell of a grid
         over the sampling box) rather than independent uniform points: still random and
         overlapping, but every part of the region gets its share, which lowers the variance of
@@ -138,22 +391,26 @@ def sample_simplices(
     Returns
     -------
     (M, d+1) int64 particle indices, M <= count, positively oriented, no two
-    simplices sharing the same vertex set. Warns if fewer than `count` were found.
+    simplices sharing the same vertex set, in random order (any first k are a random subset).
+    Warns if fewer than `count` were found, saying why.
     """
-    x = np.asarray(x, dtype=float)
+    x = np.ascontiguousarray(x, dtype=float)  # (a copy only of a strided view, e.g. x[:, :2] of a 3D frame)
     if x.ndim != 2 or x.shape[1] not in (2, 3):
         raise ValueError(f"positions must have shape (N, 2) or (N, 3), got {x.shape}")
     n, d = x.shape
-    radii = np.asarray(radii, dtype=float)
-    if radii.shape != (n,):
-        raise ValueError(f"radii must have shape ({n},), got {radii.shape}")
+    radii = _check_radii(radii, n)
     if not (np.isfinite(edge_length) and edge_length > 0):
         raise ValueError(f"edge_length must be positive, got {edge_length}")
-    count = int(count)
+    count = _whole_count(count)
     if count < 0:
         raise ValueError(f"count must be >= 0, got {count}")
-    bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
-    if bad.size:
+    if not (np.isfinite(snap_tolerance) and snap_tolerance > 0):
+        raise ValueError(f"snap_tolerance must be positive, got {snap_tolerance}")
+    if not np.isfinite(min_quality):
+        raise ValueError(f"min_quality must be finite, got {min_quality}")
+    max_rounds = _whole_count(max_rounds, "max_rounds")
+    if not np.isfinite(x).all():
+        bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
         raise ValueError(f"non-finite positions for particle indices {bad[:10].tolist()}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
 
@@ -166,90 +423,101 @@ def sample_simplices(
         if warn and count > 0:
             warnings.warn(f"sample_simplices: only {cand.size} eligible particles, no simplex possible", RuntimeWarning)
         return empty
-    tree = cKDTree(x[cand])
+    xe = x if cand.size == n else x[cand]
+    blo, bhi = _column_bounds(xe)
+    lo, hi = blo.copy(), bhi.copy()
     if region is not None and hasattr(region, "bounds"):
-        lo, hi = (np.asarray(b, dtype=float)[:d] for b in region.bounds)
-        lo = np.maximum(lo, x[cand].min(axis=0)[: lo.size])
-        hi = np.minimum(hi, x[cand].max(axis=0)[: hi.size])
-        if lo.size < d:  # a 2D box over 3D points
-            lo = np.r_[lo, x[cand, lo.size:].min(axis=0)]
-            hi = np.r_[hi, x[cand, hi.size:].max(axis=0)]
-    else:
-        lo, hi = x[cand].min(axis=0), x[cand].max(axis=0)
+        rlo, rhi = (np.asarray(b, dtype=float) for b in region.bounds)
+        k = min(rlo.size, d)  # a 2D box over 3D points bounds x and y only
+        lo[:k] = np.maximum(lo[:k], rlo[:k])
+        hi[:k] = np.minimum(hi[:k], rhi[:k])
+    span = hi - lo
+    if min_quality > 0 and np.any(span < 1e-9 * edge_length):
+        if warn:
+            a = int(np.argmin(span))
+            warnings.warn(
+                f"sample_simplices: the {cand.size} eligible particles are flat (they span {span[a]:g} along "
+                f"axis {a}, the edge is {edge_length:g}): no simplex of quality >= {min_quality:g} exists",
+                RuntimeWarning)
+        return empty
+
     template = _regular_simplex(d, edge_length)
-    k = 1 if prefer_large <= 0 else min(4, cand.size)
-    rmax = radii[cand].max()
+    snap = snap_tolerance * edge_length
+    reach = float(np.linalg.norm(template, axis=1).max()) + snap  # circumradius + snap distance
+    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi)
+    support = _Support(x, cand, blo, bhi, reach, lo, hi)
+    k_near = 1 if prefer_large <= 0 else min(4, cand.size)
+    score_radius = radii[cand] / radii[cand].max() if k_near > 1 else None
 
-    def canonical(s: np.ndarray) -> np.ndarray:
-        """Sorted vertex indices, packed into one int64 key per simplex when N^(d+1) fits (fast 1D unique)."""
-        srt = np.sort(s, axis=1)
-        if float(n) ** (d + 1) < 2.0 ** 62:
-            key = srt[:, 0].astype(np.int64)
-            for k in range(1, d + 1):
-                key = key * n + srt[:, k]
-            return key
-        return srt
-
-    taken = canonical(np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64))
+    taken = _canonical(np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64), n)
     n_avoid = taken.shape[0]
+    cap = max(4096, 32 * cand.size)
     chosen = []
     have = 0
-    for _ in range(max_rounds):
+    rounds = 0
+    dry = 0  # consecutive rounds without a fresh simplex
+    why = ""
+    while rounds < max_rounds and have < count and support.total > 0:
         need = count - have
-        if need <= 0:
-            break
         # first round: in a dense packing about 85 % of the candidates pass (the rest reach past the
         # boundary); refills: whatever is missing, twice over
-        batch = int(need * (2.0 if chosen else 1.25)) + 32
-        order = None
-        if stratified and not chosen:
-            centres, order = _jittered_grid(rng, lo, hi, batch)
-            batch = centres.shape[0]
-        else:
-            centres = rng.uniform(lo, hi, size=(batch, d))
-        R = _random_rotations(rng, batch, d)
+        batch = min(int(need * (2.0 if rounds else 1.25)) + 32, cap)
+        centres = support.stratified(rng, batch) if (stratified and rounds == 0) else support.uniform(rng, batch)
+        rounds += 1
+        B = centres.shape[0]
+        if B == 0:
+            dry += 1
+            if dry >= 2:
+                break
+            continue
+        R = _random_rotations(rng, B, d)
         ideal = centres[:, None, :] + np.matmul(R, template.T).transpose(0, 2, 1)  # (B, d+1, d)
-        dist, nbr = tree.query(ideal.reshape(-1, d), k=k, distance_upper_bound=snap_tolerance * edge_length * 1.0001)
-        if order is not None:  # back to random order (queried in grid order)
-            rows = (order[:, None] * (d + 1) + np.arange(d + 1)).ravel()
-            dist, nbr = dist[rows], nbr[rows]
-        nbr = np.minimum(nbr, cand.size - 1)  # misses come back as index cand.size with dist inf
-        if k > 1:
-            score = dist / edge_length - prefer_large * radii[cand[nbr]] / rmax
-            score[dist > snap_tolerance * edge_length] = np.inf
-            pick = np.argmin(score, axis=1)
-            rows = np.arange(dist.shape[0])
-            dist, nbr = dist[rows, pick], nbr[rows, pick]
-        dist = dist.reshape(batch, d + 1)
-        s = cand[nbr.reshape(batch, d + 1)]
-        keep = np.all(dist <= snap_tolerance * edge_length, axis=1)
+        nbr, _ = index.query(ideal.reshape(-1, d), k=k_near, score_radius=score_radius, edge=edge_length,
+                             prefer=prefer_large)
+        nbr = nbr.reshape(B, d + 1)[rng.permutation(B)]  # queried in grid order, used in random order
+        nbr = nbr[np.all(nbr >= 0, axis=1)]
+        s = cand[nbr]
         srt = np.sort(s, axis=1)
-        keep &= np.all(srt[:, 1:] != srt[:, :-1], axis=1)
-        s = s[keep]
-        if s.shape[0] == 0:
-            continue
-        q = simplex_quality(x, s)
-        flip = q < 0
-        s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
-        s = s[np.abs(q) >= min_quality]
-        if s.shape[0] == 0:
-            continue
-        # drop duplicates, within the batch and against what is taken (first occurrence wins)
-        allc = np.concatenate([taken, canonical(s)])
-        _, first = np.unique(allc, axis=0 if allc.ndim == 2 else None, return_index=True)
-        fresh = np.zeros(allc.shape[0], dtype=bool)
-        fresh[first] = True
-        fresh = fresh[taken.shape[0]:]
-        s = s[fresh][:need]
-        chosen.append(s)
-        taken = np.concatenate([taken, canonical(s)])
-        have += s.shape[0]
+        s = s[np.all(srt[:, 1:] != srt[:, :-1], axis=1)]
+        if s.shape[0]:
+            q = simplex_quality(x, s)
+            flip = q < 0
+            s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
+            s = s[np.abs(q) >= min_quality]
+        accepted = s.shape[0]
+        if accepted:
+            # drop duplicates, within the batch and against what is taken (first occurrence wins)
+            allc = np.concatenate([taken, _canonical(s, n)])
+            _, first = np.unique(allc, return_index=True)
+            fresh = np.zeros(allc.shape[0], dtype=bool)
+            fresh[first] = True
+            fresh = fresh[taken.shape[0]:]
+            n_fresh = int(fresh.sum())
+            s = s[fresh][:need]
+            chosen.append(s)
+            taken = np.concatenate([taken, _canonical(s, n)])
+            have += s.shape[0]
+        else:
+            n_fresh = 0
+        dry = dry + 1 if n_fresh == 0 else 0
+        if dry >= 2:
+            why = "; two rounds in a row found no new simplex"
+            break
+        if rounds > 1 and have < count and n_fresh < SATURATED_SHARE * accepted:
+            why = (f"; the particles support hardly any other simplex of this edge ({accepted - n_fresh} of "
+                   f"{accepted} in the last round were drawn already)")
+            break
     out = np.concatenate(chosen) if chosen else empty
     if warn and out.shape[0] < count:
+        hint = why
+        if out.shape[0] == 0:
+            t, shape = _flatness(x[cand])
+            if shape:
+                hint = f"; the eligible particles lie on {shape} (thickness {t:.3g}): every simplex is flat"
         warnings.warn(
             f"sample_simplices: found {out.shape[0]} of {count} simplices of edge {edge_length:g} "
-            f"({cand.size} eligible particles, {n_avoid} avoided); the region may be too small or the edge "
-            "too short for the particle spacing",
+            f"({cand.size} eligible particles, {n_avoid} avoided) in {rounds} rounds{hint}; the region may be "
+            "too small or the edge too short for the particle spacing",
             RuntimeWarning,
         )
     return out.astype(np.int64)
@@ -258,14 +526,24 @@ def sample_simplices(
 def delaunay_simplices(x: np.ndarray, *, positive: bool = True) -> np.ndarray:
     """Delaunay simplices of all centres (scipy.spatial.Delaunay): the extreme small baseline (sec. 5).
 
-    Returned positively oriented; slivers are kept (the kinematics flags them degenerate).
+    Returned positively oriented; slivers are kept (the kinematics flags them degenerate). Points that
+    cannot be triangulated (all on a line, or in 3D all in a plane) are a ValueError saying so.
     """
     x = np.asarray(x, dtype=float)
     if x.ndim != 2 or x.shape[1] not in (2, 3):
         raise ValueError(f"positions must have shape (N, 2) or (N, 3), got {x.shape}")
     if x.shape[0] < x.shape[1] + 1:
         raise ValueError(f"Delaunay needs at least {x.shape[1] + 1} points, got {x.shape[0]}")
-    s = Delaunay(x).simplices.astype(np.int64)
+    bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
+    if bad.size:
+        raise ValueError(f"delaunay_simplices: non-finite positions for particle indices {bad[:10].tolist()}")
+    try:
+        s = Delaunay(x).simplices.astype(np.int64)
+    except QhullError:
+        t, shape = _flatness(x)
+        where = f"lie on {shape} (thickness {t:.3g})" if shape else f"are nearly flat (thickness {t:.3g})"
+        raise ValueError(f"delaunay_simplices: the {x.shape[0]} points {where}: no {x.shape[1]}D triangulation "
+                         "exists") from None
     if positive:
         q = simplex_quality(x, s)
         flip = q < 0
@@ -273,58 +551,5 @@ def delaunay_simplices(x: np.ndarray, *, positive: bool = True) -> np.ndarray:
     return s
 
 
-def material_tiling_simplices(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
-    """The simplices of `material_tiling`: (K, d+1) vertex indices, positively oriented, or None.
-
-    Delaunay simplices of the centres whose vertices are all `inside` (default: all) and whose edges are
-    all shorter than two largest diameters (neighbours, not the long chords and slivers of the convex
-    hull). None when the centres cannot be triangulated (fewer than d + 1, or all in a plane in 3D).
-    """
-    x = np.asarray(x, dtype=float)
-    d = x.shape[1]
-    if x.shape[0] < d + 1:
-        return None
-    try:
-        s = Delaunay(x).simplices.astype(np.int64)
-    except Exception:  # scipy's QhullError: flat or degenerate point sets (e.g. a 3D frame of coplanar centres)
-        return None
-    if inside is not None:
-        s = s[np.asarray(inside, dtype=bool)[s].all(axis=1)]
-    max_edge = 4.0 * float(np.max(radii))
-    longest = np.zeros(s.shape[0])
-    for i in range(d + 1):
-        for j in range(i + 1, d + 1):
-            longest = np.maximum(longest, np.linalg.norm(x[s[:, i]] - x[s[:, j]], axis=1))
-    s = s[longest <= max_edge]
-    flip = tiling_measure(x, s)[1] < 0
-    s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
-    return s
-
-
-def tiling_measure(x: np.ndarray, s: np.ndarray):
-    """Centroids and signed areas (volumes) of tiling simplices `s` at positions `x`.
-
-    A tiling computed at an earlier step and carried by the particles stays a tiling of the same material
-    as long as it does not fold (simplices of negative measure); the signed sum is the area (volume) of the
-    carried outline. The tracker re-triangulates when the folded part exceeds 0.1 %.
-    """
-    x = np.asarray(x, dtype=float)
-    v = [x[s[:, k]] for k in range(s.shape[1])]
-    centroids = sum(v[1:], v[0]) / len(v)
-    if x.shape[1] == 2:
-        a, b = v[1] - v[0], v[2] - v[0]
-        return centroids, 0.5 * (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])
-    return centroids, np.einsum("ij,ij->i", v[1] - v[0], np.cross(v[2] - v[0], v[3] - v[0])) / 6.0
-
-
-def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
-    """Centroids and areas (volumes) of a tiling of the material (`material_tiling_simplices`).
-
-    Voids between particles are part of the material's area; that is what a boundary measure such as
-    H x W counts. (Weights of the post-stratified means, `stats.area_summary`.) None when the centres
-    cannot be triangulated: the caller then weighs cells by their particle count.
-    """
-    s = material_tiling_simplices(x, radii, inside)
-    if s is None:
-        return None
-    return tiling_measure(x, s)
+# the tilings of the material moved to reftri.core.tiling; these names stay importable from here
+from reftri.core.tiling import material_tiling, material_tiling_simplices, tiling_measure  # noqa: E402,F401

@@ -1,0 +1,122 @@
+"""Nearest eligible particle within a radius, for snapping simplex vertices (method.md sec. 5).
+
+`SnapIndex(x, cand, radius)` answers, for many query points, "which candidate particle lies nearest, within
+`radius`" (or, with `prefer_large`, which of the 4 nearest within it scores best), the one question the sampler
+asks. Two implementations give the same answers:
+
+- a cell list (numba, Debian's python3-numba): candidates sorted by cell of side `radius` with a counting sort,
+  one pass over the particles, then 3^d cells scanned per query. Building it costs about as much as reading
+  the positions once; a KD-tree over all particles costs 15-20 times that (1e6 particles in 3D: 0.05 s
+  against 0.8 s to build a cKDTree on this machine, and 0.3 s more to query 60,000 points).
+- scipy's cKDTree over the candidates, where numba is not importable (the results are the same; only slower).
+
+The grid is dense over the candidates' bounding box when that takes at most a few cells per particle, else
+hashed (particles far apart: a stray particle at x = 1e10 costs nothing more). numba is imported on first use,
+never at `import reftri` (the YADE process imports reftri).
+"""
+from __future__ import annotations
+
+import math
+import os
+import warnings
+from typing import Optional, Tuple
+
+import numpy as np
+
+_KERNELS = None  # the compiled module, False when numba is not importable
+
+
+def numba_kernels():
+    """The compiled kernels module, or None without numba (REFTRI_NO_NUMBA=1 forces None, for tests)."""
+    global _KERNELS
+    if os.environ.get("REFTRI_NO_NUMBA"):
+        return None
+    if _KERNELS is None:
+        try:
+            with warnings.catch_warnings():  # llvmlite's own DeprecationWarning (importlib.resources.path)
+                warnings.simplefilter("ignore", DeprecationWarning)
+                from reftri.core import _neighbours_numba as k
+            _KERNELS = k
+        except ImportError:
+            _KERNELS = False
+    return _KERNELS or None
+
+
+def grid_dims(lo: np.ndarray, hi: np.ndarray, side: float, limit: int) -> Optional[np.ndarray]:
+    """Cells per axis (3,) of a dense grid of cells of `side` over [lo, hi], or None if more than `limit`."""
+    span = np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        n = np.floor(span / side) + 1.0
+    if not np.all(np.isfinite(n)) or float(np.prod(n)) > limit:
+        return None
+    dims = np.ones(3, dtype=np.int64)
+    dims[: n.size] = n.astype(np.int64)
+    return dims
+
+
+class SnapIndex:
+    """Candidates `x[cand]` arranged for "nearest within `radius`" queries (see the module docstring)."""
+
+    def __init__(self, x: np.ndarray, cand: np.ndarray, radius: float, *, lo: Optional[np.ndarray] = None,
+                 hi: Optional[np.ndarray] = None, use_numba: Optional[bool] = None,
+                 dense_limit: Optional[int] = None):
+        x = np.ascontiguousarray(x, dtype=np.float64)  # one compiled variant: C-contiguous float64
+        self.x = x
+        self.cand = np.ascontiguousarray(cand, dtype=np.int64)
+        self.radius = float(radius)
+        self.d = x.shape[1]
+        kern = numba_kernels()
+        if use_numba and kern is None:
+            raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
+        self._k = kern if use_numba is not False else None
+        if self._k is None:
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(x[self.cand])
+            return
+        if lo is None or hi is None:
+            pts = x[self.cand]
+            lo = np.array([pts[:, a].min() for a in range(self.d)])
+            hi = np.array([pts[:, a].max() for a in range(self.d)])
+        n = self.cand.size
+        dims = grid_dims(lo, hi, self.radius, limit=max(4 * n, 1 << 16) if dense_limit is None else dense_limit)
+        self._lo = np.zeros(3)
+        self._inv = 1.0 / self.radius
+        if dims is not None:
+            self._lo[: self.d] = lo
+            self._dims, self._bits = dims, 0
+        else:  # hashed: coordinates relative to a typical particle (the clipping keeps the cluster intact)
+            self._lo[: self.d] = np.median(x[self.cand[:: max(1, n // 4096)]], axis=0)
+            self._dims = np.ones(3, dtype=np.int64)
+            self._bits = max(10, int(math.ceil(math.log2(2 * n + 1))))
+        self._starts, self._order, self._xs = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits)
+
+    @property
+    def compiled(self) -> bool:
+        return self._k is not None
+
+    def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
+              prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
+        """(index into `cand` or -1, distance or inf) of the particle each query point snaps to.
+
+        k = 1: the nearest within the radius. k > 1: of the k nearest within it, the one minimizing
+        distance/edge - prefer * score_radius (score_radius indexed like `cand`).
+        """
+        q = np.ascontiguousarray(q, dtype=float)
+        r = self.radius
+        if self._k is None:
+            dist, nbr = self._tree.query(q, k=k, distance_upper_bound=r * 1.0001)
+            if k > 1:
+                ok = dist <= r
+                safe = np.minimum(nbr, self.cand.size - 1)
+                score = np.where(ok, dist / edge - prefer * score_radius[safe], np.inf)
+                pick = np.argmin(score, axis=1)
+                rows = np.arange(q.shape[0])
+                dist, nbr = dist[rows, pick], nbr[rows, pick]
+            miss = ~(dist <= r)
+            nbr = np.where(miss, -1, nbr).astype(np.int64)
+            dist = np.where(miss, np.inf, dist)
+            return nbr, dist
+        sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
+        return self._k.nearest(q, self._starts, self._order, self._xs, self._lo, self._inv, self._dims, self._bits,
+                               r * r, int(k), sr, 1.0 / edge, float(prefer))
