@@ -35,7 +35,7 @@ def numba_kernels():
         try:
             with warnings.catch_warnings():  # llvmlite's own DeprecationWarning (importlib.resources.path)
                 warnings.simplefilter("ignore", DeprecationWarning)
-                from reftri.core import _neighbours_numba as k
+                from reftri.core import _grid_numba as k
             _KERNELS = k
         except ImportError:
             _KERNELS = False
@@ -86,7 +86,7 @@ class SnapIndex:
             self._lo[: self.d] = lo
             self._dims, self._bits = dims, 0
         else:  # hashed: coordinates relative to a typical particle (the clipping keeps the cluster intact)
-            self._lo[: self.d] = np.median(x[self.cand[:: max(1, n // 4096)]], axis=0)
+            self._lo[: self.d] = typical_point(x[self.cand])
             self._dims = np.ones(3, dtype=np.int64)
             self._bits = max(10, int(math.ceil(math.log2(2 * n + 1))))
         self._starts, self._order, self._xs = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits)
@@ -120,3 +120,46 @@ class SnapIndex:
         sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
         return self._k.nearest(q, self._starts, self._order, self._xs, self._lo, self._inv, self._dims, self._bits,
                                r * r, int(k), sr, 1.0 / edge, float(prefer))
+
+
+class CellKeys:
+    """Integer cells of side `side` counted from `origin`, packed into one int64 key each (sparse grids).
+
+    Coordinates are clipped to +-(2^19 - 4) cells in 3D (2^29 - 4 in 2D), room for a million cells per axis
+    around `origin` (a typical particle); anything farther shares the border cells.
+    """
+
+    def __init__(self, origin: np.ndarray, side, d: int):
+        self.origin = np.asarray(origin, dtype=float)
+        self.side = np.broadcast_to(np.asarray(side, dtype=float), (d,)).copy()
+        self.d = d
+        self.limit = (1 << 19) - 4 if d == 3 else (1 << 29) - 4
+        self.base = 2 * self.limit + 4
+
+    def coords(self, p: np.ndarray) -> np.ndarray:
+        with np.errstate(over="ignore", invalid="ignore"):
+            t = np.floor((np.asarray(p, dtype=float) - self.origin) / self.side)
+        return np.clip(t, -self.limit, self.limit).astype(np.int64)
+
+    def pack(self, c: np.ndarray) -> np.ndarray:
+        u = np.asarray(c, dtype=np.int64) + (self.limit + 2)
+        key = u[:, 0].copy()
+        for a in range(1, self.d):
+            key = key * self.base + u[:, a]
+        return key
+
+    def unpack(self, key: np.ndarray) -> np.ndarray:
+        out = np.empty((key.size, self.d), dtype=np.int64)
+        k = np.asarray(key, dtype=np.int64).copy()
+        for a in range(self.d - 1, -1, -1):
+            out[:, a] = k % self.base
+            k //= self.base
+        return out - (self.limit + 2)
+
+    def keys_of(self, p: np.ndarray) -> np.ndarray:
+        return self.pack(self.coords(p))
+
+
+def typical_point(x: np.ndarray) -> np.ndarray:
+    """A point inside the bulk of x (the median of at most 4096 of them): the origin of sparse grids."""
+    return np.median(x[:: max(1, x.shape[0] // 4096)], axis=0)

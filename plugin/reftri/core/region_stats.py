@@ -41,14 +41,16 @@ def region_statistics(
     ci_method: str,
     cell_size: Optional[float],
     points: np.ndarray,
-    tiling: Callable[[], Tuple[Optional[np.ndarray], Optional[np.ndarray]]],
+    tiling: Optional[Callable[[], Tuple[Optional[np.ndarray], Optional[np.ndarray]]]] = None,
+    cell_grid: Optional[Callable[[str, np.ndarray], CellGrid]] = None,
 ) -> Dict[str, RegionStatistics]:
     """Statistics of every region.
 
     `values`: quantity -> per-simplex values (NaN where invalid); `regions`: name -> resolved region (None:
-    the whole specimen); `cell_size`: side of the area means' cells (None: no area means); `tiling()` gives
-    (centroids, areas) of the tiling of all centres that weighs the cells, or (None, None) (cells then weigh
-    by particle count); it is called at most once.
+    the whole specimen); `cell_size`: side of the area means' cells (None: no area means). The cells' weights:
+    `cell_grid(region name, the region's particle centres)` gives the weighted `CellGrid` (the Tracker's,
+    `tiling.MaterialCells`); or `tiling()` gives (centroids, areas) of a tiling of all centres, called at most
+    once, or (None, None) (cells then weigh by particle count).
     """
     out: Dict[str, RegionStatistics] = {}
     names: List[str] = list(values)
@@ -56,7 +58,10 @@ def region_statistics(
     for rname, reg in regions.items():
         inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
         grid = cells = None
-        if cell_size is not None:
+        if cell_size is not None and cell_grid is not None:
+            grid = cell_grid(rname, points if reg is None else points[reg.contains(points)])
+            cells = grid.index(centroids[inside])
+        elif cell_size is not None:
             if whole_tiling is None:
                 whole_tiling = tiling()
             tc, ta = whole_tiling

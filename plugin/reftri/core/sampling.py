@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
 from reftri.core.kinematics import simplex_quality
-from reftri.core.neighbours import SnapIndex, grid_dims, numba_kernels
+from reftri.core.neighbours import CellKeys, SnapIndex, grid_dims, numba_kernels, typical_point
 
 SeedLike = Union[None, int, np.random.Generator]
 
@@ -193,16 +193,12 @@ class _Support:
             self._dense = grid
             coords = np.argwhere(grid).astype(np.int64)
         else:
-            sub = x[cand[:: max(1, n // 4096)]]
-            self.anchor = np.median(sub, axis=0)
-            self._limit = (1 << 19) - 4 if d == 3 else (1 << 29) - 4
-            c = self._coords(x[cand])
-            occupied = np.unique(self._pack(c))
-            c = self._unpack(occupied)
+            self.anchor = typical_point(x[cand])
+            self._keys_of = CellKeys(self.anchor, side, d)
+            c = self._keys_of.unpack(np.unique(self._keys_of.keys_of(x[cand])))
             offs = np.stack(np.meshgrid(*[np.arange(-1, 2)] * d, indexing="ij"), -1).reshape(-1, d)
-            near = (c[:, None, :] + offs[None]).reshape(-1, d)
-            self._keys = np.unique(self._pack(near))
-            coords = self._unpack(self._keys)
+            self._keys = np.unique(self._keys_of.pack((c[:, None, :] + offs[None]).reshape(-1, d)))
+            coords = self._keys_of.unpack(self._keys)
         cl = self.anchor + coords * side
         a = np.maximum(cl, lo)
         b = np.minimum(cl + side, hi)
@@ -210,29 +206,6 @@ class _Support:
         keep = np.all(ext >= 0, axis=1)
         vol = np.prod(ext[keep], axis=1)
         self.cell_lo, self.cell_hi, self.volume = a[keep], b[keep], vol
-
-    # sparse representation: cell coordinates relative to `anchor`, clipped, packed into one int64
-    def _coords(self, p: np.ndarray) -> np.ndarray:
-        with np.errstate(over="ignore", invalid="ignore"):
-            t = np.floor((p - self.anchor) / self.side)
-        return np.clip(t, -self._limit, self._limit).astype(np.int64)
-
-    def _pack(self, c: np.ndarray) -> np.ndarray:
-        base = 2 * self._limit + 4
-        u = c + (self._limit + 2)
-        key = u[:, 0].copy()
-        for a in range(1, c.shape[1]):
-            key = key * base + u[:, a]
-        return key
-
-    def _unpack(self, key: np.ndarray) -> np.ndarray:
-        base = 2 * self._limit + 4
-        out = np.empty((key.size, self.d), dtype=np.int64)
-        k = key.copy()
-        for a in range(self.d - 1, -1, -1):
-            out[:, a] = k % base
-            k //= base
-        return out - (self._limit + 2)
 
     @property
     def total(self) -> float:
@@ -248,7 +221,7 @@ class _Support:
             ok = inbox & np.all((c >= 0) & (c < dims), axis=1)
             c = np.where(ok[:, None], c, 0).astype(np.int64)
             return ok & self._dense[tuple(c.T)]
-        key = self._pack(self._coords(p))
+        key = self._keys_of.keys_of(p)
         pos = np.minimum(np.searchsorted(self._keys, key), self._keys.size - 1)
         return inbox & (self._keys[pos] == key)
 

@@ -6,7 +6,7 @@ and a confidence interval (Student t, or a percentile bootstrap). Invalid values
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from typing import Callable, Dict, Optional, Tuple
 
@@ -118,39 +118,107 @@ class CellGrid:
 
     The box is divided into round(span / cell) cells per axis (at least one), so no cell is cut short by
     the grid itself. `weight` is how much of the region each cell holds: the sum of `weights` of the
-    points in it (default one per point). With the centroids and areas of a tiling of the region
-    (`sampling.material_tiling`) it is the cell's area of material, voids included, so that cells cut
-    by the specimen's edge weigh less and a dilated band weighs by its area, not by its particle count.
+    points in it (default one per point); `tiling.MaterialCells` gives each cell its area of material,
+    voids included, so that cells cut by the specimen's edge weigh less and a dilated band weighs by its
+    area, not by its particle count.
+
+    When that grid would have far more cells than particles (a particle flung far from the rest), the grid is
+    sparse: cells of side `cell` counted from a typical particle, only those holding particles listed
+    (`keys`); `index` then gives every point outside them one extra cell of weight 0.
     """
 
-    lo: np.ndarray
-    span: np.ndarray
-    shape: Tuple[int, ...]
+    lo: np.ndarray  #: corner of cell 0 (sparse: the origin of the cell coordinates)
+    size: np.ndarray  #: cell side per axis
+    shape: Optional[Tuple[int, ...]]  #: cells per axis (None: sparse)
     weight: np.ndarray  #: (n_cells,) area (or point count) per cell
+    keys: Optional[np.ndarray] = None  #: sparse: sorted packed coordinates of the listed cells
+
+    @property
+    def span(self) -> np.ndarray:
+        """Extent of the dense grid (the particles' bounding box)."""
+        return self.size * np.asarray(self.shape)
+
+    @property
+    def sparse(self) -> bool:
+        return self.keys is not None
+
+    @property
+    def n_cells(self) -> int:
+        return int(self.weight.size)
+
+    @property
+    def cell_volume(self) -> float:
+        """Area (volume) of one cell; an axis of zero extent counts 1."""
+        return float(np.prod(np.where(self.size > 1e-300, self.size, 1.0)))
+
+    @classmethod
+    def geometry(cls, particles: np.ndarray, cell: float) -> "CellGrid":
+        """The grid over the particles (weights all zero): dense over their bounding box, or sparse."""
+        p = np.asarray(particles, dtype=float)
+        d = p.shape[1]
+        if p.shape[0] == 0:
+            return cls(np.zeros(d), np.ones(d), (1,) * d, np.zeros(1))
+        lo = np.array([p[:, a].min() for a in range(d)])
+        hi = np.array([p[:, a].max() for a in range(d)])
+        with np.errstate(over="ignore", invalid="ignore"):
+            n = np.maximum(1.0, np.round(np.maximum(hi - lo, 0.0) / cell))
+        if np.all(np.isfinite(n)) and float(np.prod(n)) <= max(4 * p.shape[0], 1 << 20):
+            shape = tuple(int(k) for k in n)
+            span = np.maximum(hi - lo, 1e-300)
+            return cls(lo, span / n, shape, np.zeros(int(np.prod(n))))
+        from reftri.core.neighbours import CellKeys, typical_point
+
+        ck = CellKeys(typical_point(p), cell, d)
+        keys = np.unique(ck.keys_of(p))
+        return cls(ck.origin, ck.side, None, np.zeros(keys.size + 1), keys)
 
     @classmethod
     def over(cls, particles: np.ndarray, cell: float, points: Optional[np.ndarray] = None,
              weights: Optional[np.ndarray] = None) -> "CellGrid":
         """Grid over the particles' bounding box; weights summed from `points` (default: the particles)."""
-        p = np.asarray(particles, dtype=float)
-        if p.shape[0] == 0:
-            return cls(np.zeros(p.shape[1]), np.ones(p.shape[1]), (1,) * p.shape[1], np.zeros(1))
-        lo, hi = p.min(axis=0), p.max(axis=0)
-        span = np.maximum(hi - lo, 1e-300)
-        shape = tuple(int(k) for k in np.maximum(1, np.round(span / cell)))
-        g = cls(lo, span, shape, np.zeros(int(np.prod(shape))))
-        q = p if points is None else np.asarray(points, dtype=float)
-        w = np.bincount(g.index(q), weights=weights, minlength=g.weight.size).astype(float)
-        return cls(lo, span, shape, w)
+        g = cls.geometry(particles, cell)
+        q = np.asarray(particles, dtype=float) if points is None else np.asarray(points, dtype=float)
+        w = np.bincount(g.index(q), weights=weights, minlength=g.n_cells).astype(float)
+        if g.sparse:
+            w[-1] = 0.0  # outside the listed cells
+        return replace(g, weight=w)
+
+    def coords_of_keys(self) -> np.ndarray:
+        """Sparse grids: the integer coordinates (n_listed, d) of the listed cells."""
+        from reftri.core.neighbours import CellKeys
+
+        return CellKeys(self.lo, self.size, self.lo.size).unpack(self.keys)
+
+    def with_weight(self, weight: np.ndarray) -> "CellGrid":
+        return replace(self, weight=np.asarray(weight, dtype=float))
+
+    def coords(self, points: np.ndarray) -> np.ndarray:
+        """Integer cell coordinates (n, d) of points (dense: clipped into the grid)."""
+        p = np.asarray(points, dtype=float)
+        if self.sparse:
+            from reftri.core.neighbours import CellKeys
+
+            return CellKeys(self.lo, self.size, p.shape[1]).coords(p)
+        shape = np.asarray(self.shape)
+        with np.errstate(over="ignore", invalid="ignore"):
+            k = np.floor((p - self.lo) / self.size)
+        return np.clip(np.nan_to_num(k), 0, shape - 1).astype(np.int64)
 
     def index(self, points: np.ndarray) -> np.ndarray:
-        """Cell number of each point (points outside the box go to the nearest cell)."""
+        """Cell number of each point (dense: points outside the box go to the nearest cell; sparse: points
+        outside the listed cells go to the last cell, of weight 0)."""
         p = np.asarray(points, dtype=float)
         if p.shape[0] == 0:
             return np.empty(0, dtype=np.int64)
-        shape = np.asarray(self.shape)
-        k = np.clip(np.floor((p - self.lo) / self.span * shape).astype(np.int64), 0, shape - 1)
-        return np.ravel_multi_index(tuple(k.T), self.shape)
+        if self.sparse:
+            from reftri.core.neighbours import CellKeys
+
+            key = CellKeys(self.lo, self.size, p.shape[1]).keys_of(p)
+            pos = np.searchsorted(self.keys, key)
+            hit = pos < self.keys.size
+            hit[hit] = self.keys[pos[hit]] == key[hit]
+            return np.where(hit, pos, self.keys.size).astype(np.int64)
+        return np.ravel_multi_index(tuple(self.coords(p).T), self.shape)
 
 
 def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np.ndarray] = None, *,

@@ -3,15 +3,35 @@
 A boundary estimate such as D22 = -2 v_bc / H is an average over the specimen's area, voids included, so the
 post-stratified means (`stats.area_summary`) weigh each cell by its area of material.
 
+- `MaterialCells` (the Tracker's): the area (volume) of material in each cell, from a fine grid (side at most
+  the largest radius) marking the cells that hold a centre, morphologically closed over gaps of about two
+  largest radii (the Delaunay tiling below keeps edges up to two largest diameters) and counted per cell.
+  Voids between particles are material; space farther than that from every centre, outside the specimen or
+  in a large hole, is not. Cost: a few passes over a grid of a few cells per particle (1e6 particles in 3D:
+  about 0.1 s, compiled), against a Delaunay tiling of all centres that took 4.6 s for 10^5 points in 3D on
+  the machine this was written on (1.3 s in 2D), beyond any per-step budget at 10^6. Weights are
+  recomputed every `every` steps (the Tracker's `tiling_every`), at once when the particles change.
+  Against the Delaunay tiling on the shipped LIGGGHTS biaxial dumps, a disk and a cylinder (tests/
+  test_tiling.py): the material ends about half a fine cell beyond the outermost centres where the tiling
+  ends at them, so cells on the specimen's edge weigh 2-4 % more; interior cells weigh their full area
+  (the tiling's assign whole triangles by centroid, +-3 %).
 - `material_tiling`: the Delaunay simplices of the centres whose edges are all shorter than two largest
   diameters, with their centroids and signed areas (volumes): exact, and what `analysis.volumetric` uses.
 """
 from __future__ import annotations
 
-from typing import Optional
+import math
+from dataclasses import dataclass
+from typing import Dict, List, Optional
 
 import numpy as np
 from scipy.spatial import Delaunay, QhullError
+
+from reftri.core.neighbours import numba_kernels
+from reftri.core.stats import CellGrid
+
+#: the closing bridges gaps up to this many largest radii on each side of a fine cell
+MATERIAL_REACH = 2.0
 
 
 def material_tiling_simplices(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarray] = None):
@@ -69,3 +89,189 @@ def material_tiling(x: np.ndarray, radii: np.ndarray, inside: Optional[np.ndarra
     if s is None:
         return None
     return tiling_measure(x, s)
+
+
+# ------------------------------------------------------------------------------------------- material cells
+def _dilate_numpy(g: np.ndarray, axis: int, radius: int, outside: bool) -> np.ndarray:
+    """OR of g over +-radius cells along `axis`; cells beyond the grid count as `outside`."""
+    out = g.copy()
+    n = g.shape[axis]
+    for k in range(1, radius + 1):
+        a = [slice(None)] * g.ndim
+        b = list(a)
+        if k < n:
+            a[axis], b[axis] = slice(k, None), slice(None, -k)
+            out[tuple(a)] |= g[tuple(b)]
+            out[tuple(b)] |= g[tuple(a)]
+        if outside:
+            e = [slice(None)] * g.ndim
+            e[axis] = slice(max(n - k, 0), None)
+            out[tuple(e)] = True
+            e[axis] = slice(0, min(k, n))
+            out[tuple(e)] = True
+    return out
+
+
+@dataclass
+class _Box:
+    """A block of grid cells whose material is computed on one fine grid."""
+
+    c0: np.ndarray  #: first cell (coordinates) of the block
+    n: np.ndarray  #: cells per axis
+
+
+def _boxes(coords: np.ndarray) -> List[_Box]:
+    """Blocks covering the listed cells of a sparse grid: split at gaps of more than two empty cells while a
+    block is mostly empty (a stray particle far from the rest gets a block of its own)."""
+    out: List[_Box] = []
+    stack = [coords]
+    while stack:
+        c = stack.pop()
+        lo, hi = c.min(axis=0), c.max(axis=0)
+        n = hi - lo + 1
+        if float(np.prod(n.astype(float))) <= 8.0 * c.shape[0] + 64:
+            out.append(_Box(lo, n))
+            continue
+        best = None
+        for a in range(c.shape[1]):
+            u = np.unique(c[:, a])
+            if u.size > 1:
+                gaps = np.diff(u)
+                j = int(np.argmax(gaps))
+                if gaps[j] > 2 and (best is None or gaps[j] > best[0]):
+                    best = (gaps[j], a, u[j])
+        if best is None:  # mostly empty yet without a gap: one block all the same
+            out.append(_Box(lo, n))
+            continue
+        _, a, cut = best
+        left = c[:, a] <= cut
+        stack += [c[left], c[~left]]
+    return out
+
+
+def material_volumes(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fine_cells: Optional[int] = None,
+                     use_numba: Optional[bool] = None) -> np.ndarray:
+    """Area (volume) of material in each cell of `grid` (aligned with `grid.weight`; see the module docstring).
+
+    A fine grid of sides cell/m <= rmax over each block of cells (the whole grid, unless sparse), with a margin;
+    occupied where it holds one of `points`; dilated by R = round(MATERIAL_REACH rmax / side) cells along each
+    axis, then the complement dilated by R too (a closing with a box of half-side R): what is left is the
+    material. A fine grid larger than `max_fine_cells` (default 16 per point, at least 2^20) is coarsened.
+    """
+    p = np.ascontiguousarray(points, dtype=float)
+    d = p.shape[1]
+    out = np.zeros(grid.n_cells)
+    if p.shape[0] == 0 or not rmax > 0:
+        return out
+    cap = max(16 * p.shape[0], 1 << 20) if max_fine_cells is None else int(max_fine_cells)
+    kern = numba_kernels() if use_numba is not False else None
+    if use_numba and kern is None:
+        raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
+    if grid.sparse:
+        listed = grid.coords_of_keys()
+        boxes = _boxes(listed)
+        coords = grid.coords(p)
+    else:
+        listed = None
+        boxes = [_Box(np.zeros(d, dtype=np.int64), np.asarray(grid.shape, dtype=np.int64))]
+        coords = None
+    size = np.asarray(grid.size, dtype=float)
+    flat_axis = ~(size > 1e-300)
+    for box in boxes:
+        f = float(rmax)
+        while True:
+            m = np.where(flat_axis, 1, np.maximum(1, np.ceil(size / f))).astype(np.int64)
+            fs = size / m
+            R = np.where(flat_axis, 0, np.maximum(1, np.round(MATERIAL_REACH * rmax / np.where(flat_axis, 1, fs))))
+            R = R.astype(np.int64)
+            M = R + np.where(flat_axis, 0, 1)
+            F = box.n * m + 2 * M
+            if float(np.prod(F.astype(float))) <= cap or np.all(m == 1):
+                break
+            f *= 1.5
+        origin = grid.lo + box.c0 * size - M * fs
+        if coords is None:
+            q = p
+        else:
+            g = np.ceil(M / m).astype(np.int64)
+            sel = np.all((coords >= box.c0 - g) & (coords <= box.c0 + box.n - 1 + g), axis=1)
+            q = p[sel]
+        fine_vol = float(np.prod(np.where(flat_axis, 1.0, fs)))
+        counts = _closed_counts(q, origin, fs, F, R, M, m, box.n, kern)
+        if listed is None:
+            out[:] = counts.ravel() * fine_vol
+        else:
+            inside = np.all((listed >= box.c0) & (listed < box.c0 + box.n), axis=1)
+            rel = listed[inside] - box.c0
+            out[np.flatnonzero(inside)] = counts[tuple(rel.T)] * fine_vol
+    return out
+
+
+def _closed_counts(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.ndarray:
+    """Closed fine cells per coarse cell (array of shape `cells`) of the fine grid F around points q.
+
+    Occupancy compiled where numba is (one pass over the points); the dilations are numpy's OR of shifted
+    bool arrays (3x faster here than a compiled running-window pass); the count subtracts the cells left
+    out (few: space outside the specimen) from full cells.
+    """
+    d = q.shape[1]
+    with np.errstate(divide="ignore"):
+        inv = np.where(fs > 1e-300, 1.0 / np.where(fs > 1e-300, fs, 1.0), 0.0)
+    F = np.asarray(F, dtype=np.int64)
+    if kern is not None:
+        dims = np.ones(3, dtype=np.int64)
+        dims[:d] = F
+        o3, i3 = np.zeros(3), np.zeros(3)
+        o3[:d], i3[:d] = origin, inv
+        flat = np.zeros(int(np.prod(dims)), dtype=np.uint8)
+        kern.occupancy(q, o3, i3, np.zeros(3, np.int64), dims, flat)
+        occ = flat.view(bool).reshape(tuple(F))
+    else:
+        k = np.floor((q - origin) * inv).astype(np.int64)
+        k = k[np.all((k >= 0) & (k < F), axis=1)]
+        occ = np.zeros(tuple(F), dtype=bool)
+        occ[tuple(k.T)] = True
+    D = occ
+    for a in range(d):
+        if R[a] > 0:
+            D = _dilate_numpy(D, a, int(R[a]), False)
+    Z = ~D
+    del D
+    for a in range(d):
+        if R[a] > 0:
+            Z = _dilate_numpy(Z, a, int(R[a]), True)
+    out = Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
+    idx = np.nonzero(out)
+    per = [idx[a] // m[a] for a in range(d)]
+    n_out = np.bincount(np.ravel_multi_index(per, tuple(cells)), minlength=int(np.prod(cells)))
+    return (int(np.prod(m)) - n_out).reshape(tuple(cells))
+
+
+class MaterialCells:
+    """The Tracker's cell weights for the area means, per region, recomputed every `every` steps.
+
+    `grid(name, points, cell, rmax, ids, step)`: the `CellGrid` over `points` (a region's particle centres) with
+    each cell's area (volume) of material (`material_volumes`). In between recomputations the cells keep
+    their share of material (as fractions of the current cell size: the grid follows the particles' bounding
+    box); the weights are computed anew when the particles (`ids`) or the grid's shape change.
+    """
+
+    def __init__(self, every: int = 10):
+        if int(every) < 1:
+            raise ValueError(f"every must be >= 1, got {every}")
+        self.every = int(every)
+        self._cache: Dict[str, tuple] = {}
+        self.computed: Dict[str, int] = {}  #: region -> step at which its weights were last computed
+
+    def grid(self, name: str, points: np.ndarray, cell: float, rmax: float, *, ids: Optional[np.ndarray] = None,
+             step: int = 0) -> CellGrid:
+        g = CellGrid.geometry(points, cell)
+        c = self._cache.get(name)
+        if (c is not None and step - c[0] < self.every and c[1] == g.shape and not g.sparse
+                and (ids is None) == (c[2] is None) and (ids is None or np.array_equal(ids, c[2]))):
+            fraction = c[3]
+        else:
+            fraction = material_volumes(g, points, rmax) / g.cell_volume
+            self._cache[name] = (step, g.shape, None if ids is None else np.array(ids, copy=True), fraction)
+            self.computed[name] = step
+        return g.with_weight(fraction * g.cell_volume)

@@ -36,7 +36,9 @@ from reftri.core.persistent import PersistentSimplices
 from reftri.core.quantities import QUANTITIES, quantity
 from reftri.core.region_stats import MIN_SIMPLICES_FOR_CI, RegionStatistics, region_statistics
 from reftri.core.regions import resolve_region
-from reftri.core.sampling import material_tiling_simplices, rattler_mask, sample_simplices, tiling_measure
+from reftri.core.sampling import rattler_mask, sample_simplices
+from reftri.core.stats import CellGrid
+from reftri.core.tiling import MaterialCells
 
 log = logging.getLogger("reftri")
 
@@ -122,7 +124,7 @@ class Tracker:
         self.simplices = PersistentSimplices()
         self.aligner = BoundaryAligner(increment=config.rate == "increment")
         self.n_steps = 0
-        self._tiling = None  # (particle ids, tiling simplices, step computed) of the area means
+        self._tiling: Optional[MaterialCells] = None  # the area means' cell weights
         self.last: Optional[StepResult] = None
         self.assumptions: Dict[str, str] = {}  #: what the run assumed (key -> message), in summary.json
         self.closed = False
@@ -284,7 +286,7 @@ class Tracker:
         stats = region_statistics(
             values, centroids, fields, regions, ci=c.ci, ci_method=c.ci_method,
             cell_size=c.area_cell * self.edge_length if c.area_cell > 0 else None, points=points,
-            tiling=lambda: self._material_tiling(points, ref),
+            cell_grid=lambda name, region_points: self._material_cells(name, region_points, ref),
         )
         for rname, s in stats.items():
             if s.n_valid < MIN_SIMPLICES_FOR_CI:
@@ -294,28 +296,13 @@ class Tracker:
                             "(NaN below 2)")
         return stats
 
-    def _material_tiling(self, points: np.ndarray, ref: Frame):
-        """(centroids, areas) of the tiling of all centres that weighs the area means' cells, or (None, None).
-
-        Delaunay (`sampling.material_tiling_simplices`) every `tiling_every` steps; in between, the same
-        triangles at the current positions: in a granular flow they stay a tiling of the same material
-        (signed areas: the sum is the area of the moved outline) until they fold, and re-triangulating
-        costs more than the rest of the statistics.
-        """
-        cached = self._tiling
-        if (cached is not None and self.n_steps - cached[2] < self.config.tiling_every
-                and cached[0].shape == ref.ids.shape and np.array_equal(cached[0], ref.ids)):
-            centroids, size = tiling_measure(points, cached[1])
-            # slivers at the edges invert within a step or two; their signed areas keep the sum exact
-            # (the moved outline's area), so only a fold of more than 0.1 % of the area re-triangulates
-            if -size[size < 0].sum() <= 1e-3 * size[size > 0].sum():
-                return centroids, size
-        s = material_tiling_simplices(points, ref.radii)
-        if s is None:
-            self._tiling = None
-            return None, None
-        self._tiling = (ref.ids.copy(), s, self.n_steps)
-        return tiling_measure(points, s)
+    def _material_cells(self, region: str, region_points: np.ndarray, ref: Frame) -> CellGrid:
+        """The cells of a region's area means with their area (volume) of material (`tiling.MaterialCells`:
+        recomputed every `tiling_every` steps, and at once when the particles change)."""
+        if self._tiling is None:
+            self._tiling = MaterialCells(self.config.tiling_every)
+        return self._tiling.grid(region, region_points, self.config.area_cell * self.edge_length,
+                                 float(ref.radii.max()), ids=ref.ids, step=self.n_steps)
 
     # ------------------------------------------------------------------ a whole run
     def run(self, frames: Iterable[FrameItem], *, close: bool = True,

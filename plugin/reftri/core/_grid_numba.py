@@ -1,10 +1,11 @@
-"""Compiled kernels of `reftri.core.neighbours` (numba; imported only when first needed).
+"""Compiled grid kernels (numba; imported only when first needed, through `neighbours.numba_kernels`).
 
-A cell list: the candidate particles sorted by cell with a counting sort (one pass to count, one to place),
+For `reftri.core.neighbours` and the sampler, a cell list: the candidate particles sorted by cell with a counting sort (one pass to count, one to place),
 on a dense grid over their bounding box, or on a hashed one when that grid would be too large (particles
 spread far apart); and a nearest-particle query that scans the 3^d cells around each query point. Cells have
-the side of the search radius, so the 3^d block holds every particle within it. Single-threaded on purpose:
-the worker shares the machine with the simulation.
+the side of the search radius, so the 3^d block holds every particle within it. For `reftri.core.tiling`,
+the occupancy of a fine grid by the particle centres.
+Single-threaded on purpose: the worker shares the machine with the simulation.
 """
 from __future__ import annotations
 
@@ -198,3 +199,15 @@ def mark_cells(x, cand, lo, inv_c, dims, occ):
         j = min(max(_coord(x[q, 1], lo[1], inv_c), 0), dims[1] - 1)
         k = min(max(_coord(x[q, 2], lo[2], inv_c), 0), dims[2] - 1) if d == 3 else np.int64(0)
         occ[(i * dims[1] + j) * dims[2] + k] = True
+
+
+@njit(cache=True)
+def occupancy(x, lo, inv_f, offset, dims, grid):
+    """grid[cell] = 1 for the fine cell (sides 1/inv_f, shifted by `offset` cells, dense `dims`) of every x."""
+    n, d = x.shape
+    for p in range(n):
+        i = np.int64(np.floor((x[p, 0] - lo[0]) * inv_f[0])) + offset[0]
+        j = np.int64(np.floor((x[p, 1] - lo[1]) * inv_f[1])) + offset[1]
+        k = (np.int64(np.floor((x[p, 2] - lo[2]) * inv_f[2])) + offset[2]) if d == 3 else np.int64(0)
+        if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= k < dims[2]:
+            grid[(i * dims[1] + j) * dims[2] + k] = 1
