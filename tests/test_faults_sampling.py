@@ -66,8 +66,10 @@ def test_tracker_statistics_with_a_stray_particle():
     L = np.array([[0.0, 0.02], [0.0, -0.01]])
     v = x @ L.T
     x[17] = [1e9, 3e8]  # YADE: 1e4 m away in a scene of 1 mm grains
+    from reftri.io.schema import stats_row
+
     tr = reftri.Tracker(edge_length=4.0, count=800, seed=1)
-    row = tr.step(reftri.Frame(np.arange(len(x)), x, v, r)).row
+    row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r)))
     assert row["n_simplices"] == 800
     assert row["all_D12_mean"] == pytest.approx(0.01, abs=1e-12)  # (L + L^T)/2 of a linear field, exactly
     assert row["all_D22_area_mean"] == pytest.approx(-0.01, abs=1e-12)

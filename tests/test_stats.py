@@ -160,3 +160,26 @@ def test_summarize_columns_equals_the_one_column_functions(case):
                                    rtol=1e-12)
     plain_only, none = summarize_columns(V[:, :2])
     assert none is None and plain_only[1].mean == summarize(V[:, 1]).mean
+
+
+def test_cell_grid_with_a_stray_particle_is_sparse():
+    """One particle at 1e12 would make the dense grid 10^22 cells (MemoryError in the Tracker's area means): the
+    grid lists the cells that hold particles, and any other point goes to one extra cell of weight 0."""
+    from reftri.core.stats import CellGrid, area_summary
+
+    rng = np.random.default_rng(8)
+    p = rng.uniform(0, 10, (5000, 2))
+    dense = CellGrid.over(p, 1.0)
+    assert not dense.sparse and dense.shape == (10, 10) and dense.weight.sum() == 5000
+    far = np.vstack([p, [[1e12, 5.0]]])
+    g = CellGrid.over(far, 1.0)
+    assert g.sparse and g.n_cells == g.keys.size + 1 <= 11 * 11 + 2  # cells counted from a typical particle
+    assert g.weight.sum() == 5001 and g.weight[-1] == 0
+    assert g.index(np.array([[-50.0, -50.0]]))[0] == g.n_cells - 1  # not a listed cell
+    assert g.index(np.array([[1e12, 5.0]]))[0] < g.n_cells - 1
+    vals = p[:, 0] + rng.normal(0, 0.1, len(p))
+    a = area_summary(vals, g.index(p), g.weight)
+    b = area_summary(vals, dense.index(p), dense.weight)
+    assert abs(a.mean - b.mean) < 0.05 and np.isfinite(a.sem)
+    with np.errstate(all="raise"):
+        CellGrid.over(np.vstack([p, [[1e300, -1e300]]]), 1.0)  # no overflow on any coordinate

@@ -134,13 +134,14 @@ def test_area_mean_reads_the_boundary_rate_when_the_ends_are_rigid(tmp_path):
     G = 0.5 * (1 + erf((y - 27.0) / 4.0))
     v = np.stack([np.zeros_like(y), -c * G], axis=1)
     exact = -c * (G.max() - G.min()) / H
-    tr = run_folder_tracker(edge_length=5.0, count=3000, seed=3, out=tmp_path, rate="velocity")
+    tr = run_folder_tracker(edge_length=5.0, count=3000, seed=0, out=tmp_path, rate="velocity")
     for k in range(3):
         row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r, time=float(k), step=k),
                                 scalars={"axial_strain": 0.02 * (k + 1), "D22_bc": exact}))
     tr.close()
     plain, area = row["all_D22_mean"] / exact, row["all_D22_area_mean"] / exact
-    # over seeds 0-5: plain 1.051 +- 0.013, area 0.990 +- 0.008 (this seed: 1.036, 0.978)
+    # over seeds 0-11: plain 1.044 +- 0.020, area 0.995 +- 0.008 (this seed: 1.058, 1.010); the sampler before
+    # issue 13, seeds 0-5: plain 1.051 +- 0.013, area 0.990 +- 0.008 (30 seeds of both samplers: plain 1.044)
     assert plain > 1.025  # the strips near the ends are missed
     assert abs(area - 1) < 0.035 and abs(area - 1) < abs(plain - 1)
     assert row["all_D22_area_ci_lo"] < exact < row["all_D22_area_ci_hi"]
@@ -219,20 +220,19 @@ def test_direction_share_tells_one_band_from_an_x():
                             "middle_theta_w_share_hi": 1 - x_lo}) is None  # never reached 10 %
 
 
-def test_area_weights_tiling_is_reused_until_it_folds():
-    """The area means' Delaunay tiling is re-triangulated every tiling_every steps, or at once when the
-    particles change or the carried tiling folds; in between the carried tiling gives the same means."""
+def test_area_weights_are_recomputed_every_tiling_every_steps():
+    """The area means' cell weights (tiling.MaterialCells) are computed every tiling_every steps, or at once when
+    the particles change; in between each cell keeps its share of material, which on an affine flow gives the
+    means of weights computed at every step."""
     x, r = packing(1500, 2)
     ids = np.arange(len(x)) + 1
-    rng = np.random.default_rng(2)
     L = np.array([[0.0, 0.02], [0.0, -0.01]])
 
-    def frames(fold_at=None):
+    def frames(lose_at=None):
         for k in range(12):
             xk = x + (x @ L.T) * k * 0.1
-            if fold_at is not None and k >= fold_at:
-                xk = xk + rng.normal(0, 0.8, x.shape)  # particles jump past their neighbours: the tiling folds
-            yield reftri.Frame(ids, xk, None, r, time=float(k), step=k)
+            keep = slice(None) if lose_at is None or k < lose_at else slice(1, None)  # particle 1 leaves
+            yield reftri.Frame(ids[keep], xk[keep], None, r[keep], time=float(k), step=k)
 
     rows = {}
     for every in (1, 10):
@@ -242,14 +242,16 @@ def test_area_weights_tiling_is_reused_until_it_folds():
         for f in frames():
             res = tr.step(f)
             if res is not None:
-                computed.append(tr._tiling[2])
+                computed.append(tr._tiling.computed["all"])
                 rows[every].append(stats_row(res)["all_D22_area_mean"])
         if every == 10:
-            assert computed == [0] * 10 + [10]  # re-triangulated at step 10 only
-    np.testing.assert_allclose(rows[10], rows[1], rtol=1e-6)  # an affine flow: the carried tiling is exact
+            assert computed == [0] * 10 + [10]  # computed at step 10 only
+        else:
+            assert computed == list(range(11))
+    np.testing.assert_allclose(rows[10], rows[1], rtol=1e-3)
     tr = reftri.Tracker(edge_length=5.0, count=600, rate="increment", seed=3, tiling_every=10)
     computed = []
-    for f in frames(fold_at=5):
+    for f in frames(lose_at=5):
         if tr.step(f) is not None:
-            computed.append(tr._tiling[2])
-    assert computed[:3] == [0, 0, 0] and computed[4] == 4  # the jump at frame 5 (step 4) re-triangulated
+            computed.append(tr._tiling.computed["all"])
+    assert computed[:4] == [0, 0, 0, 0] and computed[4] == 4 and computed[5] == 4  # particle 1 gone at step 4

@@ -88,105 +88,217 @@ def build(x, cand, lo, inv_g, dims, bits):
 
 
 @njit(cache=True)
-def _scan(v, q, c, starts, order, xs, bits, r2, kb, bd, bi, nb):
-    """Offer the particles of cell c to the sorted list (bd, bi) of the kb nearest within sqrt(r2)."""
-    d = q.shape[1]
-    for s in range(starts[c], starts[c + 1]):
-        dd = 0.0
-        for a in range(d):
-            t = xs[s, a] - q[v, a]
-            dd += t * t
-        if dd > r2:
-            continue
-        idx = order[s]
-        if nb == kb and (dd > bd[nb - 1] or (dd == bd[nb - 1] and idx > bi[nb - 1])):
-            continue
-        if bits > 0:  # a bucket seen twice (two cells of the stencil hashed alike)
-            seen = False
-            for u in range(nb):
-                if bi[u] == idx:
-                    seen = True
-            if seen:
+def _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer, bd, bi, gap):
+    """Index (into the candidates) of the particle point p snaps to, or -1; its squared distance in bd[0].
+
+    k_near = 1: the nearest within sqrt(r2) (ties: the lowest index); k_near > 1: of the k_near nearest
+    within it, the one minimizing distance/edge - prefer * score_radius. The point's own cell is scanned
+    first; a neighbouring cell is skipped when its nearest point is farther than the k-th best so far.
+    (One function, nothing called per cell: numba passes arrays to a call with reference counting.)
+    """
+    d = xs.shape[1]
+    kb = max(k_near, 1)
+    g = 1.0 / inv_g
+    t0 = (p[0] - lo[0]) * inv_g
+    t1 = (p[1] - lo[1]) * inv_g
+    t2 = (p[2] - lo[2]) * inv_g if d == 3 else 0.5
+    lim = _COORD_LIMIT
+    t0 = min(max(t0, -lim), lim)
+    t1 = min(max(t1, -lim), lim)
+    t2 = min(max(t2, -lim), lim)
+    ci = np.int64(np.floor(t0))
+    cj = np.int64(np.floor(t1))
+    ck = np.int64(np.floor(t2))
+    gap[0] = (t0 - ci) * g
+    gap[1] = (ci + 1 - t0) * g
+    gap[2] = (t1 - cj) * g
+    gap[3] = (cj + 1 - t1) * g
+    gap[4] = (t2 - ck) * g
+    gap[5] = (ck + 1 - t2) * g
+    kr = 1 if d == 3 else 0
+    nb = 0
+    for o in range(27 if d == 3 else 9):
+        # the stencil, own cell first: o = 0 -> (0, 0, 0), then the others in order
+        oo = o - 1 if o > 0 else (13 if d == 3 else 4)
+        if o > 0 and oo >= (13 if d == 3 else 4):
+            oo += 1
+        if d == 3:
+            di = oo // 9 - 1
+            dj = (oo // 3) % 3 - 1
+            dk = oo % 3 - 1
+        else:
+            di = oo // 3 - 1
+            dj = oo % 3 - 1
+            dk = 0
+        if o > 0:
+            gi = 0.0 if di == 0 else (gap[0] if di < 0 else gap[1])
+            gj = 0.0 if dj == 0 else (gap[2] if dj < 0 else gap[3])
+            gk = 0.0 if dk == 0 else (gap[4] if dk < 0 else gap[5])
+            limit = bd[kb - 1] if nb == kb else r2
+            if gi * gi + gj * gj + gk * gk > limit:
                 continue
-        u = nb if nb < kb else kb - 1
-        while u > 0 and (bd[u - 1] > dd or (bd[u - 1] == dd and bi[u - 1] > idx)):
-            bd[u] = bd[u - 1]
-            bi[u] = bi[u - 1]
-            u -= 1
-        bd[u] = dd
-        bi[u] = idx
-        if nb < kb:
-            nb += 1
-    return nb
+        i = ci + di
+        j = cj + dj
+        k = ck + dk
+        if bits > 0:
+            h = np.uint64(i) * _M1 + np.uint64(j) * _M2 + np.uint64(k) * _M3
+            h ^= h >> np.uint64(29)
+            h *= _MIX
+            c = np.int64(h >> np.uint64(64 - bits))
+        else:
+            if i < 0 or j < 0 or k < 0 or i >= dims[0] or j >= dims[1] or k >= dims[2]:
+                continue
+            c = (i * dims[1] + j) * dims[2] + k
+        for s in range(starts[c], starts[c + 1]):
+            dd = 0.0
+            for a in range(d):
+                t = xs[s, a] - p[a]
+                dd += t * t
+            if dd > r2:
+                continue
+            idx = order[s]
+            if nb == kb and (dd > bd[nb - 1] or (dd == bd[nb - 1] and idx > bi[nb - 1])):
+                continue
+            if bits > 0:  # a bucket seen twice (two cells of the stencil hashed alike)
+                seen = False
+                for u in range(nb):
+                    if bi[u] == idx:
+                        seen = True
+                if seen:
+                    continue
+            u = nb if nb < kb else kb - 1
+            while u > 0 and (bd[u - 1] > dd or (bd[u - 1] == dd and bi[u - 1] > idx)):
+                bd[u] = bd[u - 1]
+                bi[u] = bi[u - 1]
+                u -= 1
+            bd[u] = dd
+            bi[u] = idx
+            if nb < kb:
+                nb += 1
+    if nb == 0:
+        return -1
+    pick = 0
+    if k_near > 1:
+        best = np.inf
+        for u in range(nb):
+            sc = np.sqrt(bd[u]) * inv_edge - prefer * score_radius[bi[u]]
+            if sc < best:
+                best = sc
+                pick = u
+    if pick > 0:
+        bd[0] = bd[pick]
+    return bi[pick]
 
 
 @njit(cache=True)
 def nearest(q, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer):
-    """For each query point, the candidate within sqrt(r2) chosen as `sample_simplices` snaps a vertex.
-
-    k_near = 1: the nearest (ties: the lowest index). k_near > 1: among the k_near nearest within the radius,
-    the one minimizing distance/edge - prefer * score_radius[i] (prefer_large). Returns (index into the
-    candidates or -1, distance or inf). The query's own cell is scanned first; a neighbouring cell is skipped
-    when its nearest point is farther than the k-th best found so far.
-    """
-    m, d = q.shape
+    """For each query point, the candidate it snaps to (`_snap`): (index into the candidates or -1, distance)."""
+    m = q.shape[0]
     res = np.full(m, -1, np.int64)
     dist = np.full(m, np.inf)
     kb = max(k_near, 1)
     bd = np.empty(kb)
     bi = np.empty(kb, np.int64)
-    kr = 1 if d == 3 else 0
-    g = 1.0 / inv_g
-    gap_lo = np.empty(3)
-    gap_hi = np.empty(3)
+    gap = np.zeros(6)
     for v in range(m):
-        t0 = (q[v, 0] - lo[0]) * inv_g
-        t1 = (q[v, 1] - lo[1]) * inv_g
-        t2 = (q[v, 2] - lo[2]) * inv_g if d == 3 else 0.0
-        ci = _coord(q[v, 0], lo[0], inv_g)
-        cj = _coord(q[v, 1], lo[1], inv_g)
-        ck = _coord(q[v, 2], lo[2], inv_g) if d == 3 else np.int64(0)
-        # distance from the point to the lower and upper face of its cell, per axis
-        gap_lo[0] = (t0 - ci) * g
-        gap_hi[0] = (ci + 1 - t0) * g
-        gap_lo[1] = (t1 - cj) * g
-        gap_hi[1] = (cj + 1 - t1) * g
-        gap_lo[2] = (t2 - ck) * g
-        gap_hi[2] = (ck + 1 - t2) * g
-        nb = 0
-        c = _cell_id(ci, cj, ck, dims, bits)
-        if c >= 0:
-            nb = _scan(v, q, c, starts, order, xs, bits, r2, kb, bd, bi, nb)
-        for di in range(-1, 2):
-            gi = 0.0 if di == 0 else (gap_lo[0] if di < 0 else gap_hi[0])
-            gi *= gi
-            for dj in range(-1, 2):
-                gj = 0.0 if dj == 0 else (gap_lo[1] if dj < 0 else gap_hi[1])
-                gij = gi + gj * gj
-                for dk in range(-kr, kr + 1):
-                    if di == 0 and dj == 0 and dk == 0:
-                        continue
-                    gk = 0.0 if dk == 0 else (gap_lo[2] if dk < 0 else gap_hi[2])
-                    g2 = gij + gk * gk
-                    limit = bd[kb - 1] if nb == kb else r2
-                    if g2 > limit:
-                        continue
-                    c = _cell_id(ci + di, cj + dj, ck + dk, dims, bits)
-                    if c >= 0:
-                        nb = _scan(v, q, c, starts, order, xs, bits, r2, kb, bd, bi, nb)
-        if nb == 0:
-            continue
-        pick = 0
-        if k_near > 1:
-            best = np.inf
-            for u in range(nb):
-                sc = np.sqrt(bd[u]) * inv_edge - prefer * score_radius[bi[u]]
-                if sc < best:
-                    best = sc
-                    pick = u
-        res[v] = bi[pick]
-        dist[v] = np.sqrt(bd[pick])
+        i = _snap(q[v], starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+                  bd, bi, gap)
+        if i >= 0:
+            res[v] = i
+            dist[v] = np.sqrt(bd[0])
     return res, dist
+
+
+@njit(cache=True)
+def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius,
+            inv_edge, prefer, x, cand, min_quality):
+    """The whole proposal of `sample_simplices` for each centre, compiled: rotate the regular simplex
+    (2D: turns = angles; 3D: unit quaternions (w, x, y, z)), snap each vertex, and keep the simplex if its
+    vertices are distinct particles and |quality| >= min_quality (`kinematics.simplex_quality`), reoriented
+    positively (vertices 1 and 2 swapped). Returns (B, d+1) particle indices, rows of -1 where rejected.
+    """
+    B, d = centres.shape
+    n_v = d + 1
+    out = np.full((B, n_v), -1, np.int64)
+    kb = max(k_near, 1)
+    bd = np.empty(kb)
+    bi = np.empty(kb, np.int64)
+    gap = np.zeros(6)
+    R = np.zeros((3, 3))
+    p = np.zeros(3)
+    vid = np.empty(n_v, np.int64)
+    e = np.zeros((3, 3))
+    for b in range(B):
+        if d == 2:
+            c = np.cos(turns[b, 0])
+            s = np.sin(turns[b, 0])
+            R[0, 0] = c
+            R[0, 1] = -s
+            R[1, 0] = s
+            R[1, 1] = c
+        else:
+            w = turns[b, 0]
+            qx = turns[b, 1]
+            qy = turns[b, 2]
+            qz = turns[b, 3]
+            R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+            R[0, 1] = 2 * (qx * qy - qz * w)
+            R[0, 2] = 2 * (qx * qz + qy * w)
+            R[1, 0] = 2 * (qx * qy + qz * w)
+            R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+            R[1, 2] = 2 * (qy * qz - qx * w)
+            R[2, 0] = 2 * (qx * qz - qy * w)
+            R[2, 1] = 2 * (qy * qz + qx * w)
+            R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+        ok = True
+        for k in range(n_v):
+            for a in range(d):
+                t = centres[b, a]
+                for u in range(d):
+                    t += R[a, u] * template[k, u]
+                p[a] = t
+            i = _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+                      bd, bi, gap)
+            if i < 0:
+                ok = False
+                break
+            vid[k] = cand[i]
+            for u in range(k):
+                if vid[u] == vid[k]:
+                    ok = False
+            if not ok:
+                break
+        if not ok:
+            continue
+        for k in range(d):
+            for a in range(d):
+                e[k, a] = x[vid[k + 1], a] - x[vid[0], a]
+        sq = 0.0
+        for k in range(d):
+            for a in range(d):
+                sq += e[k, a] * e[k, a]
+        for k1 in range(d):
+            for k2 in range(k1 + 1, d):
+                for a in range(d):
+                    t = e[k2, a] - e[k1, a]
+                    sq += t * t
+        if d == 2:
+            det = e[0, 0] * e[1, 1] - e[1, 0] * e[0, 1]
+            q = 2.0 * np.sqrt(3.0) * det / sq
+        else:
+            det = (e[0, 0] * (e[1, 1] * e[2, 2] - e[1, 2] * e[2, 1])
+                   - e[0, 1] * (e[1, 0] * e[2, 2] - e[1, 2] * e[2, 0])
+                   + e[0, 2] * (e[1, 0] * e[2, 1] - e[1, 1] * e[2, 0]))
+            q = np.sqrt(2.0) * det / (sq / 6.0) ** 1.5
+        if not abs(q) >= min_quality:
+            continue
+        if q < 0:
+            t = vid[1]
+            vid[1] = vid[2]
+            vid[2] = t
+        for k in range(n_v):
+            out[b, k] = vid[k]
+    return out
 
 
 @njit(cache=True)

@@ -95,6 +95,16 @@ class SnapIndex:
     def compiled(self) -> bool:
         return self._k is not None
 
+    def propose(self, centres: np.ndarray, turns: np.ndarray, template: np.ndarray, x: np.ndarray,
+                cand: np.ndarray, min_quality: float, *, k: int = 1, score_radius: Optional[np.ndarray] = None,
+                edge: float = 1.0, prefer: float = 0.0) -> np.ndarray:
+        """Compiled only: the simplices of `sample_simplices`'s proposals (see `_grid_numba.propose`)."""
+        sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
+        return self._k.propose(np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(turns, dtype=float),
+                               np.ascontiguousarray(template, dtype=float), self._starts, self._order, self._xs,
+                               self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
+                               1.0 / edge, float(prefer), self.x, self.cand, float(min_quality))
+
     def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
               prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
         """(index into `cand` or -1, distance or inf) of the particle each query point snaps to.

@@ -60,15 +60,21 @@ def _regular_simplex(d: int, edge: float) -> np.ndarray:
     return v
 
 
-def _random_rotations(rng: np.random.Generator, count: int, d: int) -> np.ndarray:
-    """Uniform random rotation matrices (count, d, d)."""
+def _random_turns(rng: np.random.Generator, count: int, d: int) -> np.ndarray:
+    """Parameters of uniform random rotations: 2D (count, 1) angles, 3D (count, 4) unit quaternions (w, x, y, z)."""
     if d == 2:
-        a = rng.uniform(0.0, 2.0 * np.pi, count)
-        c, s = np.cos(a), np.sin(a)
-        return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+        return rng.uniform(0.0, 2.0 * np.pi, count)[:, None]
     q = rng.normal(size=(count, 4))
     q /= np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
+    return q
+
+
+def _rotations(turns: np.ndarray, d: int) -> np.ndarray:
+    """Rotation matrices (count, d, d) of `_random_turns`."""
+    if d == 2:
+        c, s = np.cos(turns[:, 0]), np.sin(turns[:, 0])
+        return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    w, x, y, z = turns.T
     return np.stack(
         [
             np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
@@ -443,20 +449,25 @@ def sample_simplices(
             if dry >= 2:
                 break
             continue
-        R = _random_rotations(rng, B, d)
-        ideal = centres[:, None, :] + np.matmul(R, template.T).transpose(0, 2, 1)  # (B, d+1, d)
-        nbr, _ = index.query(ideal.reshape(-1, d), k=k_near, score_radius=score_radius, edge=edge_length,
-                             prefer=prefer_large)
-        nbr = nbr.reshape(B, d + 1)[rng.permutation(B)]  # queried in grid order, used in random order
-        nbr = nbr[np.all(nbr >= 0, axis=1)]
-        s = cand[nbr]
-        srt = np.sort(s, axis=1)
-        s = s[np.all(srt[:, 1:] != srt[:, :-1], axis=1)]
-        if s.shape[0]:
-            q = simplex_quality(x, s)
-            flip = q < 0
-            s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
-            s = s[np.abs(q) >= min_quality]
+        turns = _random_turns(rng, B, d)
+        order = rng.permutation(B)  # proposed in grid order (neighbours together), used in random order
+        if index.compiled:  # the whole proposal in one compiled pass
+            s = index.propose(centres, turns, template, x, cand, min_quality, k=k_near, score_radius=score_radius,
+                              edge=edge_length, prefer=prefer_large)[order]
+            s = s[s[:, 0] >= 0]
+        else:
+            ideal = centres[:, None, :] + np.matmul(_rotations(turns, d), template.T).transpose(0, 2, 1)
+            nbr, _ = index.query(ideal.reshape(-1, d), k=k_near, score_radius=score_radius, edge=edge_length,
+                                 prefer=prefer_large)
+            nbr = nbr.reshape(B, d + 1)[order]
+            s = cand[nbr[np.all(nbr >= 0, axis=1)]]
+            srt = np.sort(s, axis=1)
+            s = s[np.all(srt[:, 1:] != srt[:, :-1], axis=1)]
+            if s.shape[0]:
+                q = simplex_quality(x, s)
+                flip = q < 0
+                s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
+                s = s[np.abs(q) >= min_quality]
         accepted = s.shape[0]
         if accepted:
             # drop duplicates, within the batch and against what is taken (first occurrence wins)

@@ -1,0 +1,202 @@
+"""Per-step cost of the Tracker against the number of particles (a benchmark: it prints figures and draws them).
+
+Target (issue 12, item 3): at 10^6 particles and 12,000 simplices per step, at most 0.3 s per step in 3D and
+0.15 s in 2D, averaged over 12 steps (so that the work done every `tiling_every` steps is included), the
+first step at most 2 s, peak memory at most 2 GB for 10^6 in 3D.
+
+The scene is the issue's: a jittered lattice (spacing 1, radii 0.35-0.5) moving with a homogeneous velocity
+gradient plus noise; a Tracker with statistics only, no files (`Tracker(TrackerConfig(count=12000,
+out=None))`, rate 'velocity', the 'all' region, area means on). Each (N, d) runs in a fresh process: 1 + 12
+steps, timed one by one (wall and CPU), frames built beforehand. Beside them, in the same process:
+
+- gather: collecting the same particles' ids, positions, velocities and radii in another order (a fancy-index
+  copy by a random permutation, as gathering atoms by id from a simulator does): the cost of reading the
+  particles once;
+- frame: building the `reftri.Frame` from those arrays (its checks of every particle);
+- peak: the process's peak resident memory (ru_maxrss), and how much of it came after the frames were built.
+
+    python benchmarks/scale.py [--sizes 1e4 1e5 1e6] [--dims 2 3] [--count 12000] [--png scale.png]
+    python benchmarks/scale.py --code /path/to/other/plugin   # the same on another copy of reftri
+
+The first step includes what a fresh process pays once (numba's compiled kernels loaded from their cache;
+the first ever run compiles them, about 10 s, which scripts/setup.sh does at install time).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def child(n: int, d: int, count: int, steps: int, seed: int) -> dict:
+    """One configuration, in this process: returns the figures as a dict."""
+    import numpy as np
+
+    import reftri
+    from reftri.core.config import TrackerConfig
+    from reftri.core.tracker import Tracker
+
+    rng = np.random.default_rng(seed)
+    side = int(np.ceil(n ** (1.0 / d)))
+    axes = [np.arange(side, dtype=np.float64)] * d
+    x = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, d)[:n]
+    x += rng.uniform(-0.2, 0.2, x.shape)
+    radii = rng.uniform(0.35, 0.5, n)
+    ids = np.arange(n, dtype=np.int64)
+    L = np.zeros((d, d))
+    L[0, 1], L[1, 1], L[0, 0] = 0.02, -0.01, 0.005
+    frames = []
+    for k in range(steps):
+        v = x @ L.T + rng.normal(0.0, 1e-3, x.shape)
+        frames.append(reftri.Frame(ids, x, v, radii, time=float(k), step=k))
+        x = x + v
+    rss_frames = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    # the gather and the frame, twice each, the best
+    perm = rng.permutation(n)
+    f0 = frames[0]
+    gather, frame = [], []
+    for _ in range(3):
+        t = time.perf_counter()
+        g = (f0.ids[perm], f0.x[perm], f0.v[perm], f0.radii[perm])
+        gather.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        reftri.Frame(*g, time=0.0, step=0)
+        frame.append(time.perf_counter() - t)
+    del g
+    parts = _time_parts()
+    tracker = Tracker(TrackerConfig(count=count, out=None, seed=seed))
+    wall, cpu, simplices, split = [], [], [], []
+    for f in frames:
+        for k in parts:
+            parts[k] = 0.0
+        t, c = time.perf_counter(), time.process_time()
+        res = tracker.step(f)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+        split.append(dict(parts))
+        simplices.append(int(res.simplices.shape[0]))
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    return {"n": n, "d": d, "count": count, "wall": wall, "cpu": cpu, "split": split, "simplices": simplices,
+            "gather": min(gather), "frame": min(frame), "peak_mb": peak, "peak_after_frames_mb": peak - rss_frames,
+            "reftri": reftri.__file__}
+
+
+def _time_parts() -> dict:
+    """Wrap the Tracker's three stages to time them (CPU): sampling, kinematics (L, D, W, shear), statistics."""
+    from reftri.core import tracker as T
+
+    parts = {"sampling": 0.0, "kinematics": 0.0, "statistics": 0.0}
+    names = {"sampling": "sample_simplices", "kinematics": "simplex_fields", "statistics": "region_statistics"}
+    for part, name in names.items():
+        fn = getattr(T, name, None)
+        if fn is None:
+            continue
+
+        def timed(*a, _fn=fn, _part=part, **k):
+            c = time.process_time()
+            try:
+                return _fn(*a, **k)
+            finally:
+                parts[_part] += time.process_time() - c
+
+        setattr(T, name, timed)
+    return parts
+
+
+def run_config(n: int, d: int, args) -> dict:
+    env = dict(os.environ)
+    code = str(Path(args.code).resolve()) if args.code else str(ROOT / "plugin")
+    env["PYTHONPATH"] = code + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    cmd = [sys.executable, __file__, "--child", str(n), str(d), "--count", str(args.count), "--steps",
+           str(args.steps), "--seed", str(args.seed)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
+    if p.returncode != 0:
+        raise SystemExit(f"child {n} {d}D failed:\n{p.stderr[-3000:]}")
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def summary_line(r: dict) -> str:
+    later = r["wall"][1:]
+    later_cpu = r["cpu"][1:]
+    mean = sum(later) / len(later)
+    mean_cpu = sum(later_cpu) / len(later_cpu)
+    part = {k: sum(s[k] for s in r["split"][1:]) / len(later) for k in r["split"][0]}
+    parts = " ".join(f"{k} {v:.3f}" for k, v in part.items())
+    return (f"{r['d']}D {r['n']:>9,d}  first {r['wall'][0]:6.3f} s (CPU {r['cpu'][0]:6.3f})  later: mean {mean:6.3f} s "
+            f"(CPU {mean_cpu:6.3f}: {parts}), max {max(later):6.3f}  gather {r['gather']:6.3f} s  frame "
+            f"{r['frame']:6.3f} s  peak {r['peak_mb']:5.0f} MB (+{r['peak_after_frames_mb']:.0f} after the frames)"
+            f"  simplices {min(r['simplices'])}-{max(r['simplices'])}")
+
+
+def chart(results: list, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    for ax, d in zip(axes, (2, 3)):
+        rs = sorted([r for r in results if r["d"] == d], key=lambda r: r["n"])
+        if not rs:
+            ax.set_visible(False)
+            continue
+        n = [r["n"] for r in rs]
+        ax.loglog(n, [sum(r["wall"][1:]) / len(r["wall"][1:]) for r in rs], "o-", label="per step (mean of 12)")
+        ax.loglog(n, [r["wall"][0] for r in rs], "s--", label="first step")
+        ax.loglog(n, [r["gather"] for r in rs], "^:", label="gather of the particles")
+        ax.loglog(n, [r["frame"] for r in rs], "v:", label="Frame from them")
+        target = 0.15 if d == 2 else 0.3
+        ax.axhline(target, color="grey", lw=0.8)
+        ax.text(n[0], target * 1.08, f"target {target} s at 10^6", fontsize=8, color="grey")
+        ax.set_title(f"{d}D, {rs[0]['count']} simplices per step")
+        ax.set_xlabel("particles N")
+        ax.grid(True, which="both", alpha=0.3)
+    axes[0].set_ylabel("seconds")
+    axes[0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", type=float, nargs="+", default=[1e4, 3e4, 1e5, 3e5, 1e6])
+    ap.add_argument("--dims", type=int, nargs="+", default=[2, 3])
+    ap.add_argument("--count", type=int, default=12000)
+    ap.add_argument("--steps", type=int, default=13, help="steps per run: the first, then the ones averaged")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--png", default="scale.png", help="chart file ('' for none)")
+    ap.add_argument("--json", default="", help="also write the raw figures here")
+    ap.add_argument("--code", default="", help="the plugin folder of the reftri to measure (default: this one)")
+    ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        print(json.dumps(child(args.child[0], args.child[1], args.count, args.steps, args.seed)))
+        return 0
+    print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
+          f"load {os.getloadavg()[0]:.1f}; python {platform.python_version()}; code "
+          f"{args.code or ROOT / 'plugin'}")
+    results = []
+    for d in args.dims:
+        for n in args.sizes:
+            r = run_config(int(n), d, args)
+            results.append(r)
+            print(summary_line(r), flush=True)
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    if args.png:
+        chart(results, Path(args.png), f"reftri Tracker per step, {args.code or ROOT / 'plugin'}")
+        print(f"chart: {args.png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

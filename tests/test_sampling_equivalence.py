@@ -1,0 +1,209 @@
+"""The sampler of issue 13 draws from the same distribution as the one before it (method.md sec. 5).
+
+It proposes centres only near eligible particles and snaps through a compiled cell list; the accepted
+simplices must still be those of uniform centres over the sampling box, snapped to the nearest eligible
+particle. Checked three ways: against the algorithm before (written out below: a jittered grid over the
+whole bounding box, a cKDTree over all candidates), distribution by distribution; the compiled and the cKDTree
+paths of the new sampler give the same simplices; and on the shipped LIGGGHTS dumps (tests/data/biaxial_small)
+the statistics lie within the 95 % confidence intervals of the baselines the old code wrote.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+from scipy.spatial import cKDTree
+
+import reftri
+from reftri.core.sampling import _random_turns, _regular_simplex, _rotations
+from conftest import packing
+
+DATA = Path(__file__).parent / "data" / "biaxial_small"
+
+
+def sampler_before_issue_13(x, radii, edge, count, rng, min_quality=0.6, snap_tolerance=0.3, max_rounds=60):
+    """The algorithm before issue 13 (k = 1, no region): one uniform centre per cell of a grid of about
+    1.25 count + 32 cells over the candidates' bounding box, then uniform refills over the box; each vertex to
+    its nearest particle within snap_tolerance * edge (cKDTree); distinct vertices, quality, no duplicates."""
+    n, d = x.shape
+    tree = cKDTree(x)
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    template = _regular_simplex(d, edge)
+    r = snap_tolerance * edge
+    chosen, taken, have = [], set(), 0
+    for k in range(max_rounds):
+        need = count - have
+        if need <= 0:
+            break
+        batch = int(need * (2.0 if k else 1.25)) + 32
+        if k == 0:
+            span = hi - lo
+            shape = np.maximum(1, np.round(span / (np.prod(span) / batch) ** (1.0 / d))).astype(int)
+            idx = np.stack(np.meshgrid(*[np.arange(m) for m in shape], indexing="ij"), -1).reshape(-1, d)
+            centres = lo + (idx + rng.random(idx.shape)) * (span / shape)
+            centres = centres[rng.permutation(len(centres))]
+        else:
+            centres = rng.uniform(lo, hi, size=(batch, d))
+        ideal = centres[:, None, :] + np.matmul(_rotations(_random_turns(rng, len(centres), d), d), template.T
+                                                ).transpose(0, 2, 1)
+        dist, nbr = tree.query(ideal.reshape(-1, d), k=1, distance_upper_bound=r)
+        nbr = nbr.reshape(-1, d + 1)[np.all(dist.reshape(-1, d + 1) <= r, axis=1)]
+        nbr = nbr[np.all(np.diff(np.sort(nbr, axis=1), axis=1) > 0, axis=1)]
+        q = reftri.simplex_quality(x, nbr)
+        nbr = nbr[np.abs(q) >= min_quality]
+        for s in nbr:
+            key = tuple(sorted(s))
+            if key not in taken and have < count:
+                taken.add(key)
+                chosen.append(s)
+                have += 1
+    return np.array(chosen)
+
+
+def holey_specimen():
+    """A 2D packing with a free outline and holes: a disk of radius 30 with two round holes."""
+    x, r = packing(6400, 2, seed=4)
+    c = x - 40.0
+    keep = (np.linalg.norm(c, axis=1) < 30) & (np.linalg.norm(c - [8, 5], axis=1) > 6) & \
+        (np.linalg.norm(c + [10, 9], axis=1) > 4)
+    return x[keep], r[keep]
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_same_distribution_as_the_sampler_before(d):
+    """Centroids (each axis), edge lengths, quality and how often each particle is a vertex: the two samplers
+    agree (two-sample Kolmogorov-Smirnov over 20 draws each, and per-particle counts correlated as two
+    draws of the one sampler are)."""
+    if d == 2:
+        x, r = holey_specimen()
+        edge, count = 5.0, 1500
+    else:
+        x, r = packing(4000, 3, seed=2)
+        x = x[np.linalg.norm(x[:, :2] - 7.5, axis=1) < 7.5]  # a cylinder
+        r = r[: len(x)]
+        edge, count = 4.0, 1500
+    old, new, again = [], [], []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        for seed in range(20):
+            old.append(sampler_before_issue_13(x, r, edge, count, np.random.default_rng(seed)))
+            new.append(reftri.sample_simplices(x, r, edge, count, seed=1000 + seed))
+            again.append(reftri.sample_simplices(x, r, edge, count, seed=2000 + seed))
+    old, new, again = (np.concatenate(a) for a in (old, new, again))
+    assert abs(len(new) / len(old) - 1) < 0.02  # as many found
+    co, cn = x[old].mean(axis=1), x[new].mean(axis=1)
+    for a in range(d):
+        assert stats.ks_2samp(co[:, a], cn[:, a]).pvalue > 1e-3, a
+    radial = lambda c: np.linalg.norm(c[:, :2] - c[:, :2].mean(axis=0), axis=1)  # noqa: E731
+    assert stats.ks_2samp(radial(co), radial(cn)).pvalue > 1e-3  # the outline is sampled alike
+    eo = np.linalg.norm(x[old[:, 1]] - x[old[:, 0]], axis=1)
+    en = np.linalg.norm(x[new[:, 1]] - x[new[:, 0]], axis=1)
+    assert stats.ks_2samp(eo, en).pvalue > 1e-3
+    qo, qn = reftri.simplex_quality(x, old), reftri.simplex_quality(x, new)
+    assert stats.ks_2samp(qo, qn).pvalue > 1e-3 and (qn >= 0.6).all()
+    uo, un, ua = (np.bincount(s.ravel(), minlength=len(x)) for s in (old, new, again))
+    assert np.corrcoef(uo, un)[0, 1] > np.corrcoef(un, ua)[0, 1] - 0.05  # vertex use: particle by particle alike
+
+
+def test_compiled_and_kdtree_paths_give_the_same_simplices(monkeypatch):
+    """With numba the proposals are snapped, checked and oriented in one compiled pass; without it by a cKDTree
+    and numpy. The same random draws give the same simplices (2D, 3D, prefer_large, a region, avoid, a stray
+    particle that makes the grids hashed)."""
+    pytest.importorskip("numba")
+    x2, r2 = holey_specimen()
+    x3, r3 = packing(3000, 3)
+    far = x3.copy()
+    far[0] = 1e9
+    cases = [
+        (x2, r2, 5.0, 2000, {}),
+        (x2, r2, 5.0, 800, {"prefer_large": 2.0}),
+        (x2, r2, 4.0, 300, {"region": reftri.Box([20, 20], [45, 50])}),
+        (x3, r3, 4.0, 1500, {}),
+        (x3, r3, 4.0, 500, {"prefer_large": 1.0, "avoid": reftri.sample_simplices(x3, r3, 4.0, 300, seed=9)}),
+        (far, r3, 4.0, 500, {}),
+    ]
+    for x, r, edge, count, kw in cases:
+        monkeypatch.setenv("REFTRI_NO_NUMBA", "1")
+        slow = reftri.sample_simplices(x, r, edge, count, seed=5, **kw)
+        monkeypatch.delenv("REFTRI_NO_NUMBA")
+        fast = reftri.sample_simplices(x, r, edge, count, seed=5, **kw)
+        assert len(fast) == count and np.array_equal(fast, slow), kw
+
+
+@pytest.mark.parametrize("hashed", [False, True])
+@pytest.mark.parametrize("d", [2, 3])
+def test_cell_list_finds_the_nearest_particle_within_the_radius(d, hashed):
+    """SnapIndex (compiled cell list, dense or hashed) against cKDTree: the same particle for every query point,
+    the 4 nearest scored as prefer_large scores them too."""
+    pytest.importorskip("numba")
+    from reftri.core.neighbours import SnapIndex
+
+    rng = np.random.default_rng(d)
+    x = rng.random((5000, d)) * 20
+    cand = np.flatnonzero(rng.random(5000) < 0.8)
+    q = rng.random((20000, d)) * 22 - 1
+    score = rng.random(cand.size)
+    fast = SnapIndex(x, cand, 0.7, use_numba=True, dense_limit=1 if hashed else None)
+    slow = SnapIndex(x, cand, 0.7, use_numba=False)
+    for k, prefer in ((1, 0.0), (4, 1.5)):
+        a, da = fast.query(q, k=k, score_radius=score, edge=2.0, prefer=prefer)
+        b, db = slow.query(q, k=k, score_radius=score, edge=2.0, prefer=prefer)
+        assert np.array_equal(a, b) and np.allclose(da, db)
+        assert 0.3 < (a >= 0).mean() < 1.0  # hits and misses both
+
+
+def test_homogeneous_field_gives_the_exact_mean_everywhere():
+    """A linear velocity field: every simplex gives L exactly, so every mean (plain, area, region) is exact."""
+    from reftri.io.schema import stats_row
+
+    x, r = holey_specimen()
+    L0 = np.array([[0.01, 0.03], [-0.02, -0.005]])
+    box = reftri.Box([15, 15], [45, 60])
+    tr = reftri.Tracker(edge_length=5.0, count=2000, seed=4, regions={"middle": box})
+    row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, x @ L0.T, r)))
+    for region in ("all", "middle"):
+        assert row[f"{region}_D11_mean"] == pytest.approx(0.01, abs=1e-12)
+        assert row[f"{region}_D12_area_mean"] == pytest.approx(0.005, abs=1e-12)
+        assert row[f"{region}_W12_mean"] == pytest.approx(0.025, abs=1e-12)
+        assert row[f"{region}_tr_L_area_mean"] == pytest.approx(0.005, abs=1e-12)
+
+
+def read_table(path: Path):
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_shipped_dumps_lie_within_the_old_confidence_intervals(tmp_path):
+    """`reftri dumps` on tests/data/biaxial_small as its README says (resample, velocity, seed 7): every mean
+    column (plain and area, 'all' and 'middle') against the baseline of the code before: within the old 95 %
+    CI at 98 % of (step, column) pairs here (the bar: 85 %), and no column off to one side (mean of
+    (new - old) / sqrt(sem_old^2 + sem_new^2) over the steps within +-0.6 here; the bar: +-1)."""
+    from reftri.cli import main as reftri_main
+
+    out = tmp_path / "run"
+    rc = reftri_main(["dumps", str(DATA / "dump.*.liggghts"), "--out", str(out), "--boundary",
+                      str(DATA / "boundary.txt"), "--dim", "2", "--mode", "resample", "--rate", "velocity",
+                      "--seed", "7", "--count", "600", "--middle", "0.5", "1.0", "--edge-diameters", "4"])
+    assert rc == 0
+    base = read_table(DATA / "baseline_resample_velocity.csv")
+    new = read_table(out / "stats.csv")
+    assert len(new) == len(base)
+    cols = [c for c in base[0] if c.endswith("_mean") and c in new[0]]
+    assert len(cols) >= 24
+    inside = []
+    for c in cols:
+        stem = c[: -len("_mean")]
+        z = []
+        for rb, rn in zip(base, new):
+            mb, mn = float(rb[c]), float(rn[c])
+            lo, hi, sb, sn = (float(rb[stem + "_ci_lo"]), float(rb[stem + "_ci_hi"]), float(rb[stem + "_sem"]),
+                              float(rn[stem + "_sem"]))
+            inside.append(lo <= mn <= hi)
+            z.append((mn - mb) / math.hypot(sb, sn))
+        assert abs(np.mean(z)) < 1.0, (c, z)
+    assert np.mean(inside) >= 0.85
