@@ -60,20 +60,24 @@ def test_a_stray_particle_in_3d_and_with_a_region():
     assert len(s) == 200 and box.contains(x[s].reshape(-1, 3)).all()
 
 
-def test_tracker_statistics_with_a_stray_particle():
-    """YADE: one sphere flung 1e4 m away left every later step with 0 simplices and NaN statistics."""
+@pytest.mark.parametrize("where", [1e9, 1e300])
+def test_tracker_statistics_with_a_stray_particle(where):
+    """YADE: one sphere flung 1e4 m away left every later step with 0 simplices and NaN statistics (1e4 m in a
+    scene of 1 mm grains is 1e7 diameters; 1e9 here); the area means' grid then had 10^16 cells."""
+    from reftri.io.schema import stats_row
+
     x, r = packing(2000, 2)
     L = np.array([[0.0, 0.02], [0.0, -0.01]])
     v = x @ L.T
-    x[17] = [1e9, 3e8]  # YADE: 1e4 m away in a scene of 1 mm grains
-    from reftri.io.schema import stats_row
-
-    tr = reftri.Tracker(edge_length=4.0, count=800, seed=1)
-    row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r)))
+    x[17] = [where, 0.3 * where]
+    tr = reftri.Tracker(edge_length=4.0, count=800, seed=1, regions={"middle": reftri.Box([10, 10], [30, 30])})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r)))
     assert row["n_simplices"] == 800
     assert row["all_D12_mean"] == pytest.approx(0.01, abs=1e-12)  # (L + L^T)/2 of a linear field, exactly
     assert row["all_D22_area_mean"] == pytest.approx(-0.01, abs=1e-12)
-    assert np.isfinite(row["all_D22_area_sem"])
+    assert np.isfinite(row["all_D22_area_sem"]) and np.isfinite(row["middle_D22_area_sem"])
 
 
 @pytest.mark.parametrize("direction", ["diagonal", "along x"])

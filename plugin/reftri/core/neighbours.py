@@ -44,10 +44,11 @@ def numba_kernels():
 
 def grid_dims(lo: np.ndarray, hi: np.ndarray, side: float, limit: int) -> Optional[np.ndarray]:
     """Cells per axis (3,) of a dense grid of cells of `side` over [lo, hi], or None if more than `limit`."""
-    span = np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0)
     with np.errstate(over="ignore", invalid="ignore"):
+        span = np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0)
         n = np.floor(span / side) + 1.0
-    if not np.all(np.isfinite(n)) or float(np.prod(n)) > limit:
+        total = float(np.prod(n))
+    if not (np.isfinite(total) and total <= limit):
         return None
     dims = np.ones(3, dtype=np.int64)
     dims[: n.size] = n.astype(np.int64)

@@ -162,7 +162,8 @@ class CellGrid:
         hi = np.array([p[:, a].max() for a in range(d)])
         with np.errstate(over="ignore", invalid="ignore"):
             n = np.maximum(1.0, np.round(np.maximum(hi - lo, 0.0) / cell))
-        if np.all(np.isfinite(n)) and float(np.prod(n)) <= max(4 * p.shape[0], 1 << 20):
+            total = float(np.prod(n))
+        if np.isfinite(total) and total <= max(4 * p.shape[0], 1 << 20):
             shape = tuple(int(k) for k in n)
             span = np.maximum(hi - lo, 1e-300)
             return cls(lo, span / n, shape, np.zeros(int(np.prod(n))))
