@@ -17,6 +17,7 @@ steps, timed one by one (wall and CPU), frames built beforehand. Beside them, in
 
     python benchmarks/scale.py [--sizes 1e4 1e5 1e6] [--dims 2 3] [--count 12000] [--png scale.png]
     python benchmarks/scale.py --code /path/to/other/plugin   # the same on another copy of reftri
+    python benchmarks/scale.py --small   # the worker's scenes: 2D 1,200 / 12,000 triangles, 3D 1,000 / 3,000
 
 The first step includes what a fresh process pays once (numba's compiled kernels loaded from their cache;
 the first ever run compiles them, about 10 s, which scripts/setup.sh does at install time).
@@ -36,7 +37,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def child(n: int, d: int, count: int, steps: int, seed: int) -> dict:
+def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: float = 5.0) -> dict:
     """One configuration, in this process: returns the figures as a dict."""
     import numpy as np
 
@@ -72,7 +73,7 @@ def child(n: int, d: int, count: int, steps: int, seed: int) -> dict:
         frame.append(time.perf_counter() - t)
     del g
     parts = _time_parts()
-    tracker = Tracker(TrackerConfig(count=count, out=None, seed=seed))
+    tracker = Tracker(TrackerConfig(count=count, out=None, seed=seed, edge_diameters=edge_diameters))
     wall, cpu, simplices, split = [], [], [], []
     for f in frames:
         for k in parts:
@@ -115,8 +116,9 @@ def run_config(n: int, d: int, args) -> dict:
     env = dict(os.environ)
     code = str(Path(args.code).resolve()) if args.code else str(ROOT / "plugin")
     env["PYTHONPATH"] = code + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    cmd = [sys.executable, __file__, "--child", str(n), str(d), "--count", str(args.count), "--steps",
-           str(args.steps), "--seed", str(args.seed)]
+    count = args.count if n > 10 ** 4 or args.small_count is None else args.small_count
+    cmd = [sys.executable, __file__, "--child", str(n), str(d), "--count", str(count), "--steps",
+           str(args.steps), "--seed", str(args.seed), "--edge-diameters", str(args.edge_diameters)]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
     if p.returncode != 0:
         raise SystemExit(f"child {n} {d}D failed:\n{p.stderr[-3000:]}")
@@ -173,18 +175,32 @@ def main(argv=None) -> int:
     ap.add_argument("--count", type=int, default=12000)
     ap.add_argument("--steps", type=int, default=13, help="steps per run: the first, then the ones averaged")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--edge-diameters", type=float, default=5.0, help="simplex edge in mean diameters")
+    ap.add_argument("--small", action="store_true",
+                    help="the worker's scenes instead: 2D 1,200 particles with 12,000 triangles of 5.6 diameters "
+                         "(the default YADE scene: 8 d50 of its disks), 3D 1,000 with 3,000 tetrahedra of 5 "
+                         "(the triaxial), 41 steps")
+    ap.add_argument("--small-count", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--png", default="scale.png", help="chart file ('' for none)")
     ap.add_argument("--json", default="", help="also write the raw figures here")
     ap.add_argument("--code", default="", help="the plugin folder of the reftri to measure (default: this one)")
     ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        print(json.dumps(child(args.child[0], args.child[1], args.count, args.steps, args.seed)))
+        print(json.dumps(child(args.child[0], args.child[1], args.count, args.steps, args.seed, args.edge_diameters)))
         return 0
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; python {platform.python_version()}; code "
           f"{args.code or ROOT / 'plugin'}")
     results = []
+    if args.small:
+        for n, d, count, ed in ((1200, 2, 12000, 5.6), (1000, 3, 3000, 5.0)):
+            sub = argparse.Namespace(**{**vars(args), "count": count, "edge_diameters": ed, "small_count": None,
+                                        "steps": max(args.steps, 41)})
+            r = run_config(n, d, sub)
+            results.append(r)
+            print(summary_line(r), flush=True)
+        return 0
     for d in args.dims:
         for n in args.sizes:
             r = run_config(int(n), d, args)

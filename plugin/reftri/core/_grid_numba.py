@@ -19,6 +19,18 @@ _MIX = np.uint64(0xBF58476D1CE4E5B9)
 _COORD_LIMIT = 2.0 ** 40  # cell coordinates are clipped to +-this (far particles share border cells)
 
 
+def _stencil(d: int) -> np.ndarray:
+    """The 3^d neighbour offsets (3 columns), nearest first: the own cell, faces, edges, corners (the best
+    distance found shrinks early, so that more of the farther cells are skipped)."""
+    o = np.stack(np.meshgrid(*[np.arange(-1, 2)] * d, indexing="ij"), -1).reshape(-1, d)
+    o = o[np.argsort((o != 0).sum(axis=1), kind="stable")]
+    return np.concatenate([o, np.zeros((o.shape[0], 3 - d), dtype=o.dtype)], axis=1).astype(np.int64)
+
+
+_STENCIL2 = _stencil(2)
+_STENCIL3 = _stencil(3)
+
+
 @njit(cache=True)
 def _coord(value, lo, inv_g):
     t = (value - lo) * inv_g
@@ -115,21 +127,12 @@ def _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius,
     gap[3] = (cj + 1 - t1) * g
     gap[4] = (t2 - ck) * g
     gap[5] = (ck + 1 - t2) * g
-    kr = 1 if d == 3 else 0
     nb = 0
-    for o in range(27 if d == 3 else 9):
-        # the stencil, own cell first: o = 0 -> (0, 0, 0), then the others in order
-        oo = o - 1 if o > 0 else (13 if d == 3 else 4)
-        if o > 0 and oo >= (13 if d == 3 else 4):
-            oo += 1
-        if d == 3:
-            di = oo // 9 - 1
-            dj = (oo // 3) % 3 - 1
-            dk = oo % 3 - 1
-        else:
-            di = oo // 3 - 1
-            dj = oo % 3 - 1
-            dk = 0
+    stencil = _STENCIL3 if d == 3 else _STENCIL2
+    for o in range(stencil.shape[0]):
+        di = stencil[o, 0]
+        dj = stencil[o, 1]
+        dk = stencil[o, 2]
         if o > 0:
             gi = 0.0 if di == 0 else (gap[0] if di < 0 else gap[1])
             gj = 0.0 if dj == 0 else (gap[2] if dj < 0 else gap[3])
@@ -211,11 +214,13 @@ def nearest(q, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radiu
 
 @njit(cache=True)
 def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius,
-            inv_edge, prefer, x, cand, min_quality):
+            inv_edge, prefer, x, cand, min_quality, reach_lo, reach_hi):
     """The whole proposal of `sample_simplices` for each centre, compiled: rotate the regular simplex
     (2D: turns = angles; 3D: unit quaternions (w, x, y, z)), snap each vertex, and keep the simplex if its
     vertices are distinct particles and |quality| >= min_quality (`kinematics.simplex_quality`), reoriented
-    positively (vertices 1 and 2 swapped). Returns (B, d+1) particle indices, rows of -1 where rejected.
+    positively (vertices 1 and 2 swapped). An ideal vertex outside [reach_lo, reach_hi] (the candidates' box
+    widened by the snap radius) cannot snap: the proposal is dropped before any search. Returns (B, d+1)
+    particle indices, rows of -1 where rejected.
     """
     B, d = centres.shape
     n_v = d + 1
@@ -228,6 +233,7 @@ def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, 
     p = np.zeros(3)
     vid = np.empty(n_v, np.int64)
     e = np.zeros((3, 3))
+    ideal = np.zeros((n_v, 3))
     for b in range(B):
         if d == 2:
             c = np.cos(turns[b, 0])
@@ -251,12 +257,19 @@ def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, 
             R[2, 1] = 2 * (qy * qz + qx * w)
             R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
         ok = True
-        for k in range(n_v):
+        for k in range(n_v):  # the ideal vertices; none may lie beyond the snap radius of the particles' box
             for a in range(d):
                 t = centres[b, a]
                 for u in range(d):
                     t += R[a, u] * template[k, u]
-                p[a] = t
+                ideal[k, a] = t
+                if t < reach_lo[a] or t > reach_hi[a]:
+                    ok = False
+        if not ok:
+            continue
+        for k in range(n_v):
+            for a in range(d):
+                p[a] = ideal[k, a]
             i = _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
                       bd, bi, gap)
             if i < 0:

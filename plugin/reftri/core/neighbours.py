@@ -79,6 +79,8 @@ class SnapIndex:
             pts = x[self.cand]
             lo = np.array([pts[:, a].min() for a in range(self.d)])
             hi = np.array([pts[:, a].max() for a in range(self.d)])
+        self._box_lo = np.asarray(lo, dtype=float).copy()
+        self._box_hi = np.asarray(hi, dtype=float).copy()
         n = self.cand.size
         dims = grid_dims(lo, hi, self.radius, limit=max(4 * n, 1 << 16) if dense_limit is None else dense_limit)
         self._lo = np.zeros(3)
@@ -104,7 +106,8 @@ class SnapIndex:
         return self._k.propose(np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(turns, dtype=float),
                                np.ascontiguousarray(template, dtype=float), self._starts, self._order, self._xs,
                                self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
-                               1.0 / edge, float(prefer), self.x, self.cand, float(min_quality))
+                               1.0 / edge, float(prefer), self.x, self.cand, float(min_quality),
+                               self._box_lo - self.radius, self._box_hi + self.radius)
 
     def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
               prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
