@@ -203,7 +203,7 @@ class CellGrid:
         shape = np.asarray(self.shape)
         with np.errstate(over="ignore", invalid="ignore"):
             k = np.floor((p - self.lo) / self.size)
-        return np.clip(np.nan_to_num(k), 0, shape - 1).astype(np.int64)
+        return np.clip(k, 0, shape - 1, out=k).astype(np.int64)
 
     def index(self, points: np.ndarray) -> np.ndarray:
         """Cell number of each point (dense: points outside the box go to the nearest cell; sparse: points
@@ -260,9 +260,11 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     if V.ndim != 2:
         raise ValueError(f"values must be (n, Q), got shape {V.shape}")
     n_all, Q = V.shape
-    fin = np.isfinite(V)
-    rows = fin.all(axis=1)
-    same = ~(fin & ~rows[:, None]).any(axis=0)  # columns finite exactly on `rows`
+    VT = np.ascontiguousarray(V.T)  # (Q, n): reductions along contiguous rows (several times faster than axis 0)
+    fin = np.isfinite(VT)
+    rows = fin.all(axis=0)
+    n = int(np.count_nonzero(rows))
+    same = np.count_nonzero(fin, axis=1) == n  # columns finite exactly on `rows` (they are finite there at least)
     plain: list = [None] * Q
     area: Optional[list] = None if cells is None else [None] * Q
     for q in np.flatnonzero(~same):
@@ -272,14 +274,14 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     cols = np.flatnonzero(same)
     if cols.size == 0:
         return plain, area
-    G = V[rows][:, cols]
-    n, n_bad = int(G.shape[0]), int(n_all - G.shape[0])
+    G = VT[cols] if n == n_all else np.ascontiguousarray(VT[cols][:, rows])  # (k, n), rows contiguous
+    n_bad = n_all - n
     nan = np.full(cols.size, np.nan)
     if n == 0:
         mean = std = sem = lo = hi = nan
     else:
-        mean = G.mean(axis=0)
-        std = G.std(axis=0, ddof=1) if n > 1 else nan
+        mean = G.mean(axis=1)
+        std = G.std(axis=1, ddof=1) if n > 1 else nan
         sem = std / np.sqrt(n)
         h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else nan
         lo, hi = mean - h, mean + h
@@ -296,35 +298,34 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
         raise ValueError("cell numbers must be non-negative (CellGrid.index)")
     size = max(int(cg.max()) + 1 if n else 0, 0 if cell_weight is None else len(cell_weight))
     counts = np.bincount(cg, minlength=size)
-    occupied = counts > 0
-    W = (np.ones(size) if cell_weight is None else np.asarray(cell_weight, dtype=float))[occupied]
+    occ = np.flatnonzero(counts)
+    W = np.ones(occ.size) if cell_weight is None else np.asarray(cell_weight, dtype=float)[occ]
     sw = float(W.sum()) if n else 0.0
     if n == 0 or not sw > 0:
         for q in cols:
             area[q] = Summary(n, n_bad, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area")
         return plain, area
-    k = cols.size
-    # one bincount over (column, cell) pairs
-    flat = (np.arange(k)[None, :] * size + cg[:, None]).ravel()
-    sums = np.bincount(flat, weights=G.ravel(), minlength=k * size).reshape(size, k, order="F")
-    counts_o = counts[occupied]
-    cell_mean = np.zeros((size, k))
-    cell_mean[occupied] = sums[occupied] / counts_o[:, None]
-    amean = W @ cell_mean[occupied] / sw
+    k, m = cols.size, occ.size
+    remap = np.zeros(size, dtype=np.int64)
+    remap[occ] = np.arange(m)
+    c = remap[cg]  # cell of each value among the occupied ones
+    counts_o = counts[occ]
+    cell_mean = np.stack([np.bincount(c, weights=G[j], minlength=m) for j in range(k)]) / counts_o  # (k, m)
+    amean = cell_mean @ W / sw
     if n == 1:
         for j, q in enumerate(cols):
             area[q] = Summary(1, n_bad, float(amean[j]), np.nan, np.nan, np.nan, np.nan, ci, "area")
         return plain, area
-    dev2 = (G - cell_mean[cg]) ** 2
-    ss = np.bincount(flat, weights=dev2.ravel(), minlength=k * size).reshape(size, k, order="F")[occupied]
+    dev = G - cell_mean[:, c]
+    dev *= dev
+    ss = np.stack([np.bincount(c, weights=dev[j], minlength=m) for j in range(k)])  # (k, m)
     several = counts_o > 1
     if several.any():
-        pooled = ss[several].sum(axis=0) / (counts_o[several] - 1).sum()
+        pooled = ss[:, several].sum(axis=1) / (counts_o[several] - 1).sum()
     else:
         pooled = std * std
-    var_c = np.broadcast_to(pooled, ss.shape).copy()
-    var_c[several] = ss[several] / (counts_o[several] - 1)[:, None]
-    asem = np.sqrt(((W / sw) ** 2 / counts_o) @ var_c)
+    var_c = np.where(several, ss / np.maximum(counts_o - 1, 1), pooled[:, None])
+    asem = np.sqrt(var_c @ ((W / sw) ** 2 / counts_o))
     h = _t_quantile(0.5 + ci / 2.0, n - 1) * asem
     for j, q in enumerate(cols):
         area[q] = Summary(n, n_bad, float(amean[j]), float(std[j]), float(asem[j]), float(amean[j] - h[j]),
