@@ -18,6 +18,7 @@ steps, timed one by one (wall and CPU), frames built beforehand. Beside them, in
     python benchmarks/scale.py [--sizes 1e4 1e5 1e6] [--dims 2 3] [--count 12000] [--png scale.png]
     python benchmarks/scale.py --code /path/to/other/plugin   # the same on another copy of reftri
     python benchmarks/scale.py --small   # the worker's scenes: 2D 1,200 / 12,000 triangles, 3D 1,000 / 3,000
+    python benchmarks/scale.py --small --compare /path/to/other/plugin --repeat 4   # A B B A against another
 
 The first step includes what a fresh process pays once (numba's compiled kernels loaded from their cache;
 the first ever run compiles them, about 10 s, which scripts/setup.sh does at install time).
@@ -34,12 +35,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: float = 5.0) -> dict:
     """One configuration, in this process: returns the figures as a dict."""
-    import numpy as np
 
     import reftri
     from reftri.core.config import TrackerConfig
@@ -181,6 +183,8 @@ def main(argv=None) -> int:
                          "(the default YADE scene: 8 d50 of its disks), 3D 1,000 with 3,000 tetrahedra of 5 "
                          "(the triaxial), 41 steps")
     ap.add_argument("--small-count", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--compare", default="", help="with --small: the plugin folder of another reftri, run A B B A")
+    ap.add_argument("--repeat", type=int, default=4, help="with --compare: runs of each")
     ap.add_argument("--png", default="scale.png", help="chart file ('' for none)")
     ap.add_argument("--json", default="", help="also write the raw figures here")
     ap.add_argument("--code", default="", help="the plugin folder of the reftri to measure (default: this one)")
@@ -197,9 +201,27 @@ def main(argv=None) -> int:
         for n, d, count, ed in ((1200, 2, 12000, 5.6), (1000, 3, 3000, 5.0)):
             sub = argparse.Namespace(**{**vars(args), "count": count, "edge_diameters": ed, "small_count": None,
                                         "steps": max(args.steps, 41)})
-            r = run_config(n, d, sub)
-            results.append(r)
-            print(summary_line(r), flush=True)
+            if not args.compare:
+                r = run_config(n, d, sub)
+                results.append(r)
+                print(summary_line(r), flush=True)
+                continue
+            # A B, B A, ...: this code against another, the per-step CPU of each stage, medians over the runs
+            runs = {"this": [], "other": []}
+            for k in range(args.repeat):
+                for who in (("this", "other") if k % 2 == 0 else ("other", "this")):
+                    alt = argparse.Namespace(**{**vars(sub), "code": args.compare if who == "other" else args.code})
+                    runs[who].append(run_config(n, d, alt))
+            med = {}
+            for who, rs in runs.items():
+                per = [sum(r["cpu"][1:]) / len(r["cpu"][1:]) for r in rs]
+                parts = {k: float(np.median([sum(s[k] for s in r["split"][1:]) / len(r["split"][1:]) for r in rs]))
+                         for k in rs[0]["split"][0]}
+                med[who] = float(np.median(per))
+                print(f"{d}D {n:,d} / {count}: {who:5s} per step CPU median {1e3 * med[who]:6.1f} ms "
+                      f"(" + ", ".join(f"{k} {1e3 * v:.1f}" for k, v in parts.items()) + f") over {len(rs)} runs "
+                      f"{[round(1e3 * p, 1) for p in per]}", flush=True)
+            print(f"{d}D {n:,d}: this / other = {med['this'] / med['other']:.2f}", flush=True)
         return 0
     for d in args.dims:
         for n in args.sizes:

@@ -147,7 +147,7 @@ def test_cell_list_finds_the_nearest_particle_within_the_radius(d, hashed):
     x = rng.random((5000, d)) * 20
     cand = np.flatnonzero(rng.random(5000) < 0.8)
     q = rng.random((20000, d)) * 22 - 1
-    score = rng.random(cand.size)
+    score = rng.random(5000)  # per particle
     fast = SnapIndex(x, cand, 0.7, use_numba=True, dense_limit=1 if hashed else None)
     slow = SnapIndex(x, cand, 0.7, use_numba=False)
     for k, prefer in ((1, 0.0), (4, 1.5)):

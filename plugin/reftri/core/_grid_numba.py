@@ -60,17 +60,36 @@ def _cell_id(i, j, k, dims, bits):
 
 
 @njit(cache=True)
-def build(x, cand, lo, inv_g, dims, bits):
-    """Counting sort of the particles x[cand] by cell. Returns (starts (T+1,), order (n,), xs (n, d)).
+def bounds(x, cand):
+    """(lo, hi) of the rows x[cand] in one pass (numpy's x.min(axis=0) reads (N, 3) columns strided)."""
+    d = x.shape[1]
+    lo = np.full(d, np.inf)
+    hi = np.full(d, -np.inf)
+    for p in range(cand.shape[0]):
+        q = cand[p]
+        for a in range(d):
+            v = x[q, a]
+            if v < lo[a]:
+                lo[a] = v
+            if v > hi[a]:
+                hi[a] = v
+    return lo, hi
 
-    The particles of cell c are order[starts[c]:starts[c+1]] (indices into `cand`), at xs[starts[c]:...].
-    dims (3,): the dense grid's cells per axis (1 for an absent third axis); bits > 0: hashed, 2^bits buckets.
+
+@njit(cache=True)
+def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
+    """Counting sort of the particles x[cand] by cell. Returns (starts (T+1,), pid (n,)).
+
+    The particles of cell c are x[pid[starts[c]:starts[c+1]]]. dims (3,): the dense grid's cells per axis (1 for
+    an absent third axis); bits > 0: hashed, 2^bits buckets. With cdims[0] > 0, also marks in `occ` the cells of
+    a coarser dense grid (side 1/inv_c, same corner lo) that hold a particle: the sampler's support. Two
+    passes that compute each particle's cell again rather than store it.
     """
     n = cand.shape[0]
     d = x.shape[1]
     n_cells = (np.int64(1) << bits) if bits > 0 else dims[0] * dims[1] * dims[2]
-    cell = np.empty(n, np.int64)
     starts = np.zeros(n_cells + 1, np.int64)
+    coarse = cdims[0] > 0
     for p in range(n):
         q = cand[p]
         i = _coord(x[q, 0], lo[0], inv_g)
@@ -80,35 +99,41 @@ def build(x, cand, lo, inv_g, dims, bits):
             i = min(max(i, 0), dims[0] - 1)
             j = min(max(j, 0), dims[1] - 1)
             k = min(max(k, 0), dims[2] - 1)
-        c = _cell_id(i, j, k, dims, bits)
-        cell[p] = c
-        starts[c + 1] += 1
+        starts[_cell_id(i, j, k, dims, bits) + 1] += 1
+        if coarse:
+            ci = min(max(_coord(x[q, 0], lo[0], inv_c), 0), cdims[0] - 1)
+            cj = min(max(_coord(x[q, 1], lo[1], inv_c), 0), cdims[1] - 1)
+            ck = min(max(_coord(x[q, 2], lo[2], inv_c), 0), cdims[2] - 1) if d == 3 else np.int64(0)
+            occ[(ci * cdims[1] + cj) * cdims[2] + ck] = True
     for c in range(n_cells):
         starts[c + 1] += starts[c]
     fill = starts[:-1].copy()
-    order = np.empty(n, np.int64)
-    xs = np.empty((n, d))
+    pid = np.empty(n, np.int64)
     for p in range(n):
-        c = cell[p]
-        s = fill[c]
-        fill[c] = s + 1
-        order[s] = p
         q = cand[p]
-        for a in range(d):
-            xs[s, a] = x[q, a]
-    return starts, order, xs
+        i = _coord(x[q, 0], lo[0], inv_g)
+        j = _coord(x[q, 1], lo[1], inv_g)
+        k = _coord(x[q, 2], lo[2], inv_g) if d == 3 else np.int64(0)
+        if bits == 0:
+            i = min(max(i, 0), dims[0] - 1)
+            j = min(max(j, 0), dims[1] - 1)
+            k = min(max(k, 0), dims[2] - 1)
+        c = _cell_id(i, j, k, dims, bits)
+        pid[fill[c]] = q
+        fill[c] += 1
+    return starts, pid
 
 
 @njit(cache=True)
-def _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer, bd, bi, gap):
-    """Index (into the candidates) of the particle point p snaps to, or -1; its squared distance in bd[0].
+def _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer, bd, bi, gap):
+    """Index (into x) of the particle point p snaps to, or -1; its squared distance in bd[0].
 
     k_near = 1: the nearest within sqrt(r2) (ties: the lowest index); k_near > 1: of the k_near nearest
     within it, the one minimizing distance/edge - prefer * score_radius. The point's own cell is scanned
     first; a neighbouring cell is skipped when its nearest point is farther than the k-th best so far.
     (One function, nothing called per cell: numba passes arrays to a call with reference counting.)
     """
-    d = xs.shape[1]
+    d = x.shape[1]
     kb = max(k_near, 1)
     g = 1.0 / inv_g
     t0 = (p[0] - lo[0]) * inv_g
@@ -153,13 +178,13 @@ def _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius,
                 continue
             c = (i * dims[1] + j) * dims[2] + k
         for s in range(starts[c], starts[c + 1]):
+            idx = pid[s]
             dd = 0.0
             for a in range(d):
-                t = xs[s, a] - p[a]
+                t = x[idx, a] - p[a]
                 dd += t * t
             if dd > r2:
                 continue
-            idx = order[s]
             if nb == kb and (dd > bd[nb - 1] or (dd == bd[nb - 1] and idx > bi[nb - 1])):
                 continue
             if bits > 0:  # a bucket seen twice (two cells of the stencil hashed alike)
@@ -194,8 +219,8 @@ def _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius,
 
 
 @njit(cache=True)
-def nearest(q, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer):
-    """For each query point, the candidate it snaps to (`_snap`): (index into the candidates or -1, distance)."""
+def nearest(q, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer):
+    """For each query point, the particle it snaps to (`_snap`): (index into x or -1, distance)."""
     m = q.shape[0]
     res = np.full(m, -1, np.int64)
     dist = np.full(m, np.inf)
@@ -204,7 +229,7 @@ def nearest(q, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radiu
     bi = np.empty(kb, np.int64)
     gap = np.zeros(6)
     for v in range(m):
-        i = _snap(q[v], starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+        i = _snap(q[v], starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
                   bd, bi, gap)
         if i >= 0:
             res[v] = i
@@ -213,8 +238,8 @@ def nearest(q, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radiu
 
 
 @njit(cache=True)
-def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius,
-            inv_edge, prefer, x, cand, min_quality, reach_lo, reach_hi):
+def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
+            inv_edge, prefer, min_quality, reach_lo, reach_hi):
     """The whole proposal of `sample_simplices` for each centre, compiled: rotate the regular simplex
     (2D: turns = angles; 3D: unit quaternions (w, x, y, z)), snap each vertex, and keep the simplex if its
     vertices are distinct particles and |quality| >= min_quality (`kinematics.simplex_quality`), reoriented
@@ -270,12 +295,12 @@ def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, 
         for k in range(n_v):
             for a in range(d):
                 p[a] = ideal[k, a]
-            i = _snap(p, starts, order, xs, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+            i = _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
                       bd, bi, gap)
             if i < 0:
                 ok = False
                 break
-            vid[k] = cand[i]
+            vid[k] = i
             for u in range(k):
                 if vid[u] == vid[k]:
                     ok = False
@@ -312,18 +337,6 @@ def propose(centres, turns, template, starts, order, xs, lo, inv_g, dims, bits, 
         for k in range(n_v):
             out[b, k] = vid[k]
     return out
-
-
-@njit(cache=True)
-def mark_cells(x, cand, lo, inv_c, dims, occ):
-    """occ[cell] = True for the coarse cell (side 1/inv_c, dense grid `dims`) of every particle x[cand]."""
-    d = x.shape[1]
-    for p in range(cand.shape[0]):
-        q = cand[p]
-        i = min(max(_coord(x[q, 0], lo[0], inv_c), 0), dims[0] - 1)
-        j = min(max(_coord(x[q, 1], lo[1], inv_c), 0), dims[1] - 1)
-        k = min(max(_coord(x[q, 2], lo[2], inv_c), 0), dims[2] - 1) if d == 3 else np.int64(0)
-        occ[(i * dims[1] + j) * dims[2] + k] = True
 
 
 @njit(cache=True)

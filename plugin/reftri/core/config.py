@@ -94,7 +94,8 @@ class TrackerConfig:
         1.0, group="statistics", unit="edge lengths", cli="--area-cell",
         help="cell side of the post-stratified area means written beside the plain means (0: none)")
     tiling_every: int = option(10, group="statistics",
-                               help="re-triangulate the area means' tiling of the centres every this many steps")
+                               help="recompute the area means' cell weights (each cell's area of material) every "
+                                    "this many steps")
     adaptive_tolerance: Optional[float] = option(
         None, group="statistics",
         help="resample until the CI half-width of adaptive_quantity is below this (None: a fixed count)")

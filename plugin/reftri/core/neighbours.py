@@ -56,16 +56,22 @@ def grid_dims(lo: np.ndarray, hi: np.ndarray, side: float, limit: int) -> Option
 
 
 class SnapIndex:
-    """Candidates `x[cand]` arranged for "nearest within `radius`" queries (see the module docstring)."""
+    """Candidates `x[cand]` arranged for "nearest within `radius`" queries (see the module docstring).
+
+    `mark=(side, dims)`: while building the cell list, also mark the cells of a coarser dense grid (cells of
+    `side` from the corner `lo`, `dims` per axis) that hold a candidate (`marked`, a flat bool array; None when
+    not compiled): the sampler's support, without a second pass over the particles.
+    """
 
     def __init__(self, x: np.ndarray, cand: np.ndarray, radius: float, *, lo: Optional[np.ndarray] = None,
                  hi: Optional[np.ndarray] = None, use_numba: Optional[bool] = None,
-                 dense_limit: Optional[int] = None):
+                 dense_limit: Optional[int] = None, mark: Optional[Tuple[float, np.ndarray]] = None):
         x = np.ascontiguousarray(x, dtype=np.float64)  # one compiled variant: C-contiguous float64
         self.x = x
         self.cand = np.ascontiguousarray(cand, dtype=np.int64)
         self.radius = float(radius)
         self.d = x.shape[1]
+        self.marked: Optional[np.ndarray] = None
         kern = numba_kernels()
         if use_numba and kern is None:
             raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
@@ -92,47 +98,54 @@ class SnapIndex:
             self._lo[: self.d] = typical_point(x[self.cand])
             self._dims = np.ones(3, dtype=np.int64)
             self._bits = max(10, int(math.ceil(math.log2(2 * n + 1))))
-        self._starts, self._order, self._xs = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits)
+        cdims = np.zeros(3, dtype=np.int64)
+        inv_c = 1.0
+        if mark is not None and dims is not None:  # the coarse grid shares the dense grid's corner
+            cdims = np.asarray(mark[1], dtype=np.int64)
+            inv_c = 1.0 / float(mark[0])
+            self.marked = np.zeros(int(np.prod(cdims)), dtype=bool)
+        occ = self.marked if self.marked is not None else np.zeros(1, dtype=bool)
+        self._starts, self._pid = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits, inv_c,
+                                             cdims, occ)
 
     @property
     def compiled(self) -> bool:
         return self._k is not None
 
-    def propose(self, centres: np.ndarray, turns: np.ndarray, template: np.ndarray, x: np.ndarray,
-                cand: np.ndarray, min_quality: float, *, k: int = 1, score_radius: Optional[np.ndarray] = None,
-                edge: float = 1.0, prefer: float = 0.0) -> np.ndarray:
-        """Compiled only: the simplices of `sample_simplices`'s proposals (see `_grid_numba.propose`)."""
+    def propose(self, centres: np.ndarray, turns: np.ndarray, template: np.ndarray, min_quality: float, *,
+                k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
+                prefer: float = 0.0) -> np.ndarray:
+        """Compiled only: the simplices (particle indices) of `sample_simplices`'s proposals
+        (`_grid_numba.propose`); score_radius is indexed by particle."""
         sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
         return self._k.propose(np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(turns, dtype=float),
-                               np.ascontiguousarray(template, dtype=float), self._starts, self._order, self._xs,
+                               np.ascontiguousarray(template, dtype=float), self._starts, self._pid, self.x,
                                self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
-                               1.0 / edge, float(prefer), self.x, self.cand, float(min_quality),
+                               1.0 / edge, float(prefer), float(min_quality),
                                self._box_lo - self.radius, self._box_hi + self.radius)
 
     def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
               prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
-        """(index into `cand` or -1, distance or inf) of the particle each query point snaps to.
+        """(particle index into x or -1, distance or inf) of the candidate each query point snaps to.
 
         k = 1: the nearest within the radius. k > 1: of the k nearest within it, the one minimizing
-        distance/edge - prefer * score_radius (score_radius indexed like `cand`).
+        distance/edge - prefer * score_radius (score_radius indexed by particle, like x).
         """
         q = np.ascontiguousarray(q, dtype=float)
         r = self.radius
         if self._k is None:
             dist, nbr = self._tree.query(q, k=k, distance_upper_bound=r * 1.0001)
+            safe = self.cand[np.minimum(nbr, self.cand.size - 1)]  # misses come back as cand.size, dist inf
             if k > 1:
                 ok = dist <= r
-                safe = np.minimum(nbr, self.cand.size - 1)
                 score = np.where(ok, dist / edge - prefer * score_radius[safe], np.inf)
                 pick = np.argmin(score, axis=1)
                 rows = np.arange(q.shape[0])
-                dist, nbr = dist[rows, pick], nbr[rows, pick]
+                dist, safe = dist[rows, pick], safe[rows, pick]
             miss = ~(dist <= r)
-            nbr = np.where(miss, -1, nbr).astype(np.int64)
-            dist = np.where(miss, np.inf, dist)
-            return nbr, dist
+            return np.where(miss, -1, safe).astype(np.int64), np.where(miss, np.inf, dist)
         sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
-        return self._k.nearest(q, self._starts, self._order, self._xs, self._lo, self._inv, self._dims, self._bits,
+        return self._k.nearest(q, self._starts, self._pid, self.x, self._lo, self._inv, self._dims, self._bits,
                                r * r, int(k), sr, 1.0 / edge, float(prefer))
 
 
@@ -177,3 +190,29 @@ class CellKeys:
 def typical_point(x: np.ndarray) -> np.ndarray:
     """A point inside the bulk of x (the median of at most 4096 of them): the origin of sparse grids."""
     return np.median(x[:: max(1, x.shape[0] // 4096)], axis=0)
+
+
+def warm_up() -> bool:
+    """Compile (or load from numba's cache) every kernel, 2D and 3D, dense and hashed; False without numba.
+
+    scripts/setup.sh calls it, so that a first run does not spend its first step compiling.
+    """
+    if numba_kernels() is None:
+        return False
+    from reftri.core.sampling import sample_simplices
+    from reftri.core.stats import CellGrid
+    from reftri.core.tiling import material_volumes
+
+    rng = np.random.default_rng(0)
+    for d in (2, 3):
+        x = rng.random((400, d)) * 8
+        r = np.full(400, 0.3)
+        for far in (False, True):
+            y = x.copy()
+            if far:
+                y[0] = 1e9  # hashed grids
+            sample_simplices(y, r, 2.0, 20, seed=1, warn=False)
+            sample_simplices(y, r, 2.0, 20, seed=1, warn=False, prefer_large=1.0)
+            SnapIndex(y, np.arange(400), 0.5).query(y[:5])
+        material_volumes(CellGrid.geometry(x, 2.0), x, 0.3)
+    return True

@@ -169,21 +169,16 @@ class _Support:
     """
 
     def __init__(self, x: np.ndarray, cand: np.ndarray, blo: np.ndarray, bhi: np.ndarray, side: float,
-                 lo: np.ndarray, hi: np.ndarray):
+                 lo: np.ndarray, hi: np.ndarray, dims: Optional[np.ndarray], occ: Optional[np.ndarray] = None):
+        """dims: the dense grid's cells per axis (`grid_dims`), None for the sparse form; occ: its occupied
+        cells, when already marked (`SnapIndex(mark=...)`)."""
         d = x.shape[1]
         self.d, self.side, self.lo, self.hi = d, float(side), lo, hi
-        n = cand.size
-        dims = grid_dims(blo, bhi, side, limit=max(4 * n, 1 << 16))
         self._dense = None
         if dims is not None:
             self.anchor = np.asarray(blo, dtype=float)
-            occ = np.zeros(int(np.prod(dims)), dtype=bool)
-            kern = numba_kernels()
-            if kern is not None:
-                lo3 = np.zeros(3)
-                lo3[:d] = blo
-                kern.mark_cells(x, cand, lo3, 1.0 / side, dims, occ)
-            else:
+            if occ is None:
+                occ = np.zeros(int(np.prod(dims)), dtype=bool)
                 c = np.floor((x[cand] - blo) / side).astype(np.int64)
                 np.clip(c, 0, dims[:d] - 1, out=c)
                 occ[np.ravel_multi_index(tuple(c.T), tuple(dims[:d]))] = True
@@ -402,8 +397,11 @@ def sample_simplices(
         if warn and count > 0:
             warnings.warn(f"sample_simplices: only {cand.size} eligible particles, no simplex possible", RuntimeWarning)
         return empty
-    xe = x if cand.size == n else x[cand]
-    blo, bhi = _column_bounds(xe)
+    kern = numba_kernels()
+    if kern is not None:
+        blo, bhi = kern.bounds(x, cand)
+    else:
+        blo, bhi = _column_bounds(x if cand.size == n else x[cand])
     lo, hi = blo.copy(), bhi.copy()
     if region is not None and hasattr(region, "bounds"):
         rlo, rhi = (np.asarray(b, dtype=float) for b in region.bounds)
@@ -423,10 +421,11 @@ def sample_simplices(
     template = _regular_simplex(d, edge_length)
     snap = snap_tolerance * edge_length
     reach = float(np.linalg.norm(template, axis=1).max()) + snap  # circumradius + snap distance
-    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi)
-    support = _Support(x, cand, blo, bhi, reach, lo, hi)
+    coarse = grid_dims(blo, bhi, reach, limit=max(4 * cand.size, 1 << 16))
+    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse))
+    support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked)
     k_near = 1 if prefer_large <= 0 else min(4, cand.size)
-    score_radius = radii[cand] / radii[cand].max() if k_near > 1 else None
+    score_radius = radii / radii[cand].max() if k_near > 1 else None
 
     taken = _canonical(np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64), n)
     n_avoid = taken.shape[0]
@@ -452,7 +451,7 @@ def sample_simplices(
         turns = _random_turns(rng, B, d)
         order = rng.permutation(B)  # proposed in grid order (neighbours together), used in random order
         if index.compiled:  # the whole proposal in one compiled pass
-            s = index.propose(centres, turns, template, x, cand, min_quality, k=k_near, score_radius=score_radius,
+            s = index.propose(centres, turns, template, min_quality, k=k_near, score_radius=score_radius,
                               edge=edge_length, prefer=prefer_large)[order]
             s = s[s[:, 0] >= 0]
         else:
@@ -460,7 +459,7 @@ def sample_simplices(
             nbr, _ = index.query(ideal.reshape(-1, d), k=k_near, score_radius=score_radius, edge=edge_length,
                                  prefer=prefer_large)
             nbr = nbr.reshape(B, d + 1)[order]
-            s = cand[nbr[np.all(nbr >= 0, axis=1)]]
+            s = nbr[np.all(nbr >= 0, axis=1)]
             srt = np.sort(s, axis=1)
             s = s[np.all(srt[:, 1:] != srt[:, :-1], axis=1)]
             if s.shape[0]:

@@ -251,9 +251,11 @@ class MaterialCells:
     """The Tracker's cell weights for the area means, per region, recomputed every `every` steps.
 
     `grid(name, points, cell, rmax, ids, step)`: the `CellGrid` over `points` (a region's particle centres) with
-    each cell's area (volume) of material (`material_volumes`). In between recomputations the cells keep
-    their share of material (as fractions of the current cell size: the grid follows the particles' bounding
-    box); the weights are computed anew when the particles (`ids`) or the grid's shape change.
+    each cell's area (volume) of material (`material_volumes`). In between recomputations each cell keeps its
+    share of material, as a fraction of its current size: the grid follows the particles' bounding box, so
+    a specimen that shortens carries its cells along (when the grid gains or loses a row, each new cell takes
+    the share of the old cell at the same place relative to the box). Computed anew every `every` steps and
+    when the particles (`ids`) change.
     """
 
     def __init__(self, every: int = 10):
@@ -267,11 +269,14 @@ class MaterialCells:
              step: int = 0) -> CellGrid:
         g = CellGrid.geometry(points, cell)
         c = self._cache.get(name)
-        if (c is not None and step - c[0] < self.every and c[1] == g.shape and not g.sparse
+        if (c is not None and step - c[0] < self.every and not g.sparse and not c[1].sparse
                 and (ids is None) == (c[2] is None) and (ids is None or np.array_equal(ids, c[2]))):
-            fraction = c[3]
+            old, fraction = c[1], c[3]
+            if old.shape != g.shape:  # the same place relative to the bounding box
+                centres = (np.stack(np.unravel_index(np.arange(g.n_cells), g.shape), axis=1) + 0.5) / g.shape
+                fraction = fraction[old.index(old.lo + centres * old.span)]
         else:
             fraction = material_volumes(g, points, rmax) / g.cell_volume
-            self._cache[name] = (step, g.shape, None if ids is None else np.array(ids, copy=True), fraction)
+            self._cache[name] = (step, g, None if ids is None else np.array(ids, copy=True), fraction)
             self.computed[name] = step
         return g.with_weight(fraction * g.cell_volume)
