@@ -61,12 +61,14 @@ def _cell_id(i, j, k, dims, bits):
 
 @njit(cache=True)
 def bounds(x, cand):
-    """(lo, hi) of the rows x[cand] in one pass (numpy's x.min(axis=0) reads (N, 3) columns strided)."""
+    """(lo, hi) of the rows x[cand] (all rows if cand is empty) in one pass (numpy's x.min(axis=0) reads (N, 3)
+    columns strided)."""
     d = x.shape[1]
     lo = np.full(d, np.inf)
     hi = np.full(d, -np.inf)
-    for p in range(cand.shape[0]):
-        q = cand[p]
+    every = cand.shape[0] == 0
+    for p in range(x.shape[0] if every else cand.shape[0]):
+        q = p if every else cand[p]
         for a in range(d):
             v = x[q, a]
             if v < lo[a]:

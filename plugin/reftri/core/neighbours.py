@@ -42,6 +42,21 @@ def numba_kernels():
     return _KERNELS or None
 
 
+def column_bounds(x: np.ndarray, cand: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Per-axis (min, max) of x (or of x[cand]): one compiled pass where numba is, else column by column
+    (both several times faster than x.min(axis=0) on an (N, 3) array, which reads the columns strided)."""
+    kern = numba_kernels()
+    x = np.asarray(x, dtype=np.float64)
+    if kern is not None and x.flags.c_contiguous:
+        if x.shape[0] == 0 or (cand is not None and len(cand) == 0):
+            return np.full(x.shape[1], np.inf), np.full(x.shape[1], -np.inf)
+        idx = np.empty(0, dtype=np.int64) if cand is None else np.ascontiguousarray(cand, dtype=np.int64)
+        return kern.bounds(x, idx)
+    xe = x if cand is None else x[cand]
+    return (np.array([xe[:, a].min() for a in range(x.shape[1])]),
+            np.array([xe[:, a].max() for a in range(x.shape[1])]))
+
+
 def grid_dims(lo: np.ndarray, hi: np.ndarray, side: float, limit: int) -> Optional[np.ndarray]:
     """Cells per axis (3,) of a dense grid of cells of `side` over [lo, hi], or None if more than `limit`."""
     with np.errstate(over="ignore", invalid="ignore"):

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.spatial import Delaunay, QhullError
 
 from reftri.core.kinematics import simplex_quality
-from reftri.core.neighbours import CellKeys, SnapIndex, grid_dims, numba_kernels, typical_point
+from reftri.core.neighbours import CellKeys, SnapIndex, column_bounds, grid_dims, typical_point
 
 SeedLike = Union[None, int, np.random.Generator]
 
@@ -137,12 +137,6 @@ def _check_radii(radii: np.ndarray, n: int) -> np.ndarray:
     if bad.size:
         raise ValueError(f"sample_simplices: non-positive radius for particle {_name_particles(bad, radii)}")
     return radii
-
-
-def _column_bounds(x: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """Per-axis minimum and maximum (column by column: 10x faster than x.min(axis=0) on (N, 3) arrays)."""
-    return (np.array([x[:, a].min() for a in range(x.shape[1])]),
-            np.array([x[:, a].max() for a in range(x.shape[1])]))
 
 
 def _flatness(points: np.ndarray) -> Tuple[float, str]:
@@ -397,11 +391,7 @@ def sample_simplices(
         if warn and count > 0:
             warnings.warn(f"sample_simplices: only {cand.size} eligible particles, no simplex possible", RuntimeWarning)
         return empty
-    kern = numba_kernels()
-    if kern is not None:
-        blo, bhi = kern.bounds(x, cand)
-    else:
-        blo, bhi = _column_bounds(x if cand.size == n else x[cand])
+    blo, bhi = column_bounds(x, None if cand.size == n else cand)
     lo, hi = blo.copy(), bhi.copy()
     if region is not None and hasattr(region, "bounds"):
         rlo, rhi = (np.asarray(b, dtype=float) for b in region.bounds)

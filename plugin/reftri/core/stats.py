@@ -158,8 +158,9 @@ class CellGrid:
         d = p.shape[1]
         if p.shape[0] == 0:
             return cls(np.zeros(d), np.ones(d), (1,) * d, np.zeros(1))
-        lo = np.array([p[:, a].min() for a in range(d)])
-        hi = np.array([p[:, a].max() for a in range(d)])
+        from reftri.core.neighbours import column_bounds
+
+        lo, hi = column_bounds(p)
         with np.errstate(over="ignore", invalid="ignore"):
             n = np.maximum(1.0, np.round(np.maximum(hi - lo, 0.0) / cell))
             total = float(np.prod(n))
