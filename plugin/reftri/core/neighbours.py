@@ -4,11 +4,13 @@
 `radius`" (or, with `prefer_large`, which of the 4 nearest within it scores best), the one question the sampler
 asks. Two implementations give the same answers:
 
-- a cell list (numba, Debian's python3-numba): candidates sorted by cell of side `radius` with a counting sort,
-  one pass over the particles, then 3^d cells scanned per query. Building it costs about as much as reading
-  the positions once; a KD-tree over all particles costs 15-20 times that (1e6 particles in 3D: 0.05 s
-  against 0.8 s to build a cKDTree on this machine, and 0.3 s more to query 60,000 points).
-- scipy's cKDTree over the candidates, where numba is not importable (the results are the same; only slower).
+- a cell list (numba, Debian's python3-numba): candidates sorted by cell of side `radius` with a counting sort
+  (two passes over the particles), then the 3^d cells around each query scanned, nearest cells first, those
+  farther than the best so far skipped. 10^6 particles, 3D, on the 2-core machine this was written on: about
+  0.035 s to build, against 0.8 s for a cKDTree (0.35 s unbalanced), and 0.05 s for the 60,000 snaps of a step
+  of 12,000 tetrahedra, against 0.3 s of cKDTree queries. `_grid_numba.propose` does a whole proposal
+  (rotation, snaps, distinct vertices, quality, orientation) in the same pass.
+- scipy's cKDTree over the candidates, where numba is not importable (the same answers, several times slower).
 
 The grid is dense over the candidates' bounding box when that takes at most a few cells per particle, else
 hashed (particles far apart: a stray particle at x = 1e10 costs nothing more). numba is imported on first use,

@@ -7,14 +7,16 @@ post-stratified means (`stats.area_summary`) weigh each cell by its area of mate
   the largest radius) marking the cells that hold a centre, morphologically closed over gaps of about two
   largest radii (the Delaunay tiling below keeps edges up to two largest diameters) and counted per cell.
   Voids between particles are material; space farther than that from every centre, outside the specimen or
-  in a large hole, is not. Cost: a few passes over a grid of a few cells per particle (1e6 particles in 3D:
-  about 0.1 s, compiled), against a Delaunay tiling of all centres that took 4.6 s for 10^5 points in 3D on
-  the machine this was written on (1.3 s in 2D), beyond any per-step budget at 10^6. Weights are
-  recomputed every `every` steps (the Tracker's `tiling_every`), at once when the particles change.
-  Against the Delaunay tiling on the shipped LIGGGHTS biaxial dumps, a disk and a cylinder (tests/
-  test_tiling.py): the material ends about half a fine cell beyond the outermost centres where the tiling
-  ends at them, so cells on the specimen's edge weigh 2-4 % more; interior cells weigh their full area
-  (the tiling's assign whole triangles by centroid, +-3 %).
+  in a large hole, is not. Cost: a few passes over a grid of 4-8 cells per particle (10^6 particles: 0.1 s
+  in 2D, 0.15-0.2 s in 3D on the 2-core machine this was written on, under load), against a Delaunay tiling of
+  all centres that took 1.3 s for 10^5 points in 2D and 4.6 s in 3D there: beyond any per-step budget at
+  10^6. Weights are recomputed every `every` steps (the Tracker's `tiling_every`), at once when the particles
+  change. Against the Delaunay tiling on the shipped LIGGGHTS biaxial dumps, a disk and a cylinder
+  (tests/test_tiling.py): the material ends about half a fine cell beyond the outermost centres where the
+  tiling ends at them, so cells on the specimen's edge weigh 2-4 % more; interior cells weigh their full
+  area (the tiling's, which assigns whole triangles by centroid, scatter by +-3 %). On the default YADE
+  biaxial run, the middle region's area mean of D22 with these weights is 1.001 (0.976-1.033 over 12
+  frames) of the one with the tiling's, on the same triangles.
 - `material_tiling`: the Delaunay simplices of the centres whose edges are all shorter than two largest
   diameters, with their centroids and signed areas (volumes): exact, and what `analysis.volumetric` uses.
 """
