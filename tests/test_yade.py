@@ -88,66 +88,7 @@ def test_engine_in_a_user_script_3d(tmp_path):
     assert set(ids) != set(first.point_data["id"])  # a body was erased and another added mid-run
 
 
-def failing_probe_script(out, engine_options: str, tail: str) -> str:
-    """A tiny YADE script whose boundary probe raises at the engine's 3rd firing (iterPeriod 10)."""
-    return f"""
-import reftri.yade
-for i in range(40):
-    O.bodies.append(sphere((i % 7, i // 7, 0), 0.45))
-O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb()]),
-             InteractionLoop([Ig2_Sphere_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
-                             [Law2_ScGeom_FrictPhys_CundallStrack()]), NewtonIntegrator()]
-O.dt = 1e-4
-calls = [0]
-def boundary():
-    calls[0] += 1
-    if calls[0] == 3:
-        raise ValueError("boundary probe failed on purpose")
-    return {{"H": 1.0}}
-O.engines += [reftri.yade.engine(iterPeriod=10, edge_length=2.0, count=20, out={str(out)!r}, scalars=boundary,
-                                 {engine_options})]
-{tail}
-"""
-
-
-def test_engine_error_stops_with_clear_message_and_keeps_files(tmp_path):
-    script = tmp_path / "bad.py"
-    out = tmp_path / "o"
-    script.write_text(failing_probe_script(out, 'worker="inline"', """
-try:
-    O.run(100, True)
-except Exception as exc:  # depending on timing YADE re-raises the engine's error here, in O.wait(), or only prints it
-    print("RAISED", exc)
-try:
-    O.wait()
-except Exception as exc:
-    print("RAISED", exc)
-print("ITER", O.iter)
-"""))
-    p = run_yade(script, timeout=300)
-    text = p.stdout + p.stderr
-    assert "boundary probe failed on purpose" in text and "reftri engine 'reftri' failed at iteration" in text
-    assert "failed at iteration 20" in text
-    import re
-
-    found = re.search(r"^ITER (\d+)$", p.stdout, re.M)
-    assert found, text[-3000:]
-    it = int(found.group(1))
-    assert 20 <= it < 30  # the run stopped at the failing (3rd) firing (iterations 0, 10, 20), not at 100
-    assert len(read_pvd(out / "reftri.pvd")) == 2  # the two complete steps stay valid
-    assert (out / "error.log").exists()
-
-
-def test_engine_on_error_log_goes_on(tmp_path):
-    script = tmp_path / "log.py"
-    out = tmp_path / "o"
-    script.write_text(failing_probe_script(out, 'on_error="log"', """
-O.run(100, True)
-s = reftri.yade.close()
-print("ITER", O.iter, "STEPS", s["n_steps"], "ERRORS", s["engine_errors"])
-"""))
-    p = run_yade(script, timeout=300)
-    assert "ITER 100 STEPS 9 ERRORS 1" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
+# failures (a failed engine or step, on_error='log', signals, a full disk): tests/test_faults_yade.py
 
 
 def test_validate_reads_the_run(small_biaxial, tmp_path):

@@ -2,6 +2,6 @@
 
 The adapter lives in `reftri.sim.yade`; this module is the name user scripts import.
 """
-from reftri.sim.yade import YadeHook, close, engine, fire, hook  # noqa: F401
+from reftri.sim.yade import DEFAULT_LABEL, YadeHook, close, engine, fire, hook  # noqa: F401
 
-__all__ = ["YadeHook", "close", "engine", "fire", "hook"]
+__all__ = ["DEFAULT_LABEL", "YadeHook", "close", "engine", "fire", "hook"]

@@ -11,6 +11,7 @@ import io
 import json
 import math
 import os
+import threading
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Sequence
 from xml.sax.saxutils import quoteattr
@@ -20,16 +21,37 @@ import numpy as np
 CELL_TYPES = {2: "triangle", 3: "tetra"}
 
 
+def _temporary_name(path: Path) -> Path:
+    """A hidden name beside `path`, unique to this process and thread (the worker writes from one thread)."""
+    return path.with_name(f".{path.name}.tmp{os.getpid()}_{threading.get_ident()}")
+
+
+def _remove_quietly(tmp: Path) -> None:
+    try:
+        os.unlink(tmp)
+    except OSError:  # never created, or the folder itself is gone: nothing to clean up
+        pass
+
+
 def atomic_write_bytes(path: Path, data) -> None:
-    """Write `data` (bytes, or a list of byte chunks) to `path` through a temporary file and an atomic rename."""
+    """Write `data` (bytes, or a list of byte chunks) to `path` through a temporary file and an atomic rename.
+
+    If anything fails (a full disk, a folder removed meanwhile, a signal) the temporary file is removed and
+    the exception propagates: `path` keeps its old content (or stays absent) and no temporary file is left.
+    A full disk may only show when the file is closed (buffered data is flushed then): that is inside too.
+    """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        if isinstance(data, (bytes, bytearray, memoryview)):
-            fh.write(data)
-        else:
-            fh.writelines(data)
-    os.replace(tmp, path)
+    tmp = _temporary_name(path)
+    try:
+        with open(tmp, "wb") as fh:
+            if isinstance(data, (bytes, bytearray, memoryview)):
+                fh.write(data)
+            else:
+                fh.writelines(data)
+        os.replace(tmp, path)
+    except BaseException:
+        _remove_quietly(tmp)
+        raise
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -155,9 +177,13 @@ def write_vtu(
 
     mesh = meshio.Mesh(pts, [(CELL_TYPES[d], s.reshape(-1, d + 1))], point_data=pd,
                        cell_data={k: [v] for k, v in cd.items()})
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    meshio.write(str(tmp), mesh, file_format="vtu", compression=compression)
-    os.replace(tmp, path)
+    tmp = _temporary_name(path)
+    try:
+        meshio.write(str(tmp), mesh, file_format="vtu", compression=compression)
+        os.replace(tmp, path)
+    except BaseException:
+        _remove_quietly(tmp)
+        raise
 
 
 def pvd_text(entries: Sequence[tuple]) -> str:

@@ -2,28 +2,46 @@
 
 The simulator adapters (YADE engine, LIGGGHTS hook) only read the state and send
 the Frame (a few hundred kB for 3,000 particles) through a pipe; sampling,
-kinematics, statistics and file writing run on the other core. On the 2-core
-machines this project targets, that keeps the engine's cost on the simulation's
-wall time to the state reading. `inline=True` runs the same Tracker in the
-calling process (for debugging and for the tests that compare both).
+kinematics, statistics and file writing run in the worker, at the lowest
+priority (nice 19). With a spare core the simulation then pays only for reading
+its state and handing the frame over. Without one (a busy machine, YADE -j2 on
+two cores) the worker runs only when the simulation waits for it: the work is
+the same, and its CPU time adds to the wall time (benchmarks/yade_overhead.py).
+`inline=True` runs the same Tracker in the calling process (for debugging and for
+the tests that compare both).
 
-Errors in the worker are sent back and raised by the next `submit` or by
-`close`; files already written stay complete (every output file is replaced
-atomically by the Tracker's writers).
+At most `max_pending` frames are in flight; when the worker is that far behind,
+`submit` waits for it (the wait is timed, bounded by `stall_timeout`, reported
+once with numbers, and recorded in summary.json; no frame is ever dropped).
+
+Errors: a failed step is reported back with the step (iteration) of the frame
+that failed, and raised as `WorkerError` by the next `submit` (the frame handed
+over in that call is queued first, so it is not lost) or by `close`. With
+`stop_on_error` the worker processes no frame after a failed one (they are
+listed in summary.json); otherwise it goes on. Files already written stay
+complete: every output file is replaced atomically (`reftri.io.vtu`), and a
+failed write leaves no temporary file. summary.json lists the failed steps.
+
+Signals: the worker ignores SIGINT and SIGTERM and runs in its own session, so a
+Ctrl-C at the terminal or a scheduler's SIGTERM reaches only the simulation,
+which closes the worker: the worker finishes the step it is writing, then the
+queued ones, then writes summary.json.
 """
 from __future__ import annotations
 
 import os
-from pathlib import Path
 import pickle
 import queue
+import statistics
 import struct
 import subprocess
 import sys
 import threading
 import time
 import traceback
-from typing import Any, BinaryIO, Dict, Mapping, Optional
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO, Callable, Dict, List, Mapping, Optional
 
 from reftri.core.frame import Frame
 from reftri.core.tracker import Tracker, TrackerConfig
@@ -34,9 +52,47 @@ from reftri.io.sinks import prepare_run_folder, run_folder_sinks
 # stdin/stdout, not multiprocessing: multiprocessing's spawn re-imports the parent's __main__ file in the
 # child, which inside YADE is /usr/bin/yade itself.
 
+#: summary.json keeps at most this many failed steps individually (the count is always exact)
+MAX_LISTED_ERRORS = 100
+
+
+@dataclass
+class StepFailure:
+    """One output step the Tracker could not process."""
+
+    step: Optional[int]  #: the simulator's step (iteration) of the frame; None: not a frame (start, summary)
+    error: str  #: one line: exception type and message
+    detail: str = ""  #: the traceback
+
+    def record(self) -> Dict[str, Any]:
+        return {"step": self.step, "error": self.error}
+
 
 class WorkerError(RuntimeError):
-    """An exception raised by the Tracker in the worker process (its traceback is in the message)."""
+    """Steps that failed in the Tracker (`failures`, each with its step), or a worker that ended or hung."""
+
+    def __init__(self, message: str, failures: Optional[List[StepFailure]] = None):
+        super().__init__(message)
+        self.failures: List[StepFailure] = list(failures or [])
+
+    @property
+    def step(self) -> Optional[int]:
+        """The step (iteration) of the first failed frame, if a frame failed."""
+        return self.failures[0].step if self.failures else None
+
+    @classmethod
+    def of(cls, failures: List[StepFailure]) -> "WorkerError":
+        first = failures[0]
+        msg = (f"step at iteration {first.step} failed: {first.error}" if first.step is not None
+               else f"the reftri worker could not start: {first.error}")
+        if len(failures) > 1:
+            more = ", ".join(str(f.step) for f in failures[1:6]) + (", ..." if len(failures) > 6 else "")
+            msg += f" (and {len(failures) - 1} later step(s): iteration {more})"
+        return cls(msg, failures)
+
+
+def _failure(step: Optional[int], exc: BaseException) -> StepFailure:
+    return StepFailure(step, f"{type(exc).__name__}: {exc}", traceback.format_exc())
 
 
 def _send(fh: BinaryIO, obj: Any) -> None:
@@ -57,61 +113,141 @@ def _recv(fh: BinaryIO) -> Any:
     return pickle.loads(data)
 
 
+def _new_tracker(config: TrackerConfig) -> Tracker:
+    """The Tracker with the run folder's sinks (the folder was checked by `TrackerWorker`, in the caller)."""
+    return Tracker(config, sinks=run_folder_sinks(config, prepared=True))
+
+
+def _row(result) -> Optional[Dict[str, Any]]:
+    return None if result is None else stats_row(result)
+
+
+class _StepLog:
+    """Failed and skipped steps of one Tracker (in the worker, or inline), for the replies and summary.json."""
+
+    def __init__(self, stop_on_error: bool):
+        self.stop_on_error = stop_on_error
+        self.failures: List[StepFailure] = []
+        self.skipped: List[Optional[int]] = []
+
+    @property
+    def stopped(self) -> bool:
+        return self.stop_on_error and bool(self.failures)
+
+    def summary(self) -> Dict[str, Any]:
+        out: Dict[str, Any] = {"n_step_errors": len(self.failures)}
+        if self.failures:
+            out["step_errors"] = [f.record() for f in self.failures[:MAX_LISTED_ERRORS]]
+        if self.skipped:
+            out["steps_not_processed"] = {
+                "count": len(self.skipped), "steps": self.skipped[:MAX_LISTED_ERRORS],
+                "why": "handed over after a failed step, with on_error='stop' (the run stops at the failure)"}
+        return out
+
+
 def serve(inp: BinaryIO, out: BinaryIO) -> None:
-    """The worker loop: a TrackerConfig first, then ('frame', (frame, scalars)) items, then ('close', summary)."""
-    config = _recv(inp)
+    """The worker loop: (config, options) first, then ('frame', (frame, scalars)) items, then ('close', summary).
+
+    Replies, in order: ('row', step, row, cpu_seconds, wall_seconds) or ('error', failure) or
+    ('skipped', step) for each frame; ('closed', summary) for the close; ('fatal', failure, what) if the
+    Tracker cannot start or summary.json cannot be written (the worker ends after it). A failure is a
+    StepFailure's fields as a dict: only builtin types cross the pipe (the worker runs as __main__).
+    """
+    hello = _recv(inp)
+    config, options = hello if isinstance(hello, tuple) else (hello, {})
+    steps = _StepLog(bool(options.get("stop_on_error", False)))
     try:
-        tracker = Tracker(config, sinks=run_folder_sinks(config, prepared=True))
-    except BaseException as exc:  # noqa: BLE001
-        _send(out, ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
+        tracker = _new_tracker(config)
+    except Exception as exc:  # e.g. the run folder cannot be created
+        _send(out, ("fatal", _failure(None, exc).__dict__, "start"))
         return
     while True:
         try:
             kind, payload = _recv(inp)
         except EOFError:
             break
-        try:
-            if kind == "frame":
-                frame, scalars = payload
+        if kind == "frame":
+            frame, scalars = payload
+            if steps.stopped:
+                steps.skipped.append(frame.step)
+                _send(out, ("skipped", frame.step))
+                continue
+            c0, w0 = time.process_time(), time.perf_counter()
+            try:
                 res = tracker.step(frame, scalars=scalars)
-                _send(out, ("row", None if res is None else stats_row(res)))
-            elif kind == "close":
-                summary = dict(payload or {})
-                # this process's CPU time (imports included): what it took from the other core
-                summary["worker_cpu_seconds"] = time.process_time()
-                _send(out, ("closed", tracker.close(summary)))
-                break
-        except BaseException as exc:  # noqa: BLE001 - everything goes back to the simulation
-            _send(out, ("error", f"{type(exc).__name__}: {exc}\n{traceback.format_exc()}"))
-            if kind == "close":
-                break
+            except Exception as exc:  # noqa: BLE001 - everything goes back to the simulation
+                failure = _failure(frame.step, exc)
+                steps.failures.append(failure)
+                _send(out, ("error", failure.__dict__))
+                continue
+            _send(out, ("row", frame.step, _row(res), time.process_time() - c0, time.perf_counter() - w0))
+        elif kind == "close":
+            summary = dict(payload or {})
+            summary.update(steps.summary())
+            # this process's CPU time (imports included): what it took from the other core
+            summary["worker_cpu_seconds"] = time.process_time()
+            try:
+                closed = tracker.close(summary)
+            except Exception as exc:  # noqa: BLE001 - e.g. no room left for summary.json
+                _send(out, ("fatal", _failure(None, exc).__dict__, "write summary.json"))
+            else:
+                _send(out, ("closed", closed))
+            break
 
 
 class TrackerWorker:
     """Runs `Tracker(config)` in a worker process; `submit` frames, `close` at the end.
 
-    `max_pending` bounds the frames in flight (back-pressure: `submit` waits
-    when the worker is that far behind), so memory stays bounded on long runs.
+    `max_pending` bounds the frames in flight (back-pressure: `submit` waits when the worker is that far
+    behind), so memory stays bounded on long runs. A wait that sees no step finish for `stall_timeout`
+    seconds raises WorkerError (a stuck worker never hangs the simulation). The first time the waiting
+    adds up to more than `slow_report_after` (seconds, and 1 % of the elapsed time), one message on stderr
+    says how far behind the worker is, with its time per step against the time between hand-overs, and
+    `slow_hint` (what to change); summary.json records the waiting (`engine_wait_seconds`, ...).
 
-    `nice` (default 19, the lowest priority): when the simulation keeps every core
-    busy (YADE -j2 on a 2-core machine) the worker must not take a core from it:
-    an OpenMP loop waits for its slowest thread, so a worker at normal priority
-    that preempts one of YADE's threads stalls both. Measured on the default scene
-    at 3,000 triangles: see benchmarks/yade_overhead.py and the README.
+    `nice` (default 19, the lowest priority): when the simulation keeps every core busy (YADE -j2 on a
+    2-core machine) the worker must not take a core from it: an OpenMP loop waits for its slowest thread,
+    so a worker at normal priority that preempts one of YADE's threads stalls both.
+
+    `stop_on_error`: after a failed step the worker processes no further frame (they are listed in
+    summary.json); otherwise each failed step is reported and the later ones are processed.
+
+    `stop_requested`: a callable; while it returns True, `submit` does not wait for room (a signal arrived:
+    the simulation must get back to its loop to stop).
     """
 
-    def __init__(self, config: TrackerConfig, *, inline: bool = False, max_pending: int = 4, nice: int = 19):
+    def __init__(self, config: TrackerConfig, *, inline: bool = False, max_pending: int = 4, nice: int = 19,
+                 stop_on_error: bool = False, stall_timeout: float = 600.0, slow_report_after: float = 1.0,
+                 slow_hint: str = "fewer simplices per output step or fewer output steps",
+                 name: str = "reftri", stop_requested: Optional[Callable[[], bool]] = None):
         self.config = config
         self.inline = inline
+        self.name = name
         self.last_row: Optional[Dict[str, Any]] = None
         self.n_submitted = 0
-        self.n_done = 0
+        self.n_done = 0  # frames answered (row, error or skipped)
         self.max_pending = max(1, int(max_pending))
+        self.stall_timeout = float(stall_timeout)
+        self.slow_report_after = float(slow_report_after)
+        self.slow_hint = slow_hint
+        self.stop_requested = stop_requested  # e.g. a signal arrived: do not keep the simulation waiting
+        self.wait_seconds = 0.0  # time submit() spent waiting for the worker
+        self.n_waits = 0  # submits that waited
+        self.close_wait_seconds = 0.0
+        self.slow_reported: Optional[str] = None  # the message, once printed
+        self.step_cpu: List[float] = []  # worker CPU per processed step
+        self.step_wall: List[float] = []
+        self.summary: Optional[Dict[str, Any]] = None  # what close() returned
+        self._steps = _StepLog(stop_on_error)
+        self._unreported: List[StepFailure] = []
+        self._fatal: Optional[StepFailure] = None
+        self._fatal_what = ""
+        self._submit_times: List[float] = []
         self._closed = False
         if config.out is not None:  # a folder holding an earlier run is refused here, in the caller
             prepare_run_folder(Path(config.out), config.name, overwrite=config.overwrite)
         if inline:
-            self._tracker = Tracker(config, sinks=run_folder_sinks(config, prepared=True))
+            self._tracker = _new_tracker(config)
             return
         try:
             pickle.dumps(config)
@@ -119,23 +255,27 @@ class TrackerWorker:
             raise ValueError(f"the tracker options cannot be sent to a worker process ({exc}); use picklable "
                              "regions (Box, Polygon, ParticlePolygon, module-level functions) or run inline") from exc
         env = dict(os.environ)
-        pkg_parent = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        pkg_parent = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         env["PYTHONPATH"] = pkg_parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        # start_new_session: a Ctrl-C at the terminal goes to the foreground process group, i.e. to the
+        # simulation only, also while the worker is still starting (before it can ignore signals itself)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", "reftri.sim.worker", str(int(nice))], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            env=env,
+            env=env, start_new_session=True,
         )
         self._replies: "queue.Queue" = queue.Queue()
+        self.threads_cpu = {"sender": 0.0, "reader": 0.0}  # CPU of the two threads in the simulation's process
         self._reader = threading.Thread(target=self._read_replies, daemon=True, name="reftri-worker-reader")
         self._reader.start()
         # a sender thread writes to the pipe, so that submit() returns at once even while the worker is
         # busy with the previous step and the pipe is full (the write releases the GIL)
-        self._outgoing: "queue.Queue" = queue.Queue(maxsize=self.max_pending)
+        self._outgoing: "queue.Queue" = queue.Queue()
         self._send_error: Optional[BaseException] = None
         self._sender = threading.Thread(target=self._send_loop, daemon=True, name="reftri-worker-sender")
         self._sender.start()
-        self._outgoing.put(config)
+        self._outgoing.put((config, {"stop_on_error": bool(stop_on_error)}))
 
+    # ------------------------------------------------------------------ threads
     def _send_loop(self) -> None:
         while True:
             item = self._outgoing.get()
@@ -143,76 +283,260 @@ class TrackerWorker:
                 _send(self._proc.stdin, item)
             except (BrokenPipeError, OSError, ValueError) as exc:
                 self._send_error = exc
+                self._replies.put(("eof", None))
                 return
+            finally:
+                self.threads_cpu["sender"] = time.thread_time()
             if isinstance(item, tuple) and item[0] == "close":
                 return
 
     def _read_replies(self) -> None:
         try:
             while True:
-                self._replies.put(_recv(self._proc.stdout))
+                item = _recv(self._proc.stdout)
+                self.threads_cpu["reader"] = time.thread_time()
+                self._replies.put(item)
         except (EOFError, OSError, ValueError):
             self._replies.put(("eof", None))
+        except BaseException as exc:  # noqa: BLE001 - a reply that cannot be read: never leave submit waiting
+            self._replies.put(("eof", f"{type(exc).__name__}: {exc}"))
 
     @property
     def tracker(self) -> Optional[Tracker]:
         """The Tracker itself when inline (None when it lives in the worker process)."""
         return self._tracker if self.inline else None
 
-    def _handle(self, kind: str, payload: Any) -> Optional[Dict[str, Any]]:
-        if kind == "error":
-            raise WorkerError(payload)
-        if kind == "eof":
-            code = self._proc.poll()
-            raise WorkerError(f"the reftri worker process ended unexpectedly (exit code {code})")
+    @property
+    def in_flight(self) -> int:
+        return self.n_submitted - self.n_done
+
+    @property
+    def failures(self) -> List[StepFailure]:
+        """Every failed step so far (reported or not)."""
+        return list(self._steps.failures)
+
+    # ------------------------------------------------------------------ replies
+    def _ended(self) -> WorkerError:
+        code = self._proc.poll()
+        if code is None:
+            try:
+                code = self._proc.wait(2)
+            except subprocess.TimeoutExpired:
+                code = "still running"
+        return WorkerError(f"the reftri worker process ended unexpectedly (exit code {code})")
+
+    def _handle(self, item) -> Optional[Dict[str, Any]]:
+        kind = item[0]
         if kind == "row":
+            _, _step, row, cpu, wall = item
             self.n_done += 1
-            if payload is not None:
-                self.last_row = payload
-        return payload if kind == "closed" else None
+            self.step_cpu.append(cpu)
+            self.step_wall.append(wall)
+            if row is not None:
+                self.last_row = row
+        elif kind == "error":  # a frame failed
+            self.n_done += 1
+            failure = StepFailure(**item[1])
+            self._steps.failures.append(failure)
+            self._unreported.append(failure)
+        elif kind == "fatal":  # the Tracker could not start, or summary.json could not be written
+            self._fatal = StepFailure(**item[1])
+            self._fatal_what = item[2]
+            if item[2] == "start":
+                self._unreported.append(self._fatal)
+        elif kind == "skipped":
+            self.n_done += 1
+            self._steps.skipped.append(item[1])
+        elif kind == "eof":
+            if self._fatal is not None:
+                raise WorkerError(f"the reftri worker could not {self._fatal_what}: {self._fatal.error}",
+                                  [self._fatal])
+            if item[1]:
+                raise WorkerError(f"a reply of the reftri worker could not be read: {item[1]}")
+            raise self._ended()
+        elif kind == "closed":
+            return item[1]
+        return None
 
     def _drain(self) -> None:
         while True:
             try:
-                self._handle(*self._replies.get_nowait())
+                item = self._replies.get_nowait()
             except queue.Empty:
                 return
+            self._handle(item)
 
+    def _raise_unreported(self) -> None:
+        if self._unreported:
+            failures, self._unreported = self._unreported, []
+            raise WorkerError.of(failures)
+
+    def _wait_for_reply(self, why: str, timeout: Optional[float] = None) -> None:
+        """Block until the worker answers (a step done, failed or skipped); bounded by stall_timeout."""
+        timeout = self.stall_timeout if timeout is None else max(1e-3, timeout)
+        try:
+            item = self._replies.get(timeout=timeout)
+        except queue.Empty:
+            raise WorkerError(
+                f"the reftri worker finished no step in {timeout:.0f} s ({why}; {self.in_flight} "
+                f"frame(s) in flight): it is stuck or far too slow") from None
+        self._handle(item)
+
+    def _wait_for_room(self, t0: float) -> None:
+        """Wait until at most max_pending frames are in flight: in short slices, so that a stop request (a
+        signal: `stop_requested`) ends the wait at once (the frame is then queued beyond the limit)."""
+        deadline = t0 + self.stall_timeout
+        while self.in_flight > self.max_pending:
+            if self.stop_requested is not None and self.stop_requested():
+                return
+            left = deadline - time.perf_counter()
+            if left <= 0:
+                raise WorkerError(
+                    f"the reftri worker finished no step in {self.stall_timeout:.0f} s (waiting to hand a frame "
+                    f"over; {self.in_flight} frame(s) in flight): it is stuck or far too slow")
+            try:
+                item = self._replies.get(timeout=min(0.2, left))
+            except queue.Empty:
+                continue
+            self._handle(item)
+            deadline = time.perf_counter() + self.stall_timeout  # a step finished: the worker is alive
+
+    # ------------------------------------------------------------------ the simulation's side
     def submit(self, frame: Frame, scalars: Optional[Mapping[str, Any]] = None) -> None:
-        """Hand one output step over; raises WorkerError if an earlier step failed."""
+        """Hand one output step over; raises WorkerError for steps that failed since the last call.
+
+        The frame is queued before the error is raised: it is processed (unless `stop_on_error` and a step
+        failed), so an error never costs the next step.
+        """
         if self._closed:
             raise RuntimeError("worker is closed")
         self.n_submitted += 1
+        self._submit_times.append(time.perf_counter())
         if self.inline:
-            res = self._tracker.step(frame, scalars=scalars)
-            self.n_done += 1
-            if res is not None:
-                self.last_row = stats_row(res)
+            self._submit_inline(frame, scalars)
             return
         self._drain()
         if self._send_error is not None:
-            self._drain()
-            raise WorkerError(f"the reftri worker process ended unexpectedly (exit code {self._proc.poll()})")
-        while self.n_submitted - 1 - self.n_done >= 2 * self.max_pending:  # back-pressure
-            self._handle(*self._replies.get())
+            raise self._ended()
+        if self.in_flight > self.max_pending:  # back-pressure: at most max_pending frames ahead of the worker
+            t0 = time.perf_counter()
+            self.n_waits += 1
+            try:
+                self._wait_for_room(t0)
+            finally:
+                self.wait_seconds += time.perf_counter() - t0
+            self._report_if_slow()
         self._outgoing.put(("frame", (frame, dict(scalars) if scalars else None)))
+        self._raise_unreported()
+
+    def _submit_inline(self, frame: Frame, scalars: Optional[Mapping[str, Any]]) -> None:
+        self.n_done += 1
+        if self._steps.stopped:
+            self._steps.skipped.append(frame.step)
+            return
+        c0, w0 = time.process_time(), time.perf_counter()
+        try:
+            res = self._tracker.step(frame, scalars=scalars)
+        except Exception as exc:  # noqa: BLE001
+            failure = _failure(frame.step, exc)
+            self._steps.failures.append(failure)
+            raise WorkerError.of([failure]) from exc
+        self.step_cpu.append(time.process_time() - c0)
+        self.step_wall.append(time.perf_counter() - w0)
+        row = _row(res)
+        if row is not None:
+            self.last_row = row
+
+    def _report_if_slow(self) -> None:
+        if self.slow_reported is not None or len(self._submit_times) < 3:
+            return
+        elapsed = self._submit_times[-1] - self._submit_times[0]
+        if self.wait_seconds < max(self.slow_report_after, 0.01 * elapsed):
+            return
+        self.slow_reported = self.slow_message()
+        print(self.slow_reported, file=sys.stderr, flush=True)
+
+    def slow_message(self) -> str:
+        """How far behind the worker is, in numbers, and what to change."""
+        recent = self.step_cpu[-10:]
+        cpu = statistics.median(recent) if recent else float("nan")
+        wall = statistics.median(self.step_wall[-10:]) if self.step_wall else float("nan")
+        gaps = [b - a for a, b in zip(self._submit_times[-11:-1], self._submit_times[-10:])]
+        gap = statistics.median(gaps) if gaps else float("nan")
+        elapsed = self._submit_times[-1] - self._submit_times[0]
+        return (f"{self.name}: the worker cannot keep up: it needs {1e3 * cpu:.0f} ms of CPU per output step "
+                f"({1e3 * wall:.0f} ms wall), one is handed over every {1e3 * gap:.0f} ms; the simulation has "
+                f"waited {self.wait_seconds:.1f} s of {elapsed:.1f} s so far (at most {self.max_pending} steps "
+                f"in flight; nothing is dropped, it waits). The worker runs at nice 19 and gets CPU when a core is "
+                f"idle or the simulation waits. To change: {self.slow_hint}. (Reported once; summary.json "
+                "records the waiting.)")
+
+    def load_summary(self) -> Dict[str, Any]:
+        """The hand-over's figures for summary.json."""
+        out = {"engine_wait_seconds": self.wait_seconds, "engine_waits": self.n_waits,
+               "engine_close_wait_seconds": self.close_wait_seconds, "max_in_flight": self.max_pending,
+               "worker_steps_cpu_seconds": sum(self.step_cpu), "worker_steps_wall_seconds": sum(self.step_wall)}
+        if self.step_cpu:
+            out["worker_step_cpu_median_seconds"] = statistics.median(self.step_cpu)
+        if not self.inline:
+            out["engine_threads_cpu_seconds"] = dict(self.threads_cpu)
+            out["worker_pid"] = self._proc.pid
+        if self.slow_reported:
+            out["worker_behind"] = self.slow_reported
+        return out
+
+    def flush(self, timeout: Optional[float] = None) -> None:
+        """Wait until the worker has answered every frame handed over so far (not timed as waiting).
+
+        Raises WorkerError for steps that failed since the last `submit`.
+        """
+        if not self.inline and not self._closed:
+            self._drain()
+            deadline = time.perf_counter() + (self.stall_timeout if timeout is None else timeout)
+            while self.in_flight > 0:
+                self._wait_for_reply("flush", min(self.stall_timeout, deadline - time.perf_counter()))
+        self._raise_unreported()
 
     def close(self, summary: Optional[Mapping[str, Any]] = None, timeout: float = 600.0) -> Dict[str, Any]:
-        """Finish the queued steps, write summary.json, and return the summary."""
+        """Finish the queued steps, write summary.json, and return the summary.
+
+        Raises WorkerError if steps failed that no `submit` has reported yet, or if summary.json could not be
+        written; summary.json (when it could be written) lists every failed step either way.
+        """
         if self._closed:
             raise RuntimeError("worker is closed")
         self._closed = True
+        summary = dict(summary or {})
         if self.inline:
-            return self._tracker.close(summary)
+            summary.update(self._steps.summary())
+            summary.update(self.load_summary())
+            try:
+                self.summary = self._tracker.close(summary)
+            except Exception as exc:  # noqa: BLE001 - e.g. no room left for summary.json
+                raise WorkerError(f"writing summary.json failed: {type(exc).__name__}: {exc}",
+                                  [_failure(None, exc)]) from exc
+            return self.summary
         try:
-            self._outgoing.put(("close", dict(summary) if summary else None))
+            t0 = time.perf_counter()
+            deadline = t0 + timeout
+            while self.in_flight > 0:  # let the worker finish what it has, timing the wait
+                self._wait_for_reply("finishing the queued steps at close",
+                                     min(self.stall_timeout, deadline - time.perf_counter()))
+            self.close_wait_seconds = time.perf_counter() - t0
+            summary.update(self.load_summary())
+            self._outgoing.put(("close", summary))
             while True:
                 try:
-                    item = self._replies.get(timeout=timeout)
+                    item = self._replies.get(timeout=max(1e-3, deadline - time.perf_counter()))
                 except queue.Empty:
-                    raise WorkerError(f"the reftri worker did not finish within {timeout} s")
-                out = self._handle(*item)
+                    raise WorkerError(f"the reftri worker did not finish within {timeout} s") from None
+                if item[0] == "fatal" and item[2] != "start":
+                    failure = StepFailure(**item[1])
+                    raise WorkerError(f"writing summary.json failed: {failure.error}", [failure])
+                out = self._handle(item)
                 if item[0] == "closed":
+                    self.summary = out
+                    self._raise_unreported()
                     return out
         finally:
             self._sender.join(10)
@@ -233,7 +557,20 @@ class TrackerWorker:
             self._proc.wait(5)
 
 
+def main(argv: List[str]) -> None:
+    """The worker process's entry point (`python -m reftri.sim.worker NICE`)."""
+    from reftri.sim.signals import ignore_in_worker
+
+    ignore_in_worker()  # the simulation handles SIGINT/SIGTERM and then closes the worker (see the docstring)
+    if len(argv) > 1 and int(argv[1]):
+        os.nice(int(argv[1]))
+    try:
+        serve(sys.stdin.buffer, sys.stdout.buffer)
+    except BrokenPipeError:  # the simulation is gone (killed): nothing to report to
+        pass
+
+
 if __name__ == "__main__":
-    if len(sys.argv) > 1 and int(sys.argv[1]):
-        os.nice(int(sys.argv[1]))
-    serve(sys.stdin.buffer, sys.stdout.buffer)
+    from reftri.sim import worker as _module  # this file again, as reftri.sim.worker (not __main__)
+
+    _module.main(sys.argv)

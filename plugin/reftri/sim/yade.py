@@ -21,27 +21,39 @@ are boundaries); clumps count as one particle at their centre, with the radius
 of the sphere of equal member volume. Coordination numbers (for rattler
 exclusion) are the real interactions of each body (a clump's: its members'), boundaries included.
 
+Failures (measured facts in `reftri.sim.yade_stop`): with on_error='stop' (default) an error in the engine
+or in a step the worker could not process is printed once, with the iteration of the step that failed,
+recorded in summary.json (written then), and raised from the PyRunner: YADE stops the loop, `O.run(N, True)`
+raises, and `yade -x` exits with status 1. (Calling `O.pause()` before raising, as this engine once did,
+made `O.run` return normally instead, and YADE then sometimes aborted at exit with
+`Fatal Python error: PyGILState_Release`.) With on_error='log' each failed step is printed once and the
+run goes on; no frame is dropped. Particles whose position (or velocity) is not finite are left out of
+the frames, reported once. Ctrl-C and SIGTERM: see `reftri.sim.yade_stop`.
+
 Never imports vtk or pyvista (two VTK builds in one process segfault): VTU files
 are written by `reftri.io.vtu` (raw binary; meshio when compressed).
 """
 from __future__ import annotations
 
-import logging
 import math
 import operator
 import sys
 import time
-import traceback
+import warnings
 from pathlib import Path
-from typing import Any, Callable, Dict, Mapping, Optional
+from typing import Any, Callable, Dict, List, Mapping, Optional
 
 import numpy as np
 
 from reftri.core.frame import Frame
 from reftri.core.tracker import TrackerConfig
-from reftri.sim.worker import TrackerWorker
+from reftri.sim import yade_stop
+from reftri.sim.worker import TrackerWorker, WorkerError
 
-log = logging.getLogger("reftri.yade")
+#: the engine's default label. YADE makes every engine label a builtin name, so a label that names a
+#: package ('reftri') shadows it in a script that did `from reftri.yade import engine` and later calls
+#: `reftri.yade.close()` (the name `reftri` is then the PyRunner); this one names no module.
+DEFAULT_LABEL = "reftri_engine"
 
 #: label -> hook; the PyRunner command looks the hook up here, so it survives O.load in the same process
 _HOOKS: Dict[str, "YadeHook"] = {}
@@ -65,6 +77,10 @@ def fire(label: str) -> None:
     hook()
 
 
+def _one_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}".splitlines()[0]
+
+
 class YadeHook:
     """Reads YADE state into Frames and feeds a Tracker; see `engine` for the options."""
 
@@ -78,7 +94,6 @@ class YadeHook:
         group_mask: Optional[int] = None,
         scalars: Optional[Callable[[], Mapping[str, Any]]] = None,
         on_error: str = "stop",
-        rattlers: bool = True,
         rattler_every: int = 1,
         rescan_every: int = 20,
         verbose: bool = False,
@@ -96,14 +111,20 @@ class YadeHook:
         self.group_mask = group_mask
         self.scalars = scalars
         self.on_error = on_error
-        self.rattlers = rattlers
         self.rattler_every = max(1, int(rattler_every))
         self.rescan_every = max(1, int(rescan_every))
         self.verbose = verbose
         self.n_fired = 0
         self.n_errors = 0
-        self.time_spent = 0.0
-        self.time_parts = {"read_state": 0.0, "scalars": 0.0, "hand_over": 0.0}
+        self.time_spent = 0.0  # wall time in YADE's thread, waiting for the worker included
+        self.cpu_spent = 0.0  # CPU time of YADE's thread in the engine (time.thread_time)
+        self.time_parts = {"read_state": 0.0, "scalars": 0.0, "hand_over": 0.0}  # CPU seconds
+        self.errors: List[Dict[str, Any]] = []  # what on_error='log' went on after (summary.json)
+        self.nonfinite_ids: set = set()
+        self.nonfinite_first_iteration: Optional[int] = None
+        self.summary: Optional[Dict[str, Any]] = None  # set by close()
+        self.closed = False
+        self._closed_notice = False
         self._ids: Optional[np.ndarray] = None
         self._states: list = []
         self._bodies: list = []
@@ -219,72 +240,247 @@ class YadeHook:
         # rate='increment' takes L from positions only: velocities are not read
         vel = self._read_vectors("vel", d) if any(s.config.rate == "velocity" for s in self.sinks) else None
         extra: Dict[str, Any] = {}
-        if self.rattlers and self.config.exclude_rattlers:
+        if self.config.exclude_rattlers:
             if self._coordination is None or self.n_fired % self.rattler_every == 0:
                 self._coordination = self._coordination_numbers()
             extra["coordination"] = self._coordination
+        ids, radii = self._ids, self._radii
+        bad = ~np.isfinite(pos).all(axis=1)
+        if vel is not None:
+            bad |= ~np.isfinite(vel).all(axis=1)
+        if bad.any():  # not vertices (like erased bodies); reported once, counted in summary.json
+            self._note_nonfinite(ids[bad], O.iter)
+            keep = ~bad
+            ids, radii, pos = ids[keep], radii[keep], pos[keep]
+            vel = None if vel is None else vel[keep]
+            extra = {k: v[keep] for k, v in extra.items()}
         return Frame(
-            ids=self._ids, x=pos, v=vel, radii=self._radii, time=O.time, step=O.iter,
+            ids=ids, x=pos, v=vel, radii=radii, time=O.time, step=O.iter,
             source=f"YADE iteration {O.iter}", extra=extra,
         )
 
+    def _note_nonfinite(self, bad_ids: np.ndarray, iteration: int) -> None:
+        new = set(int(i) for i in bad_ids) - self.nonfinite_ids
+        if not new:
+            return
+        if not self.nonfinite_ids:
+            self.nonfinite_first_iteration = int(iteration)
+            shown = ", ".join(str(i) for i in sorted(new)[:10]) + (" ..." if len(new) > 10 else "")
+            print(f"reftri engine {self.label!r}: {len(new)} particle(s) with a non-finite position or velocity "
+                  f"at iteration {iteration} (body id {shown}) are left out of the simplices from now on "
+                  "(reported once; summary.json: nonfinite_particles)", file=sys.stderr, flush=True)
+        self.nonfinite_ids |= new
+
     # ------------------------------------------------------------------ firing
     def __call__(self) -> None:
-        t0 = time.perf_counter()
+        if self.closed:
+            if not self._closed_notice:
+                self._closed_notice = True
+                print(f"reftri engine {self.label!r} is closed; it records nothing more in this run",
+                      file=sys.stderr, flush=True)
+            return
+        t0, c0 = time.perf_counter(), time.thread_time()
         yade, _ = _yade()
         O = yade.Omega()
         try:
             if O.iter == self._last_iter:
                 return
             self._last_iter = O.iter
-            t1 = time.perf_counter()
             frame = self.frame()
-            t2 = time.perf_counter()
-            scal = dict(self.scalars()) if self.scalars is not None else None
-            t3 = time.perf_counter()
-            for sink in self.sinks:
-                sink.submit(frame, scalars=scal)
-            self.time_parts["read_state"] += t2 - t1
-            self.time_parts["scalars"] += t3 - t2
-            self.time_parts["hand_over"] += time.perf_counter() - t3
-            if self.verbose and self.sink.last_row is not None:
+            c1 = time.thread_time()
+            failed: List[Exception] = []
+            try:
+                scal = dict(self.scalars()) if self.scalars is not None else None  # sampled now, raw
+            except Exception as exc:  # noqa: BLE001
+                if self.on_error == "stop":
+                    raise
+                failed.append(exc)  # on_error='log': the frame still goes, without its boundary values
+                scal = None
+            c2 = time.thread_time()
+            for sink in self.sinks:  # every sink gets the frame, whatever another one reports
+                try:
+                    sink.submit(frame, scalars=scal)
+                except WorkerError as exc:
+                    failed.append(exc)
+            c3 = time.thread_time()
+            self.time_parts["read_state"] += c1 - c0
+            self.time_parts["scalars"] += c2 - c1
+            self.time_parts["hand_over"] += c3 - c2
+            if failed:
+                self._failed(failed, O)
+            elif self.verbose and self.sink.last_row is not None:
                 r = self.sink.last_row
                 print(f"reftri: iter {O.iter} t={O.time:.4g} (last done: step {r['step']}) "
                       f"simplices={r['n_simplices']} mean D22={r.get('all_D22_mean', float('nan')):.4g}")
-        except Exception as exc:
-            self.n_errors += 1
-            msg = f"reftri engine {self.label!r} failed at iteration {O.iter}: {type(exc).__name__}: {exc}"
-            if self.config.out is not None:
-                try:
-                    Path(self.config.out).mkdir(parents=True, exist_ok=True)
-                    with open(Path(self.config.out) / "error.log", "a") as fh:
-                        fh.write(msg + "\n" + traceback.format_exc() + "\n")
-                except OSError:
-                    pass
-            if self.on_error == "stop":
-                print(msg + "\n(files written so far are complete; pass on_error='log' to log and go on)",
-                      file=sys.stderr)
-                O.pause()
-                raise RuntimeError(msg) from exc
-            log.error(msg)
-            print(msg + " (on_error='log': going on)", file=sys.stderr)
+        except Exception as exc:  # noqa: BLE001 - reading the state, the scalars, or a failed step
+            if getattr(exc, "_reftri_reported", False):
+                raise
+            self._failed([exc], O)
         finally:
             self.n_fired += 1
             self.time_spent += time.perf_counter() - t0
+            self.cpu_spent += time.thread_time() - c0
 
-    def close(self, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
-        """Wait for the worker to finish the queued steps and write summary.json (engine costs included)."""
-        extra = {"engine_seconds": self.time_spent, "engine_seconds_parts": dict(self.time_parts),
-                 "engine_firings": self.n_fired, "engine_errors": self.n_errors,
-                 "engine_worker": "inline" if self.sink.inline else "process"}
+    def flush(self) -> None:
+        """Wait until the worker(s) processed every frame handed over so far (e.g. before a checkpoint)."""
+        for sink in self.sinks:
+            sink.flush()
+
+    def _error_log(self, text: str) -> None:
+        """Append to OUT/error.log if the run folder still exists (never re-created: see issue 13)."""
+        if self.config.out is None or not Path(self.config.out).is_dir():
+            return
+        try:
+            with open(Path(self.config.out) / "error.log", "a") as fh:
+                fh.write(text + "\n")
+        except OSError:
+            pass
+
+    def _failed(self, errors: List[Exception], O) -> None:
+        """Report each failure once (with the iteration of the step that failed); stop, or go on."""
+        import traceback
+
+        records = []
+        for exc in errors:
+            failures = exc.failures if isinstance(exc, WorkerError) and exc.failures else None
+            if failures:
+                for f in failures:
+                    where = "at start-up" if f.step is None else f"at iteration {f.step}"
+                    records.append((f.step, f": the step {where} failed: {f.error}", f.detail))
+            else:
+                detail = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__))
+                records.append((int(O.iter), f" failed at iteration {O.iter}: {_one_line(exc)}", detail))
+        self.n_errors += len(records)
+        late = [r for r in records if r[0] is not None and r[0] != O.iter]
+        when = f" (reported at iteration {O.iter})" if late else ""
+        for step, text, detail in records:
+            self._error_log(f"reftri engine {self.label!r}{text}{when}\n{detail}")
+        if self.on_error == "log":
+            for step, text, _ in records:
+                self.errors.append({"step": step, "error": text})
+                print(f"reftri engine {self.label!r}{text}{when} (on_error='log': going on)",
+                      file=sys.stderr, flush=True)
+            return
+        step, text, _ = records[0]
+        msg = f"reftri engine {self.label!r}{text}{when}"
+        if len(records) > 1:
+            msg += f" (and {len(records) - 1} more:" + ";".join(r[1].lstrip(":") for r in records[1:4]) + ")"
+        print(msg + "\n(the run stops here; files written so far are complete and summary.json records the "
+              "error; on_error='log' logs and goes on)", file=sys.stderr, flush=True)
+        self.close({"error": msg, "failed_at_iteration": step, "stopped_at_iteration": int(O.iter)},
+                   quiet=True)
+        err = RuntimeError(msg)
+        err._reftri_reported = True
+        raise err from (errors[0] if len(errors) == 1 else None)
+
+    def engine_summary(self) -> Dict[str, Any]:
+        """The engine's own figures for summary.json."""
+        out = {"engine_seconds": self.time_spent, "engine_cpu_seconds": self.cpu_spent,
+               "engine_seconds_parts": dict(self.time_parts), "engine_firings": self.n_fired,
+               "engine_errors": self.n_errors, "engine_label": self.label,
+               "engine_worker": "inline" if self.sink.inline else "process"}
+        if self.errors:
+            out["engine_logged_errors"] = self.errors[:100]
+        if self.nonfinite_ids:
+            out["nonfinite_particles"] = {"count": len(self.nonfinite_ids),
+                                          "first_iteration": self.nonfinite_first_iteration,
+                                          "ids": sorted(self.nonfinite_ids)[:100]}
+        return out
+
+    def close(self, summary: Optional[Mapping[str, Any]] = None, *, quiet: bool = False) -> Dict[str, Any]:
+        """Wait for the worker to finish the queued steps and write summary.json (engine costs included).
+
+        Closing twice returns the first summary (the engine closes itself when it stops on an error, or on
+        a signal). Steps that failed while the worker finished (reported only now) are printed; with
+        on_error='stop' they are raised after summary.json is written; a summary.json that cannot be
+        written is raised either way.
+        """
+        if self.closed:
+            return dict(self.summary or {})
+        self.closed = True
+        extra = self.engine_summary()
         if summary:
             extra.update(summary)
+        late: List[WorkerError] = []
+        fatal: Optional[WorkerError] = None
         for other in self.sinks[1:]:
-            done = other.close(extra)
-            extra.setdefault("also", []).append({"out": other.config.out, "mode": other.config.mode,
-                                                 "n_steps": done["n_steps"],
-                                                 "worker_cpu_seconds": done.get("worker_cpu_seconds")})
-        return self.sink.close(extra)
+            try:
+                done = other.close(extra)
+            except WorkerError as exc:
+                done = other.summary
+                if done is None:
+                    fatal = fatal or exc
+                else:
+                    late.append(exc)
+            if done is not None:
+                extra.setdefault("also", []).append({"out": other.config.out, "mode": other.config.mode,
+                                                     "n_steps": done["n_steps"],
+                                                     "worker_cpu_seconds": done.get("worker_cpu_seconds"),
+                                                     "engine_wait_seconds": done.get("engine_wait_seconds")})
+        try:
+            self.summary = self.sink.close(extra)
+        except WorkerError as exc:
+            self.summary = self.sink.summary
+            if self.summary is None:
+                fatal = fatal or exc
+            else:
+                late.append(exc)
+        if self.summary is None:
+            self.summary = extra
+        self._report_close(late, fatal, quiet)
+        return dict(self.summary)
+
+    def _report_close(self, late: List[WorkerError], fatal: Optional[WorkerError], quiet: bool) -> None:
+        for exc in late:
+            for f in exc.failures:
+                self.n_errors += 1
+                print(f"reftri engine {self.label!r}: the step at iteration {f.step} failed: {f.error} "
+                      "(reported at close; summary.json lists it)", file=sys.stderr, flush=True)
+        for s in [self.sink] + self.sinks[1:]:
+            if s.wait_seconds > 0 and not quiet:
+                print(f"reftri engine {self.label!r}: YADE waited {s.wait_seconds:.1f} s in all for the worker "
+                      f"({s.n_waits} of {s.n_submitted} hand-overs) and {s.close_wait_seconds:.1f} s at close"
+                      + (f" ({s.config.out})" if len(self.sinks) > 1 else ""), file=sys.stderr, flush=True)
+        if fatal is not None:
+            raise RuntimeError(f"reftri engine {self.label!r}: {fatal} (summary.json not written)") from fatal
+        if late and self.on_error == "stop" and not quiet:
+            raise RuntimeError(f"reftri engine {self.label!r}: {late[0]}") from late[0]
+
+
+def _close_all(summary: Dict[str, Any]) -> List[str]:
+    """Close every open engine (on a signal, or at exit); one line per engine, errors printed, not raised."""
+    lines = []
+    for label, h in list(_HOOKS.items()):
+        if h.closed:
+            continue
+        try:
+            s = h.close(summary, quiet=True)
+            lines.append(f"engine {label!r}: {s.get('n_steps', 0)} output steps, summary.json in {h.config.out}")
+        except Exception as exc:  # noqa: BLE001
+            lines.append(f"engine {label!r}: {exc}")
+    return lines
+
+
+def _check_period(iterPeriod: Any) -> int:
+    try:
+        n = operator.index(iterPeriod)
+    except TypeError:
+        if isinstance(iterPeriod, float) and iterPeriod.is_integer():
+            n = int(iterPeriod)
+        else:
+            raise ValueError(f"iterPeriod must be a whole number of iterations >= 1, got {iterPeriod!r}") from None
+    if n < 1:
+        raise ValueError(f"iterPeriod must be >= 1 (iterations between output steps), got {iterPeriod!r}")
+    return n
+
+
+def _check_label(label: Any) -> None:
+    if not isinstance(label, str) or not label.isidentifier():
+        raise ValueError(f"label must be a Python identifier, got {label!r}")
+    if label in sys.modules:
+        warnings.warn(f"engine label {label!r} is the name of a module: YADE makes engine labels builtins, so in a "
+                      f"script without `import {label}` the name {label!r} becomes this PyRunner (default "
+                      f"label: {DEFAULT_LABEL!r})", RuntimeWarning, stacklevel=3)
 
 
 def engine(
@@ -293,7 +489,7 @@ def engine(
     count: int = 3000,
     out: Optional[str] = "reftri_run/",
     *,
-    label: str = "reftri",
+    label: str = DEFAULT_LABEL,
     dim: Any = "auto",
     particles: Any = "spheres",
     group_mask: Optional[int] = None,
@@ -303,13 +499,14 @@ def engine(
     rescan_every: int = 20,
     verbose: bool = False,
     worker: str = "process",
+    max_pending: int = 4,
     persistent_count: int = 0,
     persistent_vtu_every: int = 1,
     **tracker_options: Any,
 ):
     """A YADE `PyRunner` to append to `O.engines`: reference simplices at every `iterPeriod` iterations.
 
-    Public options (scripts outside this repo use them): `iterPeriod`, `edge_length`
+    Public options (scripts outside this repo use them): `iterPeriod` (a whole number >= 1), `edge_length`
     (None: 5 mean diameters), `count` (simplices per output step), `out` (run folder).
 
     More options:
@@ -323,48 +520,80 @@ def engine(
       change slowly, 5 saves most of it);
     - particles='spheres' (default), or a callable body -> bool; group_mask (body.mask & group_mask);
     - dim='auto' (2 when every particle has 'z' in blockedDOFs), 2 or 3;
-    - scalars: a callable returning a dict of boundary quantities written with each statistics row;
-    - on_error='stop' (default: a clear message, the run pauses, the exception propagates) or 'log'
-      (log to out/error.log and stderr and go on); files already written stay complete either way;
+    - scalars: a callable returning a dict of boundary quantities, called at each firing (the frame's
+      own time) and passed on raw with the frame;
+    - on_error='stop' (default: the error is printed once with the iteration of the step that failed,
+      summary.json is written with it, and the exception stops YADE: `O.run` raises and `yade -x` exits 1)
+      or 'log' (each failed step printed once and logged to out/error.log; the run and the later steps go
+      on); files already written stay complete either way;
     - persistent_count=N: also follow N persistent simplices (same frames, read once) with their time
       integrals int tr(L) dt, int D dt, gamma_max (method.md sec. 4), written to OUT/persistent/;
       persistent_vtu_every=K writes their VTU every K firings and at the end (large sets);
-    - worker='process' (default: sampling, statistics and files run in a worker process on the other core;
+    - worker='process' (default: sampling, statistics and files run in a worker process at nice 19;
       the engine only reads state and hands the Frame over) or 'inline' (all in YADE's thread);
+      max_pending: frames the worker may be behind before YADE waits for it (the waiting is reported once
+      with numbers and recorded in summary.json);
+    - label: the PyRunner's label (default 'reftri_engine'; YADE makes it a builtin name);
     - seed, ci, ci_method, area_cell, quantities, vtu_every, vtu_count, compression, adaptive_tolerance: see
       TrackerConfig (vtu_count applies to the resampled series only).
     Returns the PyRunner; `reftri.yade.hook(label)` gives the hook, `reftri.yade.close(label)` writes summary.json.
+    In `yade -x`, Ctrl-C and SIGTERM pause YADE, write summary.json ("interrupted") and exit 130 / 143
+    (`reftri.sim.yade_stop`); an engine not closed by the script is closed at exit.
     """
     _, wrapper = _yade()
-    if not isinstance(label, str) or not label.isidentifier():
-        raise ValueError(f"label must be a Python identifier, got {label!r}")
+    period = _check_period(iterPeriod)
+    _check_label(label)
     if worker not in ("process", "inline"):
         raise ValueError(f"worker must be 'process' or 'inline', got {worker!r}")
     config = TrackerConfig(edge_length=edge_length, count=count, out=out, **tracker_options)
-    if label in _HOOKS and not _HOOKS[label].sink._closed:
-        _HOOKS[label].sink.abort()  # a script that re-creates its engine (e.g. after O.load) replaces the old
+    if label in _HOOKS and not _HOOKS[label].closed:
+        for old in _HOOKS[label].sinks:  # a script that re-creates its engine (e.g. after O.load) replaces the old
+            old.abort()
+        _HOOKS[label].closed = True
+    hint = (f"fewer simplices per step (count={count}"
+            + (f", persistent_count={persistent_count}" if persistent_count else "")
+            + f"), a larger iterPeriod (now {period}), vtu_every=K or a smaller vtu_count, or a free core")
+    options = dict(inline=(worker == "inline"), stop_on_error=(on_error == "stop"), max_pending=max_pending,
+                   slow_hint=hint, name=f"reftri engine {label!r}", stop_requested=yade_stop.stop_requested)
     h = YadeHook(
-        TrackerWorker(config, inline=(worker == "inline")), label=label, dim=dim, particles=particles, group_mask=group_mask, scalars=scalars,
-        on_error=on_error, rattler_every=rattler_every, rescan_every=rescan_every, verbose=verbose,
+        TrackerWorker(config, **options), label=label, dim=dim, particles=particles, group_mask=group_mask,
+        scalars=scalars, on_error=on_error, rattler_every=rattler_every, rescan_every=rescan_every, verbose=verbose,
     )
     if persistent_count:
         pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": int(persistent_count),
                                  "out": None if out is None else str(Path(out) / "persistent"),
                                  "vtu_every": int(persistent_vtu_every), "vtu_count": None,
                                  "area_cell": 0.0})  # region means come from the resampled set
-        h.sinks.append(TrackerWorker(pconf, inline=(worker == "inline")))
+        h.sinks.append(TrackerWorker(pconf, **options))
     _HOOKS[label] = h
+    yade_stop.install(_close_all)
     # initRun: the first firing is at the iteration the engine is added (the initial state; with
     # rate='increment' it primes the central difference)
-    return wrapper.PyRunner(command=f"import reftri.yade as _rt; _rt.fire({label!r})", iterPeriod=int(iterPeriod),
+    return wrapper.PyRunner(command=f"import reftri.yade as _rt; _rt.fire({label!r})", iterPeriod=period,
                             label=label, initRun=True)
 
 
-def hook(label: str = "reftri") -> YadeHook:
+def _registered(label: Optional[str]) -> YadeHook:
+    if label is None:
+        label = DEFAULT_LABEL
+    try:
+        return _HOOKS[label]
+    except KeyError:
+        known = ", ".join(repr(k) for k in _HOOKS) or "none"
+        raise KeyError(f"no reftri engine with label {label!r} in this process (engines: {known})") from None
+
+
+def hook(label: str = DEFAULT_LABEL) -> YadeHook:
     """The hook behind the engine registered under `label`."""
-    return _HOOKS[label]
+    return _registered(label)
 
 
-def close(label: str = "reftri", summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
-    """Write summary.json for the engine under `label` (call at the end of the script)."""
-    return _HOOKS[label].close(summary)
+def close(label: str = DEFAULT_LABEL, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    """Write summary.json for the engine under `label` (call at the end of the script); returns the summary.
+
+    Waits for the worker to finish the queued steps; a Ctrl-C meanwhile takes effect once summary.json is
+    written. Closing an engine that already closed (after an error or a signal) returns its summary.
+    """
+    h = _registered(label)
+    with yade_stop.closing():
+        return h.close(summary)
