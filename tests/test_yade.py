@@ -170,3 +170,28 @@ def test_biaxial_disks_small(tmp_path):
     sel = c["axial_strain"] > 0.005
     r = c["middle_D22_area_mean"][sel] / c["D22_bc"][sel]
     assert abs(np.median(r) - 1) < 0.15, r
+
+
+def test_triaxial3d_small(tmp_path):
+    """The 3D scene (six walls, TriaxialStressController), small: tetrahedra, and the middle region's mean D22
+    and D11 against the wall-gap rates of the same rows."""
+    import pyvista as pv
+
+    out = tmp_path / "tri"
+    p = run_yade(ROOT / "yade_scripts" / "triaxial3d.py", "--n", "300", "--strain", "0.02", "--period", "100",
+                 "--count", "500", "--out", str(out), timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["scene"]["n_spheres"] == 300 and s["n_steps"] >= 20 and s["engine_errors"] == 0
+    mesh = pv.read(read_pvd(out / "reftri.pvd")[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TETRA}
+    assert len(np.unique(mesh.point_data["id"])) <= 300  # spheres only: the six walls are not particles
+    c = read_csv(out / "stats.csv")
+    sel = c["axial_strain"] > 0.003
+    assert sel.sum() >= 10 and np.all(c["D22_bc"][sel] < 0) and np.all(c["D11_bc"][sel] > 0)
+    r22 = c["middle_D22_mean"][sel] / c["D22_bc"][sel]
+    assert abs(np.median(r22) - 1) < 0.15, r22
+    # lateral: the walls hold the stress, the specimen bulges out; noisier (smaller rates)
+    r11 = c["middle_D11_mean"][sel] / c["D11_bc"][sel]
+    assert abs(np.median(r11) - 1) < 0.5, r11
+    assert "middle_D33_mean" in c
