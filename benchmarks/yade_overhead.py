@@ -1,102 +1,176 @@
-"""Wall-time cost of the reftri engine on the default YADE biaxial scene. A benchmark: it prints figures.
+"""What the reftri engine costs a YADE run, with a spare core and without one. A benchmark: it prints figures.
 
-Target (issue 3): the engine adds at most 1 % to the wall time of the default scene at 3,000 triangles per
-output step and 100 output steps, VTU writing included.
+Targets (issue 16, item 4), on the 2D default scene (yade_scripts/biaxial.py with its defaults: 1,200 clumps,
+12,000 triangles per step for the statistics, 3,000 of them in each VTU, 20,000 persistent, 100 output
+steps) and on the 3D triaxial (yade_scripts/triaxial3d.py, 1,000 spheres, 3,000 tetrahedra every 200
+iterations):
+- with a spare core ("idle"): the wall time within 1 % of the run without the engine;
+- with no spare core ("busy": another process keeps the second core busy): within 5 %, which needs the
+  engine's total CPU (its time in YADE's thread, the hand-over threads and the worker processes) within
+  5 % of YADE's own CPU time.
 
-The scene runs alternately without the engine (--no-reftri) and with it, --repeat times each, at -j1 (as
-`scripts/run-biaxial` runs it; --threads 2 lets YADE's second thread share a core with the engine's worker
-process), from the same compacted packing (--prep-cache). Printed for every run: the shear phase's wall time
-and YADE's own CPU time; at the end the medians, their difference, and the differences within each pair of
-neighbouring runs, taken in the order A B, B A, A B, ... so that a slow drift of the machine cancels.
-Configurations with the engine: "issue" = --count 3000 --vtu-count 0 --persistent-count 0 (the issue's figure)
-and, with --defaults, the scene's defaults (12,000 triangles for the statistics, 3,000 of them in each VTU,
-20,000 persistent). Also printed: the engine's own time in YADE's thread and the worker processes' CPU time,
-from summary.json.
+Each scene runs from one compacted packing (--prep-cache), alternately without the engine (A) and with it
+(B), in the order A B B A A B ..., so that a slow drift of the machine cancels in the pairs. Printed per
+run: the phase's wall time (with the engine: plus the wait for the worker at close), YADE's process CPU
+time over the phase, the engine's CPU (YADE's thread + hand-over threads + workers), the waiting the
+engine recorded, and the machine's load (load average, and the CPU the rest of the machine used during
+the run). At the end, per scene and machine state: the paired wall-time changes and the ratio of the
+engine's total CPU to YADE's own (YADE's process CPU in the run without the engine).
 
-    .venv/bin/python benchmarks/yade_overhead.py [--repeat 4] [--defaults] [--threads 1]
+    .venv/bin/python benchmarks/yade_overhead.py [--scenes 2d,3d] [--machine idle,busy] [--repeat 2]
 
-YADE runs at -j1 are reproducible (at -j2 the order of OpenMP reductions varies, so the trajectories differ
-slightly too). Even so, on the 2-vCPU VM this was written on the same run took 57-72 s from one run to the
-next, in CPU time as in wall time (the host's load), so a 1 % effect needs many pairs; the spread of the
-pairs says how far to trust the median. Keep the machine otherwise idle.
+Relative figures only: the machine this was written on is shared (2 cores), and its load is printed.
+YADE runs at -j1 (reproducible: the trajectories with and without the engine are the same).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import Dict, List, Optional
 
 ROOT = Path(__file__).resolve().parents[1]
+QUICK_MODE = False
 YADE = "/usr/bin/yade"
-CONFIGS = {
-    "issue": ["--count", "3000", "--vtu-count", "0", "--persistent-count", "0"],
-    "defaults": [],
+
+SCENES = {
+    # name: (script, phase name in the scene's summary, options of every run, cache file name)
+    "2d": ("biaxial.py", "shear", [], "packing.npz"),
+    "3d": ("triaxial3d.py", "loading", ["--n", "1000", "--period", "200", "--count", "3000"], "triax1000.yade.gz"),
 }
 
 
-def run_scene(out: Path, extra, threads: int, cache: Path) -> dict:
-    cmd = [sys.executable, YADE, "-n", f"-j{threads}", "-x", str(ROOT / "yade_scripts" / "biaxial.py"),
-           "--out", str(out), "--prep-cache", str(cache), "--quiet", *extra]
-    p = subprocess.run(cmd, capture_output=True, text=True, timeout=1800)
+def cpu_jiffies() -> tuple:
+    """(busy, total) jiffies of the whole machine, from /proc/stat."""
+    with open("/proc/stat") as fh:
+        parts = [int(v) for v in fh.readline().split()[1:]]
+    idle = parts[3] + parts[4]
+    return sum(parts) - idle, sum(parts)
+
+
+QUICK = {"2d": ["--n", "300", "--strain", "0.01", "--outputs", "10"], "3d": ["--n", "300", "--strain", "0.01"]}
+
+
+def run_scene(scene: str, out: Path, cache: Path, engine: bool, extra: Optional[List[str]] = None) -> Dict:
+    script, phase, options, _ = SCENES[scene]
+    if QUICK_MODE:
+        options = options + QUICK[scene]
+    cmd = [sys.executable, YADE, "-n", "-j1", "-x", str(ROOT / "yade_scripts" / script), "--out", str(out),
+           "--prep-cache", str(cache), "--quiet", *options, *(extra or [])]
+    if not engine:
+        cmd.append("--no-reftri")
+    busy0, total0 = cpu_jiffies()
+    load0 = os.getloadavg()[0]
+    t0 = time.perf_counter()
+    p = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
+    wall = time.perf_counter() - t0
+    busy1, total1 = cpu_jiffies()
     if p.returncode != 0:
         raise SystemExit(f"scene failed ({' '.join(cmd)}):\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
     s = json.loads((out / "summary.json").read_text())
-    scene = s.get("scene", s)
-    row = {"shear": scene["wall_time_s"]["shear"], "engine": s.get("engine_seconds"),
-           "worker_cpu": None, "cpu": (scene.get("cpu_time_s") or {}).get("shear")}
-    cpu = [s.get("worker_cpu_seconds")] + [o.get("worker_cpu_seconds") for o in s.get("also", [])]
-    if "engine_seconds" in s and all(c is not None for c in cpu):
-        row["worker_cpu"] = sum(cpu)
+    sc = s.get("scene", s)
+    row = {"wall": sc["wall_time_s"][phase], "yade_cpu": (sc.get("cpu_time_s") or {})[phase],
+           "process_wall": wall, "load": 0.5 * (load0 + os.getloadavg()[0])}
+    # CPU of the whole machine during the run, in cores (2 = both busy), less this run's own
+    machine_cores = (busy1 - busy0) / max(total1 - total0, 1) * os.cpu_count()
+    if engine:
+        workers = [s.get("worker_cpu_seconds") or 0.0] + [o.get("worker_cpu_seconds") or 0.0 for o in s.get("also", [])]
+        threads = sum((s.get("engine_threads_cpu_seconds") or {}).values())
+        row.update(engine_thread=s["engine_cpu_seconds"], handover_threads=threads, workers=sum(workers),
+                   wait=s.get("engine_wait_seconds", 0.0) + sum(o.get("engine_wait_seconds") or 0.0
+                                                              for o in s.get("also", [])),
+                   close_wait=s.get("engine_close_wait_seconds", 0.0), behind=bool(s.get("worker_behind")),
+                   n_steps=s["n_steps"])
+        row["engine_cpu"] = row["engine_thread"] + row["handover_threads"] + row["workers"]
+        row["wall"] += row["close_wait"]  # the run is over when the worker has finished
+        own = row["yade_cpu"] + row["workers"]
+    else:
+        own = row["yade_cpu"]
+    row["others_cores"] = max(0.0, machine_cores - own / max(wall, 1e-9))
     return row
+
+
+def describe(n: str, r: Dict) -> str:
+    text = (f"{n:>6}: {r['wall']:6.1f} s wall, YADE CPU {r['yade_cpu']:6.1f} s; load avg {r['load']:.1f}, "
+            f"rest of the machine {r['others_cores']:.2f} cores")
+    if "engine_cpu" in r:
+        text += (f"; engine CPU {r['engine_cpu']:.2f} s (YADE's thread {r['engine_thread']:.2f}, hand-over threads "
+                 f"{r['handover_threads']:.2f}, workers {r['workers']:.2f}), waited {r['wait']:.1f} s + "
+                 f"{r['close_wait']:.1f} s at close{', worker behind (reported)' if r['behind'] else ''}")
+    return text
+
+
+def spinner() -> subprocess.Popen:
+    """Another process that keeps one core busy (at the same priority as YADE)."""
+    return subprocess.Popen([sys.executable, "-c", "while True: pass"])
+
+
+def bench(scene: str, machine: str, repeat: int, tmp: Path) -> Dict:
+    cache = tmp / SCENES[scene][3]
+    if not cache.exists():
+        print(f"[{scene}] preparing the packing (cached for every run) ...", flush=True)
+        warm = ["--strain", "0.001", "--outputs", "2"] if scene == "2d" else ["--strain", "0.001"]
+        run_scene(scene, tmp / f"{scene}_warmup", cache, False, warm)
+    rows: Dict[str, List[Dict]] = {"none": [], "engine": []}
+    busy = spinner() if machine == "busy" else None
+    try:
+        for k in range(repeat):
+            for n in (("none", "engine") if k % 2 == 0 else ("engine", "none")):
+                r = run_scene(scene, tmp / f"{scene}_{machine}_{n}_{k}", cache, n == "engine")
+                rows[n].append(r)
+                print(f"[{scene} {machine}] run {k + 1} " + describe(n, r), flush=True)
+    finally:
+        if busy is not None:
+            busy.kill()
+            busy.wait()
+    A, B = rows["none"], rows["engine"]
+    walls = [100 * (b["wall"] - a["wall"]) / a["wall"] for a, b in zip(A, B)]
+    cpus = [100 * b["engine_cpu"] / a["yade_cpu"] for a, b in zip(A, B)]
+    yade_cpu = [100 * (b["yade_cpu"] - a["yade_cpu"]) / a["yade_cpu"] for a, b in zip(A, B)]
+    res = {"scene": scene, "machine": machine, "wall_change_pct": walls, "engine_cpu_pct_of_yade": cpus,
+           "yade_cpu_change_pct": yade_cpu, "load": [r["load"] for r in A + B],
+           "others_cores": [r["others_cores"] for r in A + B]}
+    target = 1.0 if machine == "idle" else 5.0
+    print(f"[{scene} {machine}] wall time with/without the engine, pairs: {', '.join(f'{w:+.1f}' for w in walls)} %, "
+          f"median {statistics.median(walls):+.1f} % (target {target:.0f} %); engine's total CPU / YADE's own: "
+          f"{', '.join(f'{c:.1f}' for c in cpus)} %, median {statistics.median(cpus):.1f} %; YADE's process CPU "
+          f"change {', '.join(f'{c:+.1f}' for c in yade_cpu)} %; load average {min(res['load']):.1f}-"
+          f"{max(res['load']):.1f}, rest of the machine {min(res['others_cores']):.2f}-"
+          f"{max(res['others_cores']):.2f} cores", flush=True)
+    return res
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--repeat", type=int, default=4)
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument("--defaults", action="store_true", help="also time the scene's default engine configuration")
+    ap.add_argument("--scenes", default="2d,3d")
+    ap.add_argument("--machine", default="idle,busy", help="idle (a spare core), busy (a spinner on the other core)")
+    ap.add_argument("--repeat", type=int, default=2, help="pairs per scene and machine state (A B, B A, ...)")
+    ap.add_argument("--keep", default="", help="folder for the runs and the packings (kept; default: a temporary one)")
+    ap.add_argument("--json", default="", help="write the results here")
+    ap.add_argument("--quick", action="store_true", help="tiny scenes (checks that the benchmark runs; no figures)")
     args = ap.parse_args(argv)
-    names = ["none", "issue"] + (["defaults"] if args.defaults else [])
-    times = {n: [] for n in names}
-    extras = {n: [] for n in names}
-    with tempfile.TemporaryDirectory(prefix="reftri_overhead_") as tmp:
-        tmp = Path(tmp)
-        cache = tmp / "packing.npz"
-        run_scene(tmp / "warmup", ["--no-reftri", "--strain", "0.001", "--outputs", "2"], args.threads, cache)
-        for k in range(args.repeat):
-            # A B, then B A, ...: a machine that speeds up or slows down over the runs (this VM's CPU time per
-            # run drifts by up to 20 %) biases the pairs one way in even rounds and the other way in odd ones
-            for n in (names if k % 2 == 0 else names[::-1]):
-                extra = ["--no-reftri"] if n == "none" else CONFIGS[n]
-                r = run_scene(tmp / f"{n}_{k}", extra, args.threads, cache)
-                times[n].append(r["shear"])
-                extras[n].append(r)
-                eng = "" if r["engine"] is None else (f"; engine {r['engine']:.2f} s in YADE's thread, workers "
-                                                      f"{r['worker_cpu']:.1f} s CPU")
-                cpu = "" if r["cpu"] is None else f" (YADE process CPU {r['cpu']:.1f} s)"
-                print(f"run {k + 1} {n:>8}: shear {r['shear']:.1f} s{cpu}{eng}", flush=True)
-    base = statistics.median(times["none"])
-    print(f"\nshear-phase wall time, median of {args.repeat} at -j{args.threads}: without the engine {base:.1f} s "
-          f"(runs {', '.join(f'{t:.1f}' for t in times['none'])})")
-    for n in names[1:]:
-        m = statistics.median(times[n])
-        eng = statistics.median(r["engine"] for r in extras[n])
-        cpu = statistics.median(r["worker_cpu"] for r in extras[n])
-        pairs = [100 * (t - t0) / t0 for t, t0 in zip(times[n], times["none"])]
-        cpus = [(r["cpu"], r0["cpu"]) for r, r0 in zip(extras[n], extras["none"])]
-        if all(a is not None and b is not None for a, b in cpus):
-            cp = [100 * (a - b) / b for a, b in cpus]
-            print(f"  YADE process CPU time over the shear ({n} against none, pairs): "
-                  f"{', '.join(f'{d:+.1f}' for d in cp)} %, median {statistics.median(cp):+.1f} %")
-        print(f"  with the engine ({n}): {m:.1f} s, {100 * (m - base) / base:+.1f} % "
-              f"(runs {', '.join(f'{t:.1f}' for t in times[n])}); paired differences "
-              f"{', '.join(f'{d:+.1f}' for d in pairs)} %, median {statistics.median(pairs):+.1f} %; "
-              f"engine in YADE's thread {eng:.2f} s = {100 * eng / base:.2f} %; worker processes {cpu:.1f} s CPU = "
-              f"{100 * cpu / base:.1f} % of one core")
+    global QUICK_MODE
+    QUICK_MODE = args.quick
+    results = []
+    with tempfile.TemporaryDirectory(prefix="reftri_overhead_") as t:
+        tmp = Path(args.keep) if args.keep else Path(t)
+        tmp.mkdir(parents=True, exist_ok=True)
+        for scene in args.scenes.split(","):
+            for machine in args.machine.split(","):
+                results.append(bench(scene, machine, args.repeat, tmp))
+    print("\nsummary (median of the pairs):")
+    for r in results:
+        print(f"  {r['scene']} {r['machine']:>4}: wall {statistics.median(r['wall_change_pct']):+.1f} %, engine CPU "
+              f"{statistics.median(r['engine_cpu_pct_of_yade']):.1f} % of YADE's, load average "
+              f"{statistics.median(r['load']):.1f}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
     return 0
 
 

@@ -317,7 +317,7 @@ class YadeHook:
                 raise
             self._failed([exc], O)
         finally:
-            self.n_fired += 1
+            self.n_fired += 1  # after reading the state: rescan_every / rattler_every count from firing 0
             self.time_spent += time.perf_counter() - t0
             self.cpu_spent += time.thread_time() - c0
 
@@ -367,8 +367,11 @@ class YadeHook:
             msg += f" (and {len(records) - 1} more:" + ";".join(r[1].lstrip(":") for r in records[1:4]) + ")"
         print(msg + "\n(the run stops here; files written so far are complete and summary.json records the "
               "error; on_error='log' logs and goes on)", file=sys.stderr, flush=True)
-        self.close({"error": msg, "failed_at_iteration": step, "stopped_at_iteration": int(O.iter)},
-                   quiet=True)
+        try:
+            self.close({"error": msg, "failed_at_iteration": step, "stopped_at_iteration": int(O.iter),
+                        "engine_firings": self.n_fired + 1}, quiet=True)
+        except Exception as exc:  # noqa: BLE001 - e.g. the run folder is gone: say so, raise the first error
+            print(f"reftri engine {self.label!r}: {_one_line(exc)}", file=sys.stderr, flush=True)
         err = RuntimeError(msg)
         err._reftri_reported = True
         raise err from (errors[0] if len(errors) == 1 else None)
