@@ -29,6 +29,7 @@ queued ones, then writes summary.json.
 """
 from __future__ import annotations
 
+import collections
 import os
 import pickle
 import queue
@@ -235,14 +236,17 @@ class TrackerWorker:
         self.n_waits = 0  # submits that waited
         self.close_wait_seconds = 0.0
         self.slow_reported: Optional[str] = None  # the message, once printed
-        self.step_cpu: List[float] = []  # worker CPU per processed step
-        self.step_wall: List[float] = []
+        self.step_cpu = collections.deque(maxlen=50)  # worker CPU of the last processed steps
+        self.step_wall = collections.deque(maxlen=50)
+        self.steps_cpu_total = 0.0
+        self.steps_wall_total = 0.0
         self.summary: Optional[Dict[str, Any]] = None  # what close() returned
         self._steps = _StepLog(stop_on_error)
         self._unreported: List[StepFailure] = []
         self._fatal: Optional[StepFailure] = None
         self._fatal_what = ""
-        self._submit_times: List[float] = []
+        self._submit_times = collections.deque(maxlen=11)  # the last hand-overs (the gaps between them)
+        self._first_submit: Optional[float] = None
         self._closed = False
         if config.out is not None:  # a folder holding an earlier run is refused here, in the caller
             prepare_run_folder(Path(config.out), config.name, overwrite=config.overwrite)
@@ -330,8 +334,7 @@ class TrackerWorker:
         if kind == "row":
             _, _step, row, cpu, wall = item
             self.n_done += 1
-            self.step_cpu.append(cpu)
-            self.step_wall.append(wall)
+            self._count_step(cpu, wall)
             if row is not None:
                 self.last_row = row
         elif kind == "error":  # a frame failed
@@ -357,6 +360,12 @@ class TrackerWorker:
         elif kind == "closed":
             return item[1]
         return None
+
+    def _count_step(self, cpu: float, wall: float) -> None:
+        self.step_cpu.append(cpu)
+        self.step_wall.append(wall)
+        self.steps_cpu_total += cpu
+        self.steps_wall_total += wall
 
     def _drain(self) -> None:
         while True:
@@ -411,7 +420,10 @@ class TrackerWorker:
         if self._closed:
             raise RuntimeError("worker is closed")
         self.n_submitted += 1
-        self._submit_times.append(time.perf_counter())
+        now = time.perf_counter()
+        self._submit_times.append(now)
+        if self._first_submit is None:
+            self._first_submit = now
         if self.inline:
             self._submit_inline(frame, scalars)
             return
@@ -441,16 +453,15 @@ class TrackerWorker:
             failure = _failure(frame.step, exc)
             self._steps.failures.append(failure)
             raise WorkerError.of([failure]) from exc
-        self.step_cpu.append(time.process_time() - c0)
-        self.step_wall.append(time.perf_counter() - w0)
+        self._count_step(time.process_time() - c0, time.perf_counter() - w0)
         row = _row(res)
         if row is not None:
             self.last_row = row
 
     def _report_if_slow(self) -> None:
-        if self.slow_reported is not None or len(self._submit_times) < 3:
+        if self.slow_reported is not None or self.n_submitted < 3:
             return
-        elapsed = self._submit_times[-1] - self._submit_times[0]
+        elapsed = self._submit_times[-1] - self._first_submit
         if self.wait_seconds < max(self.slow_report_after, 0.01 * elapsed):
             return
         self.slow_reported = self.slow_message()
@@ -458,12 +469,11 @@ class TrackerWorker:
 
     def slow_message(self) -> str:
         """How far behind the worker is, in numbers, and what to change."""
-        recent = self.step_cpu[-10:]
-        cpu = statistics.median(recent) if recent else float("nan")
-        wall = statistics.median(self.step_wall[-10:]) if self.step_wall else float("nan")
-        gaps = [b - a for a, b in zip(self._submit_times[-11:-1], self._submit_times[-10:])]
-        gap = statistics.median(gaps) if gaps else float("nan")
-        elapsed = self._submit_times[-1] - self._submit_times[0]
+        cpu = statistics.median(list(self.step_cpu)[-10:]) if self.step_cpu else float("nan")
+        wall = statistics.median(list(self.step_wall)[-10:]) if self.step_wall else float("nan")
+        t = list(self._submit_times)
+        gap = statistics.median(b - a for a, b in zip(t[:-1], t[1:])) if len(t) > 1 else float("nan")
+        elapsed = t[-1] - self._first_submit if t else 0.0
         return (f"{self.name}: the worker cannot keep up: it needs {1e3 * cpu:.0f} ms of CPU per output step "
                 f"({1e3 * wall:.0f} ms wall), one is handed over every {1e3 * gap:.0f} ms; the simulation has "
                 f"waited {self.wait_seconds:.1f} s of {elapsed:.1f} s so far (at most {self.max_pending} steps "
@@ -475,7 +485,7 @@ class TrackerWorker:
         """The hand-over's figures for summary.json."""
         out = {"engine_wait_seconds": self.wait_seconds, "engine_waits": self.n_waits,
                "engine_close_wait_seconds": self.close_wait_seconds, "max_in_flight": self.max_pending,
-               "worker_steps_cpu_seconds": sum(self.step_cpu), "worker_steps_wall_seconds": sum(self.step_wall)}
+               "worker_steps_cpu_seconds": self.steps_cpu_total, "worker_steps_wall_seconds": self.steps_wall_total}
         if self.step_cpu:
             out["worker_step_cpu_median_seconds"] = statistics.median(self.step_cpu)
         if not self.inline:
