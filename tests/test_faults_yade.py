@@ -306,7 +306,7 @@ print("STEPS", s["n_steps"], "WAITED", s["engine_wait_seconds"], s["engine_waits
     text = output_of(p)
     assert p.returncode == 0, text[-3000:]
     assert text.count("the worker cannot keep up") == 1, text[-3000:]
-    msg = re.search(r"it needs (\d+) ms of CPU per output step .* one is handed over every (\d+) ms", text)
+    msg = re.search(r"it needs (\d+) ms of CPU per output step .* one is handed over every (\d+) ms of simulation", text)
     assert msg and int(msg.group(1)) > int(msg.group(2)), text[-3000:]
     assert "count=2000" in text  # what to change
     s = json.loads((out / "summary.json").read_text())

@@ -421,7 +421,7 @@ class TrackerWorker:
             raise RuntimeError("worker is closed")
         self.n_submitted += 1
         now = time.perf_counter()
-        self._submit_times.append(now)
+        self._submit_times.append(now - self.wait_seconds)  # the simulation's own clock (waits taken out)
         if self._first_submit is None:
             self._first_submit = now
         if self.inline:
@@ -461,7 +461,7 @@ class TrackerWorker:
     def _report_if_slow(self) -> None:
         if self.slow_reported is not None or self.n_submitted < 3:
             return
-        elapsed = self._submit_times[-1] - self._first_submit
+        elapsed = time.perf_counter() - self._first_submit
         if self.wait_seconds < max(self.slow_report_after, 0.01 * elapsed):
             return
         self.slow_reported = self.slow_message()
@@ -473,10 +473,10 @@ class TrackerWorker:
         wall = statistics.median(list(self.step_wall)[-10:]) if self.step_wall else float("nan")
         t = list(self._submit_times)
         gap = statistics.median(b - a for a, b in zip(t[:-1], t[1:])) if len(t) > 1 else float("nan")
-        elapsed = t[-1] - self._first_submit if t else 0.0
+        elapsed = time.perf_counter() - self._first_submit if t else 0.0
         return (f"{self.name}: the worker cannot keep up: it needs {1e3 * cpu:.0f} ms of CPU per output step "
-                f"({1e3 * wall:.0f} ms wall), one is handed over every {1e3 * gap:.0f} ms; the simulation has "
-                f"waited {self.wait_seconds:.1f} s of {elapsed:.1f} s so far (at most {self.max_pending} steps "
+                f"({1e3 * wall:.0f} ms wall), one is handed over every {1e3 * gap:.0f} ms of simulation; the "
+                f"simulation has waited {self.wait_seconds:.1f} s of {elapsed:.1f} s so far (at most {self.max_pending} steps "
                 f"in flight; nothing is dropped, it waits). The worker runs at nice 19 and gets CPU when a core is "
                 f"idle or the simulation waits. To change: {self.slow_hint}. (Reported once; summary.json "
                 "records the waiting.)")
