@@ -69,9 +69,10 @@ def no_temporary_files(out: Path):
     assert not left, left
 
 
-def blocked_vtu(out: Path, step: int):
-    """A directory where the VTU of `step` would go: that one write fails (IsADirectoryError), the others not."""
-    (out / f"reftri_{step:09d}.vtu").mkdir(parents=True)
+def blocked_vtu(step: int) -> str:
+    """Script lines: once the engine has checked its folder, a directory where the VTU of `step` would go, so
+    that this one write fails (IsADirectoryError) and the others do not."""
+    return f"os.makedirs(os.path.join(OUT, 'reftri_{step:09d}.vtu'))\n"
 
 
 @pytest.mark.parametrize("worker", ["process", "inline"])
@@ -80,8 +81,7 @@ def test_failed_step_stops_the_script_nonzero_exit_error_in_summary(tmp_path, wo
     yade exits non-zero (it exited 0 and the script went on when the engine paused YADE before raising),
     summary.json holds the error with the iteration of the step that failed."""
     out = tmp_path / "o"
-    blocked_vtu(out, 50)
-    p = run_yade(script(tmp_path, engine_line(worker=worker) + """
+    p = run_yade(script(tmp_path, engine_line(worker=worker) + blocked_vtu(50) + """
 O.run(300, True)
 print("SCRIPT WENT ON", O.iter)
 """, out), timeout=300)
@@ -147,7 +147,6 @@ def test_on_error_log_logs_once_drops_nothing_keeps_later_steps(tmp_path):
     Each failure is printed once; every other step is in the series (the frame handed over when the error
     came back included), and the steps after the NaN are kept (the NaN disk is no vertex)."""
     out = tmp_path / "o"
-    blocked_vtu(out, 50)
     p = run_yade(script(tmp_path, """
 def probe():
     if O.iter == 30:
@@ -160,7 +159,7 @@ def make_nan():
         O.bodies[nan_id].state.pos = (float("nan"), 50, 0)
         O.bodies[nan_id].dynamic = False
 O.engines += [PyRunner(command="make_nan()", iterPeriod=1)]
-""" + engine_line(on_error="log", scalars=Raw("probe"), rate="velocity") + """
+""" + engine_line(on_error="log", scalars=Raw("probe"), rate="velocity") + blocked_vtu(50) + """
 O.run(151, True)
 s = reftri.yade.close()
 print("DONE", O.iter, s["n_steps"], s["engine_errors"])

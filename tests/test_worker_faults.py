@@ -6,6 +6,7 @@ import errno
 import json
 import os
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -93,8 +94,8 @@ def test_worker_reports_the_failed_step_and_keeps_the_others(tmp_path, inline):
     """The VTU of step 30 cannot be written: the error names step 30 (not the step it surfaced at), the
     frame handed over in the call that raised is kept, and every later step is written."""
     out = tmp_path / "run"
-    (out / "reftri_000000030.vtu").mkdir(parents=True)
     w = TrackerWorker(TrackerConfig(edge_length=0.3 * 8, count=50, out=str(out), seed=1), inline=inline)
+    (out / "reftri_000000030.vtu").mkdir(parents=True)  # after the folder check: that one write fails
     errors = []
     for f in frames():
         try:
@@ -115,8 +116,8 @@ def test_worker_reports_the_failed_step_and_keeps_the_others(tmp_path, inline):
 
 def test_worker_stop_on_error_processes_nothing_after_the_failed_step(tmp_path):
     out = tmp_path / "run"
-    (out / "reftri_000000030.vtu").mkdir(parents=True)
     w = TrackerWorker(TrackerConfig(edge_length=2.4, count=50, out=str(out), seed=1), stop_on_error=True)
+    (out / "reftri_000000030.vtu").mkdir(parents=True)
     raised = None
     for f in frames():
         try:
@@ -134,11 +135,19 @@ def test_worker_stop_on_error_processes_nothing_after_the_failed_step(tmp_path):
     assert json.loads((out / "summary.json").read_text())["error"] == "stopped"
 
 
+class RegionOfThisTest:
+    """A region the worker process cannot import (this module is not on its path), like one defined in a
+    user's YADE script."""
+
+    def contains(self, points):
+        return np.ones(len(points), dtype=bool)
+
+
 def test_worker_that_cannot_start_is_an_error_not_a_hang(tmp_path):
-    blocker = tmp_path / "file"
-    blocker.write_text("not a folder")
-    w = TrackerWorker(TrackerConfig(edge_length=2.4, count=50, out=str(blocker / "run")), stall_timeout=30)
-    with pytest.raises(WorkerError, match="could not start"):
+    w = TrackerWorker(TrackerConfig(edge_length=2.4, count=50, out=str(tmp_path / "run"),
+                                    regions={"mine": RegionOfThisTest()}), stall_timeout=30)
+    with pytest.raises(WorkerError, match="could not start: .*test_worker_faults.*importable module"):
         for f in frames(3):
             w.submit(f)
+            time.sleep(0.5)
         w.close()

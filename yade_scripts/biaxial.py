@@ -252,6 +252,8 @@ OPTIONS = [
      "read 0.75-0.89 of the boundary value while the band formed), 2 for disks"),
     ("middle", float, 0.5, "reftri: width fraction of the 'middle' statistics region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
+    ("overwrite", "flag", False, "reftri: a run folder that holds an earlier run is refused unless --overwrite, "
+     "which removes that run's files first"),
     ("quiet", "flag", False, "less printing"),
 ]
 
@@ -1045,7 +1047,7 @@ def add_reftri(scene):
     middle = reftri.Box([xc - 0.5 * a.middle * W0, yc - H0], [xc + 0.5 * a.middle * W0, yc + H0])
     O.engines += [reftri.yade.engine(iterPeriod=scene.period, edge_length=a.edge_length * a.d50,
                                      count=a.count, out=scene.out, scalars=reftri_scalars, rate=a.rate,
-                                     mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker,
+                                     mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker, overwrite=a.overwrite,
                                      persistent_count=a.persistent_count,
                                      persistent_vtu_every=a.persistent_vtu_every,
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None,
@@ -1056,9 +1058,31 @@ def add_reftri(scene):
     return True
 
 
+
+def refuse_an_earlier_run(a) -> None:
+    """Before the preparation (minutes): a run folder holding an earlier reftri run is refused (the engine would
+    refuse it at the end of the preparation), unless --overwrite."""
+    if a.no_reftri or a.overwrite:
+        return
+    try:
+        try:
+            from reftri.io.sinks import earlier_run_files
+        except ImportError:
+            sys.path.insert(0, os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "plugin")))
+            from reftri.io.sinks import earlier_run_files
+    except ImportError:
+        return  # no reftri (add_reftri says so), or one without the check
+    old = earlier_run_files(a.out) + earlier_run_files(os.path.join(a.out, "persistent"))
+    if old:
+        print(f"biaxial.py: {a.out} holds an earlier run ({len(old)} files, e.g. {old[0].name}); "
+              "choose another --out, or --overwrite", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def main(argv=None):
     t0 = _time.time()
     s = build(argv)
+    refuse_an_earlier_run(s.a)
     os.makedirs(s.out, exist_ok=True)
     s.csv = os.path.join(s.out, "boundary.csv")
     if os.path.exists(s.csv):

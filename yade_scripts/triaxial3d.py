@@ -94,6 +94,8 @@ OPTIONS = [
     ("rate_mode", str, "increment", "reftri: L from position increments (increment) or velocities (velocity)"),
     ("middle", float, 0.5, "reftri: width and depth fraction of the 'middle' region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
+    ("overwrite", "flag", False, "reftri: a run folder that holds an earlier run is refused unless --overwrite, "
+     "which removes that run's files first"),
     ("quiet", "flag", False, "less printing"),
 ]
 
@@ -316,7 +318,7 @@ def add_reftri(scene):
     middle = reftri.Box([c[k] - half[k] for k in range(3)], [c[k] + half[k] for k in range(3)])
     O.engines += [reftri.yade.engine(iterPeriod=a.period, edge_length=a.edge_diameters * a.d50, count=a.count,
                                      out=scene.out, scalars=reftri_scalars, rate=a.rate_mode,
-                                     regions={"middle": middle}, seed=a.seed, worker=a.worker,
+                                     regions={"middle": middle}, seed=a.seed, worker=a.worker, overwrite=a.overwrite,
                                      quantities=("D11", "D22", "D33", "D12", "tr_L", "gdot_max"),
                                      persistent_count=a.persistent_count,
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None, rattler_every=5)]
@@ -325,12 +327,34 @@ def add_reftri(scene):
     return True
 
 
+
+def refuse_an_earlier_run(a) -> None:
+    """Before the preparation (minutes): a run folder holding an earlier reftri run is refused (the engine would
+    refuse it at the end of the preparation), unless --overwrite."""
+    if a.no_reftri or a.overwrite:
+        return
+    try:
+        try:
+            from reftri.io.sinks import earlier_run_files
+        except ImportError:
+            sys.path.insert(0, os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "plugin")))
+            from reftri.io.sinks import earlier_run_files
+    except ImportError:
+        return  # no reftri (add_reftri says so), or one without the check
+    old = earlier_run_files(a.out) + earlier_run_files(os.path.join(a.out, "persistent"))
+    if old:
+        print(f"triaxial3d.py: {a.out} holds an earlier run ({len(old)} files, e.g. {old[0].name}); "
+              "choose another --out, or --overwrite", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def main(argv=None):
     global SCENE
     import __main__
 
     t0 = _time.time()
     a = parse_args(argv)
+    refuse_an_earlier_run(a)
     s = SCENE = Triaxial(a)
     __main__._reftri_triaxial = s  # PyRunner commands run in __main__'s globals
     if os.path.exists(s.csv):

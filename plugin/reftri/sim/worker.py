@@ -154,7 +154,16 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
     Tracker cannot start or summary.json cannot be written (the worker ends after it). A failure is a
     StepFailure's fields as a dict: only builtin types cross the pipe (the worker runs as __main__).
     """
-    hello = _recv(inp)
+    try:
+        hello = _recv(inp)
+    except EOFError:
+        return
+    except Exception as exc:  # e.g. a region class defined in the simulation's script (its __main__)
+        _send(out, ("fatal", StepFailure(None, f"{type(exc).__name__}: {exc} (the options could not be read in the "
+                                               "worker process: define regions and callables in an importable "
+                                               "module, or run the tracker inline)", traceback.format_exc()).__dict__,
+                    "start"))
+        return
     config, options = hello if isinstance(hello, tuple) else (hello, {})
     steps = _StepLog(bool(options.get("stop_on_error", False)))
     try:
