@@ -9,8 +9,11 @@ The engine is a `PyRunner` whose command calls a hook kept in this module's
 registry (facts measured on this YADE: a Python subclass of PyRunner is accepted
 but its action() is never called, a subclass of GlobalEngine aborts; the command
 string runs in `__main__`'s globals, 12-15 us per firing). The hook turns the
-scene into a `reftri.Frame` and hands it to a `reftri.Tracker`: this module only
-reads YADE state.
+scene into a `reftri.Frame` and hands it, with the boundary scalars sampled at the
+same firing (raw: the Tracker refers them to the row's time), to a Tracker in a
+worker process (`reftri.sim.worker`): this module only reads YADE state. The
+default label is 'reftri_engine': YADE makes a label a builtin name, and 'reftri'
+shadowed the package in a script that did `from reftri.yade import engine`.
 
 Reading state: `State` objects of the selected bodies are cached and their `pos`
 (and `vel`, only for rate='velocity') indexed directly (about 0.3 us per body in
@@ -24,9 +27,10 @@ exclusion) are the real interactions of each body (a clump's: its members'), bou
 Failures (measured facts in `reftri.sim.yade_stop`): with on_error='stop' (default) an error in the engine
 or in a step the worker could not process is printed once, with the iteration of the step that failed,
 recorded in summary.json (written then), and raised from the PyRunner: YADE stops the loop, `O.run(N, True)`
-raises, and `yade -x` exits with status 1. (Calling `O.pause()` before raising, as this engine once did,
-made `O.run` return normally instead, and YADE then sometimes aborted at exit with
-`Fatal Python error: PyGILState_Release`.) With on_error='log' each failed step is printed once and the
+raises, and `yade -x` exits with status 1 (24 of 24 runs of a small scene, worker in a process or
+inline). Calling `O.pause()` before raising, as this engine once did, made `O.run` return normally
+instead: the script went on, and in 24 of 24 such runs YADE aborted at exit with
+`Fatal Python error: PyGILState_Release` and no summary.json. With on_error='log' each failed step is printed once and the
 run goes on; no frame is dropped. Particles whose position (or velocity) is not finite are left out of
 the frames, reported once. Ctrl-C and SIGTERM: see `reftri.sim.yade_stop`.
 
@@ -35,7 +39,6 @@ are written by `reftri.io.vtu` (raw binary; meshio when compressed).
 """
 from __future__ import annotations
 
-import math
 import operator
 import sys
 import time
