@@ -88,66 +88,7 @@ def test_engine_in_a_user_script_3d(tmp_path):
     assert set(ids) != set(first.point_data["id"])  # a body was erased and another added mid-run
 
 
-def failing_probe_script(out, engine_options: str, tail: str) -> str:
-    """A tiny YADE script whose boundary probe raises at the engine's 3rd firing (iterPeriod 10)."""
-    return f"""
-import reftri.yade
-for i in range(40):
-    O.bodies.append(sphere((i % 7, i // 7, 0), 0.45))
-O.engines = [ForceResetter(), InsertionSortCollider([Bo1_Sphere_Aabb()]),
-             InteractionLoop([Ig2_Sphere_Sphere_ScGeom()], [Ip2_FrictMat_FrictMat_FrictPhys()],
-                             [Law2_ScGeom_FrictPhys_CundallStrack()]), NewtonIntegrator()]
-O.dt = 1e-4
-calls = [0]
-def boundary():
-    calls[0] += 1
-    if calls[0] == 3:
-        raise ValueError("boundary probe failed on purpose")
-    return {{"H": 1.0}}
-O.engines += [reftri.yade.engine(iterPeriod=10, edge_length=2.0, count=20, out={str(out)!r}, scalars=boundary,
-                                 {engine_options})]
-{tail}
-"""
-
-
-def test_engine_error_stops_with_clear_message_and_keeps_files(tmp_path):
-    script = tmp_path / "bad.py"
-    out = tmp_path / "o"
-    script.write_text(failing_probe_script(out, 'worker="inline"', """
-try:
-    O.run(100, True)
-except Exception as exc:  # depending on timing YADE re-raises the engine's error here, in O.wait(), or only prints it
-    print("RAISED", exc)
-try:
-    O.wait()
-except Exception as exc:
-    print("RAISED", exc)
-print("ITER", O.iter)
-"""))
-    p = run_yade(script, timeout=300)
-    text = p.stdout + p.stderr
-    assert "boundary probe failed on purpose" in text and "reftri engine 'reftri' failed at iteration" in text
-    assert "failed at iteration 20" in text
-    import re
-
-    found = re.search(r"^ITER (\d+)$", p.stdout, re.M)
-    assert found, text[-3000:]
-    it = int(found.group(1))
-    assert 20 <= it < 30  # the run stopped at the failing (3rd) firing (iterations 0, 10, 20), not at 100
-    assert len(read_pvd(out / "reftri.pvd")) == 2  # the two complete steps stay valid
-    assert (out / "error.log").exists()
-
-
-def test_engine_on_error_log_goes_on(tmp_path):
-    script = tmp_path / "log.py"
-    out = tmp_path / "o"
-    script.write_text(failing_probe_script(out, 'on_error="log"', """
-O.run(100, True)
-s = reftri.yade.close()
-print("ITER", O.iter, "STEPS", s["n_steps"], "ERRORS", s["engine_errors"])
-"""))
-    p = run_yade(script, timeout=300)
-    assert "ITER 100 STEPS 9 ERRORS 1" in p.stdout, p.stdout[-2000:] + p.stderr[-2000:]
+# failures (a failed engine or step, on_error='log', signals, a full disk): tests/test_faults_yade.py
 
 
 def test_validate_reads_the_run(small_biaxial, tmp_path):
@@ -229,3 +170,28 @@ def test_biaxial_disks_small(tmp_path):
     sel = c["axial_strain"] > 0.005
     r = c["middle_D22_area_mean"][sel] / c["D22_bc"][sel]
     assert abs(np.median(r) - 1) < 0.15, r
+
+
+def test_triaxial3d_small(tmp_path):
+    """The 3D scene (six walls, TriaxialStressController), small: tetrahedra, and the middle region's mean D22
+    and D11 against the wall-gap rates of the same rows."""
+    import pyvista as pv
+
+    out = tmp_path / "tri"
+    p = run_yade(ROOT / "yade_scripts" / "triaxial3d.py", "--n", "300", "--strain", "0.02", "--period", "100",
+                 "--count", "500", "--out", str(out), timeout=600)
+    assert p.returncode == 0, p.stdout[-3000:] + p.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["scene"]["n_spheres"] == 300 and s["n_steps"] >= 20 and s["engine_errors"] == 0
+    mesh = pv.read(read_pvd(out / "reftri.pvd")[-1][1])
+    assert set(np.unique(mesh.celltypes)) == {pv.CellType.TETRA}
+    assert len(np.unique(mesh.point_data["id"])) <= 300  # spheres only: the six walls are not particles
+    c = read_csv(out / "stats.csv")
+    sel = c["axial_strain"] > 0.003
+    assert sel.sum() >= 10 and np.all(c["D22_bc"][sel] < 0) and np.all(c["D11_bc"][sel] > 0)
+    r22 = c["middle_D22_mean"][sel] / c["D22_bc"][sel]
+    assert abs(np.median(r22) - 1) < 0.15, r22
+    # lateral: the walls hold the stress, the specimen bulges out; noisier (smaller rates)
+    r11 = c["middle_D11_mean"][sel] / c["D11_bc"][sel]
+    assert abs(np.median(r11) - 1) < 0.5, r11
+    assert "middle_D33_mean" in c
