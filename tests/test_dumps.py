@@ -297,7 +297,7 @@ def test_no_z_column_means_2d(tmp_path):
 
 
 def test_small_read_chunks_give_same_frames_and_lines(tmp_path, monkeypatch):
-    from reftri.io import dumps
+    from reftri.io import dump_text as dumps
 
     frames_text = [frame_text(10 * k, COLS, simple_rows(range(1, 8 + k), k)) for k in range(6)]
     bad = simple_rows(range(1, 9))
@@ -407,7 +407,11 @@ def test_empty_file_and_unsupported_sections(tmp_path):
     expect_error(write(tmp_path / "empty", ""), "no frames: the file is empty")
     local = "ITEM: TIMESTEP\n0\nITEM: NUMBER OF ENTRIES\n0\n"
     expect_error(write(tmp_path / "local", local), "unsupported section 'ITEM: NUMBER OF ENTRIES'", line=3)
-    expect_error(write(tmp_path / "junk", "hello\n"), "expected an 'ITEM:' line, found 'hello'", line=1)
+    err = expect_error(write(tmp_path / "junk", "hello\n"), "not a particle dump: not a dump \\(first line 'hello'\\)")
+    assert "reads LIGGGHTS 'dump custom'" in str(err)
+    # a text dump with a stray line instead of a header item
+    bad = frame_text(0, COLS, simple_rows([1])) + "hello\n"
+    expect_error(write(tmp_path / "junk2", bad), "expected an 'ITEM:' line, found 'hello'", line=11)
 
 
 def test_dump_error_is_value_error_and_picklable(tmp_path):

@@ -1,0 +1,399 @@
+"""LIGGGHTS/LAMMPS ``dump custom`` text files (plain or gzip-compressed) -> raw frames.
+
+One frame::
+
+    ITEM: TIMESTEP
+    1000
+    ITEM: NUMBER OF ATOMS
+    196
+    ITEM: BOX BOUNDS pp ff ff          (triclinic: ITEM: BOX BOUNDS xy xz yz pp ff ff)
+    0 0.1                              (triclinic: xlo_bound xhi_bound xy)
+    0 0.1                              (           ylo_bound yhi_bound xz)
+    0 0.1                              (           zlo_bound zhi_bound yz)
+    ITEM: ATOMS id type x y z vx vy vz radius
+    1 1 0.012 0.012 0.0108 2 0 -0.17 0.004
+    ...                                (NUMBER OF ATOMS rows, any row order)
+
+The header is read line by line; the ATOMS block by `reftri.io.fastparse` (numba, GIL released). A frame
+counts only when all its rows are complete lines (LIGGGHTS ends every line with a newline: a last line
+without one was cut and is never trusted). `TextDumpFile` keeps how far a file has been read, so a file that
+LIGGGHTS is still appending to is read on from where the last complete frame ended.
+"""
+from __future__ import annotations
+
+import os
+import zlib
+from pathlib import Path
+from typing import Iterator, List, Optional, Tuple
+
+from reftri.io import fastparse
+from reftri.io.dump_base import NUMBER, DumpError, Incomplete, PathLike, RawFrame, parse_box
+
+_CHUNK = 1 << 26  # bytes read at a time from a multi-frame file (a frame larger than this is read whole)
+GZIP_MAGIC = b"\x1f\x8b"
+
+_NUL_REASON = ("NUL bytes: the file was not completely written (a crash or a full disk leaves zero-filled "
+               "blocks); the frames before this line are intact")
+
+
+def _rows(k: int) -> str:
+    return f"{k} row" if k == 1 else f"{k} rows"
+
+
+class _Header:
+    """The header items of the frame being scanned."""
+
+    def __init__(self, frame_line: int):
+        self.frame_line = frame_line
+        self.step: Optional[int] = None
+        self.step_line = frame_line
+        self.natoms: Optional[int] = None
+        self.natoms_line = frame_line
+        self.box = None
+        self.time: Optional[float] = None
+
+
+def scan_frame(buf: bytes, pos: int, line: int, path: str,
+               prev: Optional[Tuple[int, int, int]]) -> Optional[Tuple[RawFrame, int, int]]:
+    """The frame starting at byte `pos` (file line `line`) of `buf`: (raw frame, next pos, next line).
+
+    None if only blank space is left. Raises `Incomplete` if `buf` ends inside the frame (its
+    ``reason`` is the message for a finished file), `DumpError` for anything malformed. `prev` is
+    (step, natoms, frame line) of the frame before, for the message when a frame has too many rows.
+    """
+    end = len(buf)
+
+    def next_line(p: int) -> Tuple[Optional[str], int]:
+        nl = buf.find(b"\n", p)
+        if nl < 0:
+            return None, end
+        return buf[p:nl].decode("latin-1").strip(), nl + 1
+
+    # blank lines between frames
+    while True:
+        s, nxt = next_line(pos)
+        if s is None:
+            rest = buf[pos:]
+            if rest.strip():
+                reason = (_NUL_REASON if b"\x00" in rest else "truncated file: the last line has no end-of-line")
+                raise Incomplete(f"incomplete line at line {line}", line=line, reason=reason, need=1 << 16)
+            return None
+        if s:
+            break
+        pos, line = nxt, line + 1
+
+    hdr = _Header(line)
+
+    def need_more(what: str, p: int):
+        partial = bool(buf[p:].strip())
+        raise Incomplete(f"the file ends in the {what} of the frame starting at line {hdr.frame_line}",
+                         line=hdr.frame_line,
+                         reason=f"truncated frame: the file ends in the {what} of the frame starting at line "
+                                f"{hdr.frame_line}" + (" and an incomplete line" if partial else ""),
+                         need=1 << 16)
+
+    def value(p: int, ln: int, item: str, kind):
+        s, nxt = next_line(p)
+        if s is None:
+            need_more("header", p)
+        try:
+            return kind(s), nxt
+        except ValueError:
+            raise DumpError(path, ln, f"expected {'an integer' if kind is int else 'a number'} after ITEM: {item}, "
+                                      f"found {s!r}") from None
+
+    columns: List[str] = []
+    while True:
+        s, nxt = next_line(pos)
+        if s is None:
+            need_more("header", pos)
+        if not s:
+            pos, line = nxt, line + 1
+            continue
+        if "\x00" in s:
+            raise DumpError(path, line, _NUL_REASON)
+        if not s.startswith("ITEM:"):
+            words = s.split()
+            if prev is not None and words and NUMBER.fullmatch(words[0]):
+                pstep, pn, pline = prev
+                raise DumpError(path, line,
+                                f"expected 'ITEM: TIMESTEP' but found a data row: the frame of step {pstep} "
+                                f"(line {pline}) has more rows than its NUMBER OF ATOMS ({pn})")
+            raise DumpError(path, line, f"expected an 'ITEM:' line, found {s[:60]!r}")
+        item = s[5:].strip()
+        if item == "TIMESTEP":
+            if hdr.step is not None:
+                raise DumpError(path, line, f"new ITEM: TIMESTEP but the frame starting at line {hdr.frame_line} "
+                                            "has no ITEM: ATOMS section")
+            hdr.step, pos = value(nxt, line + 1, item, int)
+            hdr.step_line = line
+            line += 2
+        elif item == "NUMBER OF ATOMS":
+            hdr.natoms, pos = value(nxt, line + 1, item, int)
+            hdr.natoms_line = line
+            if hdr.natoms < 0:
+                raise DumpError(path, line + 1, f"negative NUMBER OF ATOMS {hdr.natoms}")
+            line += 2
+        elif item.startswith("BOX BOUNDS"):
+            lines, p = [], nxt
+            for _ in range(3):
+                t, p = next_line(p)
+                if t is None:
+                    need_more("header", p)
+                lines.append(t)
+            hdr.box = parse_box(item, lines, path, line)
+            pos, line = p, line + 4
+        elif item == "TIME":  # LAMMPS dump_modify time yes
+            hdr.time, pos = value(nxt, line + 1, item, float)
+            line += 2
+        elif item == "UNITS":  # LAMMPS dump_modify units yes
+            t, p = next_line(nxt)
+            if t is None:
+                need_more("header", nxt)
+            pos, line = p, line + 2
+        elif item == "ATOMS" or item.startswith("ATOMS "):
+            columns = item[5:].split()
+            atoms_line = line
+            if hdr.step is None:
+                raise DumpError(path, line, f"ITEM: ATOMS without ITEM: TIMESTEP in the frame starting at line "
+                                            f"{hdr.frame_line}")
+            if hdr.natoms is None:
+                raise DumpError(path, line, f"ITEM: ATOMS without ITEM: NUMBER OF ATOMS in the frame of step "
+                                            f"{hdr.step}")
+            if not columns:
+                raise DumpError(path, line, "ITEM: ATOMS line names no columns")
+            pos, line = nxt, line + 1
+            break
+        elif item.startswith("ENTRIES") or item.startswith("NUMBER OF ENTRIES"):
+            raise DumpError(path, line, f"unsupported section {s!r}: this is a 'dump local' file (pair or "
+                                        "contact data); reftri reads per-particle dumps ('dump custom' or "
+                                        "'dump custom/vtk')")
+        else:
+            raise DumpError(path, line, f"unsupported section {s!r} (this reader handles 'dump custom' atom files)")
+
+    natoms = hdr.natoms
+    assert natoms is not None and hdr.step is not None
+    res = fastparse.parse_rows(buf, pos, natoms, len(columns))
+    if res.status == fastparse.INCOMPLETE:
+        last_nl = buf.rfind(b"\n", pos)
+        partial = bool(buf[(last_nl + 1) if last_nl >= 0 else pos:].strip())
+        done = res.row
+        used = max((last_nl + 1) - pos, 1)
+        est = int(used * natoms / max(done, 1) * 1.1) + (1 << 16) if done else (natoms * 64 * len(columns) // 4 + (1 << 16))
+        desc = (f"step {hdr.step} (line {hdr.step_line}) declares {natoms} atoms (line {hdr.natoms_line}) "
+                f"but the file ends after {_rows(done)}")
+        desc_full = desc + (" and an incomplete line" if partial else "")
+        if partial and b"\x00" in buf[pos:]:
+            raise Incomplete(desc_full, line=line + buf.count(b"\n", pos, buf.find(b"\x00", pos)),
+                             reason=_NUL_REASON, need=est)
+        raise Incomplete(desc_full, line=hdr.frame_line, reason="truncated frame: " + desc_full, need=est)
+    if res.status != fastparse.OK:
+        _raise_row_error(buf, pos, line, res, columns, hdr, path)
+    arrays = [res.values[:, j] for j in range(len(columns))]
+    raw = RawFrame(step=hdr.step, time=hdr.time, box=hdr.box, columns=columns, arrays=arrays,
+                   frame_line=hdr.frame_line, step_line=hdr.step_line, atoms_line=atoms_line, row_line=line)
+    raw.notes["natoms_line"] = hdr.natoms_line
+    return raw, res.end, line + natoms
+
+
+def _raise_row_error(buf: bytes, pos: int, row_line: int, res, columns: List[str], hdr: _Header, path: str):
+    """DumpError for the row where the fast parse stopped, with the message of a line-by-line reader."""
+    r = res.row
+    at = min(res.end, len(buf))
+    ls = buf.rfind(b"\n", pos, at)
+    ls = pos if ls < 0 else ls + 1
+    le = buf.find(b"\n", ls)
+    text = buf[ls: le if le >= 0 else len(buf)]
+    line = row_line + r
+    k = len(columns)
+    if text.startswith(b"ITEM:"):
+        raise DumpError(path, line,
+                        f"truncated frame: step {hdr.step} (line {hdr.step_line}) declares {hdr.natoms} atoms "
+                        f"(line {hdr.natoms_line}) but only {_rows(r)} follow before this line")
+    if b"\x00" in text:
+        raise DumpError(path, line, _NUL_REASON)
+    fields = text.decode("latin-1").split()
+    if len(fields) != k:
+        what = "a blank line" if not fields else f"{len(fields)} fields"
+        raise DumpError(path, line, f"expected {k} fields ({' '.join(columns)}) but found {what}")
+    for j, tok in enumerate(fields):
+        if not NUMBER.fullmatch(tok):
+            raise DumpError(path, line, f"non-numeric value {tok!r} in column {columns[j]!r} (field {j + 1})")
+    raise DumpError(path, line, "could not parse this row")  # pragma: no cover
+
+
+# ------------------------------------------------------------------------------------------ byte sources
+def _gunzip(fh, skip: int) -> Iterator[Tuple[bytes, bool]]:
+    """Decompressed chunks of a gzip file (members concatenated), the first `skip` bytes dropped.
+
+    Ends with (b"", complete): complete is False when the file stops inside a member (still being written,
+    or cut short).
+    """
+    fh.seek(0)
+    d = zlib.decompressobj(wbits=31)
+    in_member = False
+    dropped = 0
+    while True:
+        comp = fh.read(1 << 22)
+        if not comp:
+            break
+        while comp:
+            out = d.decompress(comp)
+            in_member = True
+            comp = b""
+            if d.eof:
+                in_member = False
+                comp = d.unused_data
+                d = zlib.decompressobj(wbits=31)
+                if not comp.strip(b"\x00"):  # zero padding after the last member
+                    comp = b""
+            if dropped < skip:
+                cut = min(skip - dropped, len(out))
+                out = out[cut:]
+                dropped += cut
+            if out:
+                yield out, True
+    yield b"", not in_member
+
+
+class TextDumpFile:
+    """Reading state of one text dump file: how far it has been consumed.
+
+    `read(final)` yields the raw frames completed since the last call; ``final`` says the file is
+    finished (a truncated last frame is then an error, not something to wait for).
+    """
+
+    def __init__(self, path: PathLike):
+        self.path = Path(path)
+        self.name = str(path)
+        self.offset = 0  # bytes consumed (end of the last accepted frame; of the decompressed text for gzip)
+        self.line = 1  # line number at offset
+        self.nframes = 0
+        self.done = False
+        self.tail: Optional[str] = None  # incomplete frame waiting at the end
+        self.size = -1  # size at the last read
+        self.prev: Optional[Tuple[int, int, int]] = None  # (step, natoms, line) of the last frame
+        self.gzip: Optional[bool] = None
+
+    def first_step(self) -> Optional[int]:
+        """The step of the file's first frame, from its first lines (None if not readable yet)."""
+        try:
+            with open(self.path, "rb") as fh:
+                head = fh.read(1 << 12)
+                if head.startswith(GZIP_MAGIC):
+                    fh.seek(0)
+                    head = b"".join(c for c, _ in _take(_gunzip(fh, 0), 1 << 12))
+        except OSError:
+            return None
+        lines = head.split(b"\n")
+        for k, ln in enumerate(lines[:-1]):
+            if ln.strip() == b"ITEM: TIMESTEP" and k + 1 < len(lines) - 1:
+                try:
+                    return int(lines[k + 1])
+                except ValueError:
+                    return None
+        return None
+
+    def _chunks(self, fh, size: int) -> Iterator[Tuple[bytes, bool, bool]]:
+        """(data, at_end, complete) from offset on."""
+        if self.gzip:
+            pending = []
+            for data, complete in _gunzip(fh, self.offset):
+                if data:
+                    pending.append(data)
+                    if sum(map(len, pending)) >= _CHUNK:
+                        yield b"".join(pending), False, True
+                        pending = []
+                else:
+                    yield b"".join(pending), True, complete
+            return
+        fh.seek(self.offset)
+        left = size - self.offset
+        while True:
+            data = fh.read(min(max(left, 0), _CHUNK)) if left > 0 else b""
+            left -= len(data)
+            yield data, left <= 0 or not data, True
+            if left <= 0 or not data:
+                return
+
+    def read(self, final: bool) -> Iterator[RawFrame]:
+        """New complete raw frames from offset on."""
+        try:
+            fh = open(self.path, "rb")
+        except FileNotFoundError:
+            if final:
+                raise
+            return
+        with fh:
+            size = os.fstat(fh.fileno()).st_size
+            if self.gzip is None:
+                if size == 0 and not final:
+                    return
+                self.gzip = fh.read(2) == GZIP_MAGIC
+            if size < self.size or (not self.gzip and size < self.offset):
+                raise DumpError(self.name, None,
+                                f"file shrank from {max(self.offset, self.size)} to {size} bytes while being read "
+                                "(rewritten by a new run?)")
+            self.size = size
+            self.tail = None
+            buf = b""
+            base_offset = self.offset
+            chunks = _checked(self._chunks(fh, size), self.name)
+            at_end, complete = False, True
+            pos = 0
+            want = 0
+            while True:
+                if not at_end and (len(buf) - pos < want or pos >= len(buf)):
+                    parts = [buf[pos:]]
+                    have = len(buf) - pos
+                    for data, at_end, complete in chunks:
+                        parts.append(data)
+                        have += len(data)
+                        if at_end or have >= want:
+                            break
+                    base_offset += pos
+                    buf, pos = b"".join(parts), 0
+                try:
+                    got = scan_frame(buf, pos, self.line, self.name, self.prev)
+                except Incomplete as inc:
+                    if not at_end:
+                        want = max(inc.need, 2 * (len(buf) - pos), 1 << 16)
+                        continue
+                    self.tail = inc.description
+                    if final:
+                        raise DumpError(self.name, inc.line, inc.reason) from None
+                    break
+                if got is None:
+                    if not at_end:
+                        want = len(buf) - pos + 1
+                        continue
+                    if self.gzip and not complete and final:
+                        raise DumpError(self.name, self.line, "the gzip stream ends early: the file was not "
+                                                              "completely written")
+                    break
+                raw, pos, self.line = got
+                want = 0
+                self.offset = base_offset + pos
+                self.prev = (raw.step, raw.n, raw.frame_line or 0)
+                self.nframes += 1
+                yield raw
+        if final:
+            if self.nframes == 0:
+                raise DumpError(self.name, None, "no frames: the file is empty (no ITEM: TIMESTEP)")
+            self.done = True
+
+
+def _take(chunks: Iterator[Tuple[bytes, bool]], n: int) -> Iterator[Tuple[bytes, bool]]:
+    got = 0
+    for c, ok in chunks:
+        yield c, ok
+        got += len(c)
+        if got >= n:
+            return
+
+
+def _checked(chunks, name: str):
+    try:
+        yield from chunks
+    except zlib.error as exc:
+        raise DumpError(name, None, f"corrupt gzip data ({exc})") from None
