@@ -33,7 +33,10 @@ def _strtod(typingctx, addr):
 
 @numba.njit(nogil=True, cache=True)
 def number(buf, i, end, base):
-    """Parse one number at buf[i]; returns (value, next index, ok). ok = 0 bad, 1 good, 2 ran off the end."""
+    """Parse one number at buf[i]; returns (value, next index, ok).
+
+    ok: 0 not a number, 1 a finite number, 2 ran off the end, 3 NaN or infinite.
+    """
     start = i
     neg = False
     ch = buf[i]
@@ -42,20 +45,21 @@ def number(buf, i, end, base):
         i += 1
     elif ch == 43:
         i += 1
-    mant = np.uint64(0)
+    mant = 0  # int64: up to 18 significant digits
     nd = 0
     exp10 = 0
     inexact = False
     digits = False
+    while i < end and buf[i] == 48:  # leading zeros
+        i += 1
+        digits = True
     while i < end:
-        ch = buf[i]
-        if ch < 48 or ch > 57:
+        d = np.int64(buf[i]) - 48
+        if d < 0 or d > 9:
             break
         digits = True
-        if mant == 0 and ch == 48:
-            pass  # leading zero
-        elif nd < 19:
-            mant = mant * np.uint64(10) + np.uint64(ch - 48)
+        if nd < 18:
+            mant = mant * 10 + d
             nd += 1
         else:
             exp10 += 1
@@ -63,15 +67,18 @@ def number(buf, i, end, base):
         i += 1
     if i < end and buf[i] == 46:
         i += 1
+        if mant == 0:
+            while i < end and buf[i] == 48:
+                i += 1
+                exp10 -= 1
+                digits = True
         while i < end:
-            ch = buf[i]
-            if ch < 48 or ch > 57:
+            d = np.int64(buf[i]) - 48
+            if d < 0 or d > 9:
                 break
             digits = True
-            if mant == 0 and ch == 48:
-                exp10 -= 1
-            elif nd < 19:
-                mant = mant * np.uint64(10) + np.uint64(ch - 48)
+            if nd < 18:
+                mant = mant * 10 + d
                 nd += 1
                 exp10 -= 1
             else:
@@ -92,9 +99,9 @@ def number(buf, i, end, base):
         if word == 3:
             a, b, c = buf[i] | 32, buf[i + 1] | 32, buf[i + 2] | 32
             if a == 110 and b == 97 and c == 110:
-                return np.nan, j, 1
+                return np.nan, j, 3
             if a == 105 and b == 110 and c == 102:
-                return (-np.inf if neg else np.inf), j, 1
+                return (-np.inf if neg else np.inf), j, 3
         if word == 8:
             ok = True
             ref = (105, 110, 102, 105, 110, 105, 116, 121)  # infinity
@@ -102,7 +109,7 @@ def number(buf, i, end, base):
                 if (buf[i + k] | 32) != ref[k]:
                     ok = False
             if ok:
-                return (-np.inf if neg else np.inf), j, 1
+                return (-np.inf if neg else np.inf), j, 3
         return 0.0, i, 0
     if i < end and (buf[i] == 101 or buf[i] == 69):
         i += 1
@@ -113,12 +120,12 @@ def number(buf, i, end, base):
         e = 0
         edig = False
         while i < end:
-            ch = buf[i]
-            if ch < 48 or ch > 57:
+            d = np.int64(buf[i]) - 48
+            if d < 0 or d > 9:
                 break
             edig = True
             if e < 100000:
-                e = e * 10 + (ch - 48)
+                e = e * 10 + d
             i += 1
         if not edig:
             if i >= end:
@@ -137,11 +144,11 @@ def number(buf, i, end, base):
             v = v / _POW10[-exp10]
     else:
         v = _strtod(base + start)
-        return v, i, 1
+        return v, i, (1 if np.isfinite(v) else 3)
     return (-v if neg else v), i, 1
 
 @numba.njit(nogil=True, cache=True)
-def rows(buf, start, nrows, ncols, out, base):
+def rows(buf, start, nrows, ncols, out, base, nonfinite):
     end = buf.shape[0]
     i = start
     for r in range(nrows):
@@ -157,6 +164,8 @@ def rows(buf, start, nrows, ncols, out, base):
                 return 1, r, c, i
             if ok == 0:
                 return 2, r, c, i
+            if ok == 3:
+                nonfinite[c] = True
             ch = buf[j]
             if not (ch == 32 or ch == 9 or ch == 13 or ch == 10):
                 return 2, r, c, i

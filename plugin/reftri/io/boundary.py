@@ -15,6 +15,8 @@ from reftri.core.boundary import platen_rate
 from reftri.io.schema import with_common_boundary_names
 
 
+class BoundaryError(ValueError):
+    """A boundary table that cannot be read; the message names the file (and the line)."""
 
 
 class BoundaryTable:
@@ -29,18 +31,34 @@ class BoundaryTable:
 
     @classmethod
     def read(cls, path: Path) -> "BoundaryTable":
-        """Header: the first line if it is not a comment, else the last comment line before the first data row."""
+        """Header: the first line if it is not a comment, else the last comment line before the first data row.
+
+        Raises `BoundaryError` (a ValueError) naming the file, and the line for a bad row: a missing file, an
+        empty table, a row with the wrong number of fields or a field that is not a number. A last row cut
+        short (a table still being written) is dropped.
+        """
         path = Path(path)
-        lines = [ln.strip() for ln in path.read_text().splitlines() if ln.strip()]
-        if not lines:
-            raise ValueError(f"{path}: empty boundary table")
+        try:
+            text = path.read_text(encoding="utf-8", errors="replace")
+        except FileNotFoundError:
+            raise BoundaryError(f"{path}: no such file") from None
+        except IsADirectoryError:
+            raise BoundaryError(f"{path}: is a folder, not a boundary table") from None
+        except OSError as exc:
+            raise BoundaryError(f"{path}: cannot read it ({exc.strerror or exc})") from None
+        numbered = [(k, ln.strip()) for k, ln in enumerate(text.splitlines(), start=1) if ln.strip()]
+        ends_cleanly = text.endswith("\n")
+        if not numbered:
+            raise BoundaryError(f"{path}: empty boundary table")
         start = 0
-        if lines[0].startswith("#"):
-            first_data = next((i for i, ln in enumerate(lines) if not ln.startswith("#")), len(lines))
+        if numbered[0][1].startswith("#"):
+            first_data = next((i for i, (_, ln) in enumerate(numbered) if not ln.startswith("#")), len(numbered))
             start = max(first_data - 1, 0)
-        header = lines[start].lstrip("#").replace(",", " ").split()
+        header = numbered[start][1].lstrip("#").replace(",", " ").split()
+        if not header:
+            raise BoundaryError(f"{path}, line {numbered[start][0]}: empty header line")
         meta: Dict[str, float] = {}
-        for ln in lines[:start]:
+        for _, ln in numbered[:start]:
             words = ln.lstrip("#").split()
             if len(words) >= 2 and len(words) % 2 == 0:
                 try:
@@ -48,24 +66,36 @@ class BoundaryTable:
                 except ValueError:
                     pass
         rows = []
-        for k, ln in enumerate(lines[start + 1:], start=start + 2):
+        data = numbered[start + 1:]
+        for idx, (k, ln) in enumerate(data):
             if ln.startswith("#"):
                 continue
+            last = idx == len(data) - 1
             parts = ln.replace(",", " ").split()
             if len(parts) != len(header):
-                if k == len(lines):  # a last line being written
+                if last and (not ends_cleanly or len(parts) < len(header)):  # a last line being written
                     break
-                raise ValueError(f"{path}, line {k}: {len(parts)} fields, header has {len(header)}")
-            try:
-                rows.append([float(p) for p in parts])
-            except ValueError:
-                raise ValueError(f"{path}, line {k}: non-numeric field in {ln!r}")
+                raise BoundaryError(f"{path}, line {k}: {len(parts)} fields, the header (line {numbered[start][0]}) "
+                                    f"has {len(header)}: {' '.join(header)}")
+            values = []
+            for name, field in zip(header, parts):
+                try:
+                    values.append(float(field))
+                except ValueError:
+                    if last and not ends_cleanly:
+                        break
+                    raise BoundaryError(f"{path}, line {k}: {field!r} in column {name!r} is not a number") from None
+            else:
+                rows.append(values)
         arr = np.array(rows, dtype=float).reshape(-1, len(header))
         cols = {h: arr[:, i] for i, h in enumerate(header)}
         cols = with_common_boundary_names(cols)  # the scenes' own names -> the common ones (schema's one table)
         if "D22_bc" not in cols and "H" in cols and "v_bc" in cols:
             cols["D22_bc"] = np.array([platen_rate(v, h) for v, h in zip(cols["v_bc"], cols["H"])])  # eq. 17
-        return cls(cols, str(path), meta)
+        try:
+            return cls(cols, str(path), meta)
+        except ValueError as exc:
+            raise BoundaryError(str(exc)) from None
 
     def __len__(self) -> int:
         return len(next(iter(self.columns.values())))

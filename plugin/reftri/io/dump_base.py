@@ -170,6 +170,8 @@ class RawFrame:
     atoms_line: Optional[int] = None
     row_line: Optional[int] = None
     notes: Dict[str, object] = field(default_factory=dict)
+    #: the (N, K) row-major table the arrays are columns of (text dumps), for a fast reordering of the rows
+    matrix: Optional[np.ndarray] = None
 
     @property
     def n(self) -> int:
@@ -184,6 +186,19 @@ class RawFrame:
     def row_lineno(self, r: int) -> Optional[int]:
         return None if self.row_line is None else self.row_line + int(r)
 
+    def permuted(self, order: np.ndarray) -> "RawFrame":
+        """The same frame with its rows taken in `order` (row numbers in messages are then meaningless)."""
+        if self.matrix is not None:
+            m = np.take(self.matrix, order, axis=0)  # one pass over whole rows: far fewer cache misses
+            arrays = [m[:, j] for j in range(m.shape[1])]
+        else:
+            m = None
+            arrays = [a[order] for a in self.arrays]
+        out = RawFrame(step=self.step, time=self.time, box=self.box, columns=self.columns, arrays=arrays,
+                       frame_line=self.frame_line, step_line=self.step_line, atoms_line=self.atoms_line,
+                       row_line=None, notes=self.notes, matrix=m)
+        return out
+
 
 def merge_raw(parts: List[RawFrame], path: str) -> RawFrame:
     """One raw frame from the per-processor pieces of one step (files of a ``dump ... %`` series)."""
@@ -192,10 +207,20 @@ def merge_raw(parts: List[RawFrame], path: str) -> RawFrame:
         if p.columns != first.columns:
             raise DumpError(path, p.atoms_line, f"per-processor files of step {first.step} have different columns: "
                             f"{' '.join(first.columns)} / {' '.join(p.columns)}")
-    arrays = [np.concatenate([p.arrays[j] for p in parts]) for j in range(len(first.columns))]
+    matrix = None
+    if all(p.matrix is not None for p in parts):
+        matrix = np.concatenate([p.matrix for p in parts])
+        arrays = [matrix[:, j] for j in range(matrix.shape[1])]
+    else:
+        arrays = [np.concatenate([p.arrays[j] for p in parts]) for j in range(len(first.columns))]
+    notes = dict(first.notes, pieces=len(parts))
+    flags = [p.notes.get("nonfinite") for p in parts]
+    notes.pop("nonfinite", None)
+    if all(f is not None for f in flags):
+        notes["nonfinite"] = np.logical_or.reduce(flags)
     return RawFrame(step=first.step, time=first.time, box=first.box, columns=list(first.columns), arrays=arrays,
                     frame_line=first.frame_line, step_line=first.step_line, atoms_line=first.atoms_line,
-                    row_line=None, notes=dict(first.notes, pieces=len(parts)))
+                    row_line=None, notes=notes, matrix=matrix)
 
 
 # ----------------------------------------------------------------- file names

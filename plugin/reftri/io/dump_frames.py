@@ -117,6 +117,33 @@ def _layout(columns: List[str], path: str, line: Optional[int], coordination: Op
     return _Layout(ident, radius, scale, kind, pos, vel, image, coord, extra, used, twins)
 
 
+def _stack(columns: List[np.ndarray]) -> np.ndarray:
+    """(N, k) C-ordered array of the columns."""
+    out = np.empty((len(columns[0]), len(columns)))
+    for a, c in enumerate(columns):
+        out[:, a] = c
+    return out
+
+
+def _id_order(ids: np.ndarray) -> Optional[np.ndarray]:
+    """Row order that sorts `ids` (None if sorted and unique already); duplicates stay next to each other.
+
+    Ids of a dump are usually a compact range (1..N with a few gaps): then a scatter into the range gives
+    the order in O(N), several times faster than a sort of a shuffled array; otherwise a stable argsort.
+    """
+    n = len(ids)
+    if n < 2 or bool(np.all(ids[1:] > ids[:-1])):
+        return None
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo < 4 * n:
+        slot = np.full(hi - lo + 1, -1, dtype=np.int64)
+        slot[ids - lo] = np.arange(n)
+        order = slot[slot >= 0]
+        if len(order) == n:
+            return order
+    return np.argsort(ids, kind="stable")
+
+
 def _list_particles(rows: np.ndarray, ids: Optional[np.ndarray], raw: RawFrame, limit: int = 5) -> str:
     parts = []
     for r in rows[:limit]:
@@ -201,11 +228,10 @@ class FrameBuilder:
                 raise DumpError(path, raw.row_lineno(r), f"particle id {ids_f[r]!r} is not an integer")
         else:
             ids = np.arange(n, dtype=np.int64)
-        if n < 2 or bool(np.all(ids[1:] > ids[:-1])):
-            order = None  # already in id order (and so without duplicates)
-            sids = ids
+        order = _id_order(ids)
+        if order is None:
+            sids = ids  # already in id order, so without duplicates
         else:
-            order = np.argsort(ids, kind="stable")
             sids = ids[order]
             if np.any(sids[1:] == sids[:-1]):
                 self._raise_duplicates(ids, raw, path)
@@ -216,27 +242,30 @@ class FrameBuilder:
             raise DumpError(path, raw.row_lineno(r),
                             f"non-positive radius {radii[r]!r} for " + _list_particles(nonpos, ids, raw))
 
-        x = self._positions(raw, lay, path)
-        v = np.column_stack([cols[j] for j in lay.vel]) if lay.vel is not None else None
+        srt = raw if order is None else raw.permuted(order)  # rows in id order from here on
+        scols = srt.arrays
+        x = self._positions(srt, lay, path, raw, order)
+        v = None
+        if lay.vel is not None:
+            v = np.take(srt.matrix, lay.vel, axis=1) if srt.matrix is not None else _stack([scols[j] for j in lay.vel])
         d = self._choose_dim(raw, x, v, path, where)
         if x.shape[1] > d:
             x = x[:, :d]
         if v is not None:
             if v.shape[1] < d:
                 raise DumpError(path, raw.atoms_line, "velocity columns vx vy without vz in a 3D frame")
-            v = v[:, :d]
-
-        def sort(a: np.ndarray) -> np.ndarray:
-            return a if order is None else a[order]
+            v = np.ascontiguousarray(v[:, :d])
+        radii = scols[lay.radius] * lay.radius_scale if lay.radius_scale != 1.0 else scols[lay.radius]
 
         extra: Dict[str, object] = {"box": raw.box, "dump_file": path, "dump_line": raw.frame_line}
         for name, j in lay.extra:
-            col = sort(cols[j])
+            col = scols[j]
             if name in ("type", "mol") and np.isfinite(col).all() and (col == np.round(col)).all():
                 col = col.astype(np.int64)
             extra[name] = col
         if lay.coordination is not None:
-            extra["coordination"] = sort(cols[lay.coordination])
+            name = raw.columns[lay.coordination]
+            extra["coordination"] = extra.get(name, scols[lay.coordination])
         if self.timestep is not None:
             t = raw.step * self.timestep
         elif raw.time is not None:
@@ -248,9 +277,8 @@ class FrameBuilder:
             notes = self._assumptions(raw, lay, v is not None)
             if notes:
                 extra["assumptions"] = notes
-        fields = dict(ids=sids, x=np.ascontiguousarray(sort(x)), v=None if v is None else np.ascontiguousarray(sort(v)),
-                      radii=np.array(sort(radii), dtype=np.float64), time=float(t), step=int(raw.step), source=where,
-                      extra=extra)
+        fields = dict(ids=sids, x=x, v=v, radii=np.ascontiguousarray(radii, dtype=np.float64), time=float(t),
+                      step=int(raw.step), source=where, extra=extra)
         if n == 0:
             frame = _empty_frame(fields)
         else:
@@ -264,6 +292,9 @@ class FrameBuilder:
     # ----------------------------------------------------------------------------------------------- checks
     def _check_finite(self, raw: RawFrame, lay: _Layout, path: str) -> None:
         cols = raw.arrays
+        flags = raw.notes.get("nonfinite")
+        if flags is not None and not any(flags[j] for j in lay.used):  # the parser saw no NaN/inf there
+            return
         bad_any = None
         for j in lay.used:
             fin = np.isfinite(cols[j])
@@ -298,9 +329,11 @@ class FrameBuilder:
         raise DumpError(path, raw.row_lineno(int(rows[0])), "duplicate particle ids: " + "; ".join(msgs) + more)
 
     # --------------------------------------------------------------------------------------------- positions
-    def _positions(self, raw: RawFrame, lay: _Layout, path: str) -> np.ndarray:
+    def _positions(self, raw: RawFrame, lay: _Layout, path: str, orig: RawFrame,
+                   order: Optional[np.ndarray]) -> np.ndarray:
+        """Positions of `raw` in box coordinates, unwrapped where possible (`orig`, `order`: for messages)."""
         cols = raw.arrays
-        p = np.column_stack([cols[j] for j in lay.pos])
+        p = np.take(raw.matrix, lay.pos, axis=1) if raw.matrix is not None else _stack([cols[j] for j in lay.pos])
         kind = lay.pos_kind
         box = raw.box
         needs_box = kind in ("s", "su") or lay.image is not None
@@ -343,7 +376,8 @@ class FrameBuilder:
                     img[:, a] = cols[j]
             nonint = np.flatnonzero((img != np.round(img)).any(axis=1))
             if nonint.size:
-                raise DumpError(path, raw.row_lineno(int(nonint[0])), "image flag is not an integer")
+                r = int(nonint[0]) if order is None else int(order[nonint[0]])
+                raise DumpError(path, orig.row_lineno(r), "image flag is not an integer")
             if img.any():
                 p = p + box.image_shift(img)
         return p[:, :2] if two else p

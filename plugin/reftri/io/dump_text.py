@@ -29,7 +29,7 @@ from typing import Iterator, List, Optional, Tuple
 from reftri.io import fastparse
 from reftri.io.dump_base import NUMBER, DumpError, Incomplete, PathLike, RawFrame, parse_box
 
-_CHUNK = 1 << 26  # bytes read at a time from a multi-frame file (a frame larger than this is read whole)
+_CHUNK = 1 << 27  # bytes read at a time from a multi-frame file (a frame larger than this is read whole)
 GZIP_MAGIC = b"\x1f\x8b"
 
 _NUL_REASON = ("NUL bytes: the file was not completely written (a crash or a full disk leaves zero-filled "
@@ -54,12 +54,14 @@ class _Header:
 
 
 def scan_frame(buf: bytes, pos: int, line: int, path: str,
-               prev: Optional[Tuple[int, int, int]]) -> Optional[Tuple[RawFrame, int, int]]:
+               prev: Optional[Tuple[int, int, int]], more: bool = False) -> Optional[Tuple[RawFrame, int, int]]:
     """The frame starting at byte `pos` (file line `line`) of `buf`: (raw frame, next pos, next line).
 
     None if only blank space is left. Raises `Incomplete` if `buf` ends inside the frame (its
     ``reason`` is the message for a finished file), `DumpError` for anything malformed. `prev` is
     (step, natoms, frame line) of the frame before, for the message when a frame has too many rows.
+    `more`: more data can be read after `buf`; then a frame that clearly needs more bytes than `buf` holds
+    raises `Incomplete` before its rows are parsed (so that a large frame is parsed once).
     """
     end = len(buf)
 
@@ -83,6 +85,7 @@ def scan_frame(buf: bytes, pos: int, line: int, path: str,
         pos, line = nxt, line + 1
 
     hdr = _Header(line)
+    frame_pos = pos
 
     def need_more(what: str, p: int):
         partial = bool(buf[p:].strip())
@@ -173,6 +176,15 @@ def scan_frame(buf: bytes, pos: int, line: int, path: str,
 
     natoms = hdr.natoms
     assert natoms is not None and hdr.step is not None
+    if more and natoms:
+        probe, p = min(natoms, 64), pos
+        for _ in range(probe):
+            p = buf.find(b"\n", p) + 1
+            if p <= 0:
+                break
+        if p <= 0 or pos + (p - pos) * natoms / probe * 1.02 + 4096 > len(buf):
+            row_bytes = (p - pos) / probe if p > 0 else 16 * len(columns)
+            raise Incomplete("more data needed", need=int(pos - frame_pos + row_bytes * natoms * 1.05) + (1 << 16))
     res = fastparse.parse_rows(buf, pos, natoms, len(columns))
     if res.status == fastparse.INCOMPLETE:
         last_nl = buf.rfind(b"\n", pos)
@@ -191,8 +203,11 @@ def scan_frame(buf: bytes, pos: int, line: int, path: str,
         _raise_row_error(buf, pos, line, res, columns, hdr, path)
     arrays = [res.values[:, j] for j in range(len(columns))]
     raw = RawFrame(step=hdr.step, time=hdr.time, box=hdr.box, columns=columns, arrays=arrays,
-                   frame_line=hdr.frame_line, step_line=hdr.step_line, atoms_line=atoms_line, row_line=line)
+                   frame_line=hdr.frame_line, step_line=hdr.step_line, atoms_line=atoms_line, row_line=line,
+                   matrix=res.values)
     raw.notes["natoms_line"] = hdr.natoms_line
+    if res.nonfinite is not None:
+        raw.notes["nonfinite"] = res.nonfinite
     return raw, res.end, line + natoms
 
 
@@ -352,9 +367,10 @@ class TextDumpFile:
                         if at_end or have >= want:
                             break
                     base_offset += pos
-                    buf, pos = b"".join(parts), 0
+                    parts = [q for q in parts if q]
+                    buf, pos = (parts[0] if len(parts) == 1 else b"".join(parts)), 0
                 try:
-                    got = scan_frame(buf, pos, self.line, self.name, self.prev)
+                    got = scan_frame(buf, pos, self.line, self.name, self.prev, more=not at_end)
                 except Incomplete as inc:
                     if not at_end:
                         want = max(inc.need, 2 * (len(buf) - pos), 1 << 16)

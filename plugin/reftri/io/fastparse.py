@@ -48,6 +48,8 @@ class RowsResult:
     row: int
     field: int
     end: int
+    #: (ncols,) bool: a NaN or infinite value was read in that column (None: not known, check the values)
+    nonfinite: Optional[np.ndarray] = None
 
 
 def _load_kernels():
@@ -79,7 +81,7 @@ def _base(arr: np.ndarray) -> int:
 
 def parse_rows(buf, start: int, nrows: int, ncols: int) -> RowsResult:
     """Parse `nrows` rows of `ncols` numbers from bytes `buf` at offset `start` (see `RowsResult`).
-
+    ``values`` is (nrows, ncols), C order.
     Every row must end in a newline (``\\r\\n`` too); a buffer that ends inside the rows, or whose last
     row has no newline yet, is INCOMPLETE: the writer may not have finished it.
     """
@@ -88,8 +90,9 @@ def parse_rows(buf, start: int, nrows: int, ncols: int) -> RowsResult:
     if nrows == 0 or ncols == 0:
         return RowsResult(out, OK, nrows, 0, start)
     if _KERNELS is not None:
-        status, row, field, pos = _KERNELS[0](arr, start, nrows, ncols, out, _base(arr))
-        return RowsResult(out, int(status), int(row), int(field), int(pos))
+        flags = np.zeros(ncols, dtype=np.bool_)
+        status, row, field, pos = _KERNELS[0](arr, start, nrows, ncols, out, _base(arr), flags)
+        return RowsResult(out, int(status), int(row), int(field), int(pos), flags)
     return _rows_numpy(arr, start, nrows, ncols)
 
 
