@@ -347,7 +347,7 @@ class FrameBuilder:
                 per = box.periodic[: 2 if (self.dim == 2 or len(lay.pos) == 2) else 3]
                 wrapped = any(per)
             else:
-                wrapped = box is not None or bool(raw.notes.get("wrapped_unknown"))
+                wrapped = box is not None  # a box without periodicity flags (LIGGGHTS's VTK bounding box)
             if wrapped:
                 self.warned_wrapped = True
                 unknown = box is None or box.boundary is None

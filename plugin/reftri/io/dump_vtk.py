@@ -120,8 +120,9 @@ def read_box(path: Path) -> Optional[Box]:
 def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
     """The raw frame of a VTK particle file (see the module docstring for the names)."""
     if data.role != "particles":
-        raise DumpError(str(path), None, f"this is {data.why or 'not a particle file'}; reftri reads particle dumps "
-                                         "(LIGGGHTS 'dump custom/vtk', YADE VTKRecorder 'spheres')")
+        raise DumpError(str(path), None, f"not a particle dump: {data.why or 'no particles'}. reftri reads LIGGGHTS "
+                                         "'dump custom' (text, maybe gzipped) and 'dump custom/vtk' files and YADE "
+                                         "VTKRecorder 'spheres' files")
     pts = data.points if data.points is not None else np.zeros((0, 3))
     columns: List[str] = ["x", "y", "z"]
     arrays: List[np.ndarray] = [np.asarray(pts[:, k], dtype=np.float64) for k in range(3)]
@@ -155,7 +156,7 @@ def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
     bfile = box_file(path)
     if bfile is not None:
         box = read_box(bfile)
-    notes = {"ids_optional": True, "wrapped_unknown": not yade, "format": "vtk"}
+    notes = {"ids_optional": True, "format": "vtk"}
     if yade:
         notes["step_word"] = "iteration"
         notes["dt_hint"] = "pass --timestep DT (YADE's O.dt, if it was constant during the run)"

@@ -40,7 +40,7 @@ from reftri.io.vtk_data import VtkData
 _TYPES = {
     "bit": None, "unsigned_char": "u1", "char": "i1", "unsigned_short": "u2", "short": "i2",
     "unsigned_int": "u4", "int": "i4", "unsigned_long": "u8", "long": "i8", "float": "f4", "double": "f8",
-    "vtktypeint64": "i8", "vtktypeuint64": "u8", "vtkidtype": "i8", "vtktypeint32": "i4", "vtktypeuint32": "u4",
+    "vtktypeint64": "i8", "vtktypeuint64": "u8", "vtkidtype": "i4",  # vtkIdType is written as 32-bit "vtktypeint32": "i4", "vtktypeuint32": "u4",
 }
 _CELL_SECTIONS = ("VERTICES", "LINES", "POLYGONS", "TRIANGLE_STRIPS", "CELLS")
 
