@@ -13,7 +13,7 @@ missing=()
 [ -x /usr/bin/liggghts ] || missing+=(liggghts)
 command -v pvpython >/dev/null 2>&1 || missing+=(paraview)
 command -v xvfb-run >/dev/null 2>&1 || missing+=(xvfb)   # Debian's ParaView 5.11 renders only with an X server
-/usr/bin/python3 -c "import numba" >/dev/null 2>&1 || missing+=(python3-numba)   # the compiled 3D kernels
+/usr/bin/python3 -c "import numba" >/dev/null 2>&1 || missing+=(python3-numba)   # the compiled 3D kernels and the dump parser
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing Debian packages: ${missing[*]} (about 2.4 GB, a few minutes)"
   $SUDO apt-get update -q
@@ -40,3 +40,5 @@ if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
   "$VENV/bin/python" -m pip install -q --disable-pip-version-check -c "$CONSTRAINTS" -e "$ROOT[test]"
   touch "$STAMP"
 fi
+# compile the dump parser's numba kernel once (cached in plugin/reftri/io/__pycache__; about 4 s)
+"$VENV/bin/python" -c "import reftri.io.fastparse as f; f.warm_up()" >/dev/null 2>&1 || true

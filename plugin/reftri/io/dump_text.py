@@ -24,12 +24,12 @@ from __future__ import annotations
 import os
 import zlib
 from pathlib import Path
-from typing import Iterator, List, Optional, Tuple
+from typing import Callable, Iterator, List, Optional, Tuple
 
 from reftri.io import fastparse
 from reftri.io.dump_base import NUMBER, DumpError, Incomplete, PathLike, RawFrame, parse_box
 
-_CHUNK = 1 << 27  # bytes read at a time from a multi-frame file (a frame larger than this is read whole)
+_CHUNK = 1 << 24  # bytes read at a time from a multi-frame file (a frame larger than this is read whole)
 GZIP_MAGIC = b"\x1f\x8b"
 
 _NUL_REASON = ("NUL bytes: the file was not completely written (a crash or a full disk leaves zero-filled "
@@ -309,30 +309,13 @@ class TextDumpFile:
                     return None
         return None
 
-    def _chunks(self, fh, size: int) -> Iterator[Tuple[bytes, bool, bool]]:
-        """(data, at_end, complete) from offset on."""
-        if self.gzip:
-            pending = []
-            for data, complete in _gunzip(fh, self.offset):
-                if data:
-                    pending.append(data)
-                    if sum(map(len, pending)) >= _CHUNK:
-                        yield b"".join(pending), False, True
-                        pending = []
-                else:
-                    yield b"".join(pending), True, complete
-            return
-        fh.seek(self.offset)
-        left = size - self.offset
-        while True:
-            data = fh.read(min(max(left, 0), _CHUNK)) if left > 0 else b""
-            left -= len(data)
-            yield data, left <= 0 or not data, True
-            if left <= 0 or not data:
-                return
+    def read(self, final: bool, build: Optional[Callable[[RawFrame], object]] = None) -> Iterator[object]:
+        """New complete frames from offset on: raw frames, or ``build(raw)`` of each.
 
-    def read(self, final: bool) -> Iterator[RawFrame]:
-        """New complete raw frames from offset on."""
+        With `build`, the raw frame is dropped before the built one is handed out, so that only one frame's
+        table is held while the caller works on it. The file is read in chunks (a frame larger than a chunk
+        is read whole, its size estimated from its first rows).
+        """
         try:
             fh = open(self.path, "rb")
         except FileNotFoundError:
@@ -351,28 +334,22 @@ class TextDumpFile:
                                 "(rewritten by a new run?)")
             self.size = size
             self.tail = None
-            buf = b""
+            src = _GzipSource(fh, self.offset, self.name) if self.gzip else _PlainSource(fh, self.offset, size)
+            buf = bytearray()
             base_offset = self.offset
-            chunks = _checked(self._chunks(fh, size), self.name)
-            at_end, complete = False, True
             pos = 0
             want = 0
             while True:
-                if not at_end and (len(buf) - pos < want or pos >= len(buf)):
-                    parts = [buf[pos:]]
-                    have = len(buf) - pos
-                    for data, at_end, complete in chunks:
-                        parts.append(data)
-                        have += len(data)
-                        if at_end or have >= want:
-                            break
-                    base_offset += pos
-                    parts = [q for q in parts if q]
-                    buf, pos = (parts[0] if len(parts) == 1 else b"".join(parts)), 0
+                if not src.at_end and (len(buf) - pos < want or pos >= len(buf)):
+                    if pos:
+                        del buf[:pos]
+                        base_offset += pos
+                        pos = 0
+                    src.fill(buf, max(want - len(buf), 0))
                 try:
-                    got = scan_frame(buf, pos, self.line, self.name, self.prev, more=not at_end)
+                    got = scan_frame(buf, pos, self.line, self.name, self.prev, more=not src.at_end)
                 except Incomplete as inc:
-                    if not at_end:
+                    if not src.at_end:
                         want = max(inc.need, 2 * (len(buf) - pos), 1 << 16)
                         continue
                     self.tail = inc.description
@@ -380,10 +357,10 @@ class TextDumpFile:
                         raise DumpError(self.name, inc.line, inc.reason) from None
                     break
                 if got is None:
-                    if not at_end:
+                    if not src.at_end:
                         want = len(buf) - pos + 1
                         continue
-                    if self.gzip and not complete and final:
+                    if self.gzip and not src.complete and final:
                         raise DumpError(self.name, self.line, "the gzip stream ends early: the file was not "
                                                               "completely written")
                     break
@@ -392,11 +369,53 @@ class TextDumpFile:
                 self.offset = base_offset + pos
                 self.prev = (raw.step, raw.n, raw.frame_line or 0)
                 self.nframes += 1
-                yield raw
+                item = raw if build is None else build(raw)
+                del raw, got
+                yield item
         if final:
             if self.nframes == 0:
                 raise DumpError(self.name, None, "no frames: the file is empty (no ITEM: TIMESTEP)")
             self.done = True
+
+
+class _PlainSource:
+    """The bytes of a file from `offset` to `size` (its size when opened), appended to a buffer on demand."""
+
+    def __init__(self, fh, offset: int, size: int):
+        fh.seek(offset)
+        self.fh, self.left = fh, size - offset
+        self.at_end = self.left <= 0
+        self.complete = True
+
+    def fill(self, buf: bytearray, need: int) -> None:
+        data = self.fh.read(min(self.left, max(need, _CHUNK)))
+        buf += data
+        self.left -= len(data)
+        self.at_end = self.left <= 0 or not data
+
+
+class _GzipSource:
+    """The decompressed text of a gzip file from decompressed offset `offset`, appended on demand."""
+
+    def __init__(self, fh, offset: int, name: str):
+        self.chunks = _gunzip(fh, offset)
+        self.name = name
+        self.at_end = False
+        self.complete = True
+
+    def fill(self, buf: bytearray, need: int) -> None:
+        goal = len(buf) + max(need, _CHUNK)
+        try:
+            for data, complete in self.chunks:
+                if not data:
+                    self.at_end, self.complete = True, complete
+                    return
+                buf += data
+                if len(buf) >= goal:
+                    return
+        except zlib.error as exc:
+            raise DumpError(self.name, None, f"corrupt gzip data ({exc})") from None
+        self.at_end = True
 
 
 def _take(chunks: Iterator[Tuple[bytes, bool]], n: int) -> Iterator[Tuple[bytes, bool]]:
@@ -407,9 +426,3 @@ def _take(chunks: Iterator[Tuple[bytes, bool]], n: int) -> Iterator[Tuple[bytes,
         if got >= n:
             return
 
-
-def _checked(chunks, name: str):
-    try:
-        yield from chunks
-    except zlib.error as exc:
-        raise DumpError(name, None, f"corrupt gzip data ({exc})") from None

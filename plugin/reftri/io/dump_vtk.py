@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import re
 from pathlib import Path
-from typing import Iterator, List, Optional
+from typing import Callable, Iterator, List, Optional
 
 import numpy as np
 
@@ -125,7 +125,7 @@ def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
                                          "VTKRecorder 'spheres' files")
     pts = data.points if data.points is not None else np.zeros((0, 3))
     columns: List[str] = ["x", "y", "z"]
-    arrays: List[np.ndarray] = [np.asarray(pts[:, k], dtype=np.float64) for k in range(3)]
+    sources: List[np.ndarray] = [pts[:, k] for k in range(3)]
     yade = "radii" in data.point_data
     taken = set(columns)
 
@@ -134,7 +134,7 @@ def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
             return
         taken.add(name)
         columns.append(name)
-        arrays.append(np.asarray(a, dtype=np.float64))
+        sources.append(a)
 
     for name, a in data.point_data.items():
         nm = YADE_NAMES.get(name, name) if yade else name
@@ -146,6 +146,11 @@ def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
         else:
             for k in range(a.shape[1]):
                 add(f"{nm}_{k}", a[:, k])
+    # one (N, K) float64 table, row-major like a text dump's: sorting by id is then one pass over whole rows
+    matrix = np.empty((len(pts), len(columns)))
+    for j, a in enumerate(sources):
+        matrix[:, j] = a
+    arrays = [matrix[:, j] for j in range(len(columns))]
     step = step_from_name(path.name)
     time = None
     for t in _TIME_FIELDS:
@@ -164,7 +169,7 @@ def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
         notes["box_hint"] = (f" (LIGGGHTS writes the box to a file beside the dump, here "
                              f"{_expected_box_name(path)}, which is missing)")
     return RawFrame(step=int(step or 0), time=time, box=box, columns=columns, arrays=arrays,
-                    frame_line=None, step_line=None, atoms_line=None, row_line=None, notes=notes)
+                    frame_line=None, step_line=None, atoms_line=None, row_line=None, notes=notes, matrix=matrix)
 
 
 def _expected_box_name(path: Path) -> str:
@@ -191,7 +196,7 @@ class VtkDumpFile:
     def first_step(self) -> Optional[int]:
         return step_from_name(self.path.name)
 
-    def read(self, final: bool) -> Iterator[RawFrame]:
+    def read(self, final: bool, build: Optional[Callable[[RawFrame], object]] = None) -> Iterator[object]:
         if self.done:
             return
         try:
@@ -210,6 +215,9 @@ class VtkDumpFile:
                 raise DumpError(self.name, inc.line, inc.reason) from None
             return
         raw = raw_from_vtk(data, self.path)
+        del data, buf
         self.nframes = 1
         self.done = True
-        yield raw
+        item = raw if build is None else build(raw)
+        del raw
+        yield item

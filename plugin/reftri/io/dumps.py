@@ -139,7 +139,7 @@ def read_dump(
         raise ValueError(f"read_dump reads one file; use iter_dump_frames for {path}")
     builder = FrameBuilder(timestep, dim, check_order, coordination)
     f = _open(p, _kind_of(p))
-    return [builder.build(raw, f.name) for raw in f.read(final=True)]
+    return list(f.read(final=True, build=lambda raw: builder.build(raw, f.name)))
 
 
 def iter_dump_frames(
@@ -174,8 +174,7 @@ def iter_dump_frames(
         groups = per_processor_groups([o.first_step() for o in objs])
     if groups is None:
         for o in objs:
-            for raw in o.read(final=True):
-                yield builder.build(raw, o.name)
+            yield from o.read(final=True, build=lambda raw, name=o.name: builder.build(raw, name))
         return
     yield from _merged(objs, groups, builder)
 
@@ -342,8 +341,8 @@ class DumpWatcher:
                     continue
                 finished = final or k < len(files) - 1
                 try:
-                    for raw in st.read(final=finished):
-                        out.append(self._builder.build(raw, st.name))
+                    for frame in st.read(final=finished, build=lambda raw, name=st.name: self._builder.build(raw, name)):
+                        out.append(frame)
                 except FileNotFoundError:
                     if final:
                         raise

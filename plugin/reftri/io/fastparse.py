@@ -5,7 +5,8 @@
 after the last row's end-of-line, or where and why it stopped. `parse_numbers(buf, start, stop, count)`
 reads `count` numbers in any line layout (VTK's ASCII arrays wrap at 9 numbers a line).
 
-The kernel is compiled with numba (Debian's python3-numba, installed by scripts/setup.sh) with the GIL
+The kernel is compiled with numba (Debian's python3-numba, installed by scripts/setup.sh, which also
+compiles it once with `warm_up`: about 4 s, the machine code then cached in ``__pycache__``) with the GIL
 released, so a reader thread parses the next frame while the main thread works on the current one
 (`reftri.io.prefetch`). Numbers are correctly rounded, exactly as `float(text)` would give them: the usual
 case of at most 15 significant digits and a power of ten within 10^+-22 is exact in double arithmetic
@@ -72,7 +73,22 @@ HAVE_NUMBA = _KERNELS is not None
 
 
 def _as_array(buf) -> np.ndarray:
-    return buf if isinstance(buf, np.ndarray) else np.frombuffer(buf, dtype=np.uint8)
+    """A read-only uint8 view (bytes and bytearray alike: one compiled signature of each kernel)."""
+    arr = buf if isinstance(buf, np.ndarray) else np.frombuffer(buf, dtype=np.uint8)
+    if arr.flags.writeable:
+        arr = arr.view()
+        arr.flags.writeable = False
+    return arr
+
+
+def warm_up() -> bool:
+    """Compile (or load from the cache) the kernels now; scripts/setup.sh calls it once after installing.
+
+    Returns whether the numba kernels are in use.
+    """
+    parse_rows(b"1 2\n", 0, 1, 2)
+    parse_numbers(b"1 2\n", 0, 4, 2)
+    return HAVE_NUMBA
 
 
 def _base(arr: np.ndarray) -> int:

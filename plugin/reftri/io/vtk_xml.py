@@ -191,7 +191,7 @@ class _Reader:
 def read_xml(buf: bytes, path: str) -> VtkData:
     """Parse a whole VTK XML file held in `buf`."""
     rd = _Reader(buf, path)
-    if not buf.rstrip().endswith(b"</VTKFile>"):
+    if not buf[-256:].rstrip().endswith(b"</VTKFile>"):
         raise Incomplete("the file has no closing </VTKFile> yet", line=None,
                          reason="truncated VTK XML file: no closing </VTKFile>")
     head = rd.head
