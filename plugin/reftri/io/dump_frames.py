@@ -243,6 +243,10 @@ class FrameBuilder:
                             f"non-positive radius {radii[r]!r} for " + _list_particles(nonpos, ids, raw))
 
         srt = raw if order is None else raw.permuted(order)  # rows in id order from here on
+        if srt is not raw:  # the unsorted table is not needed any more: let it go (one copy of a frame at a time)
+            raw.matrix, raw.arrays, cols, radii = None, [], None, None
+            if lay.id is not None:
+                ids_f = None
         scols = srt.arrays
         x = self._positions(srt, lay, path, raw, order)
         v = None
@@ -258,11 +262,11 @@ class FrameBuilder:
         radii = scols[lay.radius] * lay.radius_scale if lay.radius_scale != 1.0 else scols[lay.radius]
 
         extra: Dict[str, object] = {"box": raw.box, "dump_file": path, "dump_line": raw.frame_line}
-        for name, j in lay.extra:
+        for name, j in lay.extra:  # contiguous copies: the frame holds no view of the parsed table
             col = scols[j]
             if name in ("type", "mol") and np.isfinite(col).all() and (col == np.round(col)).all():
                 col = col.astype(np.int64)
-            extra[name] = col
+            extra[name] = np.ascontiguousarray(col)
         if lay.coordination is not None:
             name = raw.columns[lay.coordination]
             extra["coordination"] = extra.get(name, scols[lay.coordination])

@@ -367,11 +367,15 @@ class TextDumpFile:
                 raw, pos, self.line = got
                 want = 0
                 self.offset = base_offset + pos
+                if pos > len(buf) // 2:  # drop the text of this frame before its table is sorted and copied
+                    buf = bytearray(buf[pos:])
+                    base_offset += pos
+                    pos = 0
                 self.prev = (raw.step, raw.n, raw.frame_line or 0)
                 self.nframes += 1
-                item = raw if build is None else build(raw)
+                box = [raw if build is None else build(raw)]
                 del raw, got
-                yield item
+                yield box.pop()  # hold no reference while the caller works on it
         if final:
             if self.nframes == 0:
                 raise DumpError(self.name, None, "no frames: the file is empty (no ITEM: TIMESTEP)")

@@ -218,6 +218,6 @@ class VtkDumpFile:
         del data, buf
         self.nframes = 1
         self.done = True
-        item = raw if build is None else build(raw)
+        box = [raw if build is None else build(raw)]
         del raw
-        yield item
+        yield box.pop()
