@@ -431,3 +431,48 @@ def test_wrapped_vtk_positions_warn_once(tmp_path):
     with pytest.warns(DumpWarning, match="wrapped into the box if it is periodic") as rec:
         frames = list(iter_dump_frames(tmp_path / "noimg_*.vtp"))
     assert len(frames) == 2 and len([w for w in rec if issubclass(w.category, DumpWarning)]) == 1
+
+
+@pytest.mark.liggghts
+def test_real_liggghts_vtk_watched_while_running(tmp_path):
+    """custom/vtk files read by the watcher while LIGGGHTS writes them: the same frames as read afterwards."""
+    from reftri.io.dumps import DumpWatcher
+
+    if not LIGGGHTS.exists():
+        pytest.skip("LIGGGHTS is not installed at /usr/bin/liggghts")
+    import time as _time
+
+    src = (DATA / "liggghts_vtk" / "in.vtk_and_text").read_text()
+    keep = [ln for ln in src.splitlines() if not ln.startswith(("dump", "fix plate", "fix walls", "run"))]
+    keep += ["dump a all custom/vtk 1000 post/w_*.vtk id type x y z ix iy iz vx vy vz radius c_contacts",
+             "dump b all custom/vtk 1000 post/w_*.vtu id type x y z ix iy iz vx vy vz radius c_contacts",
+             "dump_modify b binary yes", "run 80000"]
+    (tmp_path / "in.watch").write_text("\n".join(keep) + "\n")
+    (tmp_path / "post").mkdir()
+    proc = subprocess.Popen([str(LIGGGHTS), "-in", "in.watch", "-log", "log.txt", "-screen", "screen.txt"],
+                            cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    got = {".vtk": [], ".vtu": []}
+    watchers = {ext: DumpWatcher(tmp_path / "post" / f"w_*{ext}", timestep=DT) for ext in got}
+    polls_while_running = 0
+    try:
+        deadline = _time.monotonic() + 240
+        while _time.monotonic() < deadline:
+            finished = proc.poll() is not None
+            for ext, w in watchers.items():
+                got[ext] += w.poll(final=finished)
+            polls_while_running += not finished
+            if finished:
+                break
+            _time.sleep(0.002)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+    assert proc.returncode == 0
+    assert polls_while_running > 0
+    for ext, frames in got.items():
+        ref = list(iter_dump_frames(tmp_path / "post" / f"w_*{ext}", timestep=DT))
+        assert len(ref) == 81 and [f.step for f in frames] == [f.step for f in ref], ext
+        for g, r in zip(frames, ref):
+            assert g.ids.tolist() == r.ids.tolist()
+            np.testing.assert_array_equal(g.x, r.x)

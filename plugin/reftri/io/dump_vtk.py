@@ -117,8 +117,12 @@ def read_box(path: Path) -> Optional[Box]:
     return Box(lo=lo, hi=hi)  # type: ignore[arg-type]
 
 
-def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
-    """The raw frame of a VTK particle file (see the module docstring for the names)."""
+def raw_from_vtk(data: VtkData, path: Path, final: bool = True) -> RawFrame:
+    """The raw frame of a VTK particle file (see the module docstring for the names).
+
+    Not `final` (a watcher, the run still going): image flags without the bounding-box file yet raise
+    `Incomplete`, to wait for LIGGGHTS to write it.
+    """
     if data.role != "particles":
         raise DumpError(str(path), None, f"not a particle dump: {data.why or 'no particles'}. reftri reads LIGGGHTS "
                                          "'dump custom' (text, maybe gzipped) and 'dump custom/vtk' files and YADE "
@@ -161,6 +165,9 @@ def raw_from_vtk(data: VtkData, path: Path) -> RawFrame:
     bfile = box_file(path)
     if bfile is not None:
         box = read_box(bfile)
+    if box is None and not final and "i" in data.point_data:
+        raise Incomplete(f"waiting for {_expected_box_name(path)} (the box, to unwrap with the image flags)",
+                         reason=f"the bounding-box file {_expected_box_name(path)} is missing")
     notes = {"ids_optional": True, "format": "vtk"}
     if yade:
         notes["step_word"] = "iteration"
@@ -209,12 +216,12 @@ class VtkDumpFile:
         self.tail = None
         try:
             data = read_vtk_bytes(buf, self.name)
+            raw = raw_from_vtk(data, self.path, final=final)
         except Incomplete as inc:
             self.tail = inc.description
             if final:
                 raise DumpError(self.name, inc.line, inc.reason) from None
             return
-        raw = raw_from_vtk(data, self.path)
         del data, buf
         self.nframes = 1
         self.done = True

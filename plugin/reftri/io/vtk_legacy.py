@@ -185,6 +185,10 @@ def read_legacy(buf: bytes, path: str) -> VtkData:
             raise DumpError(path, cur.line - 1, f"unsupported legacy VTK section {key}")
         else:
             raise DumpError(path, cur.line - 1, f"unexpected line {' '.join(words)[:60]!r} in a legacy VTK file")
+    if data.n and kind != "RECTILINEAR_GRID" and not data.point_data and not data.cell_data:
+        # LIGGGHTS writes POINT_DATA after the points and cells: a file without it is still being written
+        raise Incomplete("the file ends before POINT_DATA", line=cur.line,
+                         reason="truncated VTK file: points but no POINT_DATA (the per-particle arrays)")
     if kind == "RECTILINEAR_GRID":
         if all(a in coords for a in "XYZ"):
             data.bounds = tuple((float(coords[a].min()), float(coords[a].max())) for a in "XYZ")
