@@ -8,6 +8,7 @@ text dump and as custom/vtk in every flavour; every route gives the same frames 
 from __future__ import annotations
 
 import gzip
+import json
 import shutil
 import subprocess
 from pathlib import Path
@@ -323,10 +324,10 @@ def test_assumptions_recorded_once_on_the_first_frame(tmp_path):
                    for s in (0, 10, 20))
     frames = read_dump(_write(tmp_path / "p", text))
     keys = [k for k, _ in frames[0].extra["assumptions"]]
-    assert keys == ["rates_per_step", "rattlers_not_excluded"]
+    assert keys == ["rates_per_step"]  # (a missing contact count is the Tracker's to judge)
     assert all("assumptions" not in f.extra for f in frames[1:])
     frames = read_dump(tmp_path / "p", timestep=1e-5)
-    assert [k for k, _ in frames[0].extra["assumptions"]] == ["rattlers_not_excluded"]
+    assert "assumptions" not in frames[0].extra
     with_contacts = _frame_text(0, COLS + ["c_contacts"], [r + [3] for r in _rows([1, 2])])
     (fr,) = read_dump(_write(tmp_path / "c", with_contacts))
     assert [k for k, _ in fr.extra["assumptions"]] == ["time_is_step"]
@@ -359,6 +360,8 @@ def test_cli_warns_once_about_rates_per_step_and_rattlers(tmp_path, capsys):
     assert err.count("reftri: warning: no velocity columns and no time step") == 1
     assert "rates from position increments (and time integrals) are per step" in err
     assert err.count("rattlers cannot be excluded") == 1
+    summary = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert set(summary["assumptions"]) == {"rates_per_step", "rattlers_not_excluded"}
     # told the time step and that rattlers are kept: nothing assumed, nothing said
     rc = main(["dumps", str(d), "--out", str(tmp_path / "o2"), "--count", "30", "--edge-diameters", "4",
                "--timestep", "1e-5", "--keep-rattlers"])
@@ -409,13 +412,12 @@ def test_boundary_table_errors_are_messages(tmp_path, capsys, content, match):
         table.write_text(content)
     d = _series(tmp_path, COLS, lambda base, step, k: [[i + 1, 1, base[i, 0], base[i, 1], 0, 1, 0, 0, 0.004]
                                                        for i in range(len(base))])
-    with pytest.raises(SystemExit) as info:
-        main(["dumps", str(d), "--out", str(tmp_path / "o"), "--boundary", str(table), "--count", "20"])
-    msg = str(info.value.code)
-    assert msg.startswith("reftri: error: --boundary:")
+    rc = main(["dumps", str(d), "--out", str(tmp_path / "o"), "--boundary", str(table), "--count", "20"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "Traceback" not in err
     import re
 
-    assert re.search(match, msg), msg
+    assert re.search(r"reftri dumps: error: .*" + match, err), err
 
 
 def test_wrapped_vtk_positions_warn_once(tmp_path):

@@ -1,18 +1,25 @@
-"""`reftri dumps` and `reftri watch`: the LIGGGHTS dump post-hook.
+"""`reftri dumps` and `reftri watch`: the post-hook on dump files (LIGGGHTS text and VTK dumps, YADE VTKRecorder).
 
     reftri dumps 'post/dump.*.liggghts' --out runs/x [--timestep DT] [--boundary post/boundary.txt]
+    reftri dumps 'post/chute_*.vtk' --out runs/x --timestep 1e-5          (LIGGGHTS dump custom/vtk)
+    reftri dumps 'out/run-spheres.*.vtu' --out runs/x --timestep 1e-4     (YADE VTKRecorder, O.dt)
     reftri watch post/ --out runs/x [--stop-file post/done] [--idle-timeout 60]
 
 Frames from `reftri.io.dumps` go through the same `Tracker` as the YADE engine and the in-process hook.
-Position-only dumps use the central difference between consecutive frames (method.md sec. 2).
+Position-only dumps use the central difference between consecutive frames (method.md sec. 2). The next
+frame is read in a thread while the current one is processed (`reftri.io.prefetch`). What the reader had
+to assume (no time step, no ids) travels in the first frame's ``extra["assumptions"]``; the Tracker prints it
+once and records it in summary.json.
 Nothing already written is lost on an error: every output file is replaced atomically.
 """
 from __future__ import annotations
 
 import argparse
 import sys
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Optional
+from typing import Iterable, Iterator, Optional
 
 from reftri.cli.options import add_tracker_options, tracker_config
 
@@ -21,15 +28,19 @@ from reftri.io.sources import COORDINATION_COLUMNS
 
 def configure_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timestep", type=float, default=None,
-                   help="the LIGGGHTS timestep dt: time = step * dt (default: read from the boundary table, "
-                        "else time = step)")
+                   help="the simulation's time step dt (LIGGGHTS timestep, YADE O.dt): time = step * dt (default: "
+                        "read from the boundary table, else a time in the files, else time = step, with a warning)")
     p.add_argument("--boundary", default=None,
                    help="boundary table (header line, one row per output step; columns step or time, and e.g. "
                         "H v_bc D22_bc stress_ratio) whose values are written beside each statistics row")
     p.add_argument("--coordination-column", default=None,
                    help=f"per-atom contact count column for rattler exclusion (default: the first of "
                         f"{', '.join(COORDINATION_COLUMNS)} present)")
-    p.add_argument("--name-pattern", default="dump*", help="file pattern inside a directory (default dump*)")
+    p.add_argument("--name-pattern", default=None,
+                   help="file pattern inside a directory (default: every file; meshes, bounding boxes and files "
+                        "that are not dumps are left aside by their content)")
+    p.add_argument("--no-check-order", dest="check_order", action="store_false",
+                   help="accept frames whose step does not increase (a reset_timestep, a restarted run)")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per output step")
     add_tracker_options(p)
 
@@ -45,6 +56,26 @@ def configure_watch(p: argparse.ArgumentParser) -> None:
     p.add_argument("--idle-timeout", type=float, default=60.0, help="stop after this many seconds without data")
     p.add_argument("--interval", type=float, default=0.5, help="polling interval in seconds")
     configure_common(p)
+
+
+@contextmanager
+def _console_warnings() -> Iterator[None]:
+    """DumpWarnings as one 'reftri: warning:' line each, not Python's two-line warning format."""
+    from reftri.io.dumps import DumpWarning
+
+    previous = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, DumpWarning):
+            print(f"reftri: warning: {message}", file=sys.stderr, flush=True)
+        else:
+            previous(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
 
 
 def _tracker_for(first, args: argparse.Namespace):
@@ -147,36 +178,40 @@ def _progress_bar(total, desc: str):
 
 
 def run_dumps(args: argparse.Namespace) -> int:
+    from reftri.io.prefetch import prefetch
     from reftri.io.sources import DumpSource
 
     try:
         source = DumpSource(args.pattern, timestep=_timestep(args), dim=args.dim, name_pattern=args.name_pattern,
                             boundary=Path(args.boundary) if args.boundary else None,
-                            coordination_column=args.coordination_column)
+                            coordination_column=args.coordination_column, check_order=args.check_order)
         n_files = len(source.files())
     except (ValueError, OSError) as exc:
         print(f"reftri dumps: error: {exc}", file=sys.stderr)
         return 1
     update, close = _progress_bar(n_files if n_files > 1 else None, "reftri dumps")
     try:
-        return process(source, args, progress=update)
+        with _console_warnings():  # the next frame is read in a thread while this one is processed
+            return process(prefetch(source), args, progress=update)
     finally:
         close()
 
 
 def run_watch(args: argparse.Namespace) -> int:
+    from reftri.io.prefetch import prefetch
     from reftri.io.sources import WatchSource
 
     try:
         source = WatchSource(args.directory, timestep=_timestep(args), dim=args.dim, name_pattern=args.name_pattern,
                              boundary=Path(args.boundary) if args.boundary else None,
                              coordination_column=args.coordination_column, idle_timeout=args.idle_timeout,
-                             interval=args.interval, stop_file=args.stop_file)
+                             interval=args.interval, stop_file=args.stop_file, check_order=args.check_order)
     except (ValueError, OSError) as exc:
         print(f"reftri watch: error: {exc}", file=sys.stderr)
         return 1
     update, close = _progress_bar(None, "reftri watch")
     try:
-        return process(source, args, progress=update)
+        with _console_warnings():
+            return process(prefetch(source), args, progress=update)
     finally:
         close()

@@ -19,10 +19,11 @@ Columns are found by name and may come in any order (the VTK reader names its ar
   is kept once; a position, velocity, id or radius column named twice with different values is an error.
 
 What was assumed is said once per series, in ``extra["assumptions"]`` of the first frame with particles: a
-list of (key, message). Keys: ``rates_per_step`` (no velocities and no time step: time is the step number, so
-rates from position increments are per step), ``time_is_step`` (velocities but no time step: the time
-column and time integrals are in steps), ``rattlers_not_excluded`` (no contact-count column),
-``ids_from_order`` (a VTK file without ids).
+list of (key, message), which the Tracker prints once and writes to summary.json. Keys: ``rates_per_step``
+(no velocities and no time step: time is the step number, so rates from position increments are per step),
+``time_is_step`` (velocities but no time step: the time column and time integrals are in steps),
+``ids_from_order`` (a VTK file without ids). A missing contact count is the Tracker's to judge (it knows
+whether rattlers are to be excluded): it says so itself.
 """
 from __future__ import annotations
 
@@ -427,11 +428,6 @@ class FrameBuilder:
                               f"no time step: time is the {step} number (the time column and the time integrals of "
                               f"persistent simplices are in {step}s; rates from velocities are per unit time); "
                               f"{dt_hint}"))
-        if lay.coordination is None:
-            names = ", ".join(COORDINATION_COLUMNS)
-            notes.append(("rattlers_not_excluded",
-                          f"no contact-count column ({names}; or name one with --coordination-column): rattlers "
-                          "cannot be excluded, every particle may be a vertex"))
         if lay.id is None:
             notes.append(("ids_from_order",
                           "no particle ids: particles are identified by their order in each file, which is right only "
