@@ -51,6 +51,8 @@ def read_vtk_bytes(buf: bytes, path: str) -> VtkData:
         if data.role == "parallel":
             return _read_pieces(data, path)
         return data
+    if kind.kind == "empty":
+        raise Incomplete("the file is empty so far", reason="an empty file: nothing was written")
     raise DumpError(path, None, f"not a VTK file: {kind.what}")
 
 
