@@ -478,3 +478,24 @@ def test_real_liggghts_vtk_watched_while_running(tmp_path):
         for g, r in zip(frames, ref):
             assert g.ids.tolist() == r.ids.tolist()
             np.testing.assert_array_equal(g.x, r.x)
+
+
+@pytest.mark.liggghts
+def test_every_prefix_of_a_vtk_file_is_incomplete_or_the_whole_frame(vtk_run):
+    """What a watcher may see while LIGGGHTS writes a file: never a wrong frame, never an error."""
+    from reftri.io.dump_base import Incomplete
+    from reftri.io.dump_vtk import raw_from_vtk, read_vtk_bytes
+
+    for name in ("chute_800.vtk", "bin_800.vtk", "xml_800.vtp", "xml_800.vtu"):
+        path = vtk_run / name
+        data = path.read_bytes()
+        full = raw_from_vtk(read_vtk_bytes(data, str(path)), path)
+        cuts = sorted(set(range(0, len(data), max(1, len(data) // 400))) | set(range(0, 40)) | {len(data) - 1})
+        for k in cuts:
+            try:
+                raw = raw_from_vtk(read_vtk_bytes(data[:k], str(path)), path, final=False)
+            except Incomplete:
+                continue
+            assert raw.columns == full.columns, (name, k)
+            for a, b in zip(raw.arrays, full.arrays):
+                np.testing.assert_array_equal(a, b, err_msg=f"{name} cut at {k}")

@@ -21,6 +21,7 @@ LIGGGHTS is still appending to is read on from where the last complete frame end
 """
 from __future__ import annotations
 
+import mmap
 import os
 import zlib
 from pathlib import Path
@@ -195,8 +196,9 @@ def scan_frame(buf: bytes, pos: int, line: int, path: str,
         desc = (f"step {hdr.step} (line {hdr.step_line}) declares {natoms} atoms (line {hdr.natoms_line}) "
                 f"but the file ends after {_rows(done)}")
         desc_full = desc + (" and an incomplete line" if partial else "")
-        if partial and b"\x00" in buf[pos:]:
-            raise Incomplete(desc_full, line=line + buf.count(b"\n", pos, buf.find(b"\x00", pos)),
+        nul = buf.find(b"\x00", pos)
+        if partial and nul >= 0:
+            raise Incomplete(desc_full, line=line + bytes(buf[pos:nul]).count(b"\n"),
                              reason=_NUL_REASON, need=est)
         raise Incomplete(desc_full, line=hdr.frame_line, reason="truncated frame: " + desc_full, need=est)
     if res.status != fastparse.OK:
@@ -334,68 +336,70 @@ class TextDumpFile:
                                 "(rewritten by a new run?)")
             self.size = size
             self.tail = None
-            src = _GzipSource(fh, self.offset, self.name) if self.gzip else _PlainSource(fh, self.offset, size)
-            buf = bytearray()
-            base_offset = self.offset
-            pos = 0
+            if self.gzip:
+                src = _GzipSource(fh, self.offset, self.name)
+                buf = bytearray()
+                base_offset, pos = self.offset, 0
+            else:  # the whole file mapped: no copy of its text, the pages come from the page cache
+                src = _Mapped()
+                buf = mmap.mmap(fh.fileno(), size, access=mmap.ACCESS_READ) if size else b""
+                base_offset, pos = 0, self.offset
             want = 0
-            while True:
-                if not src.at_end and (len(buf) - pos < want or pos >= len(buf)):
-                    if pos:
-                        del buf[:pos]
+            try:
+                while True:
+                    if not src.at_end and (len(buf) - pos < want or pos >= len(buf)):
+                        if pos:
+                            del buf[:pos]
+                            base_offset += pos
+                            pos = 0
+                        src.fill(buf, max(want - len(buf), 0))
+                    try:
+                        got = scan_frame(buf, pos, self.line, self.name, self.prev, more=not src.at_end)
+                    except Incomplete as inc:
+                        if not src.at_end:
+                            want = max(inc.need, 2 * (len(buf) - pos), 1 << 16)
+                            continue
+                        self.tail = inc.description
+                        if final:
+                            raise DumpError(self.name, inc.line, inc.reason) from None
+                        break
+                    if got is None:
+                        if not src.at_end:
+                            want = len(buf) - pos + 1
+                            continue
+                        if self.gzip and not src.complete and final:
+                            raise DumpError(self.name, self.line, "the gzip stream ends early: the file was not "
+                                                                  "completely written")
+                        break
+                    raw, pos, self.line = got
+                    want = 0
+                    self.offset = base_offset + pos
+                    if self.gzip and pos > len(buf) // 2:  # drop this frame's text before its table is sorted
+                        buf = bytearray(buf[pos:])
                         base_offset += pos
                         pos = 0
-                    src.fill(buf, max(want - len(buf), 0))
-                try:
-                    got = scan_frame(buf, pos, self.line, self.name, self.prev, more=not src.at_end)
-                except Incomplete as inc:
-                    if not src.at_end:
-                        want = max(inc.need, 2 * (len(buf) - pos), 1 << 16)
-                        continue
-                    self.tail = inc.description
-                    if final:
-                        raise DumpError(self.name, inc.line, inc.reason) from None
-                    break
-                if got is None:
-                    if not src.at_end:
-                        want = len(buf) - pos + 1
-                        continue
-                    if self.gzip and not src.complete and final:
-                        raise DumpError(self.name, self.line, "the gzip stream ends early: the file was not "
-                                                              "completely written")
-                    break
-                raw, pos, self.line = got
-                want = 0
-                self.offset = base_offset + pos
-                if pos > len(buf) // 2:  # drop the text of this frame before its table is sorted and copied
-                    buf = bytearray(buf[pos:])
-                    base_offset += pos
-                    pos = 0
-                self.prev = (raw.step, raw.n, raw.frame_line or 0)
-                self.nframes += 1
-                box = [raw if build is None else build(raw)]
-                del raw, got
-                yield box.pop()  # hold no reference while the caller works on it
+                    self.prev = (raw.step, raw.n, raw.frame_line or 0)
+                    self.nframes += 1
+                    box = [raw if build is None else build(raw)]
+                    del raw, got
+                    yield box.pop()  # hold no reference while the caller works on it
+            finally:
+                if isinstance(buf, mmap.mmap):
+                    buf.close()
         if final:
             if self.nframes == 0:
                 raise DumpError(self.name, None, "no frames: the file is empty (no ITEM: TIMESTEP)")
             self.done = True
 
 
-class _PlainSource:
-    """The bytes of a file from `offset` to `size` (its size when opened), appended to a buffer on demand."""
+class _Mapped:
+    """A mapped file: everything up to its size when opened is there at once."""
 
-    def __init__(self, fh, offset: int, size: int):
-        fh.seek(offset)
-        self.fh, self.left = fh, size - offset
-        self.at_end = self.left <= 0
-        self.complete = True
+    at_end = True
+    complete = True
 
-    def fill(self, buf: bytearray, need: int) -> None:
-        data = self.fh.read(min(self.left, max(need, _CHUNK)))
-        buf += data
-        self.left -= len(data)
-        self.at_end = self.left <= 0 or not data
+    def fill(self, buf, need: int) -> None:  # pragma: no cover - never asked: at_end
+        raise AssertionError("a mapped file has nothing more to read")
 
 
 class _GzipSource:

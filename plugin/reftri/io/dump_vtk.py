@@ -142,6 +142,9 @@ def raw_from_vtk(data: VtkData, path: Path, final: bool = True) -> RawFrame:
         columns.append(name)
         sources.append(a)
 
+    if not len(pts) and not data.point_data:  # a frame without particles (before any insertion)
+        for name in ("id", "radius"):
+            add(name, np.zeros(0))
     for name, a in data.point_data.items():
         nm = YADE_NAMES.get(name, name) if yade else name
         if a.ndim == 1:

@@ -52,6 +52,9 @@ def sniff_bytes(head: bytes, size: int = -1) -> Kind:
     text = head.lstrip()
     if not text:
         return Kind("empty", "only blank space so far")
+    for magic in (b"# vtk datafile version", b"<?xml", b"<vtkfile", b"item:"):
+        if len(text) < len(magic) and magic.startswith(text.lower()):  # the first bytes of a file being written
+            return Kind("empty", "the first bytes of a file being written")
     if text.lstrip(b"\x00").startswith(b"ITEM:"):  # the text reader names the line with the NUL bytes
         return Kind("text_dump", "a LIGGGHTS/LAMMPS text dump")
     low = text[:200].lower()
@@ -65,6 +68,8 @@ def sniff_bytes(head: bytes, size: int = -1) -> Kind:
             if b'type="vtkmultiblockdataset"' in head[:2000].lower():
                 return Kind("unsupported", "a VTK multiblock file (.vtm); pass its particle files instead")
             return Kind("vtk_xml", "a VTK XML file")
+        if b"<" not in text[5:] or (size == len(head) and b">" not in text[text.find(b"<", 5):]):
+            return Kind("empty", "the first bytes of an XML file being written")
         return Kind("other", "an XML file that is not VTK")
     if low.startswith(b"solid") and (b"facet" in low or size < 200):
         return Kind("mesh", "an ASCII STL mesh (dump mesh/stl)")

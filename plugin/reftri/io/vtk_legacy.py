@@ -138,7 +138,11 @@ def read_legacy(buf: bytes, path: str) -> VtkData:
             data.points = cur.values(3 * n, vtype, "POINTS").reshape(n, 3)
         elif key in _CELL_SECTIONS:
             first, size = int(words[1]), int(words[2])
-            if (cur.peekline() or "").upper().startswith("OFFSETS"):  # version 5.1: offsets and connectivity
+            ahead = cur.buf[cur.pos:cur.pos + 64].lstrip()
+            if len(ahead) < 8 and b"OFFSETS ".startswith(ahead.upper()[:8]):
+                raise Incomplete(f"the file ends in the {key} section", line=cur.line,
+                                 reason=f"truncated VTK file: it ends in the {key} section")
+            if ahead.upper().startswith(b"OFFSETS"):  # version 5.1: offsets and connectivity
                 ncells = max(first - 1, 0)
                 w = cur.readline("OFFSETS").split()
                 offsets = cur.values(first, w[1], f"{key} offsets")
@@ -185,6 +189,9 @@ def read_legacy(buf: bytes, path: str) -> VtkData:
             raise DumpError(path, cur.line - 1, f"unsupported legacy VTK section {key}")
         else:
             raise DumpError(path, cur.line - 1, f"unexpected line {' '.join(words)[:60]!r} in a legacy VTK file")
+    if kind != "RECTILINEAR_GRID" and data.points is None:
+        raise Incomplete("the file ends before POINTS", line=cur.line,
+                         reason="truncated VTK file: no POINTS section")
     if data.n and kind != "RECTILINEAR_GRID" and not data.point_data and not data.cell_data:
         # LIGGGHTS writes POINT_DATA after the points and cells: a file without it is still being written
         raise Incomplete("the file ends before POINT_DATA", line=cur.line,
@@ -193,6 +200,7 @@ def read_legacy(buf: bytes, path: str) -> VtkData:
         if all(a in coords for a in "XYZ"):
             data.bounds = tuple((float(coords[a].min()), float(coords[a].max())) for a in "XYZ")
         data.role = "box"
+        data.why = "a LIGGGHTS bounding-box file (the simulation box), not particles"
     else:
         data.classify()
     return data

@@ -280,6 +280,7 @@ def _assemble(data: VtkData, pieces: List[Dict[str, object]]) -> VtkData:
         return data
     if kind == "RectilinearGrid":
         data.role = "box"
+        data.why = "a LIGGGHTS bounding-box file (the simulation box), not particles"
         coords = pieces[0].get("coords", []) if pieces else []
         if len(coords) == 3:
             data.bounds = tuple((float(np.min(c)), float(np.max(c))) for c in coords)  # type: ignore[arg-type]
