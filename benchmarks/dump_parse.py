@@ -166,7 +166,7 @@ def vtk_bench(tmp: Path, n: int, repeat: int) -> None:
     cloud.point_data["c_contacts"] = data[:, 9]
     files = {"legacy ASCII .vtk": (tmp / "a_1000.vtk", dict(binary=False)),
              "legacy binary .vtk": (tmp / "b_1000.vtk", dict(binary=True)),
-             "XML .vtu, raw appended": (tmp / "c_1000.vtu", dict(binary=True, compression=None))}
+             "XML .vtu, binary (base64)": (tmp / "c_1000.vtu", dict(binary=True, compression=None))}
     print(f"\nVTK, one frame of {n:,} particles (CPU s, median / min)")
     for label, (path, kw) in files.items():
         mesh = cloud.cast_to_unstructured_grid() if path.suffix == ".vtu" else cloud
@@ -178,7 +178,7 @@ def vtk_bench(tmp: Path, n: int, repeat: int) -> None:
         import meshio
     except ImportError:
         return
-    vtu = files["XML .vtu, raw appended"][0]
+    vtu = files["XML .vtu, binary (base64)"][0]
     med, mn = cpu(lambda: meshio.read(vtu), repeat)
     print(f"  meshio.read of the .vtu      {med:6.3f} / {mn:6.3f}   (arrays only: no checks, no sorting, no Frame)")
     print("  meshio on the legacy POLYDATA files: refused ('Only VTK UNSTRUCTURED_GRID ... supported'), no .vtp")

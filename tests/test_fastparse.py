@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import threading
 import time
 
@@ -55,8 +56,8 @@ def test_values_are_those_of_float(kernel):
 
 
 def test_numba_kernel_is_used_when_numba_is_installed():
-    if importlib.util.find_spec("numba") is None:
-        pytest.skip("numba is not installed: the numpy fallback runs")
+    if importlib.util.find_spec("numba") is None or os.environ.get("REFTRI_NO_NUMBA"):
+        pytest.skip("numba is not installed (or REFTRI_NO_NUMBA is set): the numpy fallback runs")
     assert fastparse.HAVE_NUMBA
 
 
@@ -126,3 +127,18 @@ def test_prefetch_stops_its_thread_when_the_consumer_stops():
         time.sleep(0.01)
     assert threading.active_count() == before
     assert list(prefetch(iter([1, 2]), depth=0)) == [1, 2]
+
+
+@pytest.mark.parametrize("kernel", ["default", "numpy"])
+def test_flat_numbers_may_end_at_the_stop_but_not_at_the_end_of_the_data(kernel):
+    # XML: "... 3</DataArray>" is complete; a legacy file that ends in "... 3" may be cut inside the number
+    def parse(text, stop, count):
+        if kernel == "numpy":
+            return fastparse._flat_numpy(np.frombuffer(text, np.uint8), 0, stop, count)
+        return fastparse.parse_numbers(text, 0, stop, count)
+
+    assert parse(b"1 2 3</DataArray>", 5, 3).status == fastparse.OK
+    assert parse(b"1 2 3", 5, 3).status == fastparse.INCOMPLETE
+    assert parse(b"1 2 3e", 6, 3).status == fastparse.INCOMPLETE
+    assert parse(b"1 2 3 ", 6, 3).status == fastparse.OK
+    assert parse(b"1 2 3x</DataArray>", 6, 3).status == fastparse.BAD_TOKEN

@@ -182,18 +182,18 @@ def rows(buf, start, nrows, ncols, out, base, nonfinite):
 
 @numba.njit(nogil=True, cache=True)
 def flat(buf, start, stop, count, out, base):
+    """`count` numbers in buf[start:stop], any white space between; a number may end right at `stop`."""
+    end = buf.shape[0]
     i = start
     for k in range(count):
         while i < stop and (buf[i] == 32 or buf[i] == 9 or buf[i] == 13 or buf[i] == 10):
             i += 1
         if i >= stop:
             return 1, k, i
-        v, j, ok = number(buf, i, stop, base)
-        if ok == 2:
-            if j >= stop and stop == buf.shape[0]:
-                return 1, k, i
-            return 2, k, i
-        if ok == 0:
+        v, j, ok = number(buf, i, end, base)
+        if ok == 2:  # ran off the end of the buffer: still being written
+            return 1, k, i
+        if ok == 0 or j > stop:
             return 2, k, i
         if j < stop:
             ch = buf[j]

@@ -172,17 +172,20 @@ def _diagnose(data: bytes, start: int, nrows: int, ncols: int) -> RowsResult:
 
 
 def _flat_numpy(arr: np.ndarray, start: int, stop: int, count: int) -> RowsResult:
-    tokens = arr[start:stop].tobytes().split()
+    data = arr[start:stop].tobytes()
+    tokens = data.split()
     out = np.empty(count, dtype=np.float64)
+    # a last token that touches the end of the data may be cut (a file being written)
+    cut = stop >= len(arr) and bool(data) and data[-1:] not in (b" ", b"\t", b"\r", b"\n")
     for k, tok in enumerate(tokens[:count]):
         try:
             out[k] = float(tok)
         except ValueError:
-            return RowsResult(out, BAD_TOKEN, k, 0, start)
-    if len(tokens) < count:
-        return RowsResult(out, INCOMPLETE, len(tokens), 0, stop)
+            status = INCOMPLETE if (cut and k == len(tokens) - 1) else BAD_TOKEN
+            return RowsResult(out, status, k, 0, start)
+    if len(tokens) < count or (cut and len(tokens) == count):
+        return RowsResult(out, INCOMPLETE, min(len(tokens), count - 1) if cut else len(tokens), 0, stop)
     # the offset after the count-th number
-    data = arr[start:stop].tobytes()
     pos, seen = 0, 0
     n = len(data)
     while seen < count:

@@ -33,6 +33,16 @@ _TAG = re.compile(rb"<(/?)([A-Za-z_][\w.-]*)((?:[^>\"']|\"[^\"]*\"|'[^']*')*?)(/
 _ATTR = re.compile(rb"([A-Za-z_][\w.:-]*)\s*=\s*(\"[^\"]*\"|'[^']*')")
 
 
+def _lstrip(content) -> memoryview:
+    """`content` without its leading white space, without copying it."""
+    mv = memoryview(content)
+    k = 0
+    n = len(mv)
+    while k < n and mv[k] in (32, 9, 10, 13):
+        k += 1
+    return mv[k:]
+
+
 def _attrs(text: bytes) -> Dict[str, str]:
     return {m.group(1).decode(): m.group(2)[1:-1].decode("utf-8", "replace") for m in _ATTR.finditer(text)}
 
@@ -70,14 +80,14 @@ class _Reader:
         count = count_tuples * ncomp
         fmt = attrs.get("format", "ascii")
         dtype = np.dtype(self.byte_order + code)
-        if fmt == "ascii":
-            res = fastparse.parse_numbers(content, 0, len(content), count)
+        if fmt == "ascii":  # parsed in place in the file's bytes (a number may end at '</DataArray>')
+            res = fastparse.parse_numbers(self.head, pos, pos + len(content), count)
             if res.status != fastparse.OK:
                 raise DumpError(self.path, self.line_of(pos), f"DataArray {name!r}: {res.row} of {count} values "
                                                               "readable in its ASCII data")
             vals = res.values
         elif fmt == "binary":
-            vals = self._decode_binary(content.strip(), dtype, count, name, pos)
+            vals = self._decode_binary(_lstrip(content), dtype, count, name, pos)
         elif fmt == "appended":
             if self.appended is None:
                 raise DumpError(self.path, self.line_of(pos), f"DataArray {name!r} is appended but the file has no "
@@ -200,7 +210,13 @@ def read_xml(buf: bytes, path: str) -> VtkData:
     piece_n = {"points": 0, "cells": 0}
     pieces: List[Dict[str, object]] = []
     cur: Dict[str, object] = {}
-    for m in _TAG.finditer(head):
+    at = 0
+    view = memoryview(head)
+    while True:
+        m = _TAG.search(head, at)
+        if m is None:
+            break
+        at = m.end()
         closing, name = m.group(1) == b"/", m.group(2).decode()
         if name.startswith("?") or name.startswith("!"):
             continue
@@ -211,8 +227,6 @@ def read_xml(buf: bytes, path: str) -> VtkData:
                 stack.pop()
             if stack:
                 tag, a, start = stack.pop()
-                if tag == "DataArray" and data is not None:
-                    _take_array(rd, data, stack, a, head[start:m.start()], start, cur, piece_n)
                 if tag == "Piece" and data is not None:
                     pieces.append(cur)
             continue
@@ -236,6 +250,13 @@ def read_xml(buf: bytes, path: str) -> VtkData:
                     cur["extent"] = attrs.get("Extent", "")
         if name == "DataArray" and selfclose and data is not None:
             _take_array(rd, data, stack, attrs, b"", m.end(), cur, piece_n)
+            continue
+        if name == "DataArray" and not selfclose and data is not None:  # jump over the (maybe huge) content
+            end = head.find(b"</DataArray>", m.end())
+            if end < 0:
+                raise Incomplete("the file ends inside a DataArray", reason="truncated VTK XML file")
+            _take_array(rd, data, [s_ for s_ in stack], attrs, view[m.end():end], m.end(), cur, piece_n)
+            at = end + len(b"</DataArray>")
             continue
         if not selfclose:
             stack.append((name, attrs, m.end()))
