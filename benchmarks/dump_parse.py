@@ -145,10 +145,37 @@ def main() -> None:
           f"traced ({count} frames; a frame's text is {size / 1e6:.0f} MB, its table {n * 10 * 8 / 1e6:.0f} MB)")
     multi.unlink()
 
+    gil_bench(buf, start, n)
     if not args.skip_vtk:
         vtk_bench(tmp, n, args.repeat)
     if not args.skip_prefetch:
         prefetch_bench(tmp, n)
+
+
+def gil_bench(buf: bytes, start: int, n: int) -> None:
+    """Does the parse let the caller's thread run? Python loop iterations per second in the main thread
+    while another thread parses the frame, against the same loop alone (1.0: the GIL is free)."""
+    import threading
+
+    def spin(seconds: float, stop=None) -> float:
+        k, t0 = 0, time.perf_counter()
+        while (stop is None and time.perf_counter() - t0 < seconds) or (stop is not None and not stop.is_set()):
+            k += 1
+        return k / (time.perf_counter() - t0)
+
+    alone = spin(0.5)
+    rates = {}
+    for label, fn in (("numba kernel", lambda: fastparse.parse_rows(buf, start, n, 10)),
+                      ("numpy fallback", with_fallback(lambda: fastparse.parse_rows(buf, start, n, 10)))):
+        done = threading.Event()
+        th = threading.Thread(target=lambda: (fn(), done.set()))
+        th.start()
+        rates[label] = spin(0, stop=done)
+        th.join()
+    print("\nGIL: a Python loop in the main thread while another thread parses the frame, iterations per second "
+          "relative to the loop alone (1.0 = not held up; on a machine without a spare core about 0.5):")
+    for label, r in rates.items():
+        print(f"  {label:15s} {r / alone:5.2f}")
 
 
 def vtk_bench(tmp: Path, n: int, repeat: int) -> None:
