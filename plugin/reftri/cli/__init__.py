@@ -14,7 +14,7 @@ from reftri import __version__
 #: subcommand -> (module, one-line help)
 SUBCOMMANDS = {
     "selftest": ("reftri.analysis.selftest", "check the kernel on analytic cases and print pass/fail"),
-    "liggghts": ("reftri.sim.liggghts", "run a LIGGGHTS input in-process with the reference-simplex hook"),
+    "liggghts": ("reftri.cli.liggghts", "run a LIGGGHTS input through the library with the reference-simplex hook"),
     "dumps": ("reftri.cli.dumps", "process LIGGGHTS dump files after the run"),
     "watch": ("reftri.cli.dumps", "process LIGGGHTS dump files while the run writes them"),
     "bench": ("reftri.analysis.bench", "compare strain estimators: accuracy against time, stability"),

@@ -1,254 +1,232 @@
-"""`reftri liggghts INPUT`: run a LIGGGHTS input in-process with the reference-simplex hook.
+"""The LIGGGHTS library as a frame source: an unmodified input, driven through the library, yields
+``(Frame, scalars)`` at the output steps of its hooked runs.
 
-    reftri liggghts liggghts_inputs/biaxial.in --out runs/lig --var dumpdir runs/lig/dumps [--every N]
+    source = LiggghtsSource(session, Path("in.bed"), runs="last", every=1000)
+    for frame, scalars in source:
+        tracker.submit(frame, scalars)
 
-Protocol (what an input does to be driven by the hook):
-1. The runner executes INPUT through the LIGGGHTS library (ctypes, `reftri.liggghts_lib`) in a child process
-   (an input error calls exit(1): the child dies, the parent reports the ERROR lines of the screen file).
-   It passes `-var dorun 0`: an input following the convention sets everything up and skips its own
-   production `run` (`if "${dorun} != 0" then "run ${nsteps}"`); any other input simply runs as written.
-2. Then the runner performs the production run itself in chunks of `--every` steps (default: the input's
-   variable `reftri_every`), `--steps` in all (default: the input's variable `nsteps`), with `run N` first and
-   `run N pre no post no` afterwards (facts measured on LIGGGHTS 3.8.0: each `run` costs about 3 ms of set-up,
-   `pre no` saves most; the trajectory is bit-identical to a single run), calling the hook at the start and
-   after each chunk.
-3. The hook gathers id, x, v, radius (and a per-atom contact count, for rattler exclusion, from the input's
-   atom-style variable `reftri_coordination`, or from `--coordination-compute ID`; LIGGGHTS refuses a compute
-   in a variable between runs unless it is current, so the input must use it at every output step, e.g. as
-   a dump column; the runner then does a `run 0` before the first frame, to make it current there) sorted by id
-   (robust to deleted or inserted atoms), builds a `Frame` and
-   hands it to the `Tracker`, with the boundary row of the same step from `--boundary` (the input's own
-   boundary record, e.g. `boundary.txt`) and any `--scalar-var` equal-style variables.
-If the input has no `nsteps`/`reftri_every` variables and no `--steps`/`--every` is given, the hook fires once,
-after the input, and the runner says so.
+`session` is the library in this process (`reftri.sim.liggghts_lib.Liggghts`), in a child process
+(`LiggghtsProcess`), or on all MPI ranks (`reftri.sim.liggghts_mpi.MpiSession`); the input is driven by
+`reftri.sim.liggghts_input.InputDriver`, which says which runs are hooked and where their chunks end.
+
+At each output step the source reads (LIGGGHTS paused):
+
+- the particles of all ranks (id, x, v, radius, image flags, contact count), sorted by id, so that deleted and
+  inserted particles are handled; positions are unwrapped with the image flags through the box (orthogonal
+  or tilted), and the periodic cell goes into ``frame.extra["cell"]`` as data (``xlo xhi ylo yhi zlo zhi xy
+  xz yz`` floats, ``periodic_x/y/z`` bools);
+- contact counts from ``compute contact/atom`` (the driver defines ``reftri_contacts_`` for a granular pair
+  style, or ``coordination_compute`` names the input's own), for rattler exclusion;
+- the time (LIGGGHTS' elapsed simulation time) and step;
+- boundary scalars, raw, at the frame's own time: equal-style variables named by ``scalar_vars`` and by the
+  input's ``variable reftri_scalars string "NAME=VAR ..."``; the computes those variables use are invoked
+  first (LIGGGHTS refuses, and ends the process, on "Compute used in variable between runs is not current"
+  otherwise); and the row of a boundary table file at the frame's step. Averaging them to an increment's
+  midpoint and deriving D22_bc is the Tracker's business, not the source's.
+
+The 2D decision is `reftri.core.frame.choose_dim` (a single layer of spheres with vz = 0 is 2D).
+
+Which runs: ``runs="last"`` hooks the input's last run command (in the text); after the input, a run of
+``steps`` steps is added when asked, or when no run was hooked and the input follows the old ``dorun``
+convention (variables ``nsteps`` and ``reftri_every``, its own run skipped with ``-var dorun 0``).
 """
 from __future__ import annotations
 
-import argparse
-import os
-import sys
+import re
 import time
 from pathlib import Path
-from typing import Dict, Optional
+from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from reftri.cli.options import add_tracker_options, tracker_config
+from reftri.core.frame import Frame, choose_dim
+from reftri.sim.liggghts_input import InputDriver, OutputPoint, RunRecord
+from reftri.sim.liggghts_lib import LiggghtsError, thermo_computes, unpack_state, unwrap
+
+__all__ = ["LiggghtsSource", "NoOutput", "parse_scalar_specs"]
+
+SourceItem = Tuple[Frame, Dict[str, Any]]
 
 
-def configure_parser(p: argparse.ArgumentParser) -> None:
-    p.add_argument("input", help="the LIGGGHTS input script")
-    p.add_argument("--every", type=int, default=None,
-                   help="steps between output steps (default: the input's variable reftri_every)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="production steps run by the hook (default: the input's variable nsteps)")
-    p.add_argument("--var", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
-                   help="an index variable for the input, as liggghts -var NAME VALUE; repeatable")
-    p.add_argument("--boundary", default=None,
-                   help="a boundary table written beforehand (header line, one row per output step), read at "
-                        "each output step (LIGGGHTS buffers fix print files, so the input's own record of the "
-                        "running simulation is not usable: use --scalar-var / reftri_scalars for that)")
-    p.add_argument("--scalar-var", action="append", default=[], metavar="NAME[=VARIABLE]",
-                   help="an equal-style variable evaluated at every output step and written to the statistics "
-                        "as NAME; repeatable. The input can declare them itself: "
-                        'variable reftri_scalars string "NAME=VARIABLE ..."')
-    p.add_argument("--coordination-compute", default=None, metavar="ID",
-                   help="a per-atom compute giving contact counts (e.g. compute ID all contact/atom), "
-                        "for rattler exclusion; it must be current at every output step (e.g. a dump column). "
-                        "Default: the input's atom-style variable reftri_coordination, if it has one")
-    p.add_argument("--timestep", type=float, default=None, help="dt (default: read from the library)")
-    p.add_argument("--workdir", default=None, help="directory to run in (default: the input's directory)")
-    p.add_argument("--inline", action="store_true",
-                   help="run the tracker in this process between chunks (default: in a worker process, "
-                        "concurrently with LIGGGHTS)")
-    add_tracker_options(p)
+class NoOutput(RuntimeError):
+    """The input ran, but no run was hooked (the message lists the runs it executed)."""
 
 
-def _vars(args) -> Dict[str, str]:
-    v = {k: val for k, val in args.var}
-    v.setdefault("dorun", "0")
-    return v
+def parse_scalar_specs(specs: Sequence[str]) -> List[Tuple[str, str]]:
+    """``NAME=VARIABLE`` (or ``NAME``, the variable of that name) -> [(NAME, VARIABLE)]."""
+    out = []
+    for spec in specs:
+        for word in str(spec).split():
+            name, _, var = word.partition("=")
+            out.append((name, var or name))
+    return out
 
 
-def run(args: argparse.Namespace) -> int:
-    from reftri.io.boundary import BoundaryTable
-    from reftri.core.frame import Frame
-    from reftri.sim.liggghts_lib import LiggghtsError, LiggghtsProcess, library_available, read_input_variables
-    from reftri.core.tracker import TrackerConfig
-    from reftri.sim.worker import TrackerWorker
+class LiggghtsSource:
+    """Frames of a LIGGGHTS input driven through the library (see the module docstring).
 
-    inp = Path(args.input).resolve()
-    if not inp.is_file():
-        print(f"reftri liggghts: input file not found: {args.input}", file=sys.stderr)
-        return 2
-    if not library_available():
-        print("reftri liggghts: libliggghts.so.3 not found (install Debian package liggghts, or set "
-              "REFTRI_LIGGGHTS_LIB)", file=sys.stderr)
-        return 2
-    out = Path(args.out).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    args.out = str(out)  # the run happens in the input's directory
-    variables = _vars(args)
-    workdir = Path(args.workdir).resolve() if args.workdir else inp.parent
-    # paths given on our command line are relative to the caller's directory, the input's to workdir
-    for k, val in list(variables.items()):
-        if k in ("dumpdir",) and not os.path.isabs(val):
-            variables[k] = str(Path(val).resolve())
-    if "dumpdir" in variables:
-        Path(variables["dumpdir"]).mkdir(parents=True, exist_ok=True)
-    try:
-        known = read_input_variables(inp, variables)
-    except (OSError, ValueError) as exc:
-        print(f"reftri liggghts: cannot read {inp}: {exc}", file=sys.stderr)
-        return 2
-    cwd = os.getcwd()
-    os.chdir(workdir)
-    t_start = time.perf_counter()
-    hook_seconds = 0.0
-    lig = None
-    state: Dict[str, object] = {"tracker": None}
-    try:
-        lig = LiggghtsProcess(screen=out / "screen.liggghts", log=out / "log.liggghts", variables=variables)
+    Parameters
+    ----------
+    session : the library (see the module docstring).
+    input_path : the input; relative paths in it are resolved from the current directory, as LIGGGHTS does.
+    runs, every : which runs are hooked and the steps between output steps (`InputDriver`).
+    steps : a hooked run of this many steps after the input (None: only for the dorun convention).
+    dim : 2, 3 or None (`choose_dim`).
+    scalar_vars : [(name, equal-style variable)] written beside the statistics.
+    boundary : a boundary table file (header line, one row per output step) looked up at each frame's step.
+    coordination_compute : a per-atom compute of contact counts (default: ``contact/atom``, defined by the
+        driver for granular pair styles); ``rattlers=False``: read none.
+    timestep : time = step * timestep instead of LIGGGHTS' elapsed time.
+    """
+
+    def __init__(self, session: Any, input_path: Path, *, runs: str = "last", every: Optional[int] = None,
+                 steps: Optional[int] = None, dim: Optional[int] = None,
+                 scalar_vars: Sequence[Tuple[str, str]] = (), boundary: Optional[Path] = None,
+                 coordination_compute: Optional[str] = None, rattlers: bool = True,
+                 timestep: Optional[float] = None, variables: Optional[Dict[str, Any]] = None,
+                 on_run: Optional[Callable[[RunRecord, str], None]] = None,
+                 on_message: Optional[Callable[[str], None]] = None):
+        self.session = session
+        self.input_path = Path(input_path)
+        self.steps = steps
+        self.dim = dim
+        self.scalar_vars = list(scalar_vars)
+        self.boundary = None if boundary is None else Path(boundary)
+        self.user_coordination = coordination_compute
+        self.timestep = timestep
+        self.driver = InputDriver(session, self.input_path, runs=runs, every=every, variables=variables,
+                                  setup_frame=rattlers, coordination=rattlers and coordination_compute is None,
+                                  on_run=on_run, on_message=on_message)
+        self.rattlers = rattlers
+        self.read_seconds = 0.0  #: time spent reading frames (LIGGGHTS waiting)
+        self.n_frames = 0
+        self.appended_steps: Optional[int] = None
+        self._input_scalars: List[Tuple[str, str]] = []
+        self._scalars_run: Optional[int] = None
+        self.last_point: Optional[OutputPoint] = None
+
+    # ------------------------------------------------------------------------------------------ iterate
+    def __iter__(self) -> Iterator[SourceItem]:
+        for point in self.driver:
+            yield self.read(point)
+        extra = self._steps_after_input()
+        if extra:
+            self.appended_steps = extra
+            for point in self.driver.run_after_input(extra):
+                yield self.read(point)
+        if self.n_frames == 0:
+            raise NoOutput(self._why_no_output())
+
+    def _steps_after_input(self) -> Optional[int]:
+        if self.steps is not None:
+            return int(self.steps)
+        if any(r.hooked for r in self.driver.runs):
+            return None
+        try:  # the dorun convention: the input prepared everything and skipped its production run
+            nsteps = float(self.session.variable("nsteps"))
+            self.session.variable("reftri_every")
+        except (KeyError, ValueError, TypeError, LiggghtsError):
+            return None
+        return int(round(nsteps)) if nsteps >= 1 else None
+
+    def _why_no_output(self) -> str:
+        runs = self.driver.runs
+        listed = "; ".join(f"#{r.ordinal} at {r.where}, {r.steps} steps" for r in runs[:12])
+        if len(runs) > 12:
+            listed += f"; ... ({len(runs)} in all)"
+        last = self.driver.selector.last_site
+        if not runs:
+            return "the input ran no `run` command, so there is no output step (add one, or --steps N)"
+        if self.driver.selector.spec == "last" and last is not None:
+            return (f"no run was hooked: the last run command of the input ({last[0]}:{last[1]}) was never "
+                    f"executed. Runs executed: {listed}. Choose with --runs (ordinals or FILE:LINE), or "
+                    "add a run after the input with --steps N")
+        return f"no run was hooked (--runs {self.driver.selector.spec}). Runs executed: {listed}"
+
+    # --------------------------------------------------------------------------------------------- read
+    @property
+    def coordination_compute(self) -> Optional[str]:
+        if not self.rattlers:
+            return None
+        return self.user_coordination or self.driver.coordination_compute
+
+    def read(self, point: OutputPoint) -> SourceItem:
+        """The frame and scalars of the state LIGGGHTS is paused at."""
         t0 = time.perf_counter()
-        lig.file(str(inp))
-        setup_seconds = time.perf_counter() - t0
-        every = args.every or _int_var(lig, "reftri_every")
-        steps = args.steps if args.steps is not None else _int_var(lig, "nsteps")
-        dt = args.timestep or float(lig.extract_global("dt"))
-        lig.commands(["variable reftri_step_ equal step"])
-        boundary_path = Path(args.boundary).resolve() if args.boundary else None
-        scalar_vars = [spec.split("=", 1) if "=" in spec else (spec, spec) for spec in args.scalar_var]
-        if "reftri_scalars" in known:
-            scalar_vars += [w.split("=", 1) if "=" in w else (w, w) for w in lig.variable("reftri_scalars").split()]
-        previous_scalars: Dict[str, float] = {}
-        coordination_var = None
-        if args.coordination_compute:
-            lig.commands([f"variable reftri_coordination_ atom c_{args.coordination_compute}"])
-            coordination_var = "reftri_coordination_"
-        elif "reftri_coordination" in known:
-            coordination_var = "reftri_coordination"
-        if coordination_var:
-            # `run 0` invokes the dump (and the compute in it) at the current step, so that the first frame
-            # has its contact counts too; the state does not change
-            lig.run(0, pre=True, post=False)
-        if every is None or steps is None:
-            print("reftri liggghts: no --every/--steps and no reftri_every/nsteps variables in the input: "
-                  "one output step after the input", file=sys.stderr)
-            n_chunks, every = 0, 0
-        else:
-            n_chunks = int(np.ceil(steps / every))
+        self.last_point = point
+        frame = self.frame(point)
+        scalars = self.scalars(frame, point)
+        self.read_seconds += time.perf_counter() - t0
+        self.n_frames += 1
+        return frame, scalars
 
-        def hook() -> None:
-            nonlocal hook_seconds
-            th = time.perf_counter()
-            g = lig.gather(("id", "x", "v", "radius"))
-            values = lig.extract_variables(["reftri_step_"] + [var for _, var in scalar_vars])
-            step = int(values[0])
-            extra = {}
-            if coordination_var:
-                ids_c, vals = lig.extract_atom_variable(coordination_var)
-                order = np.searchsorted(ids_c, g["id"])
-                extra["coordination"] = np.rint(np.asarray(vals)[order]).astype(int)
-            x, v = g["x"], g["v"]
-            frame = Frame(g["id"], x, v, g["radius"], time=step * dt, step=step,
-                          source=f"LIGGGHTS step {step} of {inp.name}", extra=extra)
-            if args.dim == 2 or (args.dim is None and np.all(x[:, 2] == x[0, 2]) and np.all(v[:, 2] == 0)):
-                frame = frame.as_2d()
-            if state["tracker"] is None:
-                config: TrackerConfig = tracker_config(args, has_velocities=True, first=frame)
-                state["tracker"] = TrackerWorker(config, inline=args.inline)
-            tr = state["tracker"]
-            increment = tr.config.rate == "increment"
-            scalars: Dict[str, float] = {}
-            if boundary_path is not None and boundary_path.exists():
-                table = BoundaryTable.read(boundary_path)
-                if increment and "time" in previous_scalars:
-                    scalars.update(table.at(time=0.5 * (previous_scalars["time"] + frame.time)))
-                else:
-                    scalars.update(table.at(step=step, time=frame.time))
-            now = {name: float(v) for (name, _), v in zip(scalar_vars, values[1:])}
-            now["time"] = frame.time
-            if increment and previous_scalars:
-                # the increment's L refers to the midpoint in time: boundary values averaged likewise
-                scalars.update({k: 0.5 * (v + previous_scalars.get(k, v)) for k, v in now.items()})
-            else:
-                scalars.update(now)
-            previous_scalars.clear()
-            previous_scalars.update(now)
-            scalars.pop("time", None)
-            if "H" in scalars and "v_bc" in scalars and "D22_bc" not in scalars:
-                scalars["D22_bc"] = -2.0 * scalars["v_bc"] / scalars["H"]  # method.md eq. 17
-            tr.submit(frame, scalars=scalars)
-            hook_seconds += time.perf_counter() - th
-            r = tr.last_row
-            if r is not None:
-                print(f"reftri: step {step} handed over; last done: step {r['step']}, {r['n_simplices']} "
-                      f"simplices, mean D22 {r.get('all_D22_mean', float('nan')):.4g}", flush=True)
+    def frame(self, point: OutputPoint) -> Frame:
+        st = unpack_state(self.session.gather_state(self.coordination_compute))
+        cell = self.session.cell()
+        step = int(point.step)
+        t = step * self.timestep if self.timestep else float(self.session.elapsed_time())
+        extra: Dict[str, Any] = {"cell": cell}
+        if self.coordination_compute is not None:
+            extra["coordination"] = np.rint(st["coordination"]).astype(np.int64)
+        frame = Frame(st["id"], unwrap(st["x"], st["image"], cell), st["v"], st["radius"], time=t, step=step,
+                      source=f"LIGGGHTS step {step} (run #{point.run.ordinal} at {point.run.where})",
+                      extra=extra)
+        return choose_dim(frame, self.dim)
 
-        hook()
-        startup_seconds = hook_seconds  # the first call also starts the worker process (imports numpy, scipy)
-        t_run = time.perf_counter()
-        done = 0
-        for k in range(n_chunks):
-            n = min(every, steps - done)
-            lig.run(n, pre=(k == 0), post=False)
-            done += n
-            hook()
-        run_seconds = time.perf_counter() - t_run
-        tracker = state["tracker"]
-        t_close = time.perf_counter()
-        total = t_close - t_start
-        summary = {
-            "input": str(inp), "variables": variables, "every": every, "steps": steps, "dt": dt,
-            "wall_seconds": total, "setup_seconds": setup_seconds, "run_seconds": run_seconds,
-            "hook_seconds": hook_seconds,
-            "hook_startup_seconds": startup_seconds,
-            "hook_fraction": hook_seconds / max(total - hook_seconds, 1e-12),
-            # during the production run: hook time over LIGGGHTS time (run time less the hook's)
-            "hook_fraction_steady": (hook_seconds - startup_seconds)
-            / max(run_seconds - (hook_seconds - startup_seconds), 1e-12),
-            "tracker": "inline" if args.inline else "worker process",
-        }
-        final = tracker.close(summary)
-        drain = time.perf_counter() - t_close
-        print(f"reftri liggghts: {final['n_steps']} output steps in {out}; hook {hook_seconds:.2f} s of "
-              f"{total:.1f} s wall ({100 * summary['hook_fraction']:.2f}% of LIGGGHTS time; "
-              f"{100 * summary['hook_fraction_steady']:.2f}% during the run, after {startup_seconds:.2f} s of "
-              f"start-up; tracker {'inline' if args.inline else 'in a worker process'}, {drain:.2f} s to finish "
-              f"after the run)")
-        if final.get("worker_cpu_seconds") is not None:
-            print(f"reftri liggghts: the worker process used {final['worker_cpu_seconds']:.1f} s of CPU on the other "
-                  f"core ({100 * final['worker_cpu_seconds'] / total:.1f}% of one core over the wall time)")
-        return 0
-    except LiggghtsError as exc:
-        print(f"reftri liggghts: LIGGGHTS failed on {inp}:\n{exc}", file=sys.stderr)
-        _close_after_error(state["tracker"], exc)
-        return 1
-    except (ValueError, OSError, RuntimeError) as exc:
-        print(f"reftri liggghts: error: {exc}", file=sys.stderr)
-        _close_after_error(state["tracker"], exc)
-        return 1
-    finally:
-        os.chdir(cwd)
-        if lig is not None:
+    def scalars(self, frame: Frame, point: OutputPoint) -> Dict[str, Any]:
+        out: Dict[str, Any] = {}
+        if self.boundary is not None and self.boundary.exists():
+            from reftri.io.boundary import BoundaryTable
+
+            out.update(BoundaryTable.read(self.boundary).at(step=frame.step, time=frame.time))
+        if self._scalars_run != point.run.ordinal:  # the input's own list, read once per hooked run
+            self._scalars_run = point.run.ordinal
             try:
-                lig.close()
-            except Exception:  # the child may be gone already
-                pass
+                self._input_scalars = parse_scalar_specs([self.session.variable("reftri_scalars")])
+            except (KeyError, LiggghtsError):
+                self._input_scalars = []
+        pairs = self.scalar_vars + [p for p in self._input_scalars if p[0] not in dict(self.scalar_vars)]
+        if not pairs:
+            return out
+        computes: List[str] = []
+        for _, var in pairs:
+            for cid in self._computes_of(var):
+                if cid not in computes:
+                    computes.append(cid)
+        if computes:
+            self.session.invoke_computes(computes)
+        try:
+            values = self.session.extract_variables([var for _, var in pairs])
+        except LiggghtsError as exc:
+            raise LiggghtsError(f"boundary scalars {', '.join(f'{n}={v}' for n, v in pairs)}: {exc} "
+                                "(--scalar-var and reftri_scalars name equal-style variables)") from None
+        out.update({name: float(v) for (name, _), v in zip(pairs, values)})
+        return out
 
+    def _computes_of(self, var: str, depth: int = 0) -> List[str]:
+        """Computes a variable's formula uses, through the variables it uses (LIGGGHTS checks that they
+        are current between runs), the thermo computes of its thermo keywords included."""
+        formula = self.driver.formulas.get(var)
+        if formula is None or depth > 20:
+            return []
+        found = re.findall(r"\bc_([A-Za-z0-9_]+)", formula)
+        found += thermo_computes(formula)
+        for sub in re.findall(r"\bv_([A-Za-z0-9_]+)", formula):
+            found += self._computes_of(sub, depth + 1)
+        return found
 
-def _int_var(lig, name: str) -> Optional[int]:
-    try:
-        return int(round(float(lig.variable(name))))
-    except Exception:  # not defined, or not a number: the caller falls back to --every/--steps
-        return None
-
-
-def _close_after_error(worker, exc: BaseException) -> None:
-    """Files written so far stay valid; record why the run ended in summary.json."""
-    if worker is None:
-        return
-    try:
-        worker.close({"error": str(exc)})
-    except Exception:
-        worker.abort()
+    # ------------------------------------------------------------------------------------------ summary
+    def summary(self) -> Dict[str, Any]:
+        runs = self.driver.runs
+        hooked = [r for r in runs if r.hooked]
+        return {
+            "input": str(self.input_path),
+            "runs": [r.as_dict() for r in runs],
+            "hooked_runs": [r.ordinal for r in hooked],
+            "every": hooked[-1].every if hooked else None,
+            "steps": sum(r.steps for r in hooked),
+            "appended_steps": self.appended_steps,
+            "frames_read": self.n_frames,
+            "read_seconds": self.read_seconds,
+            "coordination_compute": self.coordination_compute,
+        }

@@ -51,6 +51,32 @@ Debian's LIGGGHTS-PUBLIC 3.8.0 (``/usr/lib/x86_64-linux-gnu/libliggghts.so.3``):
   gives dumps bit-identical to one long run; ``pre yes`` on every chunk
   re-sorts and re-neighbours and changes the trajectory slightly (1e-4
   relative in wall stress after 5,000 steps).
+* ``lammps_open(argc, argv, MPI_Comm, &ptr)`` runs one instance on a
+  communicator (mpi4py's ``MPI._handleof(comm)`` is the Open MPI handle);
+  under ``mpirun`` every rank calls the same commands in the same order.
+  Rank 0 alone writes the screen, the log and ``print ... file`` files.
+* An error found on one rank only (``error->one``, e.g. a missing mesh
+  file) calls ``MPI_Abort``: the process is killed with its stdio buffers,
+  so a screen *file* loses the ERROR line.  With ``screen_to_stdout`` the
+  screen is the process's C ``stdout``, line-buffered (``setvbuf``) and
+  pointed at the screen file (``dup2``): every line reaches the file at
+  once.  An error found on all ranks (``error->all``) closes screen and
+  log, calls ``MPI_Finalize`` and ``exit(1)``; C ``on_exit`` handlers then
+  still run with Python alive (`on_process_exit`).
+* ``ntimestep`` is an int64 global; the thermo keyword ``time`` (an
+  equal-style variable) is the elapsed simulation time (``reset_timestep``
+  sets it to 0 too); ``xy xz yz`` (tilt) are thermo keywords, not globals;
+  the library does not expose the periodicity (taken from the ``boundary``
+  commands this object executes; LIGGGHTS' default is ``p p p``).
+* ``lammps_extract_atom("image")``: the packed image flags (int32:
+  ``(ix+512) | (iy+512) << 10 | (iz+512) << 20``, checked against a dump's
+  ``ix iy iz``).
+* ``lammps_extract_compute(ptr, id, style, type)`` invokes the compute when
+  it is not current (LAMMPS' library rule; checked): a per-atom
+  ``contact/atom`` read this way between runs equals the dump column of
+  the same step, and after it a variable using that compute evaluates
+  between runs instead of failing with "Compute used in variable between
+  runs is not current" (which ends the process).
 * For a ``mesh/surface/stress/servo`` fix, global vector components 1-3
   (``extract_fix(id, 0..2)``) are the force of the particles on the mesh,
   4-6 the torque, 7-9 the current centre (``com`` plus the servo's
@@ -64,6 +90,7 @@ import ctypes.util
 import multiprocessing
 import os
 import re
+import signal
 import tempfile
 import threading
 import time
@@ -83,6 +110,10 @@ __all__ = [
     "read_input_variables",
     "screen_tail",
     "ATOM_FIELDS",
+    "STATE_COLUMNS",
+    "unpack_state",
+    "unwrap",
+    "on_process_exit",
 ]
 
 DEFAULT_LIBRARY = "/usr/lib/x86_64-linux-gnu/libliggghts.so.3"
@@ -102,7 +133,19 @@ ATOM_FIELDS: Dict[str, Tuple[str, int]] = {
     "f": ("d2", 3),
     "omega": ("d2", 3),
     "torque": ("d2", 3),
+    "image": ("i", 1),
 }
+
+#: columns of a packed particle state (`Liggghts.local_state`): float64, one row per particle
+STATE_COLUMNS = ("id", "x", "y", "z", "vx", "vy", "vz", "radius", "image", "coordination")
+
+# image flags of LIGGGHTS 3.8 (32-bit imageint): 10 bits per dimension, offset 512
+_IMGMASK, _IMGMAX, _IMGBITS = 1023, 512, 10
+
+#: thermo keywords whose compute `Liggghts.invoke_computes` may invoke between runs: the temperature only.
+#: (Pressure and potential energy need the virial or energy tallied on that step, which LIGGGHTS checks
+#: with an error that ends the process; they are current after a run only when the thermo output has them.)
+_THERMO_COMPUTES = {"thermo_temp": ("temp", "ke")}
 
 _NO_GROUP = b"__reftri_no_such_group__"
 _opened_in_this_process = False
@@ -142,6 +185,10 @@ def _load(path: Optional[str]) -> ctypes.CDLL:
     vp, cp, ci = ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int
     lib.lammps_open_no_mpi.argtypes = [ci, ctypes.POINTER(cp), ctypes.POINTER(vp)]
     lib.lammps_open_no_mpi.restype = None
+    lib.lammps_open.argtypes = [ci, ctypes.POINTER(cp), vp, ctypes.POINTER(vp)]
+    lib.lammps_open.restype = None
+    lib.lammps_extract_compute.argtypes = [vp, cp, ci, ci]
+    lib.lammps_extract_compute.restype = vp
     lib.lammps_close.argtypes = [vp]
     lib.lammps_close.restype = None
     lib.lammps_file.argtypes = [vp, cp]
@@ -184,6 +231,107 @@ def _error_lines(text: str) -> str:
     """ERROR lines of a screen text, else the text itself."""
     errs = [l for l in text.splitlines() if "ERROR" in l]
     return "\n".join(errs) if errs else text
+
+
+# ------------------------------------------------------------- process plumbing
+_libc = ctypes.CDLL(None)
+_EXIT_CALLBACK = ctypes.CFUNCTYPE(None, ctypes.c_int, ctypes.c_void_p)
+_exit_callbacks: List[Any] = []  # keeps the ctypes callbacks alive
+
+
+def screen_to_file(path: PathLike) -> int:
+    """Point this process's stdout (fd 1) at `path`, C stdio line-buffered; returns a copy of the old fd 1.
+
+    LIGGGHTS without ``-screen`` writes its screen to C ``stdout`` (rank 0); line-buffered, every line is in
+    the file before an ``MPI_Abort`` can kill the process. Python's own ``sys.stdout`` is re-opened on the
+    returned descriptor, so that the caller's messages still reach the terminal.
+    """
+    import sys
+
+    sys.stdout.flush()
+    saved = os.dup(1)
+    fd = os.open(os.fspath(path), os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    os.dup2(fd, 1)
+    os.close(fd)
+    stdout = ctypes.c_void_p.in_dll(_libc, "stdout")
+    _libc.setvbuf.argtypes = [ctypes.c_void_p, ctypes.c_char_p, ctypes.c_int, ctypes.c_size_t]
+    _libc.setvbuf(stdout, None, 1, 0)  # _IOLBF
+    sys.stdout = open(saved, "w", buffering=1, closefd=False)
+    return saved
+
+
+def on_process_exit(callback: Any) -> None:
+    """Call ``callback(status)`` when C ``exit()`` ends this process (LIGGGHTS' ``error->all``).
+
+    glibc's ``on_exit``: the handler runs inside ``exit()``, after LIGGGHTS has closed its files and called
+    ``MPI_Finalize`` (no MPI call is allowed any more), with the Python interpreter still alive, so the
+    caller can report the error and close its Tracker. Exceptions in `callback` are printed and ignored.
+    """
+    def handler(status: int, _arg: Any) -> None:
+        try:
+            callback(int(status))
+        except BaseException as exc:  # noqa: BLE001 - nothing may escape into C
+            try:
+                import sys
+                sys.stderr.write(f"reftri: error while reporting the exit: {exc}\n")
+                sys.stderr.flush()
+            except Exception:
+                pass
+
+    cb = _EXIT_CALLBACK(handler)
+    _exit_callbacks.append(cb)
+    _libc.on_exit.argtypes = [_EXIT_CALLBACK, ctypes.c_void_p]
+    _libc.on_exit(cb, None)
+
+
+def thermo_computes(formula: str) -> List[str]:
+    """Ids of the thermo computes a formula's thermo keywords read (``ke`` -> ``thermo_temp`` ...)."""
+    words = set(re.findall(r"[A-Za-z_][A-Za-z0-9_]*", formula))
+    return [cid for cid, keys in _THERMO_COMPUTES.items() if words.intersection(keys)]
+
+
+# ---------------------------------------------------------------- particle state
+def decode_image(image: np.ndarray) -> np.ndarray:
+    """Packed image flags (int32, `STATE_COLUMNS`' ``image``) -> (N, 3) int64 ``ix iy iz``."""
+    img = np.asarray(image).astype(np.int64)
+    return np.stack([(img & _IMGMASK) - _IMGMAX, ((img >> _IMGBITS) & _IMGMASK) - _IMGMAX,
+                     (img >> (2 * _IMGBITS)) - _IMGMAX], axis=1)
+
+
+def unwrap(x: np.ndarray, image: np.ndarray, cell: Mapping[str, Any]) -> np.ndarray:
+    """Unwrapped positions x + image . (cell vectors), orthogonal or tilted (LAMMPS' ``domain->unmap``).
+
+    ``a = (lx, 0, 0)``, ``b = (xy, ly, 0)``, ``c = (xz, yz, lz)``; image flags are zero in non-periodic
+    dimensions (LIGGGHTS only changes them when it remaps across a periodic boundary).
+    """
+    img = np.asarray(image, dtype=np.float64)
+    lx, ly, lz = (cell["xhi"] - cell["xlo"], cell["yhi"] - cell["ylo"], cell["zhi"] - cell["zlo"])
+    out = np.array(x, dtype=np.float64, copy=True)
+    if not img.any():
+        return out
+    out[:, 0] += img[:, 0] * lx + img[:, 1] * cell["xy"] + img[:, 2] * cell["xz"]
+    out[:, 1] += img[:, 1] * ly + img[:, 2] * cell["yz"]
+    out[:, 2] += img[:, 2] * lz
+    return out
+
+
+def unpack_state(packed: np.ndarray) -> Dict[str, np.ndarray]:
+    """Rows of `STATE_COLUMNS` (any order, e.g. concatenated from several ranks) -> arrays sorted by id.
+
+    Returns ``id`` (int64), ``x``, ``v`` (N, 3), ``radius``, ``image`` (N, 3) int64 and ``coordination``
+    (float, NaN where no contact count was read). Raises `LiggghtsError` on duplicate ids.
+    """
+    packed = np.asarray(packed, dtype=np.float64).reshape(-1, len(STATE_COLUMNS))
+    ids = packed[:, 0].astype(np.int64)
+    order = np.argsort(ids, kind="stable")
+    p = packed[order]
+    ids = ids[order]
+    if ids.shape[0] > 1:
+        dup = np.flatnonzero(ids[1:] == ids[:-1])
+        if dup.size:
+            raise LiggghtsError("duplicate atom ids: " + ", ".join(str(int(i)) for i in np.unique(ids[dup])[:10]))
+    return {"id": ids, "x": p[:, 1:4], "v": p[:, 4:7], "radius": p[:, 7].copy(),
+            "image": decode_image(p[:, 8]), "coordination": p[:, 9].copy()}
 
 
 # ------------------------------------------------------------- input variables
@@ -308,7 +456,8 @@ class Liggghts:
 
     def __init__(self, screen: PathLike = "screen.liggghts", log: PathLike = "log.liggghts",
                  args: Sequence[str] = (), variables: Optional[Mapping[str, Any]] = None,
-                 library: Optional[str] = None, allow_reopen: bool = False) -> None:
+                 library: Optional[str] = None, allow_reopen: bool = False, comm: Any = None,
+                 screen_to_stdout: bool = False) -> None:
         global _opened_in_this_process
         if str(screen).strip().lower() == "none":
             raise LiggghtsError("screen='none' makes LIGGGHTS segfault when it reads an STL "
@@ -318,13 +467,25 @@ class Liggghts:
                                 "in a fresh process (LiggghtsProcess) or pass allow_reopen=True")
         self.screen = os.fspath(screen)
         self.log = os.fspath(log)
+        self.comm = comm
+        self.rank = 0 if comm is None else int(comm.Get_rank())
+        self.size = 1 if comm is None else int(comm.Get_size())
         for p in (self.screen, self.log):
             d = os.path.dirname(os.path.abspath(p))
             if not os.path.isdir(d):
                 raise LiggghtsError(f"directory of {p!r} does not exist")
         self._lib = _load(library)
-        argv: List[str] = ["reftri", "-screen", self.screen, "-log", self.log]
+        #: a copy of the process's stdout before the screen took it over (`screen_to_stdout`), else None
+        self.stdout_fd: Optional[int] = None
+        if screen_to_stdout:
+            argv: List[str] = ["reftri", "-log", self.log]
+            if self.rank == 0:
+                self.stdout_fd = screen_to_file(self.screen)
+        else:
+            argv = ["reftri", "-screen", self.screen, "-log", self.log]
         self._known_vars: set = set()
+        self._own: set = set()  # variables and computes this object defined (gone after `clear`)
+        self.periodic: List[Optional[bool]] = [True, True, True]  # LIGGGHTS' default boundary p p p
         self._var_values: Dict[str, str] = {str(k): str(v) for k, v in (variables or {}).items()}
         for k, v in (variables or {}).items():
             argv += ["-var", str(k), str(v)]
@@ -337,9 +498,14 @@ class Liggghts:
         self._argv_keep = [a.encode() for a in argv]
         c_argv = (ctypes.c_char_p * len(argv))(*self._argv_keep)
         handle = ctypes.c_void_p()
-        self._lib.lammps_open_no_mpi(len(argv), c_argv, ctypes.byref(handle))
+        if comm is None:
+            self._lib.lammps_open_no_mpi(len(argv), c_argv, ctypes.byref(handle))
+        else:
+            from mpi4py import MPI
+
+            self._lib.lammps_open(len(argv), c_argv, ctypes.c_void_p(MPI._handleof(comm)), ctypes.byref(handle))
         if not handle.value:
-            raise LiggghtsError("lammps_open_no_mpi returned no instance\n" + screen_tail(self.screen))
+            raise LiggghtsError("lammps_open returned no instance\n" + screen_tail(self.screen))
         self._h: Optional[ctypes.c_void_p] = handle
         _opened_in_this_process = True
 
@@ -377,6 +543,7 @@ class Liggghts:
             raise LiggghtsError("command() takes one line; use commands() for several")
         self._note_variables(cmd)
         self._lib.lammps_command(self._handle(), cmd.strip().encode())
+        self._note_state(cmd)
 
     def commands(self, lines: Union[str, Iterable[str]]) -> None:
         """Execute several lines (a string with newlines, or an iterable)."""
@@ -405,6 +572,26 @@ class Liggghts:
         if n < 0:
             raise LiggghtsError("run needs n >= 0")
         self.command(f"run {n} pre {'yes' if pre else 'no'} post {'yes' if post else 'no'}")
+
+    def _note_state(self, cmd: str) -> None:
+        """What the library does not tell: the periodicity (``boundary``, ``change_box ... boundary``,
+        unknown after ``read_restart``), and that ``clear`` deleted this object's own definitions."""
+        words = _strip_comment(cmd).split()
+        if not words:
+            return
+        if words[0] == "clear":
+            self._own.clear()
+            self.periodic = [True, True, True]
+        elif words[0] == "boundary" and len(words) >= 4:
+            self.periodic = [None if "$" in w else w == "p" for w in words[1:4]]
+        elif words[0] == "change_box" and "boundary" in words:
+            i = words.index("boundary")
+            if len(words) >= i + 4 and all("$" not in w for w in words[i + 1:i + 4]):
+                self.periodic = [w == "p" for w in words[i + 1:i + 4]]
+            else:
+                self.periodic = [None, None, None]
+        elif words[0] == "read_restart":
+            self.periodic = [None, None, None]
 
     def _note_variables(self, cmd: str) -> None:
         m = _VAR_RE.match(_strip_comment(cmd))
@@ -498,11 +685,108 @@ class Liggghts:
         fd, tmp = tempfile.mkstemp(prefix="reftri_var_", suffix=".txt")
         os.close(fd)
         try:
-            self._lib.lammps_command(h, f'print "${{{name}}}" file {tmp}'.encode())
+            self._lib.lammps_command(h, f'print "${{{name}}}" file {tmp} screen no'.encode())
             with open(tmp) as f:
                 return f.read().rstrip("\n")
         finally:
             os.unlink(tmp)
+
+    def expand(self, text: str) -> str:
+        """`text` with LIGGGHTS' own substitution of ``${name}``, ``$x`` and ``$(expression)``.
+
+        Done by ``print "text" file F screen no`` (rank 0 writes F; the text also goes to the log). A name
+        that is not defined ends the process, as in an input: callers expand only what the input itself
+        would. Text holding both quote characters cannot be expanded this way (LiggghtsError).
+        """
+        if "$" not in text:
+            return text
+        if '"' in text and "'" in text:
+            raise LiggghtsError(f"cannot expand text with both quote characters: {text!r}")
+        q = "'" if '"' in text else '"'
+        fd, tmp = tempfile.mkstemp(prefix="reftri_expand_", suffix=".txt")
+        os.close(fd)
+        try:
+            self._lib.lammps_command(self._handle(), f"print {q}{text}{q} file {tmp} screen no".encode())
+            if self.rank != 0:
+                return ""
+            with open(tmp) as f:
+                return f.read().rstrip("\n")
+        finally:
+            os.unlink(tmp)
+
+    def define(self, name: str, definition: str) -> None:
+        """Define this object's own variable or compute once (again after a ``clear``): e.g.
+        ``define("reftri_time_", "variable reftri_time_ equal time")``."""
+        if name not in self._own:
+            self._lib.lammps_command(self._handle(), definition.encode())
+            self._own.add(name)
+
+    def step(self) -> int:
+        """The current timestep (``ntimestep``, int64)."""
+        p = self._lib.lammps_extract_global(self._handle(), b"ntimestep")
+        return int(ctypes.cast(p, ctypes.POINTER(ctypes.c_int64))[0])
+
+    def elapsed_time(self) -> float:
+        """The elapsed simulation time (thermo keyword ``time``: follows ``timestep`` changes; 0 after
+        ``reset_timestep 0``)."""
+        self.define("reftri_time_", "variable reftri_time_ equal time")
+        return self.extract_variable("reftri_time_")
+
+    def cell(self) -> Dict[str, Any]:
+        """The simulation box as data: ``xlo xhi ylo yhi zlo zhi`` and the tilts ``xy xz yz`` (floats), and
+        ``periodic_x/y/z`` (bool, or None when unknown: after ``read_restart``)."""
+        out: Dict[str, Any] = {}
+        for a in "xyz":
+            for side in ("lo", "hi"):
+                out[f"{a}{side}"] = float(self.extract_global(f"box{a}{side}"))
+        for t in ("xy", "xz", "yz"):
+            self.define(f"reftri_{t}_", f"variable reftri_{t}_ equal {t}")
+            out[t] = self.extract_variable(f"reftri_{t}_")
+        for a, per in zip("xyz", self.periodic):
+            out[f"periodic_{a}"] = per
+        return out
+
+    def invoke_computes(self, ids: Sequence[str]) -> List[str]:
+        """Make these computes current at this step (``lammps_extract_compute`` invokes a compute that is
+        not), so that variables using them evaluate between runs. Global scalar, then global vector, then
+        per-atom vector are tried; returns the ids that exist."""
+        h = self._handle()
+        found = []
+        for cid in ids:
+            for style, kind in ((0, 0), (0, 1), (1, 1), (1, 2)):
+                if self._lib.lammps_extract_compute(h, cid.encode(), style, kind):
+                    found.append(cid)
+                    break
+        return found
+
+    def local_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
+        """This rank's particles as rows of `STATE_COLUMNS` (float64; ids and packed image flags are
+        exact), in local order. ``coordination`` is the per-atom compute `coordination_compute`
+        (invoked if not current), NaN without one."""
+        n = self.nlocal()
+        out = np.empty((n, len(STATE_COLUMNS)), dtype=np.float64)
+        out[:, 0] = self._local("id", n)
+        out[:, 1:4] = self._local("x", n)
+        out[:, 4:7] = self._local("v", n)
+        out[:, 7] = self._local("radius", n)
+        out[:, 8] = self._local("image", n)
+        out[:, 9] = np.nan
+        if coordination_compute:
+            # invoked on every rank, also one without particles: a compute may communicate
+            p = self._lib.lammps_extract_compute(self._handle(), coordination_compute.encode(), 1, 1)
+            if not p:
+                raise LiggghtsError(f"compute {coordination_compute!r} is not a per-atom vector compute")
+            if n:
+                out[:, 9] = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)), shape=(n,))
+        return out
+
+    def gather_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
+        """All particles as `STATE_COLUMNS` rows sorted by id, on one process (`local_state`; the MPI
+        version is `reftri.sim.liggghts_mpi.MpiSession.gather_state`)."""
+        if self.nlocal() != self.natoms():
+            raise LiggghtsError("gather_state() on one rank of several: use the MPI session")
+        packed = self.local_state(coordination_compute)
+        return packed[np.argsort(packed[:, 0], kind="stable")]
 
     def variable_int(self, name: str) -> int:
         """Integer value of a variable (e.g. ``reftri_every``, steps between
@@ -537,14 +821,14 @@ class Liggghts:
             raise LiggghtsError(f"unknown per-atom field {name!r}; known: {sorted(ATOM_FIELDS)}")
         kind, cols = ATOM_FIELDS[name]
         h = self._handle()
+        if n is None:
+            n = self.nlocal()
+        if n == 0:  # (a rank without particles may have no arrays yet)
+            return np.zeros((0,) if cols == 1 else (0, cols),
+                            dtype=np.int64 if kind == "i" else np.float64)
         p = self._lib.lammps_extract_atom(h, name.encode())
         if not p:
             raise LiggghtsError(f"atom style has no field {name!r}")
-        if n is None:
-            n = self.nlocal()
-        if n == 0:
-            return np.zeros((0,) if cols == 1 else (0, cols),
-                            dtype=np.int64 if kind == "i" else np.float64)
         if kind == "i":
             a = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_int)), shape=(n,))
             return a.astype(np.int64)
@@ -616,9 +900,16 @@ class Liggghts:
 
 
 # ------------------------------------------------------------- child process
-def _serve(conn: Any, kwargs: Dict[str, Any]) -> None:  # runs in the child
+def _serve(conn: Any, kwargs: Dict[str, Any], stderr_path: Optional[str]) -> None:  # runs in the child
+    # the parent handles Ctrl-C and SIGTERM and then closes this process: no KeyboardInterrupt here
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if stderr_path:  # MPI's own messages (MPI_Abort) and anything else LIGGGHTS says on stderr
+        fd = os.open(stderr_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 2)
+        os.close(fd)
     try:
-        lmp = Liggghts(**kwargs)
+        lmp = Liggghts(screen_to_stdout=True, **kwargs)
     except BaseException as e:  # noqa: BLE001 - report anything to the parent
         conn.send(("err", ("err", f"{type(e).__name__}: {e}")))
         return
@@ -644,47 +935,77 @@ def _serve(conn: Any, kwargs: Dict[str, Any]) -> None:  # runs in the child
 _PASSED_ERRORS = {"KeyError": KeyError, "ValueError": ValueError, "TypeError": TypeError}
 
 
+def failure_report(screen: Optional[PathLike], log: Optional[PathLike] = None,
+                   stderr: Optional[PathLike] = None, lines: int = 12) -> str:
+    """What LIGGGHTS said before it stopped: its ERROR lines, then the last lines of the screen file, of
+    the log file when it differs, and of the process's stderr (MPI's messages), each named."""
+    parts = []
+    screen_text = screen_tail(screen, lines)
+    log_text = screen_tail(log, lines) if log else ""
+    errs = [l for l in (screen_text + "\n" + log_text).splitlines() if "ERROR" in l]
+    if errs:
+        parts.append("\n".join(dict.fromkeys(errs)))
+    if screen_text.strip():
+        parts.append(f"--- last lines of {screen} ---\n{screen_text}")
+    if log_text.strip() and log_text.strip() != screen_text.strip():
+        parts.append(f"--- last lines of {log} ---\n{log_text}")
+    err_text = screen_tail(stderr, lines) if stderr else ""
+    if err_text.strip():
+        parts.append(f"--- stderr ---\n{err_text}")
+    if not parts:
+        parts.append(f"(LIGGGHTS wrote nothing to {screen}" + (f" or {log}" if log else "") + ")")
+    return "\n".join(parts)
+
+
 class LiggghtsProcess:
     """A `Liggghts` running in a child process (multiprocessing, spawn).
 
     Same methods as `Liggghts` (command, commands, file, run, natoms,
     extract_global, extract_variable, extract_atom_variable, variable,
-    variable_int, extract_fix, ids_consecutive, gather, gather_atoms); each
+    variable_int, extract_fix, ids_consecutive, gather, gather_atoms, expand,
+    step, elapsed_time, cell, invoke_computes, local_state, gather_state); each
     call is sent to the child and its result (numpy arrays included) sent
-    back.  If LIGGGHTS ends the child (``exit(1)`` on an input error, a
-    segfault), the call raises `LiggghtsError` with the exit status and the
-    tail of the screen file, so the message reaches the user.  Every session
-    gets a fresh process, as LIGGGHTS needs (MPI_Init, one instance per
-    process).
+    back.  If LIGGGHTS ends the child (``exit(1)`` on an input error,
+    ``MPI_Abort``, a segfault), the call raises `LiggghtsError` with the exit
+    status and what LIGGGHTS said (`failure_report`: the screen is
+    line-buffered in the child, so even an ``MPI_Abort`` leaves its ERROR
+    line there).  Every session gets a fresh process, as LIGGGHTS needs
+    (MPI_Init, one instance per process).  The child ignores SIGINT and
+    SIGTERM: the parent decides when it ends (`close`).
     """
 
     _METHODS = ("command", "commands", "file", "run", "natoms", "nlocal", "extract_global",
                 "box", "extract_variable", "extract_variables", "extract_atom_variable", "variable", "variable_int",
-                "extract_fix", "ids_consecutive", "gather", "gather_atoms")
+                "extract_fix", "ids_consecutive", "gather", "gather_atoms", "expand", "define", "step",
+                "elapsed_time", "cell", "invoke_computes", "local_state", "gather_state")
+
+    size = 1
 
     def __init__(self, screen: PathLike = "screen.liggghts", log: PathLike = "log.liggghts",
                  args: Sequence[str] = (), variables: Optional[Mapping[str, Any]] = None,
-                 library: Optional[str] = None, timeout: Optional[float] = None) -> None:
+                 library: Optional[str] = None, timeout: Optional[float] = None,
+                 stderr: Optional[PathLike] = None) -> None:
         self.screen = os.path.abspath(os.fspath(screen))
         self.log = os.path.abspath(os.fspath(log))
+        self.stderr = None if stderr is None else os.path.abspath(os.fspath(stderr))
         self.timeout = timeout
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe()
         kwargs = dict(screen=self.screen, log=self.log, args=list(args),
                       variables=dict(variables or {}), library=library)
-        self._proc = ctx.Process(target=_serve, args=(child, kwargs), daemon=True)
+        self._proc = ctx.Process(target=_serve, args=(child, kwargs, self.stderr), daemon=True)
         self._proc.start()
         child.close()
         self._lock = threading.Lock()
+        self._unanswered = 0  # calls whose reply was not read (the caller was interrupted)
         self._call_raw(None)
 
     def _died(self) -> LiggghtsError:
         self._proc.join(5)
         code = self._proc.exitcode
-        tail = screen_tail(self.screen)
-        errs = _error_lines(tail)
-        return LiggghtsError(f"LIGGGHTS process ended (exit status {code}); screen file "
-                             f"{self.screen}:\n{errs}\n--- last lines ---\n{tail}")
+        how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit status {code}"
+        return LiggghtsError(f"LIGGGHTS process ended ({how}):\n"
+                             + failure_report(self.screen, self.log, self.stderr))
 
     def _call_raw(self, msg: Optional[Tuple[str, tuple, dict]]) -> Any:
         with self._lock:
@@ -695,17 +1016,22 @@ class LiggghtsProcess:
                     self._conn.send(msg)
                 except (BrokenPipeError, OSError):
                     raise self._died() from None
+            self._unanswered += 1
             t0 = time.monotonic()
-            while not self._conn.poll(0.05):
-                if not self._proc.is_alive() and not self._conn.poll(0):
-                    raise self._died()
-                if self.timeout is not None and time.monotonic() - t0 > self.timeout:
-                    self._proc.kill()
-                    raise LiggghtsError(f"LIGGGHTS call timed out after {self.timeout} s")
-            try:
-                status, res = self._conn.recv()
-            except EOFError:
-                raise self._died() from None
+            while True:
+                while not self._conn.poll(0.05):
+                    if not self._proc.is_alive() and not self._conn.poll(0):
+                        raise self._died()
+                    if self.timeout is not None and time.monotonic() - t0 > self.timeout:
+                        self._proc.kill()
+                        raise LiggghtsError(f"LIGGGHTS call timed out after {self.timeout} s")
+                try:
+                    status, res = self._conn.recv()
+                except EOFError:
+                    raise self._died() from None
+                self._unanswered -= 1
+                if self._unanswered == 0:
+                    break  # earlier replies belonged to calls abandoned by an interruption
         if status == "err":
             kind, payload = res
             if kind in _PASSED_ERRORS:
@@ -722,14 +1048,33 @@ class LiggghtsProcess:
     def alive(self) -> bool:
         return self._proc.is_alive()
 
-    def close(self) -> None:
-        """Close the instance and wait for the child to end."""
+    def close(self, grace: Optional[float] = 10.0) -> None:
+        """Close the instance and wait for the child to end.
+
+        After an interrupted call the child may still be inside a ``run``: it gets `grace` seconds (None:
+        no limit) to finish it and close LIGGGHTS (which flushes its dumps and log); then it is killed.
+        """
         if self._proc.is_alive():
+            deadline = None if grace is None else time.monotonic() + grace
+
+            def remaining() -> Optional[float]:
+                return None if deadline is None else max(0.0, deadline - time.monotonic())
+
             try:
-                self._call_raw(("__close__", (), {}))
-            except LiggghtsError:
+                with self._lock:
+                    while self._unanswered > 0:  # replies of abandoned calls: the child is still busy
+                        r = remaining()
+                        if r == 0.0 or not self._proc.is_alive():
+                            raise TimeoutError
+                        if self._conn.poll(0.1 if r is None else min(r, 0.1)):
+                            self._conn.recv()
+                            self._unanswered -= 1
+                    self._conn.send(("__close__", (), {}))
+                    if self._conn.poll(remaining()):
+                        self._conn.recv()
+                self._proc.join(5)
+            except (TimeoutError, EOFError, OSError):
                 pass
-            self._proc.join(10)
         if self._proc.is_alive():
             self._proc.kill()
             self._proc.join(5)

@@ -1,0 +1,440 @@
+"""`reftri liggghts INPUT`: run an unmodified LIGGGHTS input through the library with the reference-simplex hook.
+
+    reftri liggghts in.bed --out runs/bed [--runs last] [--every N] [--var NAME VALUE ...]
+    mpirun -np K reftri liggghts in.bed --out runs/bed ...
+
+This module is the command line only: options, messages, the progress bar, exit statuses, the worker that
+runs the Tracker. The frame source is `reftri.sim.liggghts` (reading the library's state), the input driver
+`reftri.sim.liggghts_input`, the MPI part `reftri.sim.liggghts_mpi`.
+
+Processes. Run directly, the library lives in a child process (`LiggghtsProcess`): an input error makes
+LIGGGHTS call ``exit(1)`` (or ``MPI_Abort``), which ends that child only; this process then reports what
+LIGGGHTS wrote last (its screen is line-buffered, so the ERROR line is there) and closes the run folder.
+Under mpirun each rank is a process of the MPI job, so the library runs in the rank itself: rank 0 drives
+the input and owns the worker, the other ranks follow (`reftri.sim.liggghts_mpi`). An error LIGGGHTS finds
+on all ranks (``error->all``: MPI_Finalize, then exit(1) on every rank) is reported from a C ``on_exit``
+handler on rank 0, the other ranks leaving with status 0 so that mpirun waits for it; an error found on one
+rank (``MPI_Abort``: a missing file, mostly) kills the job at once, with MPI's message, so files the input
+names (meshes, data files) are checked before LIGGGHTS sees them.
+
+Signals. SIGINT and SIGTERM end the command at the end of the current LIGGGHTS call (a chunk of a hooked
+run, or a whole unhooked run under mpirun): the worker finishes the steps handed over, summary.json records
+``"interrupted"``, one line is printed, the exit status is 130 or 143. The LIGGGHTS child and the MPI
+followers ignore both signals (this process or rank 0 decides). mpirun itself sends SIGTERM to the ranks and
+SIGKILL one second later (``--mca odls_base_sigkill_timeout S`` gives them S seconds).
+
+Exit status: 0 done; 1 LIGGGHTS or the Tracker failed, or the run produced no output step or no simplex;
+2 bad options or input files; 130/143 stopped by SIGINT/SIGTERM.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Dict, List, Optional
+
+from reftri.cli.options import add_tracker_options, parse_regions, tracker_config
+
+
+def configure_parser(p: argparse.ArgumentParser) -> None:
+    p.add_argument("input", help="the LIGGGHTS input script (unmodified; run from its directory unless --workdir)")
+    p.add_argument("--runs", default="last", metavar="SPEC",
+                   help="which runs are hooked: last (default: every execution of the input's last run "
+                        "command, in the text), all, none, or ordinals and sites, comma-separated: 3 (the "
+                        "third run executed), 2-5, FILE:LINE, :LINE (a line of the input itself)")
+    p.add_argument("--every", type=int, default=None,
+                   help="steps between output steps in hooked runs (default: the input's variable "
+                        "reftri_every, else 20 output steps per hooked run)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="add a hooked run of this many steps after the input (default: none, unless no run "
+                        "was hooked and the input has the variables nsteps and reftri_every, the old "
+                        "dorun convention)")
+    p.add_argument("--var", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
+                   help="an index variable for the input, as liggghts -var NAME VALUE; repeatable")
+    p.add_argument("--boundary", default=None,
+                   help="a boundary table written beforehand (header line, one row per output step), read at "
+                        "each output step (LIGGGHTS buffers fix print files, so the input's own record of the "
+                        "running simulation is not usable: use --scalar-var / reftri_scalars for that)")
+    p.add_argument("--scalar-var", action="append", default=[], metavar="NAME[=VARIABLE]",
+                   help="an equal-style variable evaluated at every output step and written to the statistics "
+                        "as NAME; repeatable. The input can declare them itself: "
+                        'variable reftri_scalars string "NAME=VARIABLE ..."')
+    p.add_argument("--coordination-compute", default=None, metavar="ID",
+                   help="a per-atom compute of contact counts for rattler exclusion (default: compute "
+                        "contact/atom, defined by reftri for granular pair styles)")
+    p.add_argument("--timestep", type=float, default=None,
+                   help="time = step * DT (default: LIGGGHTS' elapsed simulation time)")
+    p.add_argument("--workdir", default=None, help="directory to run in (default: the input's directory)")
+    p.add_argument("--inline", action="store_true",
+                   help="run the tracker in this process between chunks (default: in a worker process, "
+                        "concurrently with LIGGGHTS)")
+    p.add_argument("-v", "--verbose", action="store_true", help="a line per run and per output step")
+    add_tracker_options(p)
+
+
+def _say(msg: str) -> None:
+    print(f"reftri liggghts: {msg}", file=sys.stderr, flush=True)
+
+
+class _Plan:
+    """What the options resolve to, before LIGGGHTS starts (the same on every MPI rank)."""
+
+    def __init__(self, args: argparse.Namespace):
+        self.input = Path(args.input).resolve()
+        if not self.input.is_file():
+            raise _Usage(f"input file not found: {args.input}")
+        from reftri.sim.liggghts_lib import library_available
+
+        if not library_available():
+            raise _Usage("libliggghts.so.3 not found (install Debian package liggghts, or set REFTRI_LIGGGHTS_LIB)")
+        try:
+            parse_regions(args.region)
+        except SystemExit as exc:
+            raise _Usage(str(exc)) from None
+        if args.every is not None and args.every < 1:
+            raise _Usage(f"--every must be at least 1, got {args.every}")
+        if args.steps is not None and args.steps < 0:
+            raise _Usage(f"--steps must be >= 0, got {args.steps}")
+        self.out = Path(args.out).resolve()
+        try:
+            self.out.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise _Usage(f"cannot create --out {args.out}: {exc.strerror or exc}") from None
+        if not os.access(self.out, os.W_OK):
+            raise _Usage(f"--out {args.out} is not writable")
+        self.workdir = Path(args.workdir).resolve() if args.workdir else self.input.parent
+        if not self.workdir.is_dir():
+            raise _Usage(f"--workdir {args.workdir}: no such directory")
+        self.variables: Dict[str, str] = {k: v for k, v in args.var}
+        # paths given on our command line are relative to the caller's directory, the input's to workdir
+        if "dumpdir" in self.variables and not os.path.isabs(self.variables["dumpdir"]):
+            self.variables["dumpdir"] = str(Path(self.variables["dumpdir"]).resolve())
+        if "dumpdir" in self.variables:
+            Path(self.variables["dumpdir"]).mkdir(parents=True, exist_ok=True)
+        self.boundary = Path(args.boundary).resolve() if args.boundary else None
+        self.screen, self.log, self.stderr = (self.out / "screen.liggghts", self.out / "log.liggghts",
+                                              self.out / "stderr.liggghts")
+
+
+class _Usage(Exception):
+    pass
+
+
+def run(args: argparse.Namespace) -> int:
+    from reftri.sim.liggghts_mpi import launched_by_mpirun, world
+
+    comm = world() if launched_by_mpirun() else None
+    rank = 0 if comm is None else comm.Get_rank()
+    try:
+        plan = _Plan(args)
+    except _Usage as exc:
+        if rank == 0:
+            _say(str(exc))
+        return 2
+    if comm is not None and rank != 0:
+        return _follow(plan, comm)
+    return _Driver(args, plan, comm).run()
+
+
+def _follow(plan: _Plan, comm: Any) -> int:
+    """An MPI rank other than 0: LIGGGHTS here, every call as rank 0 makes it."""
+    import signal
+
+    from reftri.sim.liggghts_lib import Liggghts
+    from reftri.sim.liggghts_mpi import exit_quietly_on_error_all, follow
+
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)  # rank 0 decides when the run ends
+    os.chdir(plan.workdir)
+    exit_quietly_on_error_all()
+    lig = Liggghts(screen=plan.screen, log=plan.log, variables=plan.variables, comm=comm, screen_to_stdout=True)
+    return follow(lig, comm)
+
+
+class _Progress:
+    """A progress bar over the steps of the current run (stderr, only on a terminal); lines with -v."""
+
+    def __init__(self, verbose: bool):
+        from tqdm import tqdm
+
+        self.verbose = verbose
+        self.bar = tqdm(total=0, unit="step", desc="reftri liggghts", disable=None, dynamic_ncols=True,
+                        file=sys.stderr)
+
+    def write(self, msg: str) -> None:
+        if self.bar.disable:
+            print(msg, file=sys.stderr, flush=True)
+        else:
+            self.bar.write(msg, file=sys.stderr)
+
+    def run(self, rec: Any, what: str) -> None:
+        hooked = "hooked, output every %s steps" % rec.every if rec.hooked and rec.every else (
+            "hooked" if rec.hooked else "not hooked")
+        if what == "start":
+            self.bar.reset(total=max(rec.steps, 1))
+            self.bar.set_description(f"run #{rec.ordinal} ({rec.where}{'' if rec.hooked else ', not hooked'})")
+            if self.verbose:
+                self.write(f"reftri liggghts: run #{rec.ordinal} at {rec.where}: {rec.steps} steps from step "
+                           f"{rec.first_step} ({'hooked' if rec.hooked else 'not hooked'})")
+        else:
+            self.bar.n = max(rec.steps, 1)
+            self.bar.refresh()
+            if self.verbose:
+                self.write(f"reftri liggghts: run #{rec.ordinal} done: step {rec.last_step}, {rec.seconds:.1f} s "
+                           f"({hooked})")
+
+    def frame(self, point: Any, frame: Any, worker: Any) -> None:
+        lag = worker.n_submitted - worker.n_done
+        self.bar.n = point.steps_done
+        self.bar.set_postfix_str(f"step {frame.step}, t {frame.time:.4g}, worker lag {lag}", refresh=True)
+        r = worker.last_row
+        if self.verbose:
+            done = "" if r is None else (f"; last done: step {r['step']}, {r['n_simplices']} simplices, mean D22 "
+                                         f"{r.get('all_D22_mean', float('nan')):.4g}")
+            self.write(f"reftri: step {frame.step} (t {frame.time:.6g}) handed over, {lag} in the worker{done}")
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+class _ScalarsUntilTrackerAligns:
+    """Until the Tracker refers boundary scalars to the row's time itself (reftri.core.boundary, #11): the
+    mean of two frames' values in rate='increment' (the increment's midpoint) and D22_bc = -2 v_bc/H (eq. 17).
+    Does nothing once that module exists. Remove with it."""
+
+    active = importlib.util.find_spec("reftri.core.boundary") is None
+
+    def __init__(self, increment: bool):
+        self.increment = increment
+        self.previous: Optional[Dict[str, Any]] = None
+
+    def __call__(self, scalars: Dict[str, Any]) -> Dict[str, Any]:
+        if not self.active:
+            return scalars
+        now = dict(scalars)
+        prev, self.previous = self.previous, dict(now)
+        if self.increment and prev:
+            now = {k: 0.5 * (float(v) + float(prev[k])) if k in prev else v for k, v in now.items()}
+        if "H" in now and "v_bc" in now and "D22_bc" not in now:
+            now["D22_bc"] = -2.0 * float(now["v_bc"]) / float(now["H"])  # method.md eq. 17
+        return now
+
+
+class _Driver:
+    """Rank 0 (or the only process): drive the input, hand frames to the worker, report."""
+
+    def __init__(self, args: argparse.Namespace, plan: _Plan, comm: Any):
+        self.args, self.plan, self.comm = args, plan, comm
+        self.session: Any = None
+        self.source: Any = None
+        self.worker: Any = None
+        self.align: Optional[_ScalarsUntilTrackerAligns] = None
+        self.hook_seconds = 0.0
+        self.startup_seconds = 0.0
+        self.t_start = time.perf_counter()
+        self.t_first_frame: Optional[float] = None
+        self.finished = False
+
+    # ------------------------------------------------------------------------------------------ main
+    def run(self) -> int:
+        from reftri.core.frame import FrameError
+        from reftri.sim.liggghts import NoOutput
+        from reftri.sim.liggghts_input import InputError
+        from reftri.sim.liggghts_lib import LiggghtsError
+        from reftri.sim.signals import Interrupted, stop_on_signals
+        from reftri.sim.worker import WorkerError
+
+        cwd = os.getcwd()
+        progress = _Progress(self.args.verbose)
+        try:
+            with stop_on_signals():
+                try:
+                    os.chdir(self.plan.workdir)
+                    self._open()
+                    status = self._loop(progress)
+                    progress.close()
+                    return self._finish() if status == 0 else status
+                except Interrupted as exc:
+                    progress.close()
+                    return self._stopped(exc)
+                except NoOutput as exc:
+                    progress.close()
+                    return self._fail(f"no output step: {exc}")
+                except InputError as exc:
+                    progress.close()
+                    return self._fail(str(exc), status=2)
+                except LiggghtsError as exc:
+                    progress.close()
+                    return self._fail(f"LIGGGHTS failed{self._at()}:\n{exc}")
+                except (WorkerError, FrameError, ValueError, OSError) as exc:
+                    progress.close()
+                    return self._fail(f"error{self._at()}: {exc}")
+        finally:
+            self.finished = True
+            self._close_session()
+            os.chdir(cwd)
+
+    def _at(self) -> str:
+        d = getattr(self.source, "driver", None)
+        line = getattr(d, "current", None)
+        if line is None:
+            return ""
+        text = line.text if len(line.text) <= 90 else line.text[:87] + "..."
+        return f" at {line.where} ({text})"
+
+    def _open(self) -> None:
+        from reftri.sim.liggghts import LiggghtsSource, parse_scalar_specs
+        from reftri.sim.liggghts_lib import Liggghts, LiggghtsProcess, on_process_exit
+
+        plan, args = self.plan, self.args
+        if self.comm is None:
+            self.session = LiggghtsProcess(screen=plan.screen, log=plan.log, variables=plan.variables,
+                                           stderr=plan.stderr)
+        else:
+            from reftri.sim.liggghts_mpi import MpiSession
+
+            on_process_exit(self._on_exit)
+            lig = Liggghts(screen=plan.screen, log=plan.log, variables=plan.variables, comm=self.comm,
+                           screen_to_stdout=True)
+            self.session = MpiSession(lig, self.comm)
+        self.source = LiggghtsSource(
+            self.session, plan.input, runs=args.runs, every=args.every, steps=args.steps, dim=args.dim,
+            scalar_vars=parse_scalar_specs(args.scalar_var), boundary=plan.boundary,
+            coordination_compute=args.coordination_compute, rattlers=not args.keep_rattlers,
+            timestep=args.timestep, variables=plan.variables,
+            on_run=self._on_run, on_message=lambda m: _say(m))
+        self._progress_run = None
+
+    def _on_run(self, rec: Any, what: str) -> None:
+        if self._progress_run is not None:
+            self._progress_run(rec, what)
+
+    def _loop(self, progress: _Progress) -> int:
+        from reftri.sim.worker import TrackerWorker
+
+        self._progress_run = progress.run
+        for frame, scalars in self.source:
+            th = time.perf_counter()
+            if self.worker is None:
+                config = tracker_config(self.args, has_velocities=True, first=frame)
+                self.worker = TrackerWorker(config, inline=self.args.inline)
+                self.align = _ScalarsUntilTrackerAligns(config.rate == "increment")
+                self.t_first_frame = th
+            self.worker.submit(frame, scalars=self.align(scalars))
+            dt = time.perf_counter() - th
+            self.hook_seconds += dt
+            if self.source.n_frames == 1:
+                self.startup_seconds = dt + self.source.read_seconds
+            progress.frame(self.source.last_point, frame, self.worker)
+        return 0
+
+    # ----------------------------------------------------------------------------------------- endings
+    def _summary(self, **more: Any) -> Dict[str, Any]:
+        total = time.perf_counter() - self.t_start
+        hook = self.hook_seconds + (self.source.read_seconds if self.source is not None else 0.0)
+        out: Dict[str, Any] = {"input": str(self.plan.input), "variables": self.plan.variables,
+                               "mpi_ranks": getattr(self.session, "size", 1),
+                               "tracker": "inline" if self.args.inline else "worker process",
+                               "wall_seconds": total, "hook_seconds": hook,
+                               "hook_startup_seconds": self.startup_seconds,
+                               "hook_fraction": hook / max(total - hook, 1e-12)}
+        if self.source is not None:
+            out.update(self.source.summary())
+            hooked_s = sum(r["seconds"] for r in out["runs"] if r["hooked"])
+            steady = hook - self.startup_seconds
+            out["run_seconds"] = hooked_s
+            # during the hooked runs: hook time over LIGGGHTS time (their wall time less the hook's)
+            out["hook_fraction_steady"] = steady / max(hooked_s - steady, 1e-12)
+        out.update(more)
+        return out
+
+    def _close_worker(self, summary: Dict[str, Any]) -> Optional[Dict[str, Any]]:
+        if self.worker is None:
+            from reftri.io.vtu import write_json
+
+            summary.setdefault("n_steps", 0)
+            write_json(self.plan.out / "summary.json", summary)
+            return summary
+        try:
+            return self.worker.close(summary)
+        except Exception as exc:  # noqa: BLE001 - the worker may be gone; the files it wrote stay valid
+            try:
+                self.worker.abort()
+            except Exception:
+                pass
+            _say(f"the worker could not finish: {exc}")
+            return None
+
+    def _finish(self) -> int:
+        from reftri.io.vtu import read_csv
+
+        t_close = time.perf_counter()
+        final = self._close_worker(self._summary())
+        drain = time.perf_counter() - t_close
+        if final is None:
+            return 1
+        out = self.plan.out
+        try:
+            n = read_csv(out / "stats.csv")["n_simplices"]
+        except (OSError, KeyError, ValueError):
+            n = []
+        if len(n) == 0 or not (n > 0).any():
+            _say(f"no simplex at any output step ({final.get('n_steps', 0)} steps in {out}): the edge length "
+                 f"({final.get('edge_length')}) may be too long for the specimen or too short for the particle "
+                 "spacing (--edge-length, --edge-diameters), or too few particles are vertices (rattlers: "
+                 "--keep-rattlers)")
+            return 1
+        s = final
+        _say(f"{s['n_steps']} output steps in {out}; hook {s['hook_seconds']:.2f} s of {s['wall_seconds']:.1f} s "
+             f"wall ({100 * s['hook_fraction']:.2f}% of LIGGGHTS time; {100 * s.get('hook_fraction_steady', 0):.2f}% "
+             f"during the hooked runs, after {s['hook_startup_seconds']:.2f} s of start-up; "
+             f"{s['mpi_ranks']} rank{'s' if s['mpi_ranks'] > 1 else ''}; tracker {s['tracker']}, {drain:.2f} s to "
+             f"finish after the run)")
+        if s.get("worker_cpu_seconds") is not None:
+            _say(f"the worker process used {s['worker_cpu_seconds']:.1f} s of CPU "
+                 f"({100 * s['worker_cpu_seconds'] / s['wall_seconds']:.1f}% of one core over the wall time)")
+        return 0
+
+    def _n_done(self) -> str:
+        n = 0 if self.worker is None else self.worker.n_submitted
+        return f"{n} output step{'s' if n != 1 else ''} handed over"
+
+    def _stopped(self, exc: Any) -> int:
+        from reftri.sim.signals import ignore_after_first
+
+        ignore_after_first()
+        self._close_worker(self._summary(interrupted=exc.name))
+        _say(f"stopped by {exc.name}{self._at()}; {self._n_done()}, written to {self.plan.out} "
+             f"(summary.json records it)")
+        return exc.exit_status
+
+    def _fail(self, message: str, status: int = 1) -> int:
+        _say(message)
+        self._close_worker(self._summary(error=message.splitlines()[0] if message else "error"))
+        return status
+
+    def _close_session(self) -> None:
+        if self.session is None:
+            return
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001 - LIGGGHTS may be gone already
+            pass
+        self.session = None
+
+    def _on_exit(self, status: int) -> None:
+        """MPI only: LIGGGHTS ended every rank (error->all); report and close the run folder from here."""
+        if self.finished or status == 0:
+            return
+        from reftri.sim.liggghts_lib import failure_report
+
+        self.finished = True
+        msg = f"LIGGGHTS failed{self._at()} (exit status {status}):\n" + failure_report(self.plan.screen,
+                                                                                      self.plan.log)
+        _say(msg)
+        self._close_worker(self._summary(error=msg.splitlines()[0]))
+        sys.stdout.flush()
+        sys.stderr.flush()

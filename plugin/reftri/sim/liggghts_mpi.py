@@ -1,0 +1,139 @@
+"""LIGGGHTS under ``mpirun``: every rank runs the library, rank 0 drives the input and gathers the particles.
+
+    mpirun -np K .venv/bin/reftri liggghts INPUT ...
+
+Every rank opens LIGGGHTS on ``MPI.COMM_WORLD`` (mpi4py; ``lammps_open`` with its communicator). Rank 0 reads
+the input (`reftri.sim.liggghts_input.InputDriver`) and calls the library through an `MpiSession`, which
+broadcasts each call (name and arguments) before making it itself; the other ranks (`follow`) receive the
+calls and make them too, so every rank executes the same LIGGGHTS commands in the same order, as LIGGGHTS
+requires, and collective evaluations (equal-style variables, computes with reductions) match up.
+
+Gathering a frame (`MpiSession.gather_state`): each rank packs its local particles (``extract_atom`` of id, x,
+v, radius, image flags and the per-atom contact-count compute: `Liggghts.local_state`) into one float64 array
+and rank 0 receives them with one ``MPI_Gatherv``, then sorts by id. ``lammps_gather_atoms`` was measured
+against it (benchmarks/liggghts_gather.py): it needs consecutive ids 1..N (no deleted or inserted particles),
+gathers one field per call, reaches only atom fields (not a compute), and sums an N-row buffer over all ranks
+with ``MPI_Allreduce``, so every rank allocates and receives the whole system.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from typing import Any, Callable, Dict, Optional
+
+import numpy as np
+
+from reftri.sim.liggghts_lib import STATE_COLUMNS, Liggghts, LiggghtsError
+
+__all__ = ["launched_by_mpirun", "world", "MpiSession", "follow"]
+
+#: environment variables set by Open MPI, MPICH/Hydra or a PMIx launcher (srun --mpi=pmix) in each rank
+_LAUNCHER_VARIABLES = ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK", "PMI_RANK", "MPI_LOCALNRANKS")
+
+
+def launched_by_mpirun() -> bool:
+    """Whether this process is a rank started by an MPI launcher (mpirun, mpiexec, srun with PMI)."""
+    return any(v in os.environ for v in _LAUNCHER_VARIABLES)
+
+
+def world() -> Any:
+    """``MPI.COMM_WORLD`` (importing mpi4py initializes MPI)."""
+    try:
+        from mpi4py import MPI
+    except ImportError as exc:
+        raise LiggghtsError("mpirun needs mpi4py (Debian: apt-get install python3-mpi4py; the virtual "
+                            f"environment must see the system packages): {exc}") from None
+    return MPI.COMM_WORLD
+
+
+class MpiSession:
+    """Rank 0's view of LIGGGHTS on all ranks: every method of `Liggghts` is broadcast, then called here.
+
+    `gather_state` collects the particles of all ranks on rank 0. `close` ends the followers' loop too.
+    """
+
+    def __init__(self, lig: Liggghts, comm: Any):
+        self.lig = lig
+        self.comm = comm
+        self.size = int(comm.Get_size())
+        self.screen, self.log = lig.screen, lig.log
+        self._closed = False
+
+    def _call(self, name: str, *args: Any, **kw: Any) -> Any:
+        self.comm.bcast((name, args, kw), root=0)
+        return getattr(self.lig, name)(*args, **kw)
+
+    def __getattr__(self, name: str) -> Callable[..., Any]:
+        if name.startswith("_") or not callable(getattr(Liggghts, name, None)):
+            raise AttributeError(name)
+        return lambda *a, **k: self._call(name, *a, **k)
+
+    def gather_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
+        """All particles as rows of `STATE_COLUMNS`, sorted by id, on rank 0 (one MPI_Gatherv)."""
+        self.comm.bcast(("gather_state", (coordination_compute,), {}), root=0)
+        rows = _gather(self.lig, self.comm, coordination_compute)
+        return rows[np.argsort(rows[:, 0], kind="stable")]
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.comm.bcast(("__close__", (), {}), root=0)
+        finally:
+            self.lig.close()
+
+
+def _gather(lig: Liggghts, comm: Any, coordination_compute: Optional[str]) -> np.ndarray:
+    from mpi4py import MPI
+
+    try:
+        local = np.ascontiguousarray(lig.local_state(coordination_compute))
+    except LiggghtsError:
+        local = np.zeros((0, len(STATE_COLUMNS)))
+        if comm.Get_rank() == 0:
+            raise
+    counts = comm.gather(local.size, root=0)
+    if comm.Get_rank() != 0:
+        comm.Gatherv(local, None, root=0)
+        return local
+    counts = np.asarray(counts, dtype=np.int64)
+    out = np.empty(int(counts.sum()), dtype=np.float64)
+    displs = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    comm.Gatherv(local, [out, counts, displs, MPI.DOUBLE], root=0)
+    return out.reshape(-1, len(STATE_COLUMNS))
+
+
+def follow(lig: Liggghts, comm: Any) -> int:
+    """The loop of ranks other than 0: make every call rank 0 broadcasts, until it closes the session.
+
+    Errors are rank 0's to report (it makes the same call on the same state); a follower only keeps in
+    step with it. Returns 0.
+    """
+    while True:
+        name, args, kw = comm.bcast(None, root=0)
+        if name == "__close__":
+            lig.close()
+            return 0
+        if name == "gather_state":
+            _gather(lig, comm, *args, **kw)
+            continue
+        try:
+            getattr(lig, name)(*args, **kw)
+        except (LiggghtsError, KeyError, ValueError, TypeError, OSError):
+            pass
+
+
+def exit_quietly_on_error_all() -> None:
+    """On a follower: when LIGGGHTS ends every rank with ``error->all`` (MPI finalized, then ``exit(1)``),
+    leave with status 0 at once, so that mpirun waits for rank 0, which reports the error and closes the
+    run folder; rank 0's status (1) is the job's."""
+    from reftri.sim.liggghts_lib import on_process_exit
+
+    def leave(_status: int) -> None:
+        try:
+            sys.stderr.flush()
+        finally:
+            os._exit(0)
+
+    on_process_exit(leave)
