@@ -134,9 +134,32 @@ def run(args: argparse.Namespace) -> int:
         if rank == 0:
             _say(str(exc))
         return 2
-    if comm is not None and rank != 0:
-        return _follow(plan, comm)
-    return _Driver(args, plan, comm).run()
+    if comm is None:
+        return _Driver(args, plan, None).run()
+    try:
+        status = _follow(plan, comm) if rank != 0 else _Driver(args, plan, comm).run()
+    except BaseException:  # noqa: BLE001 - a bug: say it, and still leave MPI cleanly
+        import traceback
+
+        traceback.print_exc()
+        status = 1
+    _leave_mpi(status)
+    return status
+
+
+def _leave_mpi(status: int) -> None:
+    """End an MPI rank without C ``exit()``: its ``on_exit`` handlers (`on_process_exit`) call into Python,
+    which is finalized by then; so flush, finalize MPI and ``_exit``."""
+    from mpi4py import MPI
+
+    for f in (sys.stdout, sys.stderr):
+        try:
+            f.flush()
+        except Exception:
+            pass
+    if not MPI.Is_finalized():
+        MPI.Finalize()
+    os._exit(int(status))
 
 
 def _follow(plan: _Plan, comm: Any) -> int:
@@ -371,8 +394,10 @@ class _Driver:
     def _finish(self) -> int:
         from reftri.io.vtu import read_csv
 
+        summary = self._summary()
         t_close = time.perf_counter()
-        final = self._close_worker(self._summary())
+        self._close_session()  # MPI followers stop polling: the worker gets the cores to finish on
+        final = self._close_worker(summary)
         drain = time.perf_counter() - t_close
         if final is None:
             return 1
@@ -406,21 +431,28 @@ class _Driver:
         from reftri.sim.signals import ignore_after_first
 
         ignore_after_first()
-        self._close_worker(self._summary(interrupted=exc.name))
+        summary = self._summary(interrupted=exc.name)
+        self._close_session(grace=5.0)  # LIGGGHTS may be inside a run: it gets 5 s to end it, then is killed
+        self._close_worker(summary)
         _say(f"stopped by {exc.name}{self._at()}; {self._n_done()}, written to {self.plan.out} "
              f"(summary.json records it)")
         return exc.exit_status
 
     def _fail(self, message: str, status: int = 1) -> int:
         _say(message)
-        self._close_worker(self._summary(error=message.splitlines()[0] if message else "error"))
+        summary = self._summary(error=message.splitlines()[0] if message else "error")
+        self._close_session()
+        self._close_worker(summary)
         return status
 
-    def _close_session(self) -> None:
+    def _close_session(self, grace: float = 30.0) -> None:
         if self.session is None:
             return
         try:
-            self.session.close()
+            if self.comm is None:
+                self.session.close(grace=grace)
+            else:
+                self.session.close()
         except Exception:  # noqa: BLE001 - LIGGGHTS may be gone already
             pass
         self.session = None

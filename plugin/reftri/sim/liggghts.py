@@ -151,20 +151,37 @@ class LiggghtsSource:
         return self.user_coordination or self.driver.coordination_compute
 
     def read(self, point: OutputPoint) -> SourceItem:
-        """The frame and scalars of the state LIGGGHTS is paused at."""
+        """The frame and scalars of the state LIGGGHTS is paused at (one library call: `snapshot`)."""
         t0 = time.perf_counter()
         self.last_point = point
-        frame = self.frame(point)
-        scalars = self.scalars(frame, point)
+        pairs = self._scalar_pairs(point)
+        computes: List[str] = []
+        for _, var in pairs:
+            computes += [c for c in self._computes_of(var) if c not in computes]
+        try:
+            snap = self.session.snapshot(self.coordination_compute, computes, [var for _, var in pairs])
+        except LiggghtsError as exc:
+            if pairs and "equal-style" in str(exc):
+                raise LiggghtsError(f"boundary scalars {', '.join(f'{n}={v}' for n, v in pairs)}: {exc} "
+                                    "(--scalar-var and reftri_scalars name equal-style variables)") from None
+            raise
+        frame = self.frame(snap, point)
+        scalars: Dict[str, Any] = {}
+        if self.boundary is not None and self.boundary.exists():
+            from reftri.io.boundary import BoundaryTable
+
+            scalars.update(BoundaryTable.read(self.boundary).at(step=frame.step, time=frame.time))
+        scalars.update({name: float(v) for (name, _), v in zip(pairs, snap["values"])})
         self.read_seconds += time.perf_counter() - t0
         self.n_frames += 1
         return frame, scalars
 
-    def frame(self, point: OutputPoint) -> Frame:
-        st = unpack_state(self.session.gather_state(self.coordination_compute))
-        cell = self.session.cell()
-        step = int(point.step)
-        t = step * self.timestep if self.timestep else float(self.session.elapsed_time())
+    def frame(self, snap: Dict[str, Any], point: OutputPoint) -> Frame:
+        """A `Frame` of a `snapshot`: sorted by id, unwrapped, the cell and contact counts in ``extra``."""
+        st = unpack_state(snap["state"])
+        cell = snap["cell"]
+        step = int(snap["step"])
+        t = step * self.timestep if self.timestep else float(snap["time"])
         extra: Dict[str, Any] = {"cell": cell}
         if self.coordination_compute is not None:
             extra["coordination"] = np.rint(st["coordination"]).astype(np.int64)
@@ -173,35 +190,15 @@ class LiggghtsSource:
                       extra=extra)
         return choose_dim(frame, self.dim)
 
-    def scalars(self, frame: Frame, point: OutputPoint) -> Dict[str, Any]:
-        out: Dict[str, Any] = {}
-        if self.boundary is not None and self.boundary.exists():
-            from reftri.io.boundary import BoundaryTable
-
-            out.update(BoundaryTable.read(self.boundary).at(step=frame.step, time=frame.time))
+    def _scalar_pairs(self, point: OutputPoint) -> List[Tuple[str, str]]:
         if self._scalars_run != point.run.ordinal:  # the input's own list, read once per hooked run
             self._scalars_run = point.run.ordinal
             try:
                 self._input_scalars = parse_scalar_specs([self.session.variable("reftri_scalars")])
             except (KeyError, LiggghtsError):
                 self._input_scalars = []
-        pairs = self.scalar_vars + [p for p in self._input_scalars if p[0] not in dict(self.scalar_vars)]
-        if not pairs:
-            return out
-        computes: List[str] = []
-        for _, var in pairs:
-            for cid in self._computes_of(var):
-                if cid not in computes:
-                    computes.append(cid)
-        if computes:
-            self.session.invoke_computes(computes)
-        try:
-            values = self.session.extract_variables([var for _, var in pairs])
-        except LiggghtsError as exc:
-            raise LiggghtsError(f"boundary scalars {', '.join(f'{n}={v}' for n, v in pairs)}: {exc} "
-                                "(--scalar-var and reftri_scalars name equal-style variables)") from None
-        out.update({name: float(v) for (name, _), v in zip(pairs, values)})
-        return out
+        names = dict(self.scalar_vars)
+        return self.scalar_vars + [p for p in self._input_scalars if p[0] not in names]
 
     def _computes_of(self, var: str, depth: int = 0) -> List[str]:
         """Computes a variable's formula uses, through the variables it uses (LIGGGHTS checks that they

@@ -617,7 +617,7 @@ class InputDriver:
 
     def _chunks(self, spec: _RunSpec, rec: RunRecord, first: int, nsteps: int,
                 where: Line) -> Iterator[OutputPoint]:
-        every = self._interval(max(nsteps, 1)) if rec.hooked else None
+        every = self._interval(nsteps) if rec.hooked and nsteps > 0 else None
         rec.every = every
         if nsteps == 0:
             self.session.command(f"run 0 pre {'yes' if spec.pre else 'no'} post {'yes' if spec.post else 'no'}")

@@ -780,6 +780,21 @@ class Liggghts:
                 out[:, 9] = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)), shape=(n,))
         return out
 
+    def snapshot(self, coordination_compute: Optional[str] = None, computes: Sequence[str] = (),
+                 variables: Sequence[str] = ()) -> Dict[str, Any]:
+        """Everything a frame needs, in one call (one round trip to a child process, one broadcast under
+        MPI): ``step``, ``time`` (elapsed), ``cell``, ``values`` of the equal-style `variables` (after
+        invoking `computes`), and ``state``: this rank's `local_state` (sorted by id on one process)."""
+        if computes:
+            self.invoke_computes(computes)
+        out: Dict[str, Any] = {"step": self.step(), "time": self.elapsed_time(), "cell": self.cell(),
+                               "values": [self.extract_variable(v) for v in variables],
+                               "state": self.local_state(coordination_compute)}
+        if self.size == 1:
+            st = out["state"]
+            out["state"] = st[np.argsort(st[:, 0], kind="stable")]
+        return out
+
     def gather_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
         """All particles as `STATE_COLUMNS` rows sorted by id, on one process (`local_state`; the MPI
         version is `reftri.sim.liggghts_mpi.MpiSession.gather_state`)."""
@@ -977,7 +992,7 @@ class LiggghtsProcess:
     _METHODS = ("command", "commands", "file", "run", "natoms", "nlocal", "extract_global",
                 "box", "extract_variable", "extract_variables", "extract_atom_variable", "variable", "variable_int",
                 "extract_fix", "ids_consecutive", "gather", "gather_atoms", "expand", "define", "step",
-                "elapsed_time", "cell", "invoke_computes", "local_state", "gather_state")
+                "elapsed_time", "cell", "invoke_computes", "local_state", "gather_state", "snapshot")
 
     size = 1
 

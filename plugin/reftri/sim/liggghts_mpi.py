@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import os
 import sys
-from typing import Any, Callable, Dict, Optional
+from typing import Any, Callable, Dict, Optional, Sequence
 
 import numpy as np
 
@@ -74,6 +74,16 @@ class MpiSession:
         rows = _gather(self.lig, self.comm, coordination_compute)
         return rows[np.argsort(rows[:, 0], kind="stable")]
 
+    def snapshot(self, coordination_compute: Optional[str] = None, computes: Sequence[str] = (),
+                 variables: Sequence[str] = ()) -> Dict[str, Any]:
+        """`Liggghts.snapshot` on every rank, the particles of all ranks gathered on rank 0 (sorted by id)."""
+        args = (coordination_compute, tuple(computes), tuple(variables))
+        self.comm.bcast(("snapshot", args, {}), root=0)
+        snap = self.lig.snapshot(*args)
+        rows = _gather_rows(snap["state"], self.comm)
+        snap["state"] = rows[np.argsort(rows[:, 0], kind="stable")]
+        return snap
+
     def close(self) -> None:
         if self._closed:
             return
@@ -85,14 +95,20 @@ class MpiSession:
 
 
 def _gather(lig: Liggghts, comm: Any, coordination_compute: Optional[str]) -> np.ndarray:
-    from mpi4py import MPI
-
     try:
-        local = np.ascontiguousarray(lig.local_state(coordination_compute))
+        local = lig.local_state(coordination_compute)
     except LiggghtsError:
         local = np.zeros((0, len(STATE_COLUMNS)))
         if comm.Get_rank() == 0:
             raise
+    return _gather_rows(local, comm)
+
+
+def _gather_rows(local: np.ndarray, comm: Any) -> np.ndarray:
+    """Rows of `STATE_COLUMNS` of every rank, on rank 0 (one MPI_Gatherv of float64)."""
+    from mpi4py import MPI
+
+    local = np.ascontiguousarray(local, dtype=np.float64)
     counts = comm.gather(local.size, root=0)
     if comm.Get_rank() != 0:
         comm.Gatherv(local, None, root=0)
@@ -117,6 +133,13 @@ def follow(lig: Liggghts, comm: Any) -> int:
             return 0
         if name == "gather_state":
             _gather(lig, comm, *args, **kw)
+            continue
+        if name == "snapshot":
+            try:
+                local = lig.snapshot(*args, **kw)["state"]
+            except (LiggghtsError, KeyError, ValueError, TypeError):
+                local = np.zeros((0, len(STATE_COLUMNS)))
+            _gather_rows(local, comm)
             continue
         try:
             getattr(lig, name)(*args, **kw)
