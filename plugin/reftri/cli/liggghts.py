@@ -29,12 +29,14 @@ Exit status: 0 done; 1 LIGGGHTS or the Tracker failed, or the run produced no ou
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import os
+import signal
 import sys
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Iterator, List, Optional
 
 from reftri.cli.options import add_tracker_options, parse_regions, tracker_config
 
@@ -73,6 +75,19 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
                         "concurrently with LIGGGHTS)")
     p.add_argument("-v", "--verbose", action="store_true", help="a line per run and per output step")
     add_tracker_options(p)
+
+
+@contextlib.contextmanager
+def _signals_blocked() -> Iterator[None]:
+    """Block SIGINT and SIGTERM while starting a child process: the child inherits the blocked mask (so a
+    Ctrl-C at the terminal, sent to the whole process group, does not reach it: no traceback from it), and
+    a signal that arrives meanwhile is delivered here when the block ends."""
+    sigs = {signal.SIGINT, signal.SIGTERM}
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, sigs)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def _say(msg: str) -> None:
@@ -292,7 +307,10 @@ class _Driver:
                 except LiggghtsError as exc:
                     progress.close()
                     return self._fail(f"LIGGGHTS failed{self._at()}:\n{exc}")
-                except (WorkerError, FrameError, ValueError, OSError) as exc:
+                except WorkerError as exc:  # its message holds the worker's traceback: the first line says it
+                    progress.close()
+                    return self._fail(f"the tracker failed{self._at()}: {str(exc).splitlines()[0]}")
+                except (FrameError, ValueError, OSError) as exc:
                     progress.close()
                     return self._fail(f"error{self._at()}: {exc}")
         finally:
@@ -314,8 +332,9 @@ class _Driver:
 
         plan, args = self.plan, self.args
         if self.comm is None:
-            self.session = LiggghtsProcess(screen=plan.screen, log=plan.log, variables=plan.variables,
-                                           stderr=plan.stderr)
+            with _signals_blocked():  # also while the child imports, before it ignores them itself
+                self.session = LiggghtsProcess(screen=plan.screen, log=plan.log, variables=plan.variables,
+                                               stderr=plan.stderr)
         else:
             from reftri.sim.liggghts_mpi import MpiSession
 
@@ -343,7 +362,8 @@ class _Driver:
             th = time.perf_counter()
             if self.worker is None:
                 config = tracker_config(self.args, has_velocities=True, first=frame)
-                self.worker = TrackerWorker(config, inline=self.args.inline)
+                with _signals_blocked():  # the worker starts with SIGINT/SIGTERM blocked: this process decides
+                    self.worker = TrackerWorker(config, inline=self.args.inline)
                 self.align = _ScalarsUntilTrackerAligns(config.rate == "increment")
                 self.t_first_frame = th
             self.worker.submit(frame, scalars=self.align(scalars))
@@ -388,7 +408,7 @@ class _Driver:
                 self.worker.abort()
             except Exception:
                 pass
-            _say(f"the worker could not finish: {exc}")
+            _say(f"the worker could not finish: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
             return None
 
     def _finish(self) -> int:
@@ -423,19 +443,16 @@ class _Driver:
                  f"({100 * s['worker_cpu_seconds'] / s['wall_seconds']:.1f}% of one core over the wall time)")
         return 0
 
-    def _n_done(self) -> str:
-        n = 0 if self.worker is None else self.worker.n_submitted
-        return f"{n} output step{'s' if n != 1 else ''} handed over"
-
     def _stopped(self, exc: Any) -> int:
         from reftri.sim.signals import ignore_after_first
 
         ignore_after_first()
         summary = self._summary(interrupted=exc.name)
         self._close_session(grace=5.0)  # LIGGGHTS may be inside a run: it gets 5 s to end it, then is killed
-        self._close_worker(summary)
-        _say(f"stopped by {exc.name}{self._at()}; {self._n_done()}, written to {self.plan.out} "
-             f"(summary.json records it)")
+        final = self._close_worker(summary) or {}
+        n = final.get("n_steps", 0)
+        _say(f"stopped by {exc.name}{self._at()}; {n} output step{'s' if n != 1 else ''} written to "
+             f"{self.plan.out} (summary.json records it)")
         return exc.exit_status
 
     def _fail(self, message: str, status: int = 1) -> int:

@@ -100,6 +100,7 @@ class LiggghtsSource:
         self.rattlers = rattlers
         self.read_seconds = 0.0  #: time spent reading frames (LIGGGHTS waiting)
         self.n_frames = 0
+        self.n_empty = 0
         self.appended_steps: Optional[int] = None
         self._input_scalars: List[Tuple[str, str]] = []
         self._scalars_run: Optional[int] = None
@@ -108,12 +109,16 @@ class LiggghtsSource:
     # ------------------------------------------------------------------------------------------ iterate
     def __iter__(self) -> Iterator[SourceItem]:
         for point in self.driver:
-            yield self.read(point)
+            item = self.read(point)
+            if item[0].n:
+                yield item
         extra = self._steps_after_input()
         if extra:
             self.appended_steps = extra
             for point in self.driver.run_after_input(extra):
-                yield self.read(point)
+                item = self.read(point)
+                if item[0].n:
+                    yield item
         if self.n_frames == 0:
             raise NoOutput(self._why_no_output())
 
@@ -173,7 +178,10 @@ class LiggghtsSource:
             scalars.update(BoundaryTable.read(self.boundary).at(step=frame.step, time=frame.time))
         scalars.update({name: float(v) for (name, _), v in zip(pairs, snap["values"])})
         self.read_seconds += time.perf_counter() - t0
-        self.n_frames += 1
+        if frame.n:
+            self.n_frames += 1
+        else:
+            self.n_empty += 1  # (e.g. before particles are inserted): not handed over
         return frame, scalars
 
     def frame(self, snap: Dict[str, Any], point: OutputPoint) -> Frame:
@@ -224,6 +232,7 @@ class LiggghtsSource:
             "steps": sum(r.steps for r in hooked),
             "appended_steps": self.appended_steps,
             "frames_read": self.n_frames,
+            "frames_without_particles": self.n_empty,
             "read_seconds": self.read_seconds,
             "coordination_compute": self.coordination_compute,
         }
