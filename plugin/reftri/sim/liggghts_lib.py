@@ -309,8 +309,12 @@ def unwrap(x: np.ndarray, image: np.ndarray, cell: Mapping[str, Any]) -> np.ndar
     out = np.array(x, dtype=np.float64, copy=True)
     if not img.any():
         return out
-    out[:, 0] += img[:, 0] * lx + img[:, 1] * cell["xy"] + img[:, 2] * cell["xz"]
-    out[:, 1] += img[:, 1] * ly + img[:, 2] * cell["yz"]
+    # in LIGGGHTS' order of additions (dump xu yu zu), so that both agree to the last bit
+    out[:, 0] += img[:, 0] * lx
+    out[:, 0] += img[:, 1] * cell["xy"]
+    out[:, 0] += img[:, 2] * cell["xz"]
+    out[:, 1] += img[:, 1] * ly
+    out[:, 1] += img[:, 2] * cell["yz"]
     out[:, 2] += img[:, 2] * lz
     return out
 
