@@ -2,6 +2,7 @@
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import threading
@@ -72,7 +73,7 @@ def test_gathered_state_equals_dump_of_same_step(inprocess_run):
         np.testing.assert_array_equal(mesh.point_data["id"], frame.ids)
         np.testing.assert_array_equal(mesh.points[:, :2], frame.x[:, :2])  # bit-identical (%.17g dumps)
         np.testing.assert_array_equal(mesh.point_data["velocity"][:, :2], frame.v[:, :2])
-        # contact counts: the input's reftri_coordination (compute contact/atom), the same as the dump column,
+        # contact counts: reftri's own compute contact/atom, the same as the input's dump column c_contacts,
         # and particles with fewer than 2 contacts are no vertices (rattlers), from the first frame on
         np.testing.assert_array_equal(mesh.point_data["coordination"], frame.extra["c_contacts"].astype(int))
         rattler = mesh.point_data["coordination"] < 2
@@ -175,5 +176,93 @@ def test_3d_variant_through_the_hook_writes_tetra(tmp_path):
     mesh = pv.read(read_pvd(tmp_path / "reftri.pvd")[-1][1])
     assert set(np.unique(mesh.celltypes)) == {pv.CellType.TETRA}
     assert "plane_normal" in mesh.cell_data.keys() and np.ptp(mesh.points[:, 2]) > 0
-    # contact counts from the input's reftri_coordination: fewer than 3 (d) contacts are rattlers in 3D
+    # contact counts (reftri's compute contact/atom): fewer than 3 (d) contacts are rattlers in 3D
     np.testing.assert_array_equal(mesh.point_data["excluded"].astype(bool), mesh.point_data["coordination"] < 3)
+
+
+# ------------------------------------------------------------------------------------- the old convention
+def test_dorun_convention_still_gives_the_same_run(inprocess_run, tmp_path):
+    """-var dorun 0: the input skips its production run and the runner adds it (nsteps in chunks of
+    reftri_every): the same frames and statistics as hooking the input's own run."""
+    out, _ = inprocess_run
+    p = reftri_cli("liggghts", INPUTS / "biaxial_small.in", "--out", tmp_path, "--var", "dumpdir", tmp_path / "d",
+                   "--var", "dorun", 0, "--count", 600, "--middle", "0.5", "1.0", "--seed", 3)
+    assert p.returncode == 0, p.stderr[-3000:]
+    a, b = read_csv(out / "stats.csv"), read_csv(tmp_path / "stats.csv")
+    for col in ("step", "time", "all_D22_mean", "middle_D22_mean", "D22_bc", "stress_ratio"):
+        np.testing.assert_array_equal(a[col], b[col])
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["appended_steps"] == 5020 and not any(r["hooked"] for r in s["runs"][:-1])
+
+
+# ---------------------------------------------------------------------------------------------- failures
+FLOW = ROOT / "tests" / "data" / "liggghts" / "in.flow"
+
+
+def test_liggghts_that_dies_reports_its_own_last_lines(tmp_path):
+    """A mesh file LIGGGHTS cannot read: it stops on one rank (error->one, MPI_Abort, stdio buffers lost);
+    the screen is line-buffered, so its ERROR line is reported, with the line of the input."""
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    (meshes / "square_x.stl").write_text("solid x\n facet normal 1 0 0\n  outer loop\n   vertex 0 0 0\n   vertex x\n")
+    for f in ("stirred_bed.in", "stirred_bed_materials.in"):
+        shutil.copy(INPUTS / f, tmp_path / f)
+    p = reftri_cli("liggghts", tmp_path / "stirred_bed.in", "--out", tmp_path / "o")
+    assert p.returncode == 1
+    assert "ERROR" in p.stderr and "Mesh error" in p.stderr and "stirred_bed.in:58" in p.stderr
+    assert "Traceback" not in p.stderr
+    assert "LIGGGHTS failed" in json.loads((tmp_path / "o" / "summary.json").read_text())["error"]
+    # a missing mesh file is found before LIGGGHTS reads it (under mpirun, MPI_Abort would say nothing)
+    (meshes / "square_x.stl").unlink()
+    p = reftri_cli("liggghts", tmp_path / "stirred_bed.in", "--out", tmp_path / "o2")
+    assert p.returncode == 2 and "stirred_bed.in:39" in p.stderr and "square_x.stl: no such file" in p.stderr
+
+
+def test_no_frame_and_no_simplex_exit_nonzero_with_the_reason(tmp_path):
+    p = reftri_cli("liggghts", FLOW, "--var", "out", tmp_path, "--out", tmp_path / "o1", "--runs", "none")
+    assert p.returncode == 1 and "no run was hooked" in p.stderr and "#8 at" in p.stderr
+    p = reftri_cli("liggghts", FLOW, "--var", "out", tmp_path, "--out", tmp_path / "o2", "--edge-length", 10,
+                   "--keep-rattlers")
+    assert p.returncode == 1 and "no simplex at any output step" in p.stderr
+    assert "Traceback" not in p.stderr
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_signal_ends_with_one_line_files_intact_and_summary(tmp_path, signum):
+    """Ctrl-C (SIGINT to the whole process group: the command, the LIGGGHTS child, the worker) or SIGTERM
+    (to the command, as a scheduler sends it): one line, exit status 130/143, no traceback, every VTU of the
+    series readable, summary.json with "interrupted"."""
+    import pyvista as pv
+
+    out = tmp_path / "o"
+    proc = subprocess.Popen([sys.executable, "-m", "reftri", "liggghts", str(INPUTS / "stirred_bed.in"), "--out",
+                             str(out), "--var", "dumpdir", str(tmp_path / "d"), "--runs", "all", "--every", "20",
+                             "--count", "100", "--keep-rattlers"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    t0 = time.time()
+    while not (out / "reftri.pvd").exists() and time.time() - t0 < 300:
+        time.sleep(0.1)
+    time.sleep(1.0)
+    if signum == signal.SIGINT:
+        os.killpg(proc.pid, signum)
+    else:
+        proc.send_signal(signum)
+    so, se = proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signum, se[-3000:]
+    lines = [ln for ln in se.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith(f"reftri liggghts: stopped by {signal.Signals(signum).name}")
+    s = json.loads((out / "summary.json").read_text())
+    assert s["interrupted"] == signal.Signals(signum).name and s["n_steps"] >= 1
+    entries = read_pvd(out / "reftri.pvd")
+    assert len(entries) == s["n_steps"] == len(read_csv(out / "stats.csv")["step"])
+    for _, path in entries:
+        assert pv.read(path).n_cells > 0
+    assert not list(out.glob(".*tmp*"))
+
+
+def test_verbose_lines_per_run_and_step(tmp_path):
+    p = reftri_cli("liggghts", FLOW, "--var", "out", tmp_path, "--out", tmp_path / "o", "--every", 10,
+                   "--keep-rattlers", "--edge-diameters", 3, "--count", 20, "-v")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "run #8 at" in p.stderr and "(hooked)" in p.stderr and "(not hooked)" in p.stderr
+    assert "reftri: step 170 (t " in p.stderr and "handed over" in p.stderr
