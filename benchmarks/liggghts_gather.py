@@ -11,8 +11,8 @@ times; the figures are medians of the wall time on rank 0 (every rank synchronis
   so every rank ends up with the whole system. It needs consecutive ids 1..N and reaches only atom fields
   (the contact counts of a compute are out of its reach);
 - local+Gatherv (reftri's): each rank packs id, x, v, radius, image flags and the contact count into one
-  (n_local, 10) float64 array (``Liggghts.local_state``), rank 0 receives all with one ``MPI_Gatherv`` and
-  sorts by id (any ids: deleted and inserted particles are fine). Timed with the contact counts
+  (10, n_local) float64 array (``Liggghts.local_state``), rank 0 receives all with one ``MPI_Gatherv`` and
+  orders them by id (`unpack_state`: any ids, so deleted and inserted particles are fine). Timed with the contact counts
   (``compute contact/atom``, evaluated on the spot) and without them (the same fields as gather_atoms).
 
 Printed: ms per gather, and the bytes every rank receives. Run it with -np 1 too for the serial figures.
@@ -34,7 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "plugin"))
 from mpi4py import MPI  # noqa: E402
 
 from reftri.sim.liggghts_lib import Liggghts, unpack_state  # noqa: E402
-from reftri.sim.liggghts_mpi import _gather_rows  # noqa: E402
+from reftri.sim.liggghts_mpi import _gather_columns  # noqa: E402
 
 INPUT = """atom_style granular
 atom_modify map array
@@ -79,10 +79,10 @@ def gather_atoms_route(lig: Liggghts, n: int) -> dict:
 
 
 def gatherv_route(lig: Liggghts, comm, coordination: str | None) -> dict | None:
-    rows = _gather_rows(lig.local_state(coordination), comm)
+    columns = _gather_columns(lig.local_state(coordination), comm)
     if comm.Get_rank() != 0:
         return None
-    return unpack_state(rows[np.argsort(rows[:, 0], kind="stable")])
+    return unpack_state(columns)
 
 
 def timed(fn, comm) -> float:

@@ -319,23 +319,40 @@ def unwrap(x: np.ndarray, image: np.ndarray, cell: Mapping[str, Any]) -> np.ndar
     return out
 
 
-def unpack_state(packed: np.ndarray) -> Dict[str, np.ndarray]:
-    """Rows of `STATE_COLUMNS` (any order, e.g. concatenated from several ranks) -> arrays sorted by id.
+def id_order(ids: np.ndarray) -> np.ndarray:
+    """The permutation that sorts `ids` (unique; `LiggghtsError` names duplicates).
 
-    Returns ``id`` (int64), ``x``, ``v`` (N, 3), ``radius``, ``image`` (N, 3) int64 and ``coordination``
-    (float, NaN where no contact count was read). Raises `LiggghtsError` on duplicate ids.
-    """
-    packed = np.asarray(packed, dtype=np.float64).reshape(-1, len(STATE_COLUMNS))
-    ids = packed[:, 0].astype(np.int64)
+    Dense ids (the usual case: 1..N with a few deleted or inserted) are placed by a counting pass, O(N);
+    sparse ones are sorted (O(N log N))."""
+    ids = np.asarray(ids, dtype=np.int64)
+    n = ids.shape[0]
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = int(ids.min()), int(ids.max())
+    if hi - lo < 4 * n + 1024:
+        slot = np.full(hi - lo + 1, -1, dtype=np.int64)
+        slot[ids - lo] = np.arange(n)
+        order = slot[slot >= 0]
+        if order.shape[0] == n:
+            return order
     order = np.argsort(ids, kind="stable")
-    p = packed[order]
-    ids = ids[order]
-    if ids.shape[0] > 1:
-        dup = np.flatnonzero(ids[1:] == ids[:-1])
-        if dup.size:
-            raise LiggghtsError("duplicate atom ids: " + ", ".join(str(int(i)) for i in np.unique(ids[dup])[:10]))
-    return {"id": ids, "x": p[:, 1:4], "v": p[:, 4:7], "radius": p[:, 7].copy(),
-            "image": decode_image(p[:, 8]), "coordination": p[:, 9].copy()}
+    s = ids[order]
+    dup = np.flatnonzero(s[1:] == s[:-1])
+    if dup.size:
+        raise LiggghtsError("duplicate atom ids: " + ", ".join(str(int(i)) for i in np.unique(s[dup])[:10]))
+    return order
+
+
+def unpack_state(columns: np.ndarray) -> Dict[str, np.ndarray]:
+    """`STATE_COLUMNS` as rows of a (10, N) array (particles in any order, e.g. several ranks' side by
+    side) -> arrays sorted by id: ``id`` (int64), ``x``, ``v`` (N, 3), ``radius``, ``image`` (N, 3) int64 and
+    ``coordination`` (float, NaN where no contact count was read). Raises `LiggghtsError` on duplicate ids."""
+    columns = np.asarray(columns, dtype=np.float64).reshape(len(STATE_COLUMNS), -1)
+    ids = columns[0].astype(np.int64)
+    order = id_order(ids)
+    c = np.take(columns, order, axis=1)
+    return {"id": ids[order], "x": c[1:4].T.copy(), "v": c[4:7].T.copy(), "radius": c[7].copy(),
+            "image": decode_image(c[8]), "coordination": c[9].copy()}
 
 
 # ------------------------------------------------------------- input variables
@@ -764,48 +781,47 @@ class Liggghts:
         return found
 
     def local_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
-        """This rank's particles as rows of `STATE_COLUMNS` (float64; ids and packed image flags are
-        exact), in local order. ``coordination`` is the per-atom compute `coordination_compute`
-        (invoked if not current), NaN without one."""
+        """This rank's particles as a (10, n_local) float64 array, one row per `STATE_COLUMNS` entry (ids
+        and packed image flags are exact in float64), in local order: contiguous rows, so that ranks' blocks
+        are gathered and joined without strided copies. ``coordination`` is the per-atom compute
+        `coordination_compute` (invoked if not current), NaN without one."""
         n = self.nlocal()
-        out = np.empty((n, len(STATE_COLUMNS)), dtype=np.float64)
-        out[:, 0] = self._local("id", n)
-        out[:, 1:4] = self._local("x", n)
-        out[:, 4:7] = self._local("v", n)
-        out[:, 7] = self._local("radius", n)
-        out[:, 8] = self._local("image", n)
-        out[:, 9] = np.nan
+        out = np.empty((len(STATE_COLUMNS), n), dtype=np.float64)
+        out[9] = np.nan
         if coordination_compute:
             # invoked on every rank, also one without particles: a compute may communicate
             p = self._lib.lammps_extract_compute(self._handle(), coordination_compute.encode(), 1, 1)
             if not p:
                 raise LiggghtsError(f"compute {coordination_compute!r} is not a per-atom vector compute")
             if n:
-                out[:, 9] = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)), shape=(n,))
+                out[9] = np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)), shape=(n,))
+        if n == 0:
+            return out
+        out[0] = self._view("id", n)
+        out[1:4] = self._view("x", n).T
+        out[4:7] = self._view("v", n).T
+        out[7] = self._view("radius", n)
+        out[8] = self._view("image", n)
         return out
+
+    def gather_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
+        """All particles as a (10, N) `STATE_COLUMNS` array, on one process (`local_state`; the MPI
+        version is `reftri.sim.liggghts_mpi.MpiSession.gather_state`)."""
+        if self.nlocal() != self.natoms():
+            raise LiggghtsError("gather_state() on one rank of several: use the MPI session")
+        return self.local_state(coordination_compute)
 
     def snapshot(self, coordination_compute: Optional[str] = None, computes: Sequence[str] = (),
                  variables: Sequence[str] = ()) -> Dict[str, Any]:
         """Everything a frame needs, in one call (one round trip to a child process, one broadcast under
         MPI): ``step``, ``time`` (elapsed), ``cell``, ``values`` of the equal-style `variables` (after
-        invoking `computes`), and ``state``: this rank's `local_state` (sorted by id on one process)."""
+        invoking `computes`), and ``state``: this rank's `local_state` (`unpack_state` sorts it)."""
         if computes:
             self.invoke_computes(computes)
         out: Dict[str, Any] = {"step": self.step(), "time": self.elapsed_time(), "cell": self.cell(),
                                "values": [self.extract_variable(v) for v in variables],
                                "state": self.local_state(coordination_compute)}
-        if self.size == 1:
-            st = out["state"]
-            out["state"] = st[np.argsort(st[:, 0], kind="stable")]
         return out
-
-    def gather_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
-        """All particles as `STATE_COLUMNS` rows sorted by id, on one process (`local_state`; the MPI
-        version is `reftri.sim.liggghts_mpi.MpiSession.gather_state`)."""
-        if self.nlocal() != self.natoms():
-            raise LiggghtsError("gather_state() on one rank of several: use the MPI session")
-        packed = self.local_state(coordination_compute)
-        return packed[np.argsort(packed[:, 0], kind="stable")]
 
     def variable_int(self, name: str) -> int:
         """Integer value of a variable (e.g. ``reftri_every``, steps between
@@ -835,6 +851,19 @@ class Liggghts:
             self._lib.lammps_free(p)
 
     # ------------------------------------------------------------ particles
+    def _view(self, name: str, n: int) -> np.ndarray:
+        """A numpy view (no copy) of a local per-atom array: valid until LIGGGHTS runs again."""
+        kind, cols = ATOM_FIELDS[name]
+        p = self._lib.lammps_extract_atom(self._handle(), name.encode())
+        if not p:
+            raise LiggghtsError(f"atom style has no field {name!r}")
+        if kind == "i":
+            return np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_int)), shape=(n,))
+        if kind == "d":
+            return np.ctypeslib.as_array(ctypes.cast(p, ctypes.POINTER(ctypes.c_double)), shape=(n,))
+        rows = ctypes.cast(p, ctypes.POINTER(ctypes.POINTER(ctypes.c_double)))
+        return np.ctypeslib.as_array(rows[0], shape=(n, cols))
+
     def _local(self, name: str, n: Optional[int] = None) -> np.ndarray:
         if name not in ATOM_FIELDS:
             raise LiggghtsError(f"unknown per-atom field {name!r}; known: {sorted(ATOM_FIELDS)}")

@@ -8,9 +8,9 @@ broadcasts each call (name and arguments) before making it itself; the other ran
 calls and make them too, so every rank executes the same LIGGGHTS commands in the same order, as LIGGGHTS
 requires, and collective evaluations (equal-style variables, computes with reductions) match up.
 
-Gathering a frame (`MpiSession.gather_state`): each rank packs its local particles (``extract_atom`` of id, x,
-v, radius, image flags and the per-atom contact-count compute: `Liggghts.local_state`) into one float64 array
-and rank 0 receives them with one ``MPI_Gatherv``, then sorts by id. ``lammps_gather_atoms`` was measured
+Gathering a frame (`MpiSession.snapshot`): each rank packs its local particles (``extract_atom`` of id, x, v,
+radius, image flags and the per-atom contact-count compute: `Liggghts.local_state`) into one (10, n) float64
+array and rank 0 receives them with one ``MPI_Gatherv``; `unpack_state` orders them by id. ``lammps_gather_atoms`` was measured
 against it (benchmarks/liggghts_gather.py): it needs consecutive ids 1..N (no deleted or inserted particles),
 gathers one field per call, reaches only atom fields (not a compute), and sums an N-row buffer over all ranks
 with ``MPI_Allreduce``, so every rank allocates and receives the whole system.
@@ -69,19 +69,17 @@ class MpiSession:
         return lambda *a, **k: self._call(name, *a, **k)
 
     def gather_state(self, coordination_compute: Optional[str] = None) -> np.ndarray:
-        """All particles as rows of `STATE_COLUMNS`, sorted by id, on rank 0 (one MPI_Gatherv)."""
+        """All particles as a (10, N) `STATE_COLUMNS` array on rank 0 (one MPI_Gatherv)."""
         self.comm.bcast(("gather_state", (coordination_compute,), {}), root=0)
-        rows = _gather(self.lig, self.comm, coordination_compute)
-        return rows[np.argsort(rows[:, 0], kind="stable")]
+        return _gather(self.lig, self.comm, coordination_compute)
 
     def snapshot(self, coordination_compute: Optional[str] = None, computes: Sequence[str] = (),
                  variables: Sequence[str] = ()) -> Dict[str, Any]:
-        """`Liggghts.snapshot` on every rank, the particles of all ranks gathered on rank 0 (sorted by id)."""
+        """`Liggghts.snapshot` on every rank, the particles of all ranks gathered on rank 0."""
         args = (coordination_compute, tuple(computes), tuple(variables))
         self.comm.bcast(("snapshot", args, {}), root=0)
         snap = self.lig.snapshot(*args)
-        rows = _gather_rows(snap["state"], self.comm)
-        snap["state"] = rows[np.argsort(rows[:, 0], kind="stable")]
+        snap["state"] = _gather_columns(snap["state"], self.comm)
         return snap
 
     def close(self) -> None:
@@ -98,26 +96,30 @@ def _gather(lig: Liggghts, comm: Any, coordination_compute: Optional[str]) -> np
     try:
         local = lig.local_state(coordination_compute)
     except LiggghtsError:
-        local = np.zeros((0, len(STATE_COLUMNS)))
+        local = np.zeros((len(STATE_COLUMNS), 0))
         if comm.Get_rank() == 0:
             raise
-    return _gather_rows(local, comm)
+    return _gather_columns(local, comm)
 
 
-def _gather_rows(local: np.ndarray, comm: Any) -> np.ndarray:
-    """Rows of `STATE_COLUMNS` of every rank, on rank 0 (one MPI_Gatherv of float64)."""
+def _gather_columns(local: np.ndarray, comm: Any) -> np.ndarray:
+    """Every rank's (10, n_rank) `STATE_COLUMNS` block side by side on rank 0: (10, N), one MPI_Gatherv of
+    the contiguous blocks (other ranks get their own block back)."""
     from mpi4py import MPI
 
     local = np.ascontiguousarray(local, dtype=np.float64)
+    k = len(STATE_COLUMNS)
     counts = comm.gather(local.size, root=0)
     if comm.Get_rank() != 0:
         comm.Gatherv(local, None, root=0)
         return local
     counts = np.asarray(counts, dtype=np.int64)
-    out = np.empty(int(counts.sum()), dtype=np.float64)
+    flat = np.empty(int(counts.sum()), dtype=np.float64)
     displs = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    comm.Gatherv(local, [out, counts, displs, MPI.DOUBLE], root=0)
-    return out.reshape(-1, len(STATE_COLUMNS))
+    comm.Gatherv(local, [flat, counts, displs, MPI.DOUBLE], root=0)
+    if len(counts) == 1:
+        return flat.reshape(k, -1)
+    return np.concatenate([flat[d:d + c].reshape(k, -1) for d, c in zip(displs, counts)], axis=1)
 
 
 def follow(lig: Liggghts, comm: Any) -> int:
@@ -138,8 +140,8 @@ def follow(lig: Liggghts, comm: Any) -> int:
             try:
                 local = lig.snapshot(*args, **kw)["state"]
             except (LiggghtsError, KeyError, ValueError, TypeError):
-                local = np.zeros((0, len(STATE_COLUMNS)))
-            _gather_rows(local, comm)
+                local = np.zeros((len(STATE_COLUMNS), 0))
+            _gather_columns(local, comm)
             continue
         try:
             getattr(lig, name)(*args, **kw)
