@@ -132,17 +132,24 @@ def main() -> None:
                     t[name].append(timed(lambda: gatherv_route(lig, comm, coord), comm))
         lig.close()
         if rank == 0:
-            rows.append((n, {k2: 1e3 * float(np.median(v)) for k2, v in t.items()}, mean_contacts))
+            rows.append((n, {k2: (1e3 * float(np.median(v)), 1e3 * float(np.min(v))) for k2, v in t.items()},
+                         mean_contacts))
     if rank == 0:
-        print(f"gather of a reftri frame, {size} rank(s), medians of {args.repeat} (A B B A order), ms on rank 0")
-        print(f"{'N':>8} | {'gather_atoms':>12} | {'local+Gatherv':>13} | {'+ contact/atom':>14} | bytes received per rank "
+        load = os.getloadavg()[0]
+        print(f"gather of a reftri frame, {size} rank(s), {args.repeat} repeats (A B B A order), ms on rank 0: "
+              f"median (min); load average {load:.1f} on {os.cpu_count()} cores")
+        print(f"{'N':>8} | {'gather_atoms':>16} | {'local+Gatherv':>16} | {'+ contact/atom':>16} | bytes received "
               "(gather_atoms: every rank; Gatherv: rank 0)")
+
+        def cell(v):
+            return f"{v[0]:.2f} ({v[1]:.2f})"
+
         for n, ms, mc in rows:
             ga_bytes = n * (3 + 3 + 1) * 8 + n * 4
             gv_bytes = n * 10 * 8
-            print(f"{n:>8} | {ms['gather_atoms']:>12.2f} | {ms['gatherv']:>13.2f} | {ms['gatherv+contacts']:>14.2f} | "
-                  f"{ga_bytes / 1e6:.1f} MB on each of {size} / {gv_bytes / 1e6:.1f} MB on rank 0 only "
-                  f"(mean contacts {mc:.2f})")
+            print(f"{n:>8} | {cell(ms['gather_atoms']):>16} | {cell(ms['gatherv']):>16} | "
+                  f"{cell(ms['gatherv+contacts']):>16} | {ga_bytes / 1e6:.1f} MB on each of {size} / "
+                  f"{gv_bytes / 1e6:.1f} MB on rank 0 only (mean contacts {mc:.2f})")
         print("gather_atoms: no contact counts (compute values are out of its reach), consecutive ids only.")
 
 
