@@ -387,10 +387,10 @@ class _Driver:
         if self.source is not None:
             out.update(self.source.summary())
             hooked_s = sum(r["seconds"] for r in out["runs"] if r["hooked"])
-            steady = hook - self.startup_seconds
             out["run_seconds"] = hooked_s
-            # during the hooked runs: hook time over LIGGGHTS time (their wall time less the hook's)
-            out["hook_fraction_steady"] = steady / max(hooked_s - steady, 1e-12)
+            # during the hooked runs (all reading happens in them): hook time after the first frame (which
+            # starts the worker) over LIGGGHTS' time (their wall time less the hook's)
+            out["hook_fraction_steady"] = (hook - self.startup_seconds) / max(hooked_s - hook, 1e-12)
         out.update(more)
         return out
 
