@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import os
 import signal
 import sys
@@ -38,7 +37,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
 
-from reftri.cli.options import add_tracker_options, parse_regions, tracker_config
+from reftri.cli.options import add_tracker_options, tracker_config
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
@@ -97,7 +96,7 @@ def _say(msg: str) -> None:
 class _Plan:
     """What the options resolve to, before LIGGGHTS starts (the same on every MPI rank)."""
 
-    def __init__(self, args: argparse.Namespace):
+    def __init__(self, args: argparse.Namespace, rank: int = 0):
         self.input = Path(args.input).resolve()
         if not self.input.is_file():
             raise _Usage(f"input file not found: {args.input}")
@@ -105,21 +104,23 @@ class _Plan:
 
         if not library_available():
             raise _Usage("libliggghts.so.3 not found (install Debian package liggghts, or set REFTRI_LIGGGHTS_LIB)")
-        try:
-            parse_regions(args.region)
+        try:  # every option checked before LIGGGHTS starts (--middle needs the first frame: checked then)
+            tracker_config(argparse.Namespace(**{**vars(args), "middle": None}), has_velocities=True)
         except SystemExit as exc:
-            raise _Usage(str(exc)) from None
+            raise _Usage(str(exc).removeprefix("error: ")) from None
         if args.every is not None and args.every < 1:
             raise _Usage(f"--every must be at least 1, got {args.every}")
         if args.steps is not None and args.steps < 0:
             raise _Usage(f"--steps must be >= 0, got {args.steps}")
         self.out = Path(args.out).resolve()
-        try:
-            self.out.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise _Usage(f"cannot create --out {args.out}: {exc.strerror or exc}") from None
-        if not os.access(self.out, os.W_OK):
-            raise _Usage(f"--out {args.out} is not writable")
+        if rank == 0:  # a folder holding an earlier run is refused (or cleared) before LIGGGHTS starts
+            from reftri.io.sinks import RunFolderError, prepare_run_folder
+
+            try:
+                prepare_run_folder(self.out, getattr(args, "name", None) or "reftri",
+                                   overwrite=bool(getattr(args, "overwrite", False)))
+            except RunFolderError as exc:
+                raise _Usage(str(exc)) from None
         self.workdir = Path(args.workdir).resolve() if args.workdir else self.input.parent
         if not self.workdir.is_dir():
             raise _Usage(f"--workdir {args.workdir}: no such directory")
@@ -143,11 +144,18 @@ def run(args: argparse.Namespace) -> int:
 
     comm = world() if launched_by_mpirun() else None
     rank = 0 if comm is None else comm.Get_rank()
+    error = None
     try:
-        plan = _Plan(args)
+        plan = _Plan(args, rank)
     except _Usage as exc:
+        error = str(exc)
+    if comm is not None:  # rank 0 checked the run folder: every rank stops if it refused
+        error = comm.bcast(error, root=0)
+    if error is not None:
         if rank == 0:
-            _say(str(exc))
+            _say(error)
+        if comm is not None:
+            _leave_mpi(2)
         return 2
     if comm is None:
         return _Driver(args, plan, None).run()
@@ -238,29 +246,6 @@ class _Progress:
         self.bar.close()
 
 
-class _ScalarsUntilTrackerAligns:
-    """Until the Tracker refers boundary scalars to the row's time itself (reftri.core.boundary, #11): the
-    mean of two frames' values in rate='increment' (the increment's midpoint) and D22_bc = -2 v_bc/H (eq. 17).
-    Does nothing once that module exists. Remove with it."""
-
-    active = importlib.util.find_spec("reftri.core.boundary") is None
-
-    def __init__(self, increment: bool):
-        self.increment = increment
-        self.previous: Optional[Dict[str, Any]] = None
-
-    def __call__(self, scalars: Dict[str, Any]) -> Dict[str, Any]:
-        if not self.active:
-            return scalars
-        now = dict(scalars)
-        prev, self.previous = self.previous, dict(now)
-        if self.increment and prev:
-            now = {k: 0.5 * (float(v) + float(prev[k])) if k in prev else v for k, v in now.items()}
-        if "H" in now and "v_bc" in now and "D22_bc" not in now:
-            now["D22_bc"] = -2.0 * float(now["v_bc"]) / float(now["H"])  # method.md eq. 17
-        return now
-
-
 class _Driver:
     """Rank 0 (or the only process): drive the input, hand frames to the worker, report."""
 
@@ -269,7 +254,6 @@ class _Driver:
         self.session: Any = None
         self.source: Any = None
         self.worker: Any = None
-        self.align: Optional[_ScalarsUntilTrackerAligns] = None
         self.hook_seconds = 0.0
         self.startup_seconds = 0.0
         self.t_start = time.perf_counter()
@@ -304,6 +288,9 @@ class _Driver:
                 except InputError as exc:
                     progress.close()
                     return self._fail(str(exc), status=2)
+                except SystemExit as exc:  # an option that needed the first frame (--middle)
+                    progress.close()
+                    return self._fail(str(exc).removeprefix("error: "), status=2)
                 except LiggghtsError as exc:
                     progress.close()
                     return self._fail(f"LIGGGHTS failed{self._at()}:\n{exc}")
@@ -364,9 +351,8 @@ class _Driver:
                 config = tracker_config(self.args, has_velocities=True, first=frame)
                 with _signals_blocked():  # the worker starts with SIGINT/SIGTERM blocked: this process decides
                     self.worker = TrackerWorker(config, inline=self.args.inline)
-                self.align = _ScalarsUntilTrackerAligns(config.rate == "increment")
                 self.t_first_frame = th
-            self.worker.submit(frame, scalars=self.align(scalars))
+            self.worker.submit(frame, scalars=scalars)  # raw: the Tracker aligns them and derives D22_bc
             dt = time.perf_counter() - th
             self.hook_seconds += dt
             if self.source.n_frames == 1:
