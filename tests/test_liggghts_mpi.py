@@ -108,13 +108,14 @@ def point_arrays(run_dir: Path):
 def test_frame_gathered_from_1_and_2_ranks_is_the_same(tmp_path):
     inp = write_state(tmp_path)
     frames = {}
-    for label, np_ in (("child", None), ("np1", 1), ("np2", 2)):
-        out = tmp_path / label
-        p = reftri_cli("liggghts", inp, "--out", out, "--count", 50, np_=np_)
+    for label, np_, more in (("child", None, ()), ("np1", 1, ()), ("np2", 2, ()),
+                             ("input's compute", None, ("--coordination-compute", "cc"))):
+        out = tmp_path / label.replace(" ", "_").replace("'", "")
+        p = reftri_cli("liggghts", inp, "--out", out, "--count", 50, *more, np_=np_)
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
         frames[label] = point_arrays(out)
         assert json.loads((out / "summary.json").read_text())["mpi_ranks"] == (np_ or 1)
-    for label in ("np1", "np2"):
+    for label in ("np1", "np2", "input's compute"):
         for name, a in frames["child"].items():
             assert np.array_equal(a, frames[label][name]), (label, name)
     dump = np.loadtxt(tmp_path / "dump.0.txt", skiprows=9)  # written by the last run (np2)
