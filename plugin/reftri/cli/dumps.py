@@ -19,7 +19,7 @@ import sys
 import warnings
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterable, Iterator, Optional
+from typing import Iterable, Iterator
 
 from reftri.cli.options import add_tracker_options, tracker_config
 
