@@ -260,7 +260,7 @@ def test_resample_mode_and_3d_run(tmp_path):
     res = inspect_run(run2, only=["fig6", "fig8b", "fig10", "band"], progress=False, n_boot=2, dpi=60)
     assert any("fig. 6 skipped" in p for p in res.problems)  # no boundary columns in this run
     assert res.data["fig8b"]["boundary"] is None and res.figures["fig8b"]
-    run3 = make_demo_run(tmp_path / "3d", dim=3, n_particles=2500, n_steps=4, count=700, seed=4)
+    run3 = make_demo_run(tmp_path / "3d", dim=3, n_particles=2500, n_steps=4, count=1500, seed=4)
     res = inspect_run(run3, n_states=2, count=300, n_boot=2, progress=False, dpi=60,
                       edge_diameters=(2.0, 4.0))
     assert not [p for p in res.problems if "failed" in p], res.problems

@@ -575,7 +575,9 @@ def band_polygon(band: Band, points: np.ndarray, *, along_fraction: float = 0.6,
                  thickness_factor: float = 1.0) -> np.ndarray:
     """Corners (4, 2) of a mask over the middle part of a band (paper fig. 11's virtual mask).
 
-    2D, or 3D with the band normal within 10 deg of the x-y plane (the mask is then a prism along z).
+    2D, or 3D with the band normal within 30 deg of the x-y plane: the mask is then a prism along z over the
+    band's trace at the located point (in a thin slab the normal's z component is poorly determined: on the
+    3D demo, 2500 particles in a slab 0.3 deep, it scatters by up to 20 deg from step to step).
 
     The band's extent along its trace is taken from the `points` (particle centres)
     lying inside it; the mask covers the central `along_fraction` of that length and
@@ -585,8 +587,9 @@ def band_polygon(band: Band, points: np.ndarray, *, along_fraction: float = 0.6,
         raise ValueError("band_polygon needs a located band")
     n = np.asarray(band.normal, dtype=float)
     if band.dim == 3:  # a prism along z: only for bands whose normal lies (nearly) in the x-y plane
-        if abs(n[2]) > np.sin(np.radians(10.0)):
-            raise ValueError("the 3D band's normal is not in the x-y plane: no x-y mask polygon")
+        if abs(n[2]) > np.sin(np.radians(30.0)):
+            raise ValueError(f"the 3D band's normal is {np.degrees(np.arcsin(min(1.0, abs(n[2])))):.0f} deg out of "
+                             "the x-y plane (more than 30): no x-y mask polygon")
         n = n[:2] / np.linalg.norm(n[:2])
     t = np.array([n[1], -n[0]])
     p = np.asarray(points, dtype=float)[:, :2]
