@@ -140,31 +140,42 @@ def summary_line(r: dict) -> str:
             f"  simplices {min(r['simplices'])}-{max(r['simplices'])}")
 
 
-def chart(results: list, path: Path, title: str) -> None:
+def chart(results: list, path: Path, title: str, before: list = ()) -> None:
+    """Per-step cost against N, 2D and 3D: CPU (what the process itself spent) and wall time, the first step, the
+    gather and the Frame of the same particles; with `before`, the same figures of another run, grey."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    def mean_later(r, key):
+        return sum(r[key][1:]) / len(r[key][1:])
+
+    fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.4), sharey=True)
     for ax, d in zip(axes, (2, 3)):
         rs = sorted([r for r in results if r["d"] == d], key=lambda r: r["n"])
+        bs = sorted([r for r in before if r["d"] == d], key=lambda r: r["n"])
         if not rs:
             ax.set_visible(False)
             continue
         n = [r["n"] for r in rs]
-        ax.loglog(n, [sum(r["wall"][1:]) / len(r["wall"][1:]) for r in rs], "o-", label="per step (mean of 12)")
-        ax.loglog(n, [r["wall"][0] for r in rs], "s--", label="first step")
-        ax.loglog(n, [r["gather"] for r in rs], "^:", label="gather of the particles")
-        ax.loglog(n, [r["frame"] for r in rs], "v:", label="Frame from them")
+        if bs:
+            nb = [r["n"] for r in bs]
+            ax.loglog(nb, [mean_later(r, "cpu") for r in bs], "o-", color="0.6", label="before: per step, CPU")
+            ax.loglog(nb, [r["cpu"][0] for r in bs], "s--", color="0.6", label="before: first step, CPU")
+        ax.loglog(n, [mean_later(r, "cpu") for r in rs], "o-", color="C0", label="per step (mean of 12), CPU")
+        ax.loglog(n, [mean_later(r, "wall") for r in rs], "o:", color="C0", alpha=0.5, label="per step, wall")
+        ax.loglog(n, [r["cpu"][0] for r in rs], "s--", color="C1", label="first step, CPU")
+        ax.loglog(n, [r["gather"] for r in rs], "^:", color="C2", label="gather of the particles (wall)")
+        ax.loglog(n, [r["frame"] for r in rs], "v:", color="C3", label="Frame from them (wall)")
         target = 0.15 if d == 2 else 0.3
         ax.axhline(target, color="grey", lw=0.8)
-        ax.text(n[0], target * 1.08, f"target {target} s at 10^6", fontsize=8, color="grey")
+        ax.text(n[0], target * 1.08, f"target {target} s per step at 10^6", fontsize=8, color="grey")
         ax.set_title(f"{d}D, {rs[0]['count']} simplices per step")
         ax.set_xlabel("particles N")
         ax.grid(True, which="both", alpha=0.3)
     axes[0].set_ylabel("seconds")
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=7)
     fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -187,6 +198,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=4, help="with --compare: runs of each")
     ap.add_argument("--png", default="scale.png", help="chart file ('' for none)")
     ap.add_argument("--json", default="", help="also write the raw figures here")
+    ap.add_argument("--before", default="", help="a --json file of another run, drawn beside (grey)")
     ap.add_argument("--code", default="", help="the plugin folder of the reftri to measure (default: this one)")
     ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -231,7 +243,9 @@ def main(argv=None) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     if args.png:
-        chart(results, Path(args.png), f"reftri Tracker per step, {args.code or ROOT / 'plugin'}")
+        before = json.loads(Path(args.before).read_text()) if args.before else []
+        chart(results, Path(args.png), f"reftri Tracker per step, {args.code or ROOT / 'plugin'} "
+              f"(load {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs)", before)
         print(f"chart: {args.png}")
     return 0
 
