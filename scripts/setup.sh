@@ -41,6 +41,6 @@ if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
   touch "$STAMP"
 fi
 # compile the numba kernels once (about 15 s the first time; cached next to the sources afterwards)
-"$VENV/bin/python" -c "from reftri.core.neighbours import warm_up; warm_up()" \
+"$VENV/bin/python" -c "from reftri.core.compiled import warm_up; warm_up()" \
   || echo "setup: numba kernels not compiled (numba missing?): the sampler falls back to scipy's cKDTree"
 "$VENV/bin/python" -c "import reftri.io.fastparse as f; f.warm_up()" >/dev/null 2>&1 || true

@@ -208,28 +208,3 @@ def typical_point(x: np.ndarray) -> np.ndarray:
     """A point inside the bulk of x (the median of at most 4096 of them): the origin of sparse grids."""
     return np.median(x[:: max(1, x.shape[0] // 4096)], axis=0)
 
-
-def warm_up() -> bool:
-    """Compile (or load from numba's cache) every kernel, 2D and 3D, dense and hashed; False without numba.
-
-    scripts/setup.sh calls it, so that a first run does not spend its first step compiling.
-    """
-    if numba_kernels() is None:
-        return False
-    from reftri.core.sampling import sample_simplices
-    from reftri.core.stats import CellGrid
-    from reftri.core.tiling import material_volumes
-
-    rng = np.random.default_rng(0)
-    for d in (2, 3):
-        x = rng.random((400, d)) * 8
-        r = np.full(400, 0.3)
-        for far in (False, True):
-            y = x.copy()
-            if far:
-                y[0] = 1e9  # hashed grids
-            sample_simplices(y, r, 2.0, 20, seed=1, warn=False)
-            sample_simplices(y, r, 2.0, 20, seed=1, warn=False, prefer_large=1.0)
-            SnapIndex(y, np.arange(400), 0.5).query(y[:5])
-        material_volumes(CellGrid.geometry(x, 2.0), x, 0.3)
-    return True

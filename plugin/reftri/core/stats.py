@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, Optional, Tuple, Union
 
 import numpy as np
 from scipy.special import stdtrit
 
-from reftri.core.sampling import SeedLike
+from reftri.core.neighbours import CellKeys, column_bounds, typical_point
+
+SeedLike = Union[None, int, np.random.Generator]  #: as reftri.core.sampling's
 
 
 @lru_cache(maxsize=4096)
@@ -158,8 +160,6 @@ class CellGrid:
         d = p.shape[1]
         if p.shape[0] == 0:
             return cls(np.zeros(d), np.ones(d), (1,) * d, np.zeros(1))
-        from reftri.core.neighbours import column_bounds
-
         lo, hi = column_bounds(p)
         with np.errstate(over="ignore", invalid="ignore"):
             n = np.maximum(1.0, np.round(np.maximum(hi - lo, 0.0) / cell))
@@ -168,8 +168,6 @@ class CellGrid:
             shape = tuple(int(k) for k in n)
             span = np.maximum(hi - lo, 1e-300)
             return cls(lo, span / n, shape, np.zeros(int(np.prod(n))))
-        from reftri.core.neighbours import CellKeys, typical_point
-
         ck = CellKeys(typical_point(p), cell, d)
         keys = np.unique(ck.keys_of(p))
         return cls(ck.origin, ck.side, None, np.zeros(keys.size + 1), keys)
@@ -187,8 +185,6 @@ class CellGrid:
 
     def coords_of_keys(self) -> np.ndarray:
         """Sparse grids: the integer coordinates (n_listed, d) of the listed cells."""
-        from reftri.core.neighbours import CellKeys
-
         return CellKeys(self.lo, self.size, self.lo.size).unpack(self.keys)
 
     def with_weight(self, weight: np.ndarray) -> "CellGrid":
@@ -198,8 +194,6 @@ class CellGrid:
         """Integer cell coordinates (n, d) of points (dense: clipped into the grid)."""
         p = np.asarray(points, dtype=float)
         if self.sparse:
-            from reftri.core.neighbours import CellKeys
-
             return CellKeys(self.lo, self.size, p.shape[1]).coords(p)
         shape = np.asarray(self.shape)
         with np.errstate(over="ignore", invalid="ignore"):
@@ -213,8 +207,6 @@ class CellGrid:
         if p.shape[0] == 0:
             return np.empty(0, dtype=np.int64)
         if self.sparse:
-            from reftri.core.neighbours import CellKeys
-
             key = CellKeys(self.lo, self.size, p.shape[1]).keys_of(p)
             pos = np.searchsorted(self.keys, key)
             hit = pos < self.keys.size

@@ -1,0 +1,34 @@
+"""Compile the core's numba kernels ahead of a run (scripts/setup.sh calls `warm_up`).
+
+numba compiles a kernel at its first call and caches it beside the sources; a first run would spend its first
+step compiling (5-10 s on the machine this was written on). Nothing in the package imports this module.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from reftri.core.neighbours import SnapIndex, numba_kernels
+from reftri.core.sampling import sample_simplices
+from reftri.core.stats import CellGrid
+from reftri.core.tiling import material_volumes
+
+
+def warm_up() -> bool:
+    """Compile (or load from numba's cache) every kernel of the sampler and the area means, 2D and 3D, dense
+    and hashed grids; False without numba."""
+    if numba_kernels() is None:
+        return False
+
+    rng = np.random.default_rng(0)
+    for d in (2, 3):
+        x = rng.random((400, d)) * 8
+        r = np.full(400, 0.3)
+        for far in (False, True):
+            y = x.copy()
+            if far:
+                y[0] = 1e9  # hashed grids
+            sample_simplices(y, r, 2.0, 20, seed=1, warn=False)
+            sample_simplices(y, r, 2.0, 20, seed=1, warn=False, prefer_large=1.0)
+            SnapIndex(y, np.arange(400), 0.5).query(y[:5])
+        material_volumes(CellGrid.geometry(x, 2.0), x, 0.3)
+    return True
