@@ -30,6 +30,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
+from reftri.analysis import validation3d
 from reftri.analysis.volumetric import eq14_material_region, format_eq14
 from reftri.io import schema
 from reftri.io.vtu import read_csv
@@ -246,9 +247,12 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, help="also write the numbers to this file")
     p.add_argument("--report-only", action="store_true",
                    help="exit 0 even when a criterion fails (default: exit 1 then, 2 when the run cannot be read)")
+    validation3d.add_options(p)
 
 
 def run(args: argparse.Namespace) -> int:
+    if validation3d.is_3d_run(Path(args.run_dir)):  # tetrahedra: every principal rate against the walls
+        return validation3d.run(args)
     try:
         v = boundary_validation(find_stats(Path(args.run_dir)), after=args.after, region=args.region,
                                 estimator=args.estimator, eq14_region=tuple(args.eq14_region))

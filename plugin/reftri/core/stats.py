@@ -439,3 +439,171 @@ def adaptive_sample(
     if simplices is None:
         simplices = np.empty((0, 0), dtype=np.int64)
     return AdaptiveResult(simplices, values, summ, converged, history)
+
+
+# ------------------------------------------------------------------------ particle-block standard error
+def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
+    """Gradients of the barycentric coordinates of each simplex: (M, d+1, d), NaN for a degenerate one.
+
+    With them L = sum_k v^k (outer) b_k (method.md eq. 1: the rows of X^-1 are b_1..b_d, b_0 = -sum of them),
+    so every linear quantity of L is a linear combination of the vertices' velocities.
+    """
+    x = np.asarray(x, dtype=float)
+    s = np.asarray(simplices, dtype=np.int64)
+    d = x.shape[1]
+    E = np.stack([x[s[:, k]] - x[s[:, 0]] for k in range(1, d + 1)], axis=2)  # columns are the edges
+    out = np.full((s.shape[0], d + 1, d), np.nan)
+    det = np.linalg.det(E) if s.shape[0] else np.empty(0)
+    ok = np.isfinite(det) & (np.abs(det) > 0)
+    if ok.any():
+        inv = np.linalg.inv(E[ok])
+        out[ok, 1:] = inv
+        out[ok, 0] = -inv.sum(axis=1)
+    return out
+
+
+def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
+    """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
+
+    The particles' bounding box is cut into cells of about `cell` (round(span / cell) per axis); each cell gets
+    the affine fit v = b + G x of the particles in the 3^d block of cells around it (regularized towards the
+    fit of all particles by the weight of d + 1 of them, so that sparse blocks stay defined), and a particle's
+    value is the multilinear blend of the fits of the 2^d cell centres around it: continuous, and exact for an
+    affine field. What the fits leave, v - field, is the non-affine motion below the scale `cell`.
+    """
+    x = np.asarray(x, dtype=float)
+    v = np.asarray(v, dtype=float)
+    n, d = x.shape
+    lo = x.min(axis=0)
+    span = np.maximum(x.max(axis=0) - lo, 1e-300)
+    shape = np.maximum(1, np.round(span / cell)).astype(np.int64)
+    h = span / shape
+    centre = lo + 0.5 * span
+    z1 = np.c_[np.ones(n), (x - centre) / float(cell)]  # scaled coordinates: well-conditioned normal equations
+    u = (x - lo) / h
+    k = np.clip(np.floor(u).astype(np.int64), 0, shape - 1)
+    flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
+    C = int(np.prod(shape))
+    p = d + 1
+    XX = np.stack([np.bincount(flat, weights=z1[:, a] * z1[:, b], minlength=C) for a in range(p) for b in range(p)],
+                  axis=1).reshape((*shape, p, p))
+    XV = np.stack([np.bincount(flat, weights=z1[:, a] * v[:, b], minlength=C) for a in range(p) for b in range(d)],
+                  axis=1).reshape((*shape, p, d))
+
+    def block_sum(a: np.ndarray) -> np.ndarray:
+        pad = np.pad(a, [(1, 1)] * d + [(0, 0), (0, 0)])
+        out = np.zeros_like(a)
+        for off in np.ndindex(*([3] * d)):
+            out += pad[tuple(slice(o, o + m) for o, m in zip(off, shape))]
+        return out
+
+    XXb, XVb = block_sum(XX), block_sum(XV)
+    prior = (d + 1) / float(n)
+    XXg, XVg = z1.T @ z1, z1.T @ v
+    coef = np.linalg.solve(XXb + prior * XXg, XVb + prior * XVg)  # (*shape, p, d)
+    coef = coef.reshape(C, p, d)
+    # multilinear blend between the cell centres (k + 1/2) h
+    base = np.clip(np.floor(u - 0.5).astype(np.int64), 0, shape - 1)
+    frac = np.clip(u - 0.5 - base, 0.0, 1.0)
+    field = np.zeros_like(v)
+    for corner in np.ndindex(*([2] * d)):
+        c = np.asarray(corner)
+        node = np.minimum(base + c, shape - 1)
+        w = np.prod(np.where(c == 1, frac, 1.0 - frac), axis=1)
+        idx = np.ravel_multi_index(tuple(node.T), tuple(shape))
+        field += w[:, None] * np.einsum("na,nad->nd", z1, coef[idx])
+    return field
+
+
+@dataclass(frozen=True)
+class BlockError:
+    """The particle-block standard error of a linear estimate (`particle_block_sem`)."""
+
+    sem: float
+    n_blocks: int  #: particle blocks that carry weight (the t quantile takes n_blocks - 1 degrees of freedom)
+    noise_sem: float  #: the part from the particles' non-affine motion
+    trend_sem: float  #: the part from where the simplices sit in the smooth field (stratified)
+
+    def interval(self, mean: float, ci: float = 0.95) -> Tuple[float, float]:
+        if not (self.n_blocks > 1 and np.isfinite(self.sem)):
+            return (np.nan, np.nan)
+        h = _t_quantile(0.5 + ci / 2.0, self.n_blocks - 1) * self.sem
+        return (mean - h, mean + h)
+
+
+def particle_block_sem(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, weights: np.ndarray,
+                       component: np.ndarray, *, cell: float, block: Optional[float] = None,
+                       strata: Optional[np.ndarray] = None, field: Optional[np.ndarray] = None,
+                       gradients: Optional[np.ndarray] = None) -> BlockError:
+    """Standard error of a weighted mean of a linear quantity of L over simplices, the particles as the units.
+
+    The estimate is E = sum_s weights_s Q_s with Q_s = sum_ij component_ij L_ij of simplex s (weights 1/n: the
+    plain mean; W_c / (n_c sum W) in cell c: the area mean, `area_summary`). Since L_s = sum_k v^k (outer) b_k
+    (`shape_gradients`), E = sum_p w_p . v_p with w_p = sum over the simplices having p as vertex k of
+    weights_s component b_k: a linear combination of the particles' velocities. Overlapping simplices share
+    particles, and a particle's non-affine motion (rattling, the swirls of a granular flow, correlated over
+    a few diameters) enters every simplex it is a vertex of; the plain and stratified standard errors treat the
+    simplices as independent and leave that out. Here the particles' velocities are split into a smooth field
+    (`local_affine_field` at the scale `cell`, the simplices' resolution) and the rest dv_p; the rest is taken
+    as independent between blocks of particles (cubes of side `block`, default `cell`) and arbitrarily
+    correlated inside one:
+
+        var_noise = B/(B-1) sum_blocks (sum_{p in block} w_p . dv_p)^2          (cluster-robust, B blocks)
+
+    plus where the simplices sit in the smooth field, the stratified variance of their values on that field
+    (`strata`: the area mean's cell of each simplex; None: one stratum)
+
+        var_trend = sum_c (sum_{s in c} weights_s)^2 s_c^2 / n_c.
+
+    sem = sqrt(var_noise + var_trend); it estimates the error against the region's mean of the smooth field
+    (for a region spanning two walls, the boundary estimate). On independent simplices (no shared particle)
+    with independent noise it is the plain standard error; with overlap and correlated motion it is larger.
+    Simplices whose weight or value is not finite must carry weight 0. `field` and `gradients` may be passed
+    when already computed (one fit per step serves every region and quantity).
+    """
+    x = np.asarray(x, dtype=float)
+    v = np.asarray(v, dtype=float)
+    s = np.asarray(simplices, dtype=np.int64)
+    a = np.asarray(weights, dtype=float).ravel()
+    A = np.asarray(component, dtype=float)
+    n, d = x.shape
+    if s.shape[0] != a.size:
+        raise ValueError(f"{a.size} weights for {s.shape[0]} simplices")
+    if A.shape != (d, d):
+        raise ValueError(f"component must be ({d}, {d}), got {A.shape}")
+    nan = BlockError(np.nan, 0, np.nan, np.nan)
+    G = shape_gradients(x, s) if gradients is None else np.asarray(gradients, dtype=float)
+    use = (a != 0) & np.isfinite(a) & np.isfinite(G).all(axis=(1, 2))
+    if use.sum() < 2:
+        return nan
+    s, a, G = s[use], a[use], G[use]
+    smooth = local_affine_field(x, v, cell) if field is None else np.asarray(field, dtype=float)
+    dv = v - smooth
+    AG = np.einsum("ij,mkj->mki", A, G)  # (M, d+1, d): weight of vertex k's velocity in Q_s
+    wp = np.zeros((n, d))
+    contrib = (a[:, None, None] * AG).reshape(-1, d)
+    for j in range(d):
+        wp[:, j] = np.bincount(s.ravel(), weights=contrib[:, j], minlength=n)
+    per_particle = np.einsum("nj,nj->n", wp, dv)
+    side = float(cell if block is None else block)
+    key = np.floor((x - x.min(axis=0)) / side).astype(np.int64)
+    _, label = np.unique(key, axis=0, return_inverse=True)
+    label = label.ravel()
+    carries = np.bincount(label, weights=np.abs(wp).sum(axis=1)) > 0
+    B = int(carries.sum())
+    sums = np.bincount(label, weights=per_particle)[carries]
+    var_noise = float(B / (B - 1) * np.sum(sums * sums)) if B > 1 else np.nan
+    # the smooth field's values at the simplices: where they sit
+    t = np.einsum("mkj,mkj->m", AG, smooth[s])
+    st = np.zeros(a.size, dtype=np.int64) if strata is None else np.asarray(strata, dtype=np.int64).ravel()[use]
+    _, lab, cnt = np.unique(st, return_inverse=True, return_counts=True)
+    lab = lab.ravel()
+    Wc = np.bincount(lab, weights=a)
+    mc = np.bincount(lab, weights=t) / cnt
+    ss = np.bincount(lab, weights=(t - mc[lab]) ** 2)
+    several = cnt > 1
+    pooled = ss[several].sum() / (cnt[several] - 1).sum() if several.any() else 0.0
+    var_c = np.where(several, ss / np.maximum(cnt - 1, 1), pooled)
+    var_trend = float(np.sum(Wc * Wc * var_c / cnt))
+    sem = float(np.sqrt(var_noise + var_trend)) if np.isfinite(var_noise) else np.nan
+    return BlockError(sem, B, float(np.sqrt(var_noise)) if np.isfinite(var_noise) else np.nan, float(np.sqrt(var_trend)))

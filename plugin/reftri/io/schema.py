@@ -176,6 +176,10 @@ BOUNDARY_ALIASES: Dict[str, Tuple[Tuple[str, float], ...]] = {
     "axial_strain": (("axial_strain", 1.0), ("eps_a", 1.0)),
     "volumetric_strain": (("volumetric_strain", 1.0), ("eps_v", 1.0), ("vol_strain", -1.0)),
     "stress_ratio": (("stress_ratio", 1.0), ("sigma_ratio", 1.0), ("ratio", 1.0)),
+    # wall gaps along x, y, z (3D validation: d ln span/dt); the scenes' W, H, D
+    "span_x": (("span_x", 1.0), ("W", 1.0)),
+    "span_y": (("span_y", 1.0), ("H", 1.0)),
+    "span_z": (("span_z", 1.0), ("D", 1.0)),
 }
 
 
