@@ -4,7 +4,8 @@
 
 Prints one table: per case, estimator (plain mean over the simplices, post-stratified area mean) and standard
 error (the plain one std/sqrt(n), the area mean's stratified one, and the particle-block one,
-`reftri.core.stats.particle_block_sem`), the fraction of trials whose 95 % CI holds the known answer, and the
+`reftri.core.stats.particle_block_sem`, written by the Tracker as the `*_block_*` columns; computed here
+by the Tracker's own `region_stats.region_statistics`), the fraction of trials whose 95 % CI holds the known answer, and the
 median CI half-width relative to the answer. Nominal: 95 %.
 
 Synthetic cases (each trial a new packing, a new non-affine motion and new simplices; the region is the
@@ -38,11 +39,11 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "plugin"))
 
-from reftri.core.kinematics import velocity_gradient  # noqa: E402
+from reftri.core.kinematics import simplex_fields  # noqa: E402
+from reftri.core.quantities import quantity  # noqa: E402
+from reftri.core import region_stats  # noqa: E402
 from reftri.core.regions import Box  # noqa: E402
 from reftri.core.sampling import material_tiling_simplices, sample_simplices, tiling_measure  # noqa: E402
-from reftri.core.stats import (CellGrid, _t_quantile, local_affine_field, particle_block_sem,  # noqa: E402
-                               shape_gradients, summarize_columns)
 from reftri.analysis.validation3d import integrated_gradient  # noqa: E402
 
 CI = 0.95
@@ -76,10 +77,9 @@ def swirl_field(rng: np.random.Generator, x: np.ndarray, xi: float, amp: float, 
 
 
 def synthetic(case: str, d: int, rng: np.random.Generator):
-    """(x, radii, v, v_smooth, component (d, d), imposed answer or None)."""
+    """(x, radii, v, v_smooth, quantity, imposed answer or None); the quantity is L12 = dv_x/dy."""
     x, radii = packing(rng, d)
-    A = np.zeros((d, d))
-    A[0, 1] = 1.0  # L12 = dv_x/dy
+    A = "L12"
     if case in ("shear-iid", "shear-swirl"):
         L0 = np.zeros((d, d))
         L0[0, 1] = 1.0
@@ -102,44 +102,28 @@ def middle_box(x: np.ndarray) -> Box:
     return Box(tuple(c - h), tuple(c + h))
 
 
-def exact_mean(x, v, tiling, region, A) -> float:
+def exact_mean(x, v, tiling, region, name) -> float:
+    A = region_stats.linear_component(name, x.shape[1])
     s, cen, vol = tiling
     inside = np.ones(len(cen), bool) if region is None else region.contains(cen)
     LV = integrated_gradient(x, v, s[inside])
     return float(np.einsum("ij,mij->", A, LV) / vol[inside].sum())
 
 
-def estimates(x, v, radii, tiling, region, A, edge, count, rng, exclude=None, blocks=(1.0, 0.5)):
-    """The region's estimates and standard errors as the Tracker computes them, plus the particle-block ones."""
+def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None):
+    """The region's means and CI half-widths as the Tracker computes them (`region_statistics`, the same code)."""
     s = sample_simplices(x, radii, edge, count, seed=rng, exclude=exclude, warn=False)
-    cen = x[s].mean(axis=1)
-    inside = np.ones(len(s), bool) if region is None else region.contains(cen)
-    s = s[inside]
-    L = velocity_gradient(x, v, s)
-    q = np.einsum("ij,mij->m", A, L)
-    ok = np.isfinite(q)
-    s, q = s[ok], q[ok]
-    ts, tc, tv = tiling
-    keep = np.ones(len(tc), bool) if region is None else region.contains(tc)
-    pts = x if region is None else x[region.contains(x)]
-    grid = CellGrid.over(pts, edge, tc[keep], tv[keep])
-    cells = grid.index(x[s].mean(axis=1))
-    plain, area = summarize_columns(q[:, None], ci=CI, cells=cells, cell_weight=grid.weight)
-    p, ar = plain[0], area[0]
-    n = q.size
-    u, inv, cnt = np.unique(cells, return_inverse=True, return_counts=True)
-    Wc = grid.weight[u]
-    a_area = (Wc / Wc.sum())[inv.ravel()] / cnt[inv.ravel()]
-    a_plain = np.full(n, 1.0 / n)
-    G = shape_gradients(x, s)
-    field = local_affine_field(x, v, edge)
-    tq = _t_quantile(0.5 + CI / 2.0, n - 1)
-    out = {("plain", "plain"): (p.mean, tq * p.sem), ("area", "stratified"): (ar.mean, tq * ar.sem)}
-    for b in blocks:
-        for est, a, strata, mean in (("plain", a_plain, None, p.mean), ("area", a_area, cells, ar.mean)):
-            be = particle_block_sem(x, v, s, a, A, cell=edge, block=b * edge, strata=strata, field=field, gradients=G)
-            lo, hi = be.interval(mean, CI)
-            out[(est, f"block {b:g}")] = (mean, 0.5 * (hi - lo))
+    fields = simplex_fields(x, v, s)
+    q = quantity(fields, name)
+    _, tc, tv = tiling
+    stats = region_stats.region_statistics({name: q}, x[s].mean(axis=1), fields, {"r": region}, ci=CI, ci_method="t",
+                              cell_size=edge, points=x, tiling=lambda: (tc, tv), velocities=v, simplices=s,
+                              block_size=edge)["r"]
+    hw = lambda summ: (summ.mean, 0.5 * (summ.ci_high - summ.ci_low))  # noqa: E731
+    out = {("plain", "plain"): hw(stats.plain[name]), ("area", "stratified"): hw(stats.area[name])}
+    if stats.plain_block:
+        out[("plain", "particle-block")] = hw(stats.plain_block[name])
+        out[("area", "particle-block")] = hw(stats.area_block[name])
     return out
 
 
@@ -162,7 +146,7 @@ def run_synthetic(seeds: int, cases, dims, table):
                 tiling = (s, cen, vol)
                 region = middle_box(x)
                 edge, count = 5.0, 3000
-                est = estimates(x, v, radii, tiling, region, A, edge, count, rng)
+                est = estimates(x, v, radii, tiling, region, A, edge, count, rng)  # A: the quantity's name
                 smooth_answer = imposed if imposed is not None else exact_mean(x, smooth, tiling, region, A)
                 tally(table, (f"{case} {d}D", "smooth field"), est, smooth_answer)
                 tally(table, (f"{case} {d}D", "exact tiling"), est, exact_mean(x, v, tiling, region, A))
@@ -202,8 +186,7 @@ def run_real(run: Path, seeds: int, table, after: float = 0.01, every: int = 1):
         s = material_tiling_simplices(x, radii)
         cen, vol = tiling_measure(x, s)
         for name, reg, axis in checks:
-            A = np.zeros((d, d))
-            A[axis, axis] = 1.0
+            A = f"D{axis + 1}{axis + 1}"
             wall = c["D22_bc"][i] if d == 2 else rates[axis]["rate"][i]
             ex = exact_mean(x, v, (s, cen, vol), reg, A)
             for j in range(seeds):

@@ -260,10 +260,17 @@ def _stat(c: Dict[str, np.ndarray], region: str, q: str, stat: str, est: str) ->
     return np.asarray(c[col], dtype=float) if col in c else None
 
 
+def _interval(c: Dict[str, np.ndarray], region: str, q: str, est: str, ci: str) -> Tuple[np.ndarray, np.ndarray]:
+    """The 95 % CI columns of a mean: the particle-block ones (`ci` 'block', when recorded) or the simplices' own."""
+    if ci == "block" and _stat(c, region, q, "block_ci_lo", est) is not None:
+        return _stat(c, region, q, "block_ci_lo", est), _stat(c, region, q, "block_ci_hi", est)
+    return _stat(c, region, q, "ci_lo", est), _stat(c, region, q, "ci_hi", est)
+
+
 # ------------------------------------------------------------------------------------ validation
 def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", estimator: str = "auto",
-                boundary: Optional[str] = None, exact_every: int = 1, reference: str = "walls",
-                eq14_box: Optional[Sequence[float]] = (0.7, 0.8, 0.7)) -> Dict[str, Any]:
+                boundary: Optional[str] = None, exact_every: int = 1, reference: str = "walls", ci: str = "block",
+                eq14_box: Optional[Sequence[float]] = (0.8, 0.8, 0.8)) -> Dict[str, Any]:
     """The numbers of the 3D validation (module docstring)."""
     run_dir = Path(run_dir)
     stats_csv = run_dir / schema.STATS_NAME
@@ -284,6 +291,10 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
     if reference not in ("walls", "tiling"):
         raise ValueError(f"reference must be 'walls' or 'tiling', got {reference!r}")
+    if ci not in ("block", "simplices"):
+        raise ValueError(f"ci must be 'block' or 'simplices', got {ci!r}")
+    if ci == "block" and schema.stat_column(region, "D22", "block_ci_lo", estimator) not in c:
+        ci = "simplices"  # a run written before the particle-block errors
     table = find_boundary_table(run_dir, boundary)
     rates = wall_rates(c, table)
     if not rates:
@@ -291,7 +302,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
                          f"{schema.STATS_NAME} or a boundary table beside it")
     ea, _ = schema.boundary_column(c, "axial_strain")
     sel = np.ones(len(c["time"]), dtype=bool) if ea is None else (ea > after)
-    out: Dict[str, Any] = {"run": str(run_dir), "estimator": estimator, "after": after,
+    out: Dict[str, Any] = {"run": str(run_dir), "estimator": estimator, "after": after, "ci": ci,
                            "boundary_source": {AXES[a]: r["source"] for a, r in rates.items()}}
     out["table_time_check"] = span_consistency(c, table)
 
@@ -351,7 +362,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
     checks: List[Dict[str, Any]] = []
     for axis, q, reg in specs:
         m = _stat(c, reg, q, "mean", estimator)
-        lo, hi = _stat(c, reg, q, "ci_lo", estimator), _stat(c, reg, q, "ci_hi", estimator)
+        lo, hi = _interval(c, reg, q, estimator, ci)
         bc = rates[axis]["rate"]
         ex = exact[(reg, axis)]
         chk: Dict[str, Any] = {"axis": AXES[axis], "quantity": q, "region": reg, "reference": reference,
@@ -361,8 +372,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         other = "plain" if estimator == "area" else "area"
         mo = _stat(c, reg, q, "mean", other)
         if mo is not None:
-            chk["walls_" + other] = criteria(bc, mo, _stat(c, reg, q, "ci_lo", other), _stat(c, reg, q, "ci_hi", other),
-                                             sel)
+            chk["walls_" + other] = criteria(bc, mo, *_interval(c, reg, q, other, ci), sel)
         have = np.isfinite(ex) & sel
         if have.any():
             e_over_w = ex[have] / bc[have]
@@ -480,7 +490,7 @@ def _increment_dt(pvd: Path, time: float) -> float:
     return float(c["dt"][i]) if np.isfinite(c["dt"][i]) else 0.0
 
 
-def eq14_material_box_3d(series: Path, *, fractions: Tuple[float, float, float] = (0.7, 0.8, 0.7), first: int = 0,
+def eq14_material_box_3d(series: Path, *, fractions: Tuple[float, float, float] = (0.8, 0.8, 0.8), first: int = 0,
                          last: int = -1, ci: float = 0.95, n_boot: int = 2000, seed: Optional[int] = 0,
                          cell: float = 1.0) -> Dict[str, Any]:
     """Eq. 14 on a material box between two frames of a persistent-tetrahedron series (module docstring)."""
@@ -561,7 +571,9 @@ def eq14_material_box_3d(series: Path, *, fractions: Tuple[float, float, float] 
 # ------------------------------------------------------------------------------------------- output
 def format_table(v: Dict[str, Any]) -> str:
     est = "area mean (cells weighted by their volume of material)" if v["estimator"] == "area" else "plain mean"
-    lines = [f"3D run {v['run']}: principal rates against the walls, {est}, steps after "
+    cis = ("particle-block CIs (stats.particle_block_sem)" if v.get("ci") == "block" else
+           "the simplices' own CIs (plain / stratified)")
+    lines = [f"3D run {v['run']}: principal rates against the walls, {est}, {cis}, steps after "
              f"{100 * v['after']:g} % axial strain"]
     if v.get("table_time_check") is not None:
         d, where = v["table_time_check"]
@@ -619,12 +631,15 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--boundary", default=None,
                    help="3D: the scene's raw boundary table with the wall gaps (default: boundary.csv / boundary.txt "
                         "/ dumps/boundary.txt beside the run)")
-    p.add_argument("--eq14-box", nargs=3, type=float, default=(0.7, 0.8, 0.7), metavar=("FX", "FY", "FZ"),
+    p.add_argument("--eq14-box", nargs=3, type=float, default=(0.8, 0.8, 0.8), metavar=("FX", "FY", "FZ"),
                    help="3D: the material box of the eq. 14 check, the central FX x FY x FZ of the first persistent "
-                        "frame (default 0.7 0.8 0.7)")
+                        "frame (default 0.8 0.8 0.8)")
     p.add_argument("--reference", choices=["walls", "tiling"], default="walls",
                    help="3D: judge the region means against d ln(span)/dt of the walls (default) or against the exact "
                         "tiling of the region (the volume average of the particles' piecewise-linear velocity field)")
+    p.add_argument("--ci", choices=["block", "simplices"], default="block",
+                   help="3D: judge the steps with the particle-block 95 %% CIs (default, when the run recorded them) or "
+                        "with the simplices' own (plain or stratified)")
     p.add_argument("--exact-every", type=int, default=1,
                    help="3D: the exact tiling at every N-th VTU step (default 1)")
 
@@ -636,8 +651,8 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore", RuntimeWarning)
             v = validate_3d(Path(args.run_dir), after=args.after, region=args.region, estimator=args.estimator,
                             boundary=getattr(args, "boundary", None), exact_every=getattr(args, "exact_every", 1),
-                            reference=getattr(args, "reference", "walls"),
-                            eq14_box=getattr(args, "eq14_box", (0.7, 0.8, 0.7)))
+                            reference=getattr(args, "reference", "walls"), ci=getattr(args, "ci", "block"),
+                            eq14_box=getattr(args, "eq14_box", (0.8, 0.8, 0.8)))
     except (OSError, ValueError) as exc:
         print(f"reftri validate: {exc}", file=sys.stderr)
         return 2

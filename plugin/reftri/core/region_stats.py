@@ -3,7 +3,10 @@
 For every region ('all' and the configured ones) and quantity: the plain mean over the simplices whose
 centroid is inside, with std, standard error and CI (`reftri.core.stats.summarize_columns`); the
 post-stratified area mean (cells of `area_cell` edge lengths weighted by their area of material); and the
-gdot_max-weighted mean directions of the two conjugate shear families (paper fig. 10, 2D).
+gdot_max-weighted mean directions of the two conjugate shear families (paper fig. 10, 2D); and, for the
+quantities linear in L (L.., D.., W.. components, tr_L), the particle-block standard error of both means
+(`reftri.core.stats.particle_block_sem`: the particles, in blocks of one cell, as the units; written as the
+``block_sem``, ``block_ci_lo``, ``block_ci_hi`` columns beside the plain and stratified ones).
 `reftri.io.schema.stats_row` turns a step's statistics into a stats.csv row.
 """
 from __future__ import annotations
@@ -14,7 +17,8 @@ from typing import Callable, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from reftri.core.kinematics import SimplexFields
-from reftri.core.stats import CellGrid, Summary, area_summary, conjugate_direction_means, summarize, summarize_columns
+from reftri.core.stats import (CellGrid, ParticleBlocks, Summary, area_summary, conjugate_direction_means, summarize,
+                               summarize_columns)
 
 #: fewer valid simplices than this in a region: its confidence interval is not to be trusted (and is NaN below 2)
 MIN_SIMPLICES_FOR_CI = 10
@@ -29,6 +33,65 @@ class RegionStatistics:
     area: Optional[Dict[str, Summary]]  #: quantity -> area mean (None when area_cell is 0)
     directions: Optional[Dict[str, float]]  #: conjugate direction means (2D), keys of conjugate_direction_means
     n_valid: int = 0  #: valid simplices inside
+    #: quantity -> the plain mean with its particle-block standard error and CI (method 'block'), linear quantities
+    plain_block: Optional[Dict[str, Summary]] = None
+    #: quantity -> the area mean with its particle-block standard error and CI
+    area_block: Optional[Dict[str, Summary]] = None
+
+
+def linear_component(name: str, d: int) -> Optional[np.ndarray]:
+    """The (d, d) matrix A with Q = sum_ij A_ij L_ij for a quantity linear in L, else None (gdot_max, integrals)."""
+    if name == "tr_L":
+        return np.eye(d)
+    if len(name) == 3 and name[0] in "LDW" and name[1:].isdigit():
+        i, j = int(name[1]) - 1, int(name[2]) - 1
+        if not (0 <= i < d and 0 <= j < d):
+            return None
+        A = np.zeros((d, d))
+        A[i, j] += 1.0 if name[0] == "L" else 0.5
+        if name[0] == "D":
+            A[j, i] += 0.5
+        elif name[0] == "W":
+            A[j, i] -= 0.5
+        return A
+    return None
+
+
+def _block_summaries(blocks: ParticleBlocks, rows: np.ndarray, V: np.ndarray, plain: List[Summary],
+                     area: Optional[List[Summary]], components: np.ndarray, cells: Optional[np.ndarray],
+                     cell_weight: Optional[np.ndarray], ci: float) -> Tuple[List[Summary], Optional[List[Summary]]]:
+    """The plain and area means of one region's linear quantities (columns of V) with their particle-block errors.
+
+    The simplices that count are those valid in every column (invalid simplices are NaN in all of them);
+    a column NaN elsewhere too is left out (its block summaries are NaN).
+    """
+    ok = np.isfinite(V).all(axis=1)
+    r = rows[ok]
+    n = int(ok.sum())
+    Q = V.shape[1]
+    bad = [not np.array_equal(np.isfinite(V[:, j]), ok) for j in range(Q)]
+
+    def summaries(means: List[float], errs) -> List[Summary]:
+        out = []
+        for j, (m, e) in enumerate(zip(means, errs)):
+            lo, hi = e.interval(m, ci) if not bad[j] else (np.nan, np.nan)
+            out.append(Summary(n, int(V.shape[0] - n), m, plain[j].std, np.nan if bad[j] else e.sem, lo, hi, ci,
+                               "block"))
+        return out
+
+    pb = summaries([p.mean for p in plain], blocks.sem_columns(r, np.full(n, 1.0 / max(n, 1)), components))
+    if area is None or cells is None:
+        return pb, None
+    c = np.asarray(cells)[ok]
+    u, inv, cnt = np.unique(c, return_inverse=True, return_counts=True)
+    W = np.ones(u.size) if cell_weight is None else np.asarray(cell_weight, dtype=float)[u]
+    if not (n and W.sum() > 0):
+        nan = [Summary(n, int(V.shape[0] - n), a.mean, p.std, np.nan, np.nan, np.nan, ci, "block")
+               for a, p in zip(area, plain)]
+        return pb, nan
+    inv = inv.ravel()
+    a = (W / W.sum())[inv] / cnt[inv]
+    return pb, summaries([x.mean for x in area], blocks.sem_columns(r, a, components, strata=inv))
 
 
 def region_statistics(
@@ -43,6 +106,9 @@ def region_statistics(
     points: np.ndarray,
     tiling: Optional[Callable[[], Tuple[Optional[np.ndarray], Optional[np.ndarray]]]] = None,
     cell_grid: Optional[Callable[[str, np.ndarray], CellGrid]] = None,
+    velocities: Optional[np.ndarray] = None,
+    simplices: Optional[np.ndarray] = None,
+    block_size: Optional[float] = None,
 ) -> Dict[str, RegionStatistics]:
     """Statistics of every region.
 
@@ -51,10 +117,18 @@ def region_statistics(
     `cell_grid(region name, the region's particle centres)` gives the weighted `CellGrid` (the Tracker's,
     `tiling.MaterialCells`); or `tiling()` gives (centroids, areas) of a tiling of all centres, called at most
     once, or (None, None) (cells then weigh by particle count).
+    With `velocities` and `simplices` (the (N, d) velocities and (M, d+1) vertex rows the simplices' L came
+    from) and `block_size` (the side of the smooth field's cells and of the particle blocks), the linear
+    quantities also get their particle-block errors.
     """
     out: Dict[str, RegionStatistics] = {}
     names: List[str] = list(values)
     whole_tiling = None
+    d = points.shape[1]
+    linear = {q: A for q in names if (A := linear_component(q, d)) is not None}
+    blocks = None
+    if velocities is not None and simplices is not None and block_size and linear and len(centroids):
+        blocks = ParticleBlocks(points, velocities, simplices, cell=block_size)
     for rname, reg in regions.items():
         inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
         grid = cells = None
@@ -81,11 +155,22 @@ def region_statistics(
         if fields.theta is not None:
             ok = inside & fields.valid
             directions = conjugate_direction_means(fields.theta[ok], fields.gdot_max[ok])
+        plain_block = area_block = None
+        if blocks is not None:
+            cols = [j for j, q in enumerate(names) if q in linear]
+            pbs, abs_ = _block_summaries(blocks, np.flatnonzero(inside), V[:, cols], [plain[j] for j in cols],
+                                         None if area is None else [area[j] for j in cols],
+                                         np.stack([linear[names[j]] for j in cols]), cells,
+                                         None if grid is None else grid.weight, ci)
+            plain_block = {names[j]: pbs[k] for k, j in enumerate(cols)}
+            area_block = None if abs_ is None else {names[j]: abs_[k] for k, j in enumerate(cols)}
         out[rname] = RegionStatistics(
             n=int(inside.sum()),
             plain={q: plain[j] for j, q in enumerate(names)},
             area=None if area is None else {q: area[j] for j, q in enumerate(names)},
             directions=directions,
             n_valid=int((inside & fields.valid).sum()),
+            plain_block=plain_block,
+            area_block=area_block,
         )
     return out

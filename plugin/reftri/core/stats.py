@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
-from typing import Callable, Dict, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.special import stdtrit
@@ -446,19 +446,25 @@ def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     """Gradients of the barycentric coordinates of each simplex: (M, d+1, d), NaN for a degenerate one.
 
     With them L = sum_k v^k (outer) b_k (method.md eq. 1: the rows of X^-1 are b_1..b_d, b_0 = -sum of them),
-    so every linear quantity of L is a linear combination of the vertices' velocities.
+    so every linear quantity of L is a linear combination of the vertices' velocities. Closed form (the
+    adjugate over the determinant), not a batched inverse (5x faster for thousands of 3 x 3 matrices).
     """
     x = np.asarray(x, dtype=float)
     s = np.asarray(simplices, dtype=np.int64)
     d = x.shape[1]
-    E = np.stack([x[s[:, k]] - x[s[:, 0]] for k in range(1, d + 1)], axis=2)  # columns are the edges
-    out = np.full((s.shape[0], d + 1, d), np.nan)
-    det = np.linalg.det(E) if s.shape[0] else np.empty(0)
-    ok = np.isfinite(det) & (np.abs(det) > 0)
-    if ok.any():
-        inv = np.linalg.inv(E[ok])
-        out[ok, 1:] = inv
-        out[ok, 0] = -inv.sum(axis=1)
+    e = [x[s[:, k]] - x[s[:, 0]] for k in range(1, d + 1)]
+    if d == 3:
+        rows = [np.cross(e[1], e[2]), np.cross(e[2], e[0]), np.cross(e[0], e[1])]
+        det = np.einsum("ij,ij->i", e[0], rows[0])
+    else:
+        rows = [np.stack([e[1][:, 1], -e[1][:, 0]], 1), np.stack([-e[0][:, 1], e[0][:, 0]], 1)]
+        det = e[0][:, 0] * e[1][:, 1] - e[0][:, 1] * e[1][:, 0]
+    out = np.empty((s.shape[0], d + 1, d))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = np.where(det != 0, 1.0 / det, np.nan)
+    for k in range(d):
+        out[:, k + 1] = rows[k] * inv_det[:, None]
+    out[:, 0] = -out[:, 1:].sum(axis=1)
     return out
 
 
@@ -531,6 +537,101 @@ class BlockError:
         return (mean - h, mean + h)
 
 
+class ParticleBlocks:
+    """One step's particles and simplices, prepared once for `particle_block_sem` of many regions and quantities.
+
+    `field` is the smooth velocity field (`local_affine_field` at the scale `cell`), `noise` = v - field the
+    non-affine rest, `label` each particle's block (cubes of side `block`, default `cell`, over the particles'
+    bounding box). Per simplex and vertex k it keeps noise_k (outer) b_k, the vertex's share of the simplex's
+    noise gradient, and per simplex the gradient of the smooth field, sum_k field_k (outer) b_k: a quantity
+    Q = sum_ij A_ij L_ij then only needs a product with A for every region and estimator.
+    """
+
+    def __init__(self, x: np.ndarray, v: np.ndarray, simplices: np.ndarray, *, cell: float,
+                 block: Optional[float] = None, field: Optional[np.ndarray] = None,
+                 gradients: Optional[np.ndarray] = None):
+        x = np.asarray(x, dtype=float)
+        v = np.asarray(v, dtype=float)
+        s = np.asarray(simplices, dtype=np.int64)
+        n, d = x.shape
+        if v.shape != x.shape:
+            raise ValueError(f"velocities have shape {v.shape}, positions {x.shape}")
+        self.d = d
+        self.field = local_affine_field(x, v, cell) if field is None else np.asarray(field, dtype=float)
+        self.noise = v - self.field
+        G = shape_gradients(x, s) if gradients is None else np.asarray(gradients, dtype=float)
+        self.valid = np.isfinite(G).all(axis=(1, 2))
+        G = np.where(self.valid[:, None, None], G, 0.0)
+        side = float(cell if block is None else block)
+        lo = x.min(axis=0) if n else np.zeros(d)
+        span = (x.max(axis=0) - lo) if n else np.zeros(d)
+        shape = np.maximum(1, np.floor(span / side).astype(np.int64) + 1)
+        k = np.clip(np.floor((x - lo) / side).astype(np.int64), 0, shape - 1)
+        label = np.ravel_multi_index(tuple(k.T), tuple(shape)) if n else np.empty(0, dtype=np.int64)
+        self.n_labels = int(np.prod(shape))
+        self.vertex_label = label[s]  # (M, d+1)
+        self.vertex_noise = (self.noise[s][:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
+        fs = self.field[s]
+        self.field_gradient = sum(fs[:, k, :, None] * G[:, k, None, :] for k in range(d + 1)).reshape(s.shape[0], d * d)
+
+    def sem(self, rows: np.ndarray, weights: np.ndarray, component: np.ndarray,
+            strata: Optional[np.ndarray] = None) -> "BlockError":
+        """The particle-block standard error of sum_i weights_i Q(simplex rows_i) (see `particle_block_sem`).
+
+        `strata`: non-negative integer labels of the simplices' cells (None: one stratum).
+        """
+        return self.sem_columns(rows, weights, np.asarray(component, dtype=float)[None], strata)[0]
+
+    def sem_columns(self, rows: np.ndarray, weights: np.ndarray, components: np.ndarray,
+                    strata: Optional[np.ndarray] = None) -> List["BlockError"]:
+        """`sem` of several quantities at once: components (Q, d, d), one BlockError per quantity."""
+        rows = np.asarray(rows, dtype=np.int64).ravel()
+        a = np.asarray(weights, dtype=float).ravel()
+        A = np.asarray(components, dtype=float)
+        d = self.d
+        if rows.size != a.size:
+            raise ValueError(f"{a.size} weights for {rows.size} simplices")
+        if A.ndim != 3 or A.shape[1:] != (d, d):
+            raise ValueError(f"components must be (Q, {d}, {d}), got {A.shape}")
+        Q = A.shape[0]
+        use = (a != 0) & np.isfinite(a) & self.valid[rows]
+        if use.sum() < 2:
+            return [BlockError(np.nan, 0, np.nan, np.nan)] * Q
+        r, a = rows[use], a[use]
+        vec = A.reshape(Q, d * d).T  # (d*d, Q)
+        m = r.size
+        share = (self.vertex_noise[r].reshape(m * (d + 1), d * d) @ vec).reshape(m, d + 1, Q) * a[:, None, None]
+        # share: w_p . dv_p by simplex, vertex and quantity (2D products: a stack of small ones is slower)
+        lab = self.vertex_label[r].ravel()
+        used = np.bincount(lab, minlength=self.n_labels) > 0
+        B = int(used.sum())
+        flat = (lab[:, None] * Q + np.arange(Q)).ravel()
+        sums = np.bincount(flat, weights=share.reshape(-1), minlength=self.n_labels * Q).reshape(self.n_labels, Q)
+        var_noise = B / (B - 1) * np.sum(sums[used] ** 2, axis=0) if B > 1 else np.full(Q, np.nan)
+        t = self.field_gradient[r] @ vec  # (m, Q): the smooth field's value of each simplex
+        st = np.zeros(a.size, dtype=np.int64) if strata is None else np.asarray(strata, dtype=np.int64).ravel()[use]
+        cnt = np.bincount(st)
+        occ = cnt > 0
+        c = cnt[occ]
+        W = np.bincount(st, weights=a, minlength=cnt.size)[occ]
+        K = cnt.size
+        sflat = (st[:, None] * Q + np.arange(Q)).ravel()
+        mean_c = np.bincount(sflat, weights=t.ravel(), minlength=K * Q).reshape(K, Q) / np.maximum(cnt, 1)[:, None]
+        ss = np.bincount(sflat, weights=((t - mean_c[st]) ** 2).ravel(), minlength=K * Q).reshape(K, Q)[occ]
+        several = c > 1
+        pooled = ss[several].sum(axis=0) / (c[several] - 1).sum() if several.any() else np.zeros(Q)
+        var_c = np.where(several[:, None], ss / np.maximum(c - 1, 1)[:, None], pooled[None, :])
+        var_trend = (W * W / c) @ var_c
+        out = []
+        for q in range(Q):
+            vn, vt = float(var_noise[q]), float(var_trend[q])
+            if not np.isfinite(vn):
+                out.append(BlockError(np.nan, B, np.nan, float(np.sqrt(vt))))
+            else:
+                out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
+        return out
+
+
 def particle_block_sem(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, weights: np.ndarray,
                        component: np.ndarray, *, cell: float, block: Optional[float] = None,
                        strata: Optional[np.ndarray] = None, field: Optional[np.ndarray] = None,
@@ -559,51 +660,10 @@ def particle_block_sem(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, weig
     (for a region spanning two walls, the boundary estimate). On independent simplices (no shared particle)
     with independent noise it is the plain standard error; with overlap and correlated motion it is larger.
     Simplices whose weight or value is not finite must carry weight 0. `field` and `gradients` may be passed
-    when already computed (one fit per step serves every region and quantity).
+    when already computed; `ParticleBlocks` prepares a step once for many regions and quantities.
     """
-    x = np.asarray(x, dtype=float)
-    v = np.asarray(v, dtype=float)
     s = np.asarray(simplices, dtype=np.int64)
-    a = np.asarray(weights, dtype=float).ravel()
-    A = np.asarray(component, dtype=float)
-    n, d = x.shape
-    if s.shape[0] != a.size:
-        raise ValueError(f"{a.size} weights for {s.shape[0]} simplices")
-    if A.shape != (d, d):
-        raise ValueError(f"component must be ({d}, {d}), got {A.shape}")
-    nan = BlockError(np.nan, 0, np.nan, np.nan)
-    G = shape_gradients(x, s) if gradients is None else np.asarray(gradients, dtype=float)
-    use = (a != 0) & np.isfinite(a) & np.isfinite(G).all(axis=(1, 2))
-    if use.sum() < 2:
-        return nan
-    s, a, G = s[use], a[use], G[use]
-    smooth = local_affine_field(x, v, cell) if field is None else np.asarray(field, dtype=float)
-    dv = v - smooth
-    AG = np.einsum("ij,mkj->mki", A, G)  # (M, d+1, d): weight of vertex k's velocity in Q_s
-    wp = np.zeros((n, d))
-    contrib = (a[:, None, None] * AG).reshape(-1, d)
-    for j in range(d):
-        wp[:, j] = np.bincount(s.ravel(), weights=contrib[:, j], minlength=n)
-    per_particle = np.einsum("nj,nj->n", wp, dv)
-    side = float(cell if block is None else block)
-    key = np.floor((x - x.min(axis=0)) / side).astype(np.int64)
-    _, label = np.unique(key, axis=0, return_inverse=True)
-    label = label.ravel()
-    carries = np.bincount(label, weights=np.abs(wp).sum(axis=1)) > 0
-    B = int(carries.sum())
-    sums = np.bincount(label, weights=per_particle)[carries]
-    var_noise = float(B / (B - 1) * np.sum(sums * sums)) if B > 1 else np.nan
-    # the smooth field's values at the simplices: where they sit
-    t = np.einsum("mkj,mkj->m", AG, smooth[s])
-    st = np.zeros(a.size, dtype=np.int64) if strata is None else np.asarray(strata, dtype=np.int64).ravel()[use]
-    _, lab, cnt = np.unique(st, return_inverse=True, return_counts=True)
-    lab = lab.ravel()
-    Wc = np.bincount(lab, weights=a)
-    mc = np.bincount(lab, weights=t) / cnt
-    ss = np.bincount(lab, weights=(t - mc[lab]) ** 2)
-    several = cnt > 1
-    pooled = ss[several].sum() / (cnt[several] - 1).sum() if several.any() else 0.0
-    var_c = np.where(several, ss / np.maximum(cnt - 1, 1), pooled)
-    var_trend = float(np.sum(Wc * Wc * var_c / cnt))
-    sem = float(np.sqrt(var_noise + var_trend)) if np.isfinite(var_noise) else np.nan
-    return BlockError(sem, B, float(np.sqrt(var_noise)) if np.isfinite(var_noise) else np.nan, float(np.sqrt(var_trend)))
+    if s.shape[0] != np.asarray(weights).size:
+        raise ValueError(f"{np.asarray(weights).size} weights for {s.shape[0]} simplices")
+    pb = ParticleBlocks(x, v, s, cell=cell, block=block, field=field, gradients=gradients)
+    return pb.sem(np.arange(s.shape[0]), weights, component, strata)

@@ -211,7 +211,7 @@ class Tracker:
         if c.mode == "persistent":
             P.integrate(fields, c.rate, dt, t)
         centroids = points[idx].mean(axis=1)
-        statistics = self._statistics(fields, centroids, points, ref)
+        statistics = self._statistics(fields, centroids, points, ref, vel, idx)
         counts = {
             "n_simplices": int(idx.shape[0]), "n_invalid": int((~fields.valid).sum()),
             "n_flipped": int(((fields.flags & 1) != 0).sum()), "n_replaced": int(n_replaced),
@@ -272,7 +272,8 @@ class Tracker:
         return res.simplices if res.simplices.size else np.empty((0, self.dim + 1), dtype=np.int64)
 
     def _statistics(self, fields: SimplexFields, centroids: np.ndarray, points: np.ndarray,
-                    ref: Frame) -> Dict[str, RegionStatistics]:
+                    ref: Frame, vel: Optional[np.ndarray] = None,
+                    idx: Optional[np.ndarray] = None) -> Dict[str, RegionStatistics]:
         c = self.config
         regions: Dict[str, Any] = {"all": None}
         for name, reg in c.regions.items():
@@ -287,6 +288,8 @@ class Tracker:
             values, centroids, fields, regions, ci=c.ci, ci_method=c.ci_method,
             cell_size=c.area_cell * self.edge_length if c.area_cell > 0 else None, points=points,
             cell_grid=lambda name, region_points: self._material_cells(name, region_points, ref),
+            velocities=vel, simplices=idx,  # the particle-block errors (cells of one area cell, else one edge)
+            block_size=(c.area_cell if c.area_cell > 0 else 1.0) * self.edge_length,
         )
         for rname, s in stats.items():
             if s.n_valid < MIN_SIMPLICES_FOR_CI:

@@ -85,6 +85,10 @@ PLAIN_STATS = ("mean", "std", "sem", "ci_lo", "ci_hi")
 AREA_STATS = ("mean", "sem", "ci_lo", "ci_hi")
 #: keys of the gdot_max-weighted direction means of the two conjugate families (paper fig. 10)
 DIRECTION_KEYS = ("mean_lo", "sem_lo", "share_lo", "mean_hi", "sem_hi", "share_hi")
+#: the particle-block standard error of either mean and its CI (`stats.particle_block_sem`; quantities linear in
+#: L): ``<region>_<quantity>_block_sem`` beside the plain statistics, ``<region>_<quantity>_area_block_sem``
+#: beside the area ones
+BLOCK_STATS = ("block_sem", "block_ci_lo", "block_ci_hi")
 ESTIMATORS = ("plain", "area")
 #: quantities with a fixed name; tensor components are L11..L33, D11..D33, W11..W33
 NAMED_QUANTITIES = ("tr_L", "gdot_max", "int_tr_L", "gamma_max")
@@ -99,12 +103,12 @@ def is_quantity(name: str) -> bool:
 def stat_column(region: str, quantity: str, stat: str, estimator: str = "plain") -> str:
     """The stats.csv column of one statistic: ``all_D22_mean``, ``middle_D22_area_ci_lo``."""
     if estimator == "plain":
-        if stat not in PLAIN_STATS:
-            raise ValueError(f"plain statistic must be one of {PLAIN_STATS}, got {stat!r}")
+        if stat not in PLAIN_STATS + BLOCK_STATS:
+            raise ValueError(f"plain statistic must be one of {PLAIN_STATS + BLOCK_STATS}, got {stat!r}")
         return f"{region}_{quantity}_{stat}"
     if estimator == "area":
-        if stat not in AREA_STATS:
-            raise ValueError(f"area statistic must be one of {AREA_STATS}, got {stat!r}")
+        if stat not in AREA_STATS + BLOCK_STATS:
+            raise ValueError(f"area statistic must be one of {AREA_STATS + BLOCK_STATS}, got {stat!r}")
         return f"{region}_{quantity}_area_{stat}"
     raise ValueError(f"estimator must be one of {ESTIMATORS}, got {estimator!r}")
 
@@ -128,7 +132,7 @@ class StatColumn:
     region: str
     quantity: str
     estimator: str  #: 'plain' or 'area'
-    stat: str  #: one of PLAIN_STATS / AREA_STATS
+    stat: str  #: one of PLAIN_STATS / AREA_STATS / BLOCK_STATS
 
     @property
     def name(self) -> str:
@@ -137,7 +141,7 @@ class StatColumn:
 
 _STAT_RE = re.compile(
     r"^(?P<region>.+?)_(?P<quantity>[LDW][1-3][1-3]|tr_L|gdot_max|int_tr_L|gamma_max)_"
-    r"(?:(?P<area>area)_)?(?P<stat>mean|std|sem|ci_lo|ci_hi)$"
+    r"(?:(?P<area>area)_)?(?P<stat>mean|std|sem|ci_lo|ci_hi|block_sem|block_ci_lo|block_ci_hi)$"
 )
 
 
@@ -330,10 +334,18 @@ def stats_row(result: Any) -> Dict[str, Any]:
         for q, p in s.plain.items():
             for k, v in zip(PLAIN_STATS, (p.mean, p.std, p.sem, p.ci_low, p.ci_high)):
                 row[stat_column(rname, q, k)] = v
+            b = (getattr(s, "plain_block", None) or {}).get(q)
+            if b is not None:
+                for k, v in zip(BLOCK_STATS, (b.sem, b.ci_low, b.ci_high)):
+                    row[stat_column(rname, q, k)] = v
             if s.area is not None:
                 a = s.area[q]
                 for k, v in zip(AREA_STATS, (a.mean, a.sem, a.ci_low, a.ci_high)):
                     row[stat_column(rname, q, k, "area")] = v
+                b = (getattr(s, "area_block", None) or {}).get(q)
+                if b is not None:
+                    for k, v in zip(BLOCK_STATS, (b.sem, b.ci_low, b.ci_high)):
+                        row[stat_column(rname, q, k, "area")] = v
         if s.directions is not None:
             for k in DIRECTION_KEYS:
                 row[direction_column(rname, k)] = s.directions[k]

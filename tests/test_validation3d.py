@@ -1,0 +1,169 @@
+"""`reftri validate` on 3D runs (analysis.validation3d): the pieces on fields with known answers, then a real YADE
+cuboid triaxial and the LIGGGHTS plane-strain prism through the in-process hook, both small."""
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from reftri.analysis import validation3d as v3
+from reftri.core.regions import Box
+from reftri.core.sampling import material_tiling_simplices, tiling_measure
+from reftri.io.boundary import BoundaryTable
+from conftest import ROOT
+
+PY = sys.executable
+
+
+def packing(rng, n=8):
+    g = np.stack(np.meshgrid(*[np.arange(n)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(float)
+    return g + rng.uniform(-0.25, 0.25, g.shape)
+
+
+def test_exact_tiling_mean_of_an_affine_field_is_its_gradient():
+    rng = np.random.default_rng(0)
+    x = packing(rng)
+    L0 = rng.normal(size=(3, 3))
+    v = x @ L0.T + 1.0
+    s = material_tiling_simplices(x, np.full(len(x), 0.45))
+    LV = v3.integrated_gradient(x, v, s)
+    vol = tiling_measure(x, s)[1]
+    np.testing.assert_allclose(LV.sum(axis=0) / vol.sum(), L0, atol=1e-10)
+    means = v3.exact_region_means(x, v, np.full(len(x), 0.45), {"all": None, "half": Box((0, 0), (3.5, 7))})
+    for D in means.values():
+        np.testing.assert_allclose(D, 0.5 * (L0 + L0.T), atol=1e-10)
+    # 2D and a sliver: int L dA stays finite (no inverse) and sums exactly
+    x2 = np.array([[0, 0], [1, 0], [0, 1], [1, 1e-14]], dtype=float)
+    s2 = np.array([[0, 1, 2], [1, 3, 2], [0, 1, 3]])
+    L2 = rng.normal(size=(2, 2))
+    np.testing.assert_allclose(v3.integrated_gradient(x2, x2 @ L2.T, s2)[:2].sum(axis=0) / 0.5, L2, atol=1e-12)
+    assert np.isfinite(v3.integrated_gradient(x2, x2 @ L2.T, s2)).all()
+
+
+def test_box_volume_change_of_an_affine_motion_is_ln_det():
+    rng = np.random.default_rng(1)
+    x0 = packing(rng, 9)
+    F = np.eye(3) + 0.05 * rng.normal(size=(3, 3))
+    x1 = x0 @ F.T + 0.3
+    ids = np.arange(len(x0))
+    perm = rng.permutation(len(x0))  # the second frame in another order
+    got = v3.material_box_volume_change(x0, ids, x1[perm], ids[perm], np.full(3, 2.0), np.full(3, 6.0))
+    assert got == pytest.approx(np.log(np.linalg.det(F)), abs=1e-10)
+    P, T = v3._box_surface(np.zeros(3), np.array([1.0, 2.0, 3.0]), 4)
+    assert v3.enclosed_volume(P, T) == pytest.approx(6.0, rel=1e-12)
+    with pytest.raises(ValueError, match="convex hull"):
+        v3.material_box_volume_change(x0, ids, x1, ids, np.full(3, -1.0), np.full(3, 6.0))
+
+
+def test_wall_rates_are_those_of_the_increments(tmp_path):
+    t = np.linspace(0, 1, 11)
+    table = tmp_path / "boundary.csv"
+    rx, ry = 0.3, -0.8
+    spans = np.c_[2.0 * np.exp(rx * t), 4.0 * np.exp(ry * t ** 2), np.full(t.size, 1.5)]
+    table.write_text("time,span_x,span_y,span_z\n" + "".join(f"{a!r},{b!r},{c!r},{d!r}\n"
+                                                               for a, (b, c, d) in zip(t, spans)))
+    mid = 0.5 * (t[1:] + t[:-1])
+    rows = {"time": mid, "dt": np.diff(t)}
+    r = v3.wall_rates(rows, BoundaryTable.read(table))
+    np.testing.assert_allclose(r[0]["rate"], rx, rtol=1e-12)
+    np.testing.assert_allclose(r[1]["rate"], ry * (t[1:] ** 2 - t[:-1] ** 2) / np.diff(t), rtol=1e-9)
+    np.testing.assert_allclose(r[2]["rate"], 0.0, atol=1e-15)
+    # without a table, from the rows' midpoint means: the increments' rates smoothed 1:2:1
+    rows2 = dict(rows, span_x=0.5 * (spans[1:, 0] + spans[:-1, 0]))
+    assert np.median(v3.wall_rates(rows2, None)[0]["rate"]) == pytest.approx(rx, rel=1e-3)
+
+
+def test_criteria_count_steps_within_ten_percent_or_inside_the_ci():
+    bc = np.full(6, -1.0)
+    m = np.array([-1.0, -1.05, -1.2, -0.85, -1.02, -0.99])
+    lo, hi = m - 0.01, m + 0.01
+    lo[2], hi[2] = -1.3, -0.95  # step 2 is off by 20 % but its CI holds the answer; step 3 too
+    lo[3], hi[3] = -1.05, -0.5
+    c = v3.criteria(bc, m, lo, hi, np.ones(6, bool))
+    assert c["frac_within_10pct"] == pytest.approx(4 / 6)
+    assert c["frac_pass_each_step"] == 1.0 and c["each_step_ok"]
+    assert c["median_ratio"] == pytest.approx(1.01)
+    assert c["median_ok"] and c["frac_bc_inside_ci95"] == pytest.approx(4 / 6)  # steps 0, 2, 3 and 5 (its edge)
+    lo[3] = -0.9  # step 3 (off by 15 %) no longer holds the answer
+    assert not v3.criteria(bc, m, lo, hi, np.ones(6, bool))["each_step_ok"]
+
+
+@pytest.fixture(scope="module")
+def yade_run(tmp_path_factory):
+    if not Path("/usr/bin/yade").exists():
+        pytest.skip("YADE is not installed")
+    out = tmp_path_factory.mktemp("tri3d") / "run"
+    env_py = str(ROOT / "plugin")
+    p = subprocess.run([PY, "/usr/bin/yade", "-n", "-j1", "-x", str(ROOT / "tests" / "yade_scenes" / "triaxial_box3d.py"),
+                        str(out), "--n", "300", "--strain", "0.03", "--outputs", "7", "--count", "600",
+                        "--persistent", "600"], capture_output=True, text=True, timeout=600,
+                       env={"PYTHONPATH": env_py, "PATH": "/usr/bin:/bin", "HOME": str(out.parent)})
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    assert "TRIAXIAL_BOX3D_DONE" in p.stdout
+    return out
+
+
+def test_yade_cuboid_every_axis_is_checked_against_its_walls(yade_run):
+    v = v3.validate_3d(yade_run, after=0.005)
+    checks = {c["axis"]: c for c in v["checks"]}
+    assert set(checks) == {"x", "y", "z"}, v["skipped"]
+    assert checks["x"]["region"] == "all" and checks["y"]["region"] == "middle" and checks["z"]["region"] == "middle"
+    assert v["ci"] == "block"  # the run recorded the particle-block intervals
+    for c in checks.values():
+        assert "boundary.csv" in c["boundary_source"]
+        assert c["walls"]["steps"] >= 5 and np.isfinite(c["walls"]["median_ratio"])
+        assert c["exact_tiling"]["steps"] == c["walls"]["steps"]
+        # the walls and the simplices tell the same story to within the size effect of a 7-particle-wide box
+        assert 0.7 < c["walls"]["median_ratio"] < 1.4
+    # the walls: top and bottom approach at the controller's strain rate, the stress-controlled sides dilate
+    bnd = BoundaryTable.read(yade_run / "boundary.csv").columns
+    rates = v3.wall_rates({"time": 0.5 * (bnd["time"][1:] + bnd["time"][:-1]), "dt": np.diff(bnd["time"])},
+                          BoundaryTable.read(yade_run / "boundary.csv"))
+    assert np.median(rates[1]["rate"]) == pytest.approx(-0.5, rel=0.1)
+    assert np.median(rates[0]["rate"]) > 0 and np.median(rates[2]["rate"]) > 0
+    e = v["eq14"]
+    assert e["tetrahedra_in_box"] > 100
+    assert e["reference_ln_volume_ratio"] < 0.01 and np.isfinite(e["volume_weighted_int_tr_L"])
+
+
+def test_validate_cli_on_a_3d_run_prints_and_exits_by_the_verdict(yade_run, tmp_path):
+    js = tmp_path / "v.json"
+    p = subprocess.run([PY, "-m", "reftri", "validate", str(yade_run), "--after", "0.005", "--json", str(js)],
+                       capture_output=True, text=True, timeout=300, env={"PYTHONPATH": str(ROOT / "plugin"),
+                                                                          "PATH": "/usr/bin:/bin"})
+    v = json.loads(js.read_text())
+    assert p.returncode == (0 if v["passed"] else 1), p.stderr
+    for axis in ("x", "y", "z"):
+        assert f"d ln s_{axis}/dt" in p.stdout
+    assert "exact tiling" in p.stdout and "eq. 14" in p.stdout
+
+
+@pytest.mark.liggghts
+def test_liggghts_plane_strain_prism_checks_x_and_y_and_skips_the_fixed_z(tmp_path):
+    if not (shutil.which("liggghts") or Path("/usr/bin/liggghts").exists()):
+        pytest.skip("LIGGGHTS is not installed")
+    out = tmp_path / "lig"
+    dumps = out / "dumps"
+    dumps.mkdir(parents=True)
+    args = [PY, "-m", "reftri", "liggghts", str(ROOT / "liggghts_inputs" / "triaxial3d.in"), "--out", str(out),
+            "--var", "dumpdir", str(dumps), "--rate", "increment", "--middle", "0.5", "1.0", "--count", "600",
+            "--seed", "1", "--overwrite"]
+    for k, val in (("nx", 5), ("ny", 10), ("nz", 5), ("strain", 0.03), ("nout", 6)):
+        args += ["--var", k, str(val)]
+    p = subprocess.run(args, capture_output=True, text=True, timeout=600,
+                       env={"PYTHONPATH": str(ROOT / "plugin"), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)})
+    if p.returncode != 0 and "unrecognized arguments: --overwrite" in p.stderr:
+        p = subprocess.run(args[:-1], capture_output=True, text=True, timeout=600,
+                           env={"PYTHONPATH": str(ROOT / "plugin"), "PATH": "/usr/bin:/bin", "HOME": str(tmp_path)})
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+    v = v3.validate_3d(out, after=0.0)
+    assert {c["axis"] for c in v["checks"]} == {"x", "y"}
+    assert "walls fixed" in v["skipped"]["z"]
+    y = next(c for c in v["checks"] if c["axis"] == "y")
+    assert "boundary.txt" in y["boundary_source"]  # the raw record of the walls, not the rows
+    assert 0.8 < y["walls"]["median_ratio"] < 1.2
