@@ -167,3 +167,28 @@ def test_liggghts_plane_strain_prism_checks_x_and_y_and_skips_the_fixed_z(tmp_pa
     y = next(c for c in v["checks"] if c["axis"] == "y")
     assert "boundary.txt" in y["boundary_source"]  # the raw record of the walls, not the rows
     assert 0.8 < y["walls"]["median_ratio"] < 1.2
+
+
+def test_area_mean_in_3d_weighs_cells_by_their_volume_of_material():
+    """The Tracker's area mean in 3D (tiling volumes as cell weights): with four times as many tetrahedra in the
+    bottom half, the plain mean leans to the bottom half's rate; the area mean is the volume average."""
+    from reftri.core.sampling import material_tiling, sample_simplices
+    from reftri.core.stats import CellGrid, area_summary
+    from reftri.core.kinematics import velocity_gradient
+
+    rng = np.random.default_rng(5)
+    x = packing(rng, 12)
+    h = 0.5 * (x[:, 1].min() + x[:, 1].max())
+    v = np.zeros_like(x)
+    v[:, 1] = np.where(x[:, 1] < h, -(x[:, 1] - h), -2.0 * (x[:, 1] - h))  # D22 = -1 below, -2 above
+    radii = np.full(len(x), 0.45)
+    lo_box, hi_box = Box((-1, -1, -1), (20, h, 20)), Box((-1, h, -1), (20, 20, 20))
+    s = np.concatenate([sample_simplices(x, radii, 2.5, 2000, seed=1, region=lo_box),
+                        sample_simplices(x, radii, 2.5, 500, seed=2, region=hi_box)])
+    d22 = velocity_gradient(x, v, s)[:, 1, 1]
+    tc, tv = material_tiling(x, radii)
+    grid = CellGrid.over(x, (x[:, 1].max() - x[:, 1].min()) / 4, tc, tv)
+    assert grid.weight.sum() == pytest.approx(tv.sum())
+    a = area_summary(d22, grid.index(x[s].mean(axis=1)), grid.weight)
+    assert d22.mean() == pytest.approx(-1.2, abs=0.02)
+    assert a.mean == pytest.approx(-1.5, abs=0.02)

@@ -12,6 +12,12 @@ opposite walls, raw, at the frame's own time; axial_strain, volumetric_strain co
     python /usr/bin/yade -n -j1 -x tests/yade_scenes/triaxial_box3d.py OUT [--n 400] [--strain 0.05] ...
 
 Then `reftri validate OUT` checks D11, D22 and D33 of the run against d ln(span)/dt of the walls.
+Measured with 3,000 spheres (11 x 22 x 11 diameters, --strain 0.10 --outputs 50 --count 3000 --persistent 3000,
+about 5 min on a busy 2-core machine): sigma_y / sigma_x peaks at 3.1 at 3 % axial strain and softens to 2.5;
+compaction to 0.5 % then dilation to -5.1 % volumetric strain at 10 %; middle D22 / wall
+rate 1.022, the lateral D11 and D33 1.058 and 1.066 (the exact tiling of the centres 1.070 and 1.054: the
+particles touching the walls move with them, README "3D runs"); eq. 14 +1.8 %. No shear band is sought here
+(the validation needs rates, not a band); `yade_scripts/triaxial3d.py` is the users' scene.
 """
 import argparse
 import math
@@ -22,7 +28,7 @@ from yade import O, pack, utils
 from yade.wrapper import (Bo1_Box_Aabb, Bo1_Sphere_Aabb, ForceResetter, FrictMat, GlobalStiffnessTimeStepper,
                           Ig2_Box_Sphere_ScGeom, Ig2_Sphere_Sphere_ScGeom, InsertionSortCollider, InteractionLoop,
                           Ip2_FrictMat_FrictMat_FrictPhys, Law2_ScGeom_FrictPhys_CundallStrack, NewtonIntegrator,
-                          PyRunner, TriaxialStressController)
+                          PyRunner, Sphere, TriaxialStressController)
 
 import reftri
 import reftri.yade

@@ -32,6 +32,13 @@ frame), its surface carried by the particle motion (linear over the Delaunay tet
 first frame); ln(V1/V0) of the volume it encloses against the volume-weighted combination
 ln(sum V_i(t) / sum V_i(t) exp(-int tr(L)_i dt)) of the persistent tetrahedra whose centroid is in the box at
 the first frame, post-stratified over cells of one edge length as `volumetric.eq14_material_region` does in 2D.
+The box must be several edges wide, since the tetrahedra centred in it stand for a region about half an edge
+larger on every side: the default is 0.8 of the specimen in every axis (on the LIGGGHTS prism, 1.6 edges deep,
+the 2D default 0.7 x 0.8 x 0.7 read -8.2 %, 0.8 -3.6 %, 0.9 -1.5 %).
+
+Measured (README, "3D runs"): the exact tiling reads 1.02-1.04 of the wall rate along the platens and 1.05-1.07
+across stress-controlled lateral walls 11-12 diameters apart (the centre layers say 1.04-1.05 and 1.09-1.10);
+the area mean is within 3 % of the exact tiling on every axis.
 
 Targets (issue 16): on each checked axis the median ratio within 3 % of 1, and every step within 10 % or its
 boundary value inside the step's 95 % CI; eq. 14 within 5 % at the end.
@@ -78,17 +85,22 @@ def _read_vtu(path: Path) -> Dict[str, Any]:
             "cell_data": {k: np.asarray(v[0]) for k, v in m.cell_data.items()}}
 
 
+def run_folder(run_dir: Path) -> Path:
+    """The folder holding the tracker's files: `run_dir` itself or its ``reftri`` subfolder (as `validation`)."""
+    run_dir = Path(run_dir)
+    for cand in (run_dir, run_dir / "reftri"):
+        if (cand / schema.STATS_NAME).exists():
+            return cand
+    return run_dir
+
+
 def is_3d_run(run_dir: Path) -> bool:
     """Whether a run folder's series holds tetrahedra (its first VTU)."""
-    pvd = Path(run_dir) / schema.PVD_NAME
+    pvd = run_folder(run_dir) / schema.PVD_NAME
     if not pvd.exists():
         return False
     entries = read_pvd(pvd)
     if not entries:
-        return False
-    text = Path(entries[0][1]).read_bytes()[:4096]
-    # the raw writer's header names the cell types after the XML; meshio is the sure way
-    if b"<UnstructuredGrid" not in text:
         return False
     try:
         return _read_vtu(entries[0][1])["tetra"] is not None
@@ -148,8 +160,9 @@ def span_consistency(c: Dict[str, np.ndarray], table: Optional[BoundaryTable]) -
     """How well the rows' H matches the table's H: (largest relative difference, 'midpoint mean' or 'end').
 
     The rows hold the frame's value (rate='velocity'), the mean of the increment's two frames (the Tracker's
-    alignment in rate='increment') or, from older adapters, the value at the increment's end; the better match
-    is reported. A check that the table's times are the frames' times. None when not both have H.
+    alignment in rate='increment') or, from adapters that sample their scalars at another time, the value at the
+    increment's end or start; the best match is reported. The wall rates come from the table, so this only says
+    whether the rows' own boundary columns are where they should be. None when not both have H.
     """
     if table is None or "time" not in table.columns:
         return None
@@ -162,7 +175,7 @@ def span_consistency(c: Dict[str, np.ndarray], table: Optional[BoundaryTable]) -
     cands = {"frame": np.interp(t, tb, ht)}
     if dt is not None and np.isfinite(dt).any():
         cands = {"midpoint mean": 0.5 * (np.interp(t - 0.5 * dt, tb, ht) + np.interp(t + 0.5 * dt, tb, ht)),
-                 "end": np.interp(t + 0.5 * dt, tb, ht)}
+                 "end": np.interp(t + 0.5 * dt, tb, ht), "start": np.interp(t - 0.5 * dt, tb, ht)}
     best = None
     for name, h in cands.items():
         ok = np.isfinite(hr) & np.isfinite(h)
@@ -272,7 +285,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
                 boundary: Optional[str] = None, exact_every: int = 1, reference: str = "walls", ci: str = "block",
                 eq14_box: Optional[Sequence[float]] = (0.8, 0.8, 0.8)) -> Dict[str, Any]:
     """The numbers of the 3D validation (module docstring)."""
-    run_dir = Path(run_dir)
+    run_dir = run_folder(run_dir)
     stats_csv = run_dir / schema.STATS_NAME
     if not stats_csv.exists():
         raise FileNotFoundError(f"no {schema.STATS_NAME} in {run_dir}")
@@ -577,7 +590,10 @@ def format_table(v: Dict[str, Any]) -> str:
              f"{100 * v['after']:g} % axial strain"]
     if v.get("table_time_check") is not None:
         d, where = v["table_time_check"]
-        lines.append(f"  boundary table vs the rows' H ({where} of the interval): largest relative difference {d:.1e}")
+        lines.append(f"  the rows' H is the table's H at the {where} of each interval (largest relative difference "
+                     f"{d:.1e})" + ("" if where in ("midpoint mean", "frame") else
+                                    ": the adapter's scalars are not aligned with the rows (the wall rates here come "
+                                    "from the table)"))
     def figures(o: Dict[str, Any]) -> str:
         return (f"median ratio {o['median_ratio']:.4f}, range {o['min_ratio']:.3f}-{o['max_ratio']:.3f}; within 10 %: "
                 f"{100 * o['frac_within_10pct']:.1f} %, reference inside the 95 % CI: {100 * o['frac_bc_inside_ci95']:.1f} %, "

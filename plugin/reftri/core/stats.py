@@ -468,6 +468,13 @@ def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     return out
 
 
+#: the fits of `local_affine_field` take the (2 r + 1)^d block of cells around each cell. 1, measured by
+#: benchmarks/ci_coverage.py: with 0 (a cell's own particles) the fits follow non-affine swirls correlated over
+#: less than a cell and the CI misses them (3D swirls: 87 % coverage instead of 98 %), though it halves the
+#: over-wide CI of a band thinner than a cell (3D: 6.7 % half-width instead of 12 %, the stratified 3.6 %)
+_FIT_REACH = 1
+
+
 def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
     """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
 
@@ -497,9 +504,10 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
                   axis=1).reshape((*shape, p, d))
 
     def block_sum(a: np.ndarray) -> np.ndarray:
-        pad = np.pad(a, [(1, 1)] * d + [(0, 0), (0, 0)])
+        r = _FIT_REACH
+        pad = np.pad(a, [(r, r)] * d + [(0, 0), (0, 0)])
         out = np.zeros_like(a)
-        for off in np.ndindex(*([3] * d)):
+        for off in np.ndindex(*([2 * r + 1] * d)):
             out += pad[tuple(slice(o, o + m) for o, m in zip(off, shape))]
         return out
 
