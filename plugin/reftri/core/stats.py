@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
-from typing import Callable, Dict, Optional, Tuple, Union
+from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
 from scipy.special import stdtrit
@@ -431,3 +431,239 @@ def adaptive_sample(
     if simplices is None:
         simplices = np.empty((0, 0), dtype=np.int64)
     return AdaptiveResult(simplices, values, summ, converged, history)
+
+
+# ------------------------------------------------------------------------ particle-block standard error
+def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
+    """Gradients of the barycentric coordinates of each simplex: (M, d+1, d), NaN for a degenerate one.
+
+    With them L = sum_k v^k (outer) b_k (method.md eq. 1: the rows of X^-1 are b_1..b_d, b_0 = -sum of them),
+    so every linear quantity of L is a linear combination of the vertices' velocities. Closed form (the
+    adjugate over the determinant), not a batched inverse (5x faster for thousands of 3 x 3 matrices).
+    """
+    x = np.asarray(x, dtype=float)
+    s = np.asarray(simplices, dtype=np.int64)
+    d = x.shape[1]
+    e = [x[s[:, k]] - x[s[:, 0]] for k in range(1, d + 1)]
+    if d == 3:
+        rows = [np.cross(e[1], e[2]), np.cross(e[2], e[0]), np.cross(e[0], e[1])]
+        det = np.einsum("ij,ij->i", e[0], rows[0])
+    else:
+        rows = [np.stack([e[1][:, 1], -e[1][:, 0]], 1), np.stack([-e[0][:, 1], e[0][:, 0]], 1)]
+        det = e[0][:, 0] * e[1][:, 1] - e[0][:, 1] * e[1][:, 0]
+    out = np.empty((s.shape[0], d + 1, d))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_det = np.where(det != 0, 1.0 / det, np.nan)
+    for k in range(d):
+        out[:, k + 1] = rows[k] * inv_det[:, None]
+    out[:, 0] = -out[:, 1:].sum(axis=1)
+    return out
+
+
+#: the fits of `local_affine_field` take the (2 r + 1)^d block of cells around each cell. 1, measured by
+#: benchmarks/ci_coverage.py: with 0 (a cell's own particles) the fits follow non-affine swirls correlated over
+#: less than a cell and the CI misses them (3D swirls: 87 % coverage instead of 98 %), though it halves the
+#: over-wide CI of a band thinner than a cell (3D: 6.7 % half-width instead of 12 %, the stratified 3.6 %)
+_FIT_REACH = 1
+
+
+def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
+    """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
+
+    The particles' bounding box is cut into cells of about `cell` (round(span / cell) per axis); each cell gets
+    the affine fit v = b + G x of the particles in the 3^d block of cells around it (regularized towards the
+    fit of all particles by the weight of d + 1 of them, so that sparse blocks stay defined), and a particle's
+    value is the multilinear blend of the fits of the 2^d cell centres around it: continuous, and exact for an
+    affine field. What the fits leave, v - field, is the non-affine motion below the scale `cell`.
+    """
+    x = np.asarray(x, dtype=float)
+    v = np.asarray(v, dtype=float)
+    n, d = x.shape
+    lo = x.min(axis=0)
+    span = np.maximum(x.max(axis=0) - lo, 1e-300)
+    shape = np.maximum(1, np.round(span / cell)).astype(np.int64)
+    h = span / shape
+    centre = lo + 0.5 * span
+    z1 = np.c_[np.ones(n), (x - centre) / float(cell)]  # scaled coordinates: well-conditioned normal equations
+    u = (x - lo) / h
+    k = np.clip(np.floor(u).astype(np.int64), 0, shape - 1)
+    flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
+    C = int(np.prod(shape))
+    p = d + 1
+    XX = np.stack([np.bincount(flat, weights=z1[:, a] * z1[:, b], minlength=C) for a in range(p) for b in range(p)],
+                  axis=1).reshape((*shape, p, p))
+    XV = np.stack([np.bincount(flat, weights=z1[:, a] * v[:, b], minlength=C) for a in range(p) for b in range(d)],
+                  axis=1).reshape((*shape, p, d))
+
+    def block_sum(a: np.ndarray) -> np.ndarray:
+        r = _FIT_REACH
+        pad = np.pad(a, [(r, r)] * d + [(0, 0), (0, 0)])
+        out = np.zeros_like(a)
+        for off in np.ndindex(*([2 * r + 1] * d)):
+            out += pad[tuple(slice(o, o + m) for o, m in zip(off, shape))]
+        return out
+
+    XXb, XVb = block_sum(XX), block_sum(XV)
+    prior = (d + 1) / float(n)
+    XXg, XVg = z1.T @ z1, z1.T @ v
+    coef = np.linalg.solve(XXb + prior * XXg, XVb + prior * XVg)  # (*shape, p, d)
+    coef = coef.reshape(C, p, d)
+    # multilinear blend between the cell centres (k + 1/2) h
+    base = np.clip(np.floor(u - 0.5).astype(np.int64), 0, shape - 1)
+    frac = np.clip(u - 0.5 - base, 0.0, 1.0)
+    field = np.zeros_like(v)
+    for corner in np.ndindex(*([2] * d)):
+        c = np.asarray(corner)
+        node = np.minimum(base + c, shape - 1)
+        w = np.prod(np.where(c == 1, frac, 1.0 - frac), axis=1)
+        idx = np.ravel_multi_index(tuple(node.T), tuple(shape))
+        field += w[:, None] * np.einsum("na,nad->nd", z1, coef[idx])
+    return field
+
+
+@dataclass(frozen=True)
+class BlockError:
+    """The particle-block standard error of a linear estimate (`particle_block_sem`)."""
+
+    sem: float
+    n_blocks: int  #: particle blocks that carry weight (the t quantile takes n_blocks - 1 degrees of freedom)
+    noise_sem: float  #: the part from the particles' non-affine motion
+    trend_sem: float  #: the part from where the simplices sit in the smooth field (stratified)
+
+    def interval(self, mean: float, ci: float = 0.95) -> Tuple[float, float]:
+        if not (self.n_blocks > 1 and np.isfinite(self.sem)):
+            return (np.nan, np.nan)
+        h = _t_quantile(0.5 + ci / 2.0, self.n_blocks - 1) * self.sem
+        return (mean - h, mean + h)
+
+
+class ParticleBlocks:
+    """One step's particles and simplices, prepared once for `particle_block_sem` of many regions and quantities.
+
+    `field` is the smooth velocity field (`local_affine_field` at the scale `cell`), `noise` = v - field the
+    non-affine rest, `label` each particle's block (cubes of side `block`, default `cell`, over the particles'
+    bounding box). Per simplex and vertex k it keeps noise_k (outer) b_k, the vertex's share of the simplex's
+    noise gradient, and per simplex the gradient of the smooth field, sum_k field_k (outer) b_k: a quantity
+    Q = sum_ij A_ij L_ij then only needs a product with A for every region and estimator.
+    """
+
+    def __init__(self, x: np.ndarray, v: np.ndarray, simplices: np.ndarray, *, cell: float,
+                 block: Optional[float] = None, field: Optional[np.ndarray] = None,
+                 gradients: Optional[np.ndarray] = None):
+        x = np.asarray(x, dtype=float)
+        v = np.asarray(v, dtype=float)
+        s = np.asarray(simplices, dtype=np.int64)
+        n, d = x.shape
+        if v.shape != x.shape:
+            raise ValueError(f"velocities have shape {v.shape}, positions {x.shape}")
+        self.d = d
+        self.field = local_affine_field(x, v, cell) if field is None else np.asarray(field, dtype=float)
+        self.noise = v - self.field
+        G = shape_gradients(x, s) if gradients is None else np.asarray(gradients, dtype=float)
+        self.valid = np.isfinite(G).all(axis=(1, 2))
+        G = np.where(self.valid[:, None, None], G, 0.0)
+        side = float(cell if block is None else block)
+        lo = x.min(axis=0) if n else np.zeros(d)
+        span = (x.max(axis=0) - lo) if n else np.zeros(d)
+        shape = np.maximum(1, np.floor(span / side).astype(np.int64) + 1)
+        k = np.clip(np.floor((x - lo) / side).astype(np.int64), 0, shape - 1)
+        label = np.ravel_multi_index(tuple(k.T), tuple(shape)) if n else np.empty(0, dtype=np.int64)
+        self.n_labels = int(np.prod(shape))
+        self.vertex_label = label[s]  # (M, d+1)
+        self.vertex_noise = (self.noise[s][:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
+        fs = self.field[s]
+        self.field_gradient = sum(fs[:, k, :, None] * G[:, k, None, :] for k in range(d + 1)).reshape(s.shape[0], d * d)
+
+    def sem(self, rows: np.ndarray, weights: np.ndarray, component: np.ndarray,
+            strata: Optional[np.ndarray] = None) -> "BlockError":
+        """The particle-block standard error of sum_i weights_i Q(simplex rows_i) (see `particle_block_sem`).
+
+        `strata`: non-negative integer labels of the simplices' cells (None: one stratum).
+        """
+        return self.sem_columns(rows, weights, np.asarray(component, dtype=float)[None], strata)[0]
+
+    def sem_columns(self, rows: np.ndarray, weights: np.ndarray, components: np.ndarray,
+                    strata: Optional[np.ndarray] = None) -> List["BlockError"]:
+        """`sem` of several quantities at once: components (Q, d, d), one BlockError per quantity."""
+        rows = np.asarray(rows, dtype=np.int64).ravel()
+        a = np.asarray(weights, dtype=float).ravel()
+        A = np.asarray(components, dtype=float)
+        d = self.d
+        if rows.size != a.size:
+            raise ValueError(f"{a.size} weights for {rows.size} simplices")
+        if A.ndim != 3 or A.shape[1:] != (d, d):
+            raise ValueError(f"components must be (Q, {d}, {d}), got {A.shape}")
+        Q = A.shape[0]
+        use = (a != 0) & np.isfinite(a) & self.valid[rows]
+        if use.sum() < 2:
+            return [BlockError(np.nan, 0, np.nan, np.nan)] * Q
+        r, a = rows[use], a[use]
+        vec = A.reshape(Q, d * d).T  # (d*d, Q)
+        m = r.size
+        share = (self.vertex_noise[r].reshape(m * (d + 1), d * d) @ vec).reshape(m, d + 1, Q) * a[:, None, None]
+        # share: w_p . dv_p by simplex, vertex and quantity (2D products: a stack of small ones is slower)
+        lab = self.vertex_label[r].ravel()
+        used = np.bincount(lab, minlength=self.n_labels) > 0
+        B = int(used.sum())
+        flat = (lab[:, None] * Q + np.arange(Q)).ravel()
+        sums = np.bincount(flat, weights=share.reshape(-1), minlength=self.n_labels * Q).reshape(self.n_labels, Q)
+        var_noise = B / (B - 1) * np.sum(sums[used] ** 2, axis=0) if B > 1 else np.full(Q, np.nan)
+        t = self.field_gradient[r] @ vec  # (m, Q): the smooth field's value of each simplex
+        st = np.zeros(a.size, dtype=np.int64) if strata is None else np.asarray(strata, dtype=np.int64).ravel()[use]
+        cnt = np.bincount(st)
+        occ = cnt > 0
+        c = cnt[occ]
+        W = np.bincount(st, weights=a, minlength=cnt.size)[occ]
+        K = cnt.size
+        sflat = (st[:, None] * Q + np.arange(Q)).ravel()
+        mean_c = np.bincount(sflat, weights=t.ravel(), minlength=K * Q).reshape(K, Q) / np.maximum(cnt, 1)[:, None]
+        ss = np.bincount(sflat, weights=((t - mean_c[st]) ** 2).ravel(), minlength=K * Q).reshape(K, Q)[occ]
+        several = c > 1
+        pooled = ss[several].sum(axis=0) / (c[several] - 1).sum() if several.any() else np.zeros(Q)
+        var_c = np.where(several[:, None], ss / np.maximum(c - 1, 1)[:, None], pooled[None, :])
+        var_trend = (W * W / c) @ var_c
+        out = []
+        for q in range(Q):
+            vn, vt = float(var_noise[q]), float(var_trend[q])
+            if not np.isfinite(vn):
+                out.append(BlockError(np.nan, B, np.nan, float(np.sqrt(vt))))
+            else:
+                out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
+        return out
+
+
+def particle_block_sem(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, weights: np.ndarray,
+                       component: np.ndarray, *, cell: float, block: Optional[float] = None,
+                       strata: Optional[np.ndarray] = None, field: Optional[np.ndarray] = None,
+                       gradients: Optional[np.ndarray] = None) -> BlockError:
+    """Standard error of a weighted mean of a linear quantity of L over simplices, the particles as the units.
+
+    The estimate is E = sum_s weights_s Q_s with Q_s = sum_ij component_ij L_ij of simplex s (weights 1/n: the
+    plain mean; W_c / (n_c sum W) in cell c: the area mean, `area_summary`). Since L_s = sum_k v^k (outer) b_k
+    (`shape_gradients`), E = sum_p w_p . v_p with w_p = sum over the simplices having p as vertex k of
+    weights_s component b_k: a linear combination of the particles' velocities. Overlapping simplices share
+    particles, and a particle's non-affine motion (rattling, the swirls of a granular flow, correlated over
+    a few diameters) enters every simplex it is a vertex of; the plain and stratified standard errors treat the
+    simplices as independent and leave that out. Here the particles' velocities are split into a smooth field
+    (`local_affine_field` at the scale `cell`, the simplices' resolution) and the rest dv_p; the rest is taken
+    as independent between blocks of particles (cubes of side `block`, default `cell`) and arbitrarily
+    correlated inside one:
+
+        var_noise = B/(B-1) sum_blocks (sum_{p in block} w_p . dv_p)^2          (cluster-robust, B blocks)
+
+    plus where the simplices sit in the smooth field, the stratified variance of their values on that field
+    (`strata`: the area mean's cell of each simplex; None: one stratum)
+
+        var_trend = sum_c (sum_{s in c} weights_s)^2 s_c^2 / n_c.
+
+    sem = sqrt(var_noise + var_trend); it estimates the error against the region's mean of the smooth field
+    (for a region spanning two walls, the boundary estimate). On independent simplices (no shared particle)
+    with independent noise it is the plain standard error; with overlap and correlated motion it is larger.
+    Simplices whose weight or value is not finite must carry weight 0. `field` and `gradients` may be passed
+    when already computed; `ParticleBlocks` prepares a step once for many regions and quantities.
+    """
+    s = np.asarray(simplices, dtype=np.int64)
+    if s.shape[0] != np.asarray(weights).size:
+        raise ValueError(f"{np.asarray(weights).size} weights for {s.shape[0]} simplices")
+    pb = ParticleBlocks(x, v, s, cell=cell, block=block, field=field, gradients=gradients)
+    return pb.sem(np.arange(s.shape[0]), weights, component, strata)
