@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Installs what is missing, idempotently: Debian yade, liggghts, paraview, xvfb (needs root or sudo),
+# Installs what is missing, idempotently: Debian yade, liggghts, paraview, xvfb, python3-numba (needs root or sudo),
 # and a virtual environment .venv made from /usr/bin/python3 with --system-site-packages
 # (YADE runs on the system Python; the venv adds meshio, pyvista, pytest, tqdm and reftri itself).
 set -euo pipefail
@@ -13,6 +13,8 @@ missing=()
 [ -x /usr/bin/liggghts ] || missing+=(liggghts)
 command -v pvpython >/dev/null 2>&1 || missing+=(paraview)
 command -v xvfb-run >/dev/null 2>&1 || missing+=(xvfb)   # Debian's ParaView 5.11 renders only with an X server
+# compiled kernels of the per-particle fields (reftri.core.particle_fields; a numpy fallback exists, ~4x slower)
+/usr/bin/python3 -c "import numba" >/dev/null 2>&1 || missing+=(python3-numba)
 if [ ${#missing[@]} -gt 0 ]; then
   echo "setup: installing Debian packages: ${missing[*]} (about 2.4 GB, a few minutes)"
   $SUDO apt-get update -q

@@ -45,6 +45,18 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--vtu-count", type=int, default=None,
                    help="write only the first N simplices of each step to the VTU (a random subset; the statistics "
                         "use all --count of them)")
+    f = p.add_argument_group("per-particle fields")
+    f.add_argument("--point-fields", action="store_true",
+                   help="write per-particle L, D, W, tr L, gdot_max (field_* point data of the VTU series): the "
+                        "robust combination of the simplices incident to each particle")
+    f.add_argument("--field-edge", type=float, default=None,
+                   help="edge length of the field's simplices in length units (default: the statistics edge length)")
+    f.add_argument("--field-per-point", type=float, default=8.0, help="simplices per particle of the field (default 8)")
+    f.add_argument("--field-combine", choices=["robust", "mean"], default="robust",
+                   help="robust (particles moving unlike their neighbours, e.g. rattlers, left out) or mean")
+    f.add_argument("--field-grid", type=float, default=None, metavar="SPACING",
+                   help="also the field on a regular grid of this spacing in field edge lengths (e.g. 0.5): a VTI "
+                        "series field_<step>.vti with field.pvd beside the VTU series")
     g.add_argument("--dim", type=int, choices=[2, 3], default=None,
                    help="2 for quasi-2D scenes (one layer of spheres at z = 0), 3, or automatic")
 
@@ -88,6 +100,9 @@ def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Opt
         mode=args.mode, regions=regions, radius_quantile=args.radius_quantile, prefer_large=args.prefer_large,
         exclude_rattlers=not args.keep_rattlers, min_contacts=args.min_contacts, seed=args.seed, out=args.out,
         vtu_every=args.vtu_every, vtu_count=args.vtu_count, area_cell=args.area_cell,
+        point_fields=bool(getattr(args, "point_fields", False)), field_edge=getattr(args, "field_edge", None),
+        field_per_point=getattr(args, "field_per_point", 8.0), field_combine=getattr(args, "field_combine", "robust"),
+        field_grid=getattr(args, "field_grid", None),
     )
     kw.update(overrides)
     return TrackerConfig(**kw)

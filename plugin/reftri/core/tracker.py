@@ -95,6 +95,15 @@ class TrackerConfig:
     vtu_every: int = 1  #: write a VTU every this many output steps, and the last one (0: never)
     vtu_count: Optional[int] = None  #: write only the first vtu_count simplices of a step (a random subset); stats use all
     compression: Optional[str] = None  #: meshio VTU compression (None is ~7x faster than 'zlib')
+    #: per-particle fields (`core.particle_fields`): L, D, W, tr L, gdot_max at every particle, the robust
+    #: combination of ~field_per_point simplices incident to it, as VTU point data field_* (and StepResult.point_data)
+    point_fields: bool = False
+    field_edge: Optional[float] = None  #: edge length of the field's simplices (length units); None: edge_length
+    field_per_point: float = 8.0  #: mean number of simplices per particle of the field
+    field_combine: str = "robust"  #: 'robust' (rattler-like outliers left out) or 'mean'
+    #: also the field on a regular grid of this spacing (in field edge lengths; e.g. 0.5), written as a VTI
+    #: series field_<step>.vti / field.pvd beside the VTU series (StepResult.grid); None: no grid
+    field_grid: Optional[float] = None
 
     def __post_init__(self) -> None:
         if self.rate not in ("velocity", "increment"):
@@ -114,6 +123,14 @@ class TrackerConfig:
                 raise ValueError(f"unknown quantity {q!r}; known: {sorted(_QUANTITIES)}")
         if "all" in self.regions:
             raise ValueError("region name 'all' is reserved for the whole specimen")
+        if self.field_combine not in ("robust", "mean"):
+            raise ValueError(f"field_combine must be 'robust' or 'mean', got {self.field_combine!r}")
+        if self.field_edge is not None and not (self.field_edge > 0):
+            raise ValueError(f"field_edge must be positive, got {self.field_edge}")
+        if not (self.field_per_point > 0):
+            raise ValueError(f"field_per_point must be positive, got {self.field_per_point}")
+        if self.field_grid is not None and not (self.field_grid > 0):
+            raise ValueError(f"field_grid must be positive (grid spacing in field edge lengths), got {self.field_grid}")
 
 
 @dataclass
@@ -133,6 +150,10 @@ class StepResult:
     row: Dict[str, Any]  #: the statistics row written to the CSV
     integrals: Dict[str, np.ndarray]
     vtu: Optional[Path] = None
+    #: per-particle fields (config.point_fields): name -> (N, ...) arrays in the order of `points`
+    point_data: Dict[str, np.ndarray] = field(default_factory=dict)
+    grid: Any = None  #: the field on a regular grid (config.field_grid): a particle_fields.GridField
+    vti: Optional[Path] = None
 
 
 class Tracker:
@@ -167,12 +188,17 @@ class Tracker:
         self.last: Optional[StepResult] = None
         self.writer = None
         self.table = None
+        self.grid_writer = None
         if config.out is not None:
             from reftri.io.vtu import CsvTable, SeriesWriter
 
             self.out = Path(config.out)
             self.writer = SeriesWriter(self.out, config.name, compression=config.compression)
             self.table = CsvTable(self.out / "stats.csv")
+            if config.field_grid is not None:
+                from reftri.io.vti import ImageSeriesWriter
+
+                self.grid_writer = ImageSeriesWriter(self.out, "field")
         else:
             self.out = None
 
@@ -279,16 +305,34 @@ class Tracker:
             points=points,
             point_ids=point_ids, fields=fields, centroids=centroids, row=row, integrals=dict(self.integrals),
         )
+        if c.point_fields or c.field_grid is not None:
+            self._particle_fields(result, ref, vel, dt)
         if self.writer is not None:
             if c.vtu_every and self.n_steps % c.vtu_every == 0:
                 result.vtu = self._write_vtu(result, ref, radii, vel)
                 self._unwritten = None
+                if self.grid_writer is not None and result.grid is not None:
+                    g = result.grid
+                    result.vti = self.grid_writer.write(t, frame.step, g.shape, g.origin, g.spacing, g.point_data())
             elif c.vtu_every:
                 self._unwritten = (result, ref, radii, vel)  # close() writes the last step if it was skipped
             self.table.append(row)
         self.n_steps += 1
         self.last = result
         return result
+
+    def _particle_fields(self, r: StepResult, ref: Frame, vel: np.ndarray, dt: Optional[float]) -> None:
+        """The per-particle field (and grid) of `core.particle_fields` into r.point_data / r.grid."""
+        from reftri.core.particle_fields import grid_field, particle_field
+
+        c = self.config
+        edge = float(c.field_edge or self.edge_length)
+        pf = particle_field(r.points, vel, edge, per_point=c.field_per_point, exclude=self._exclude_mask(ref),
+                            combine=c.field_combine, dt=dt, seed=int(self.rng.integers(2 ** 31)))
+        if c.point_fields:
+            r.point_data = pf.point_data()
+        if c.field_grid is not None:
+            r.grid = grid_field(r.points, pf, c.field_grid * edge)
 
     def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray) -> np.ndarray:
         c = self.config
@@ -421,6 +465,7 @@ class Tracker:
         if "coordination" in ref.extra:
             point_data["coordination"] = np.asarray(ref.extra["coordination"])
         point_data["excluded"] = self._exclude_mask(ref).astype(np.int8)
+        point_data.update(r.point_data)  # per-particle fields (config.point_fields)
         cell_data = {
             "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
             "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
@@ -451,6 +496,9 @@ class Tracker:
         if self._unwritten is not None:  # vtu_every skipped the last step: the series ends there
             r = self._unwritten[0]
             r.vtu = self._write_vtu(*self._unwritten)
+            if self.grid_writer is not None and r.grid is not None:
+                g = r.grid
+                r.vti = self.grid_writer.write(r.time, r.step, g.shape, g.origin, g.spacing, g.point_data())
             self._unwritten = None
         c = asdict(self.config)
         c["regions"] = {k: repr(v) for k, v in self.config.regions.items()}
