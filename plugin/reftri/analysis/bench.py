@@ -85,6 +85,8 @@ DEFAULT_SERIES: Tuple[Series, ...] = (
     Series("cg lucy corrected", "cg", dict(correct=True), "width", (2, 4, 6), 4),
     Series("cg gauss corrected", "cg", dict(correct=True, kernel="gaussian"), "width", (4,)),
     Series("yade_tw", "yade_tw", {}, None, (None,), "-"),
+    Series("reftri field", "reftri", dict(field="incident"), "edge", (1.4, 2.8, 4.2, 5.6), 2.8),
+    Series("ovito", "ovito", {}, "cutoff", (2, 4, 6, 8), 4),
 )
 
 QUICK_SERIES: Tuple[Series, ...] = (
@@ -96,6 +98,8 @@ QUICK_SERIES: Tuple[Series, ...] = (
     Series("cg lucy", "cg", {}, "width", (4,), 4),
     Series("cg lucy corrected", "cg", dict(correct=True), "width", (4,), 4),
     Series("yade_tw", "yade_tw", {}, None, (None,), "-"),
+    Series("reftri field", "reftri", dict(field="incident"), "edge", (2.8,), 2.8),
+    Series("ovito", "ovito", {}, "cutoff", (4,), 4),
 )
 
 ACCURACY_CASES: Dict[str, Callable[..., C.Case]] = {
@@ -263,6 +267,10 @@ def run_one(case: C.Case, series: Series, knob: Any, params: Dict[str, Any], rep
     }
     est_obj = get_estimator(series.method, **params)
     slow = series.method == "yade_tw"
+    if params.get("field") == "incident":  # compiled kernels: compile (or load) them before timing and tracing
+        from reftri.core.particle_fields import warm_up
+
+        warm_up(case.frame.dim)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -668,6 +676,10 @@ def make_plan(args: argparse.Namespace) -> Plan:
     yade = (not args.no_yade) and (not quick or args.yade)
     if not yade:
         series = tuple(s for s in series if s.method != "yade_tw")
+    from reftri.analysis.methods.ovito import OvitoAtomicStrain
+
+    if not OvitoAtomicStrain.available()[0]:  # the optional extra: in the chart only where it is installed
+        series = tuple(s for s in series if s.method != "ovito")
     acc = list(ACCURACY_CASES)
     stab = list(STABILITY_CASES)
     incs = QUICK_INCREMENTS if quick else INCREMENTS

@@ -35,6 +35,7 @@ def earlier_run_files(out: Path, name: str = "reftri") -> List[Path]:
     found = [out / n for n in (f"{name}.pvd", schema.STATS_NAME, schema.SUMMARY_NAME, schema.ERROR_LOG_NAME)
              if (out / n).exists()]
     found += sorted(out.glob(f"{name}_[0-9]*.vtu"))
+    found += [p for p in [out / "field.pvd"] if p.exists()] + sorted(out.glob("field_[0-9]*.vti"))
     found += sorted(out.glob(f".{name}_*.tmp*")) + sorted(out.glob(".stats.csv.tmp*")) \
         + sorted(out.glob(".summary.json.tmp*")) + sorted(out.glob(f".{name}.pvd.tmp*"))
     return found
@@ -92,6 +93,7 @@ class VtuSeriesSink:
         if "coordination" in r.point_extra:
             point_data[schema.POINT_ARRAY_COORDINATION] = r.point_extra["coordination"]
         point_data["excluded"] = np.asarray(r.excluded).astype(np.int8)
+        point_data.update(r.point_data)  # per-particle fields (config.point_fields)
         cell_data: Dict[str, Any] = {
             "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
             "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
@@ -120,6 +122,24 @@ class VtuSeriesSink:
         if self._unwritten is not None:  # vtu_every skipped the last step: the series ends there
             self._write(self._unwritten)
             self._unwritten = None
+
+
+class VtiSeriesSink:
+    """The per-particle field on a regular grid (config.field_grid): ``field_<step>.vti`` and ``field.pvd``."""
+
+    def __init__(self, out: Path, name: str = "field"):
+        from reftri.io.vti import ImageSeriesWriter
+
+        self.writer = ImageSeriesWriter(Path(out), name)
+
+    def write(self, result: StepResult) -> None:
+        g = result.grid
+        if g is not None:
+            path = self.writer.write(result.time, result.step, g.shape, g.origin, g.spacing, g.point_data())
+            result.files["vti"] = str(path)
+
+    def close(self, summary: Dict[str, Any]) -> None:
+        pass
 
 
 class StatsCsvSink:
@@ -169,12 +189,11 @@ def run_folder_sinks(config: TrackerConfig, *, overwrite: Optional[bool] = None,
         prepare_run_folder(out, config.name, overwrite=ow)
     else:
         out.mkdir(parents=True, exist_ok=True)
-    return [
-        VtuSeriesSink(out, config.name, every=config.vtu_every, count=config.vtu_count,
-                      compression=config.compression),
-        StatsCsvSink(out / schema.STATS_NAME),
-        SummaryJsonSink(out / schema.SUMMARY_NAME, config),
-    ]
+    sinks: List[Any] = [VtuSeriesSink(out, config.name, every=config.vtu_every, count=config.vtu_count,
+                                      compression=config.compression)]
+    if config.field_grid is not None:
+        sinks.append(VtiSeriesSink(out))
+    return sinks + [StatsCsvSink(out / schema.STATS_NAME), SummaryJsonSink(out / schema.SUMMARY_NAME, config)]
 
 
 def config_without_output(config: TrackerConfig) -> TrackerConfig:
