@@ -1,0 +1,1046 @@
+"""Per-particle and gridded fields from reference simplices incident to each particle (method.md secs. 1, 5).
+
+A field, not region statistics: every particle gets L (hence D, W, gdot_max)
+from random near-equilateral simplices of edge E that have it as a vertex.
+
+Sampling (`incident_simplices`). Each eligible particle i owns, on average,
+``per_point / (d + 1)`` simplices: a regular simplex of edge E with one vertex
+at x_i and a uniformly random orientation, whose other d ideal vertices are
+snapped to the nearest eligible particle within ``snap_tolerance * E``
+(method.md sec. 5: vertices attached to particle centres). A simplex whose
+snapped shape has quality below ``min_quality``, repeats a particle, or (given
+``dt``) turns inside out between x - v dt/2 and x + v dt/2 is drawn again. Each
+simplex is incident to its d + 1 vertices, so every particle is a vertex of
+about ``per_point`` simplices: a moving average of L (eq. 1, L = V X^-1 per
+simplex) over the star of the particle, support radius E (the resolution, as a
+least-squares cutoff of E). Random numbers are a counter-based hash of (seed,
+particle index, attempt): the sample does not depend on the thread count.
+
+Combination (`combine_incident`) at each particle p:
+
+* ``'mean'``: the plain mean of L over its simplices.
+* ``'robust'`` (default): a particle whose motion is not that of its neighbours
+  (a rattler, when no contact data says so) spoils every simplex it is a
+  vertex of. First the componentwise median Lmed_p over p's simplices; then
+  p's residual r_p = median over its simplex neighbours j of
+  |v_p - v_j - Lmed_j (x_p - x_j)|, the part of p's motion that the robust
+  field of its neighbours does not explain, against the neighbourhood's own
+  rate s_p = median over p's simplices of the relative rate |v_j - v_k| /
+  |x_j - x_k| of the other vertices. p is an *outlier* when
+  r_p > outlier_factor (s_p E + median r). The field is then the mean over the
+  simplices without an outlier vertex: exact for a linear field at every other
+  particle.
+
+A particle with no simplex left (an outlier, an excluded rattler, a particle
+no simplex could reach) takes the value of the nearest particle that has one,
+within one edge length (``fallback``), else it is invalid (NaN). With contact
+data the caller passes the rattlers as ``exclude`` (not vertices), as the
+statistics do.
+
+Grids (`grid_field`): the mean of L over the clean simplices that contain each
+node of a regular grid (barycentric test), NaN where none does.
+
+Kernels: numba (Debian's python3-numba; parallel over particles in cell order,
+both cores) when importable, else the same algorithm vectorized in numpy and
+scipy (several times slower; the results differ only in the random sample).
+`benchmarks/fields_vs_ovito.py` measures both.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional, Tuple
+
+import numpy as np
+
+try:  # optional compiled kernels
+    import numba as _numba
+    from numba import njit, prange
+
+    HAVE_NUMBA = os.environ.get("REFTRI_NO_NUMBA", "") in ("", "0")
+except ImportError:  # pragma: no cover - exercised where numba is absent
+    _numba = None
+    HAVE_NUMBA = False
+
+#: default mean number of simplices per particle
+PER_POINT = 8.0
+#: outlier threshold of the robust combination, in units of the neighbourhood's own relative motion
+OUTLIER_FACTOR = 3.0
+
+
+@dataclass
+class ParticleField:
+    """A per-particle field (freud habit: results as attributes).
+
+    L : (N, d, d) velocity gradient at each particle; NaN where not valid.
+    valid : (N,) bool.
+    count : (N,) int, simplices combined at each particle (0 for fallback values).
+    outlier : (N,) bool, particles whose motion the robust combination left out.
+    fallback : (N,) bool, value copied from the nearest particle with simplices.
+    simplices : (M, d+1) particle indices of the sampled simplices; simplex_L (M, d, d) their L;
+    clean : (M,) bool, simplices without an outlier vertex (those the field and grids use).
+    edge : the simplex edge length; info: counts and timings.
+    """
+
+    L: np.ndarray
+    valid: np.ndarray
+    count: np.ndarray
+    outlier: np.ndarray
+    fallback: np.ndarray
+    simplices: np.ndarray
+    simplex_L: np.ndarray
+    clean: np.ndarray
+    edge: float
+    info: Dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def D(self) -> np.ndarray:
+        return 0.5 * (self.L + np.swapaxes(self.L, -1, -2))
+
+    @property
+    def W(self) -> np.ndarray:
+        return 0.5 * (self.L - np.swapaxes(self.L, -1, -2))
+
+    def point_data(self) -> Dict[str, np.ndarray]:
+        """Arrays for a VTU's point data: field_L, field_D, field_W, field_tr_L, field_gdot_max (and
+        field_theta_deg in 2D), field_count, field_outlier, field_valid."""
+        from reftri.core.kinematics import shear_flow
+
+        out: Dict[str, np.ndarray] = {"field_L": self.L, "field_D": self.D, "field_W": self.W,
+                                      "field_tr_L": np.trace(self.L, axis1=1, axis2=2)}
+        sf = shear_flow(self.L)
+        out["field_gdot_max"] = sf[0]
+        if self.L.shape[-1] == 2:
+            out["field_theta_deg"] = np.degrees(sf[1])
+        out["field_count"] = self.count.astype(np.int32)
+        out["field_outlier"] = self.outlier.astype(np.int8)
+        out["field_valid"] = self.valid.astype(np.int8)
+        return out
+
+
+# ----------------------------------------------------------------------------- shared small pieces
+def _fan(d: int, edge: float) -> Tuple[np.ndarray, np.ndarray]:
+    """A fan of simplices around a vertex at the origin: (ideal points (K, d) at distance `edge`, faces (T, d)).
+
+    2D: the 6 corners of a regular hexagon, 6 equilateral triangles (origin, k, k+1), anticlockwise.
+    3D: the 12 vertices of a regular icosahedron of circumradius `edge` and its 20 faces: tetrahedra
+    (origin, face), edges `edge` to the origin and 1.05 `edge` on the face (quality 0.99).
+    """
+    if d == 2:
+        ang = np.arange(6) * np.pi / 3.0
+        pts = edge * np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        faces = np.stack([np.arange(6), (np.arange(6) + 1) % 6], axis=1)
+        return pts, faces.astype(np.int64)
+    g = (1.0 + math.sqrt(5.0)) / 2.0
+    pts = []
+    for s1 in (-1.0, 1.0):
+        for s2 in (-g, g):
+            pts += [(0.0, s1, s2), (s1, s2, 0.0), (s2, 0.0, s1)]
+    pts = np.array(pts)
+    pts *= edge / np.linalg.norm(pts[0])
+    dist = np.linalg.norm(pts[:, None] - pts[None], axis=-1)
+    near = dist < 1.5 * dist[dist > 0].min()
+    faces = []
+    for i in range(12):
+        for j in range(i + 1, 12):
+            for k in range(j + 1, 12):
+                if near[i, j] and near[j, k] and near[i, k]:
+                    # orient (origin, i, j, k) positively
+                    if np.linalg.det(np.stack([pts[i], pts[j], pts[k]])) < 0:
+                        j, k = k, j
+                    faces.append((i, j, k))
+    return pts, np.array(faces, dtype=np.int64)
+
+
+def _grid_geometry(x: np.ndarray, n_cells_wanted: int):
+    """Origin, cell size and shape of a cell list over `x` with about `n_cells_wanted` cells."""
+    lo = x.min(axis=0)
+    span = np.maximum(x.max(axis=0) - lo, 1e-12)
+    d = x.shape[1]
+    h = float((np.prod(span) / max(n_cells_wanted, 1)) ** (1.0 / d))
+    shape = np.maximum(1, np.ceil(span / h).astype(np.int64) + 1)
+    return lo.astype(np.float64), h, shape
+
+
+# ----------------------------------------------------------------------------- numba kernels
+if HAVE_NUMBA:
+
+    @njit(cache=True, inline="always")
+    def _hash01(seed, a, b):
+        """Uniform [0, 1) from (seed, a, b): splitmix64 of a combined counter."""
+        z = np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(a) * np.uint64(0xBF58476D1CE4E5B9) \
+            + np.uint64(b) * np.uint64(0x94D049BB133111EB) + np.uint64(0x632BE59BD9B4E019)
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+        return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+    @njit(cache=True)
+    def _nb_cell_list(x, members_in, lo, h, shape):
+        """Counting sort of the particles `members_in` into cells: (start (ncell+1), members, their positions)."""
+        d = x.shape[1]
+        K = members_in.shape[0]
+        ncell = 1
+        for a in range(d):
+            ncell *= shape[a]
+        cell = np.empty(K, np.int64)
+        for k in range(K):
+            c = 0
+            for a in range(d):
+                ia = int((x[members_in[k], a] - lo[a]) / h)
+                if ia < 0:
+                    ia = 0
+                elif ia >= shape[a]:
+                    ia = shape[a] - 1
+                c = c * shape[a] + ia
+            cell[k] = c
+        start = np.zeros(ncell + 1, np.int64)
+        for k in range(K):
+            start[cell[k] + 1] += 1
+        for c in range(ncell):
+            start[c + 1] += start[c]
+        fill = start[:-1].copy()
+        members = np.empty(K, np.int64)
+        for k in range(K):
+            c = cell[k]
+            members[fill[c]] = members_in[k]
+            fill[c] += 1
+        xc = np.empty((K, d))
+        for k in range(K):
+            for a in range(d):
+                xc[k, a] = x[members[k], a]
+        return start, members, xc
+
+    @njit(cache=True, fastmath=True, inline="always")
+    def _nb_snap(p, xc, members, start, lo, h, shape, r2max, nring):
+        """The nearest member particle to point p within sqrt(r2max), or -1.
+
+        Rings of cells around p's cell: after ring k every unseen particle is at least k h away, so the
+        search stops as soon as the best is within k h or k h reaches the snap radius."""
+        d = p.shape[0]
+        px = p[0]
+        py = p[1]
+        pz = p[2] if d == 3 else 0.0
+        c0 = int(math.floor((px - lo[0]) / h))
+        c1 = int(math.floor((py - lo[1]) / h))
+        c2 = int(math.floor((pz - lo[2]) / h)) if d == 3 else 0
+        n0 = shape[0]
+        n1 = shape[1]
+        n2 = shape[2] if d == 3 else 1
+        best = r2max
+        bi = -1
+        for ring in range(1, nring + 1):
+            a0 = max(c0 - ring, 0)
+            b0 = min(c0 + ring, n0 - 1)
+            a1 = max(c1 - ring, 0)
+            b1 = min(c1 + ring, n1 - 1)
+            a2 = max(c2 - ring, 0) if d == 3 else 0
+            b2 = min(c2 + ring, n2 - 1) if d == 3 else 0
+            for i0 in range(a0, b0 + 1):
+                e0 = abs(i0 - c0) == ring
+                for i1 in range(a1, b1 + 1):
+                    e1 = e0 or abs(i1 - c1) == ring
+                    for i2 in range(a2, b2 + 1):
+                        if ring > 1 and not (e1 or (d == 3 and abs(i2 - c2) == ring)):
+                            continue  # searched in an inner ring
+                        c = (i0 * n1 + i1) * n2 + i2
+                        if d == 2:
+                            for k in range(start[c], start[c + 1]):
+                                t0 = xc[k, 0] - px
+                                t1 = xc[k, 1] - py
+                                r2 = t0 * t0 + t1 * t1
+                                if r2 < best:
+                                    best = r2
+                                    bi = members[k]
+                        else:
+                            for k in range(start[c], start[c + 1]):
+                                t0 = xc[k, 0] - px
+                                t1 = xc[k, 1] - py
+                                t2 = xc[k, 2] - pz
+                                r2 = t0 * t0 + t1 * t1 + t2 * t2
+                                if r2 < best:
+                                    best = r2
+                                    bi = members[k]
+            reach = ring * h
+            if (bi >= 0 and best <= reach * reach) or reach * reach >= r2max:
+                break
+        return bi
+
+    @njit(cache=True, fastmath=True, inline="always")
+    def _nb_simplex(x, v, vs, d, dt, L):
+        """L = V X^-1 of the simplex with vertex indices vs (eq. 1) into L (d*d,); returns its quality
+        (1 equilateral, <= 0 flipped or flat; -1 if it turns inside out between x -/+ v dt/2)."""
+        if d == 2:
+            e1x = x[vs[1], 0] - x[vs[0], 0]
+            e1y = x[vs[1], 1] - x[vs[0], 1]
+            e2x = x[vs[2], 0] - x[vs[0], 0]
+            e2y = x[vs[2], 1] - x[vs[0], 1]
+            det = e1x * e2y - e2x * e1y
+            sq = e1x * e1x + e1y * e1y + e2x * e2x + e2y * e2y + (e2x - e1x) ** 2 + (e2y - e1y) ** 2
+            q = 2.0 * math.sqrt(3.0) * det / sq
+            if q <= 0.0:
+                return q
+            f1x = v[vs[1], 0] - v[vs[0], 0]
+            f1y = v[vs[1], 1] - v[vs[0], 1]
+            f2x = v[vs[2], 0] - v[vs[0], 0]
+            f2y = v[vs[2], 1] - v[vs[0], 1]
+            if dt > 0.0:
+                h = 0.5 * dt
+                for sgn in (-1.0, 1.0):
+                    dd = (e1x + sgn * h * f1x) * (e2y + sgn * h * f2y) - (e2x + sgn * h * f2x) * (e1y + sgn * h * f1y)
+                    if dd <= 0.0:
+                        return -1.0
+            inv = 1.0 / det
+            L[0] = (f1x * e2y - f2x * e1y) * inv
+            L[1] = (f2x * e1x - f1x * e2x) * inv
+            L[2] = (f1y * e2y - f2y * e1y) * inv
+            L[3] = (f2y * e1x - f1y * e2x) * inv
+            return q
+        E = np.empty((3, 3))
+        F = np.empty((3, 3))
+        for k in range(3):
+            for a in range(3):
+                E[k, a] = x[vs[k + 1], a] - x[vs[0], a]
+                F[k, a] = v[vs[k + 1], a] - v[vs[0], a]
+        C = np.empty((3, 3))  # C[k] = cofactor vector: e2 x e3, e3 x e1, e1 x e2
+        for k in range(3):
+            u = (k + 1) % 3
+            w = (k + 2) % 3
+            C[k, 0] = E[u, 1] * E[w, 2] - E[u, 2] * E[w, 1]
+            C[k, 1] = E[u, 2] * E[w, 0] - E[u, 0] * E[w, 2]
+            C[k, 2] = E[u, 0] * E[w, 1] - E[u, 1] * E[w, 0]
+        det = E[0, 0] * C[0, 0] + E[0, 1] * C[0, 1] + E[0, 2] * C[0, 2]
+        sq = 0.0
+        for k in range(3):
+            for a in range(3):
+                sq += E[k, a] * E[k, a]
+        for k in range(3):
+            for m in range(k + 1, 3):
+                for a in range(3):
+                    t = E[m, a] - E[k, a]
+                    sq += t * t
+        q = math.sqrt(2.0) * det / (sq / 6.0) ** 1.5
+        if q <= 0.0:
+            return q
+        if dt > 0.0:
+            h = 0.5 * dt
+            for sgn in (-1.0, 1.0):
+                G = np.empty((3, 3))
+                for k in range(3):
+                    for a in range(3):
+                        G[k, a] = E[k, a] + sgn * h * F[k, a]
+                dd = G[0, 0] * (G[1, 1] * G[2, 2] - G[1, 2] * G[2, 1]) - G[0, 1] * (G[1, 0] * G[2, 2] - G[1, 2] * G[2, 0]) \
+                    + G[0, 2] * (G[1, 0] * G[2, 1] - G[1, 1] * G[2, 0])
+                if dd <= 0.0:
+                    return -1.0
+        for a in range(3):
+            for b in range(3):
+                L[a * 3 + b] = (F[0, a] * C[0, b] + F[1, a] * C[1, b] + F[2, a] * C[2, b]) / det
+        return q
+
+    @njit(cache=True, fastmath=True, parallel=True)
+    def _nb_fans(x, v, owners, xc, members, start, lo, h, shape, pts, faces, snap_r2, nring, per_owner, min_q, dt,
+                 seed):
+        """Fans of simplices owned by each particle in `owners` (cell order), see `_fan`: about `per_owner` fans
+        each, the fan's ideal points snapped once and shared by its simplices.
+        Returns (S (n*kmax*T, d+1), L (n*kmax*T, d*d)); unused rows -1."""
+        d = x.shape[1]
+        n = owners.shape[0]
+        K = pts.shape[0]
+        T = faces.shape[0]
+        kbase = int(math.floor(per_owner))
+        frac = per_owner - kbase
+        kmax = kbase + (1 if frac > 0 else 0)
+        S = np.full((n * kmax * T, d + 1), -1, np.int64)
+        L = np.full((n * kmax * T, d * d), np.nan)
+        nchunk = min(n, 256)
+        for c in prange(nchunk):
+            p = np.empty(d)
+            u = np.empty(K, np.int64)
+            vs = np.empty(d + 1, np.int64)
+            Ls = np.empty(d * d)
+            R = np.empty((d, d))
+            for o in range(c * n // nchunk, (c + 1) * n // nchunk):
+                i = owners[o]
+                want = kbase + (1 if _hash01(seed, i, 0) < frac else 0)
+                for f in range(want):
+                    if d == 2:
+                        ang = 2.0 * math.pi * _hash01(seed, i, f + 1)
+                        ca = math.cos(ang)
+                        sa = math.sin(ang)
+                        R[0, 0] = ca
+                        R[0, 1] = -sa
+                        R[1, 0] = sa
+                        R[1, 1] = ca
+                    else:  # uniform random rotation from a uniform unit quaternion (Shoemake)
+                        u1 = _hash01(seed, i, 3 * f + 1)
+                        u2 = _hash01(seed, i, 3 * f + 2)
+                        u3 = _hash01(seed, i, 3 * f + 3)
+                        qa = math.sqrt(1 - u1) * math.sin(2 * math.pi * u2)
+                        qb = math.sqrt(1 - u1) * math.cos(2 * math.pi * u2)
+                        qc = math.sqrt(u1) * math.sin(2 * math.pi * u3)
+                        qw = math.sqrt(u1) * math.cos(2 * math.pi * u3)
+                        R[0, 0] = 1 - 2 * (qb * qb + qc * qc)
+                        R[0, 1] = 2 * (qa * qb - qc * qw)
+                        R[0, 2] = 2 * (qa * qc + qb * qw)
+                        R[1, 0] = 2 * (qa * qb + qc * qw)
+                        R[1, 1] = 1 - 2 * (qa * qa + qc * qc)
+                        R[1, 2] = 2 * (qb * qc - qa * qw)
+                        R[2, 0] = 2 * (qa * qc - qb * qw)
+                        R[2, 1] = 2 * (qb * qc + qa * qw)
+                        R[2, 2] = 1 - 2 * (qa * qa + qb * qb)
+                    for k in range(K):
+                        for a in range(d):
+                            s_ = x[i, a]
+                            for b in range(d):
+                                s_ += R[a, b] * pts[k, b]
+                            p[a] = s_
+                        j = _nb_snap(p, xc, members, start, lo, h, shape, snap_r2, nring)
+                        u[k] = -1 if j == i else j
+                    vs[0] = i
+                    for t in range(T):
+                        ok = True
+                        for m in range(d):
+                            j = u[faces[t, m]]
+                            if j < 0:
+                                ok = False
+                                break
+                            for m2 in range(m):
+                                if vs[m2 + 1] == j:
+                                    ok = False
+                            vs[m + 1] = j
+                        if not ok:
+                            continue
+                        q = _nb_simplex(x, v, vs, d, dt, Ls)
+                        if q < min_q:
+                            continue
+                        row = (o * kmax + f) * T + t
+                        for m in range(d + 1):
+                            S[row, m] = vs[m]
+                        for m in range(d * d):
+                            L[row, m] = Ls[m]
+        return S, L
+
+    @njit(cache=True)
+    def _nb_csr(S, n):
+        """Incidence lists: for each particle the rows of S it is a vertex of (start (n+1), rows)."""
+        M, k = S.shape
+        start = np.zeros(n + 1, np.int64)
+        for r in range(M):
+            for m in range(k):
+                start[S[r, m] + 1] += 1
+        for i in range(n):
+            start[i + 1] += start[i]
+        fill = start[:-1].copy()
+        rows = np.empty(start[n], np.int64)
+        for r in range(M):
+            for m in range(k):
+                p = S[r, m]
+                rows[fill[p]] = r
+                fill[p] += 1
+        return start, rows
+
+    @njit(cache=True, inline="always")
+    def _nb_sort_median(buf, k):
+        """Median of buf[:k] (insertion sort in place; k is small)."""
+        for m in range(1, k):
+            t = buf[m]
+            j = m - 1
+            while j >= 0 and buf[j] > t:
+                buf[j + 1] = buf[j]
+                j -= 1
+            buf[j + 1] = t
+        return buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
+
+    @njit(cache=True, parallel=True)
+    def _nb_median(L, start, rows, use, active, out):
+        """Componentwise median of L over each particle's rows in `use`, into out[p] for the `active` p."""
+        n = start.shape[0] - 1
+        c = L.shape[1]
+        kmax = 0
+        for i in range(n):
+            kmax = max(kmax, start[i + 1] - start[i])
+        nchunk = min(n, 256)
+        for ch in prange(nchunk):
+            buf = np.empty(max(kmax, 1))
+            for i in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+                if not active[i]:
+                    continue
+                k = 0
+                for m in range(start[i], start[i + 1]):
+                    if use[rows[m]]:
+                        k += 1
+                if k == 0:
+                    for a in range(c):
+                        out[i, a] = np.nan
+                    continue
+                for a in range(c):
+                    k = 0
+                    for m in range(start[i], start[i + 1]):
+                        r = rows[m]
+                        if use[r]:
+                            buf[k] = L[r, a]
+                            k += 1
+                    out[i, a] = _nb_sort_median(buf, k)
+        return out
+
+    @njit(cache=True, parallel=True)
+    def _nb_residuals(x, v, S, Lmed, start, rows, use, active, res):
+        """For the `active` particles p, over their simplex neighbours j (the other vertices of p's simplices
+        in `use`): res[p] = median_j |v_p - v_j - Lmed_j (x_p - x_j)| (NaN without neighbours)."""
+        n = start.shape[0] - 1
+        d = x.shape[1]
+        kv = S.shape[1]
+        kmax = 0
+        for i in range(n):
+            kmax = max(kmax, start[i + 1] - start[i])
+        nchunk = min(n, 256)
+        for ch in prange(nchunk):
+            rb = np.empty(max(kmax * (kv - 1), 1))
+            for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+                if not active[p]:
+                    continue
+                k = start[p + 1] - start[p]
+                nr = 0
+                for m in range(k):
+                    r = rows[start[p] + m]
+                    if not use[r]:
+                        continue
+                    for u in range(kv):
+                        j = S[r, u]
+                        if j == p or not np.isfinite(Lmed[j, 0]):
+                            continue
+                        s2 = 0.0
+                        for a in range(d):
+                            pred = v[j, a]
+                            for b in range(d):
+                                pred += Lmed[j, a * d + b] * (x[p, b] - x[j, b])
+                            t = v[p, a] - pred
+                            s2 += t * t
+                        rb[nr] = math.sqrt(s2)
+                        nr += 1
+                res[p] = _nb_sort_median(rb, nr) if nr > 0 else np.nan
+
+    @njit(cache=True, parallel=True)
+    def _nb_neighbour_median(vals, S, start, rows, use, active, out):
+        """For the `active` particles p: out[p] = the median of vals[j] over p's simplex neighbours j (rows in
+        `use`), NaN if none."""
+        n = start.shape[0] - 1
+        kv = S.shape[1]
+        kmax = 0
+        for i in range(n):
+            kmax = max(kmax, start[i + 1] - start[i])
+        nchunk = min(n, 256)
+        for ch in prange(nchunk):
+            buf = np.empty(max(kmax * (kv - 1), 1))
+            for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+                if not active[p]:
+                    continue
+                k = 0
+                for m in range(start[p], start[p + 1]):
+                    r = rows[m]
+                    if not use[r]:
+                        continue
+                    for u in range(kv):
+                        j = S[r, u]
+                        if j != p and np.isfinite(vals[j]):
+                            buf[k] = vals[j]
+                            k += 1
+                out[p] = _nb_sort_median(buf, k) if k > 0 else np.nan
+
+    @njit(cache=True)
+    def _nb_expand(mask, S, start, rows):
+        """The particles of `mask` and every particle that shares a simplex with one of them."""
+        n = start.shape[0] - 1
+        out = mask.copy()
+        for p in range(n):
+            if mask[p]:
+                for m in range(start[p], start[p + 1]):
+                    r = rows[m]
+                    for u in range(S.shape[1]):
+                        out[S[r, u]] = True
+        return out
+
+    @njit(cache=True, parallel=True)
+    def _nb_nearest(x, want, xc, members, start, lo, h, shape, r2max, nring):
+        """For each particle index in `want`: the nearest member particle within sqrt(r2max) (or -1)."""
+        out = np.full(want.shape[0], -1, np.int64)
+        for k in prange(want.shape[0]):
+            out[k] = _nb_snap(x[want[k]], xc, members, start, lo, h, shape, r2max, nring)
+        return out
+
+    @njit(cache=True)
+    def _nb_mean(L, S, use, n):
+        """Mean of L over the rows in `use` incident to each particle: (sum (n, c), count (n,))."""
+        c = L.shape[1]
+        tot = np.zeros((n, c))
+        cnt = np.zeros(n, np.int64)
+        for r in range(S.shape[0]):
+            if not use[r]:
+                continue
+            for m in range(S.shape[1]):
+                p = S[r, m]
+                cnt[p] += 1
+                for a in range(c):
+                    tot[p, a] += L[r, a]
+        return tot, cnt
+
+    @njit(cache=True)
+    def _nb_grid(x, S, L, use, lo, h, shape):
+        """Sum and count of L over the rows in `use` whose simplex contains each grid node (barycentric)."""
+        d = x.shape[1]
+        c = L.shape[1]
+        nn = 1
+        for a in range(d):
+            nn *= shape[a]
+        tot = np.zeros((nn, c))
+        cnt = np.zeros(nn, np.int64)
+        E = np.empty((d, d))
+        Inv = np.empty((d, d))
+        bl = np.empty(d, np.int64)
+        bh = np.empty(d, np.int64)
+        p = np.empty(d)
+        for r in range(S.shape[0]):
+            if not use[r]:
+                continue
+            for a in range(d):
+                mn = x[S[r, 0], a]
+                mx = mn
+                for m in range(1, d + 1):
+                    t = x[S[r, m], a]
+                    mn = min(mn, t)
+                    mx = max(mx, t)
+                bl[a] = max(0, int(math.ceil((mn - lo[a]) / h)))
+                bh[a] = min(shape[a] - 1, int(math.floor((mx - lo[a]) / h)))
+            if bl[0] > bh[0] or bl[1] > bh[1] or (d == 3 and bl[2] > bh[2]):
+                continue
+            for k in range(d):  # columns of X are edges: E[a, k] = x_{k+1,a} - x_{0,a}
+                for a in range(d):
+                    E[a, k] = x[S[r, k + 1], a] - x[S[r, 0], a]
+            if d == 2:
+                det = E[0, 0] * E[1, 1] - E[0, 1] * E[1, 0]
+                Inv[0, 0] = E[1, 1] / det
+                Inv[0, 1] = -E[0, 1] / det
+                Inv[1, 0] = -E[1, 0] / det
+                Inv[1, 1] = E[0, 0] / det
+            else:
+                det = E[0, 0] * (E[1, 1] * E[2, 2] - E[1, 2] * E[2, 1]) - E[0, 1] * (E[1, 0] * E[2, 2] - E[1, 2] * E[2, 0]) \
+                    + E[0, 2] * (E[1, 0] * E[2, 1] - E[1, 1] * E[2, 0])
+                for a in range(3):
+                    for b in range(3):
+                        a1, a2 = (b + 1) % 3, (b + 2) % 3
+                        b1, b2 = (a + 1) % 3, (a + 2) % 3
+                        Inv[a, b] = (E[a1, b1] * E[a2, b2] - E[a1, b2] * E[a2, b1]) / det
+            lo2 = bl[2] if d == 3 else 0
+            hi2 = bh[2] if d == 3 else 0
+            for i0 in range(bl[0], bh[0] + 1):
+                for i1 in range(bl[1], bh[1] + 1):
+                    for i2 in range(lo2, hi2 + 1):
+                        p[0] = lo[0] + i0 * h - x[S[r, 0], 0]
+                        p[1] = lo[1] + i1 * h - x[S[r, 0], 1]
+                        if d == 3:
+                            p[2] = lo[2] + i2 * h - x[S[r, 0], 2]
+                        tot_l = 0.0
+                        inside = True
+                        for a in range(d):
+                            lam = 0.0
+                            for b in range(d):
+                                lam += Inv[a, b] * p[b]
+                            if lam < -1e-12:
+                                inside = False
+                            tot_l += lam
+                        if not inside or tot_l > 1.0 + 1e-12:
+                            continue
+                        node = i0 + shape[0] * (i1 + shape[1] * i2)  # VTK order: x fastest
+                        cnt[node] += 1
+                        for a in range(c):
+                            tot[node, a] += L[r, a]
+        return tot, cnt
+
+
+# ----------------------------------------------------------------------------- numpy versions (no numba)
+def _np_rotations(rng: np.random.Generator, m: int, d: int) -> np.ndarray:
+    """m uniform random rotations (m, d, d)."""
+    if d == 2:
+        a = rng.uniform(0, 2 * np.pi, m)
+        c, s = np.cos(a), np.sin(a)
+        return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+    u1, u2, u3 = rng.random((3, m))
+    qa, qb = np.sqrt(1 - u1) * np.sin(2 * np.pi * u2), np.sqrt(1 - u1) * np.cos(2 * np.pi * u2)
+    qc, qw = np.sqrt(u1) * np.sin(2 * np.pi * u3), np.sqrt(u1) * np.cos(2 * np.pi * u3)
+    return np.stack([
+        np.stack([1 - 2 * (qb * qb + qc * qc), 2 * (qa * qb - qc * qw), 2 * (qa * qc + qb * qw)], -1),
+        np.stack([2 * (qa * qb + qc * qw), 1 - 2 * (qa * qa + qc * qc), 2 * (qb * qc - qa * qw)], -1),
+        np.stack([2 * (qa * qc - qb * qw), 2 * (qb * qc + qa * qw), 1 - 2 * (qa * qa + qb * qb)], -1)], -2)
+
+
+def _np_fans(x, v, owners, elig_tree, elig_idx, pts, faces, snap_r, per_owner, min_q, dt, seed):
+    """The vectorized numpy/scipy version of `_nb_fans` (its own random stream)."""
+    from reftri.core.kinematics import gradient_and_quality
+
+    d = x.shape[1]
+    rng = np.random.default_rng(seed)
+    kbase = int(math.floor(per_owner))
+    nf = kbase + (rng.random(owners.size) < per_owner - kbase).astype(np.int64)
+    who = np.repeat(owners, nf)  # one row per fan
+    if who.size == 0:
+        return np.empty((0, d + 1), np.int64), np.empty((0, d * d))
+    R = _np_rotations(rng, who.size, d)
+    ideal = x[who][:, None, :] + np.einsum("mab,kb->mka", R, pts)  # (F, K, d)
+    dist, nb = elig_tree.query(ideal.reshape(-1, d), k=1, distance_upper_bound=snap_r)
+    K = pts.shape[0]
+    u = np.where(np.isfinite(dist), elig_idx[np.minimum(nb, elig_idx.size - 1)], -1).reshape(-1, K)
+    u[u == who[:, None]] = -1
+    S = np.concatenate([np.repeat(who, faces.shape[0])[:, None], u[:, faces].reshape(-1, d)], axis=1)
+    srt = np.sort(S, axis=1)
+    S = S[(S >= 0).all(axis=1) & (srt[:, 1:] != srt[:, :-1]).all(axis=1)]
+    if S.shape[0] == 0:
+        return np.empty((0, d + 1), np.int64), np.empty((0, d * d))
+    L, q, _ = gradient_and_quality(x, v, S)
+    good = q >= min_q
+    if dt > 0 and good.any():
+        E = x[S[:, 1:]] - x[S[:, :1]]
+        F = v[S[:, 1:]] - v[S[:, :1]]
+        for sgn in (-0.5, 0.5):
+            good &= np.linalg.det(E + sgn * dt * F) > 0
+    return S[good].astype(np.int64), L[good].reshape(-1, d * d)
+
+
+def _np_groups(S: np.ndarray, n: int):
+    """(particle of each incidence, row of each incidence) sorted by particle, and the group starts."""
+    k = S.shape[1]
+    p = S.ravel()
+    r = np.repeat(np.arange(S.shape[0]), k)
+    order = np.argsort(p, kind="stable")
+    p, r = p[order], r[order]
+    start = np.searchsorted(p, np.arange(n + 1))
+    return p, r, start
+
+
+def _np_group_median(vals: np.ndarray, p: np.ndarray, start: np.ndarray, n: int) -> np.ndarray:
+    """Median of vals (P, c) within each group of the sorted group labels p (NaN for empty groups)."""
+    c = vals.shape[1]
+    out = np.full((n, c), np.nan)
+    cnt = np.diff(start)
+    for a in range(c):
+        order = np.lexsort((vals[:, a], p))
+        sv = vals[order, a]
+        has = cnt > 0
+        lo = start[:-1][has] + (cnt[has] - 1) // 2
+        hi = start[:-1][has] + cnt[has] // 2
+        out[has, a] = 0.5 * (sv[lo] + sv[hi])
+    return out
+
+
+def _np_residuals(x, v, S, Lmed, n):
+    """numpy version of `_nb_residuals` and `_nb_neighbour_median`: (r_p, median of r_j over neighbours j)."""
+    d = x.shape[1]
+    k = S.shape[1]
+    P = np.concatenate([S[:, u] for u in range(k) for w in range(k) if u != w])
+    J = np.concatenate([S[:, w] for u in range(k) for w in range(k) if u != w])
+    Lj = Lmed[J].reshape(-1, d, d)
+    pred = v[J] + np.einsum("mab,mb->ma", Lj, x[P] - x[J])
+    r = np.linalg.norm(v[P] - pred, axis=1)
+    ok = np.isfinite(r)
+    order = np.argsort(P[ok], kind="stable")
+    pp = P[ok][order]
+    start = np.searchsorted(pp, np.arange(n + 1))
+    res = _np_group_median(r[ok][order][:, None], pp, start, n)[:, 0]
+    rj = res[J]
+    ok = np.isfinite(rj)
+    order = np.argsort(P[ok], kind="stable")
+    pp = P[ok][order]
+    around = _np_group_median(rj[ok][order][:, None], pp, np.searchsorted(pp, np.arange(n + 1)), n)[:, 0]
+    return res, around
+
+
+def _np_mean(L, S, use, n):
+    Sk = S[use]
+    Lk = L[use]
+    k = S.shape[1]
+    p = Sk.ravel()
+    c = L.shape[1]
+    tot = np.empty((n, c))
+    for a in range(c):
+        tot[:, a] = np.bincount(p, weights=np.repeat(Lk[:, a], k), minlength=n)
+    return tot, np.bincount(p, minlength=n)
+
+
+# ----------------------------------------------------------------------------- public functions
+def incident_simplices(
+    x: np.ndarray,
+    v: np.ndarray,
+    edge: float,
+    *,
+    per_point: float = PER_POINT,
+    exclude: Optional[np.ndarray] = None,
+    min_quality: float = 0.6,
+    snap_tolerance: float = 0.3,
+    dt: Optional[float] = None,
+    seed: int = 0,
+    use_numba: Optional[bool] = None,
+) -> Tuple[np.ndarray, np.ndarray]:
+    """Random simplices incident to every eligible particle and their L (see the module docstring).
+
+    Returns (S (M, d+1) particle indices, vertex 0 the owner; L (M, d, d), eq. 1).
+    """
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    n, d = x.shape
+    if d not in (2, 3) or v.shape != x.shape:
+        raise ValueError(f"positions and velocities must both have shape (N, 2) or (N, 3); got {x.shape}, {v.shape}")
+    if not (np.isfinite(edge) and edge > 0):
+        raise ValueError(f"edge must be positive, got {edge}")
+    elig = np.ones(n, bool) if exclude is None else ~np.asarray(exclude, dtype=bool)
+    elig &= np.isfinite(x).all(axis=1) & np.isfinite(v).all(axis=1)
+    elig_idx = np.flatnonzero(elig)
+    if elig_idx.size < d + 1:
+        return np.empty((0, d + 1), np.int64), np.empty((0, d, d))
+    pts, faces = _fan(d, float(edge))
+    per_owner = float(per_point) / (faces.shape[0] * (d + 1))  # fans per particle
+    snap_r = float(snap_tolerance) * float(edge)
+    dtv = float(dt) if dt is not None else 0.0
+    numba_ok = HAVE_NUMBA if use_numba is None else (bool(use_numba) and HAVE_NUMBA)
+    if use_numba and not HAVE_NUMBA:
+        raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
+    if numba_ok:
+        lo, h, shape = _grid_geometry(x[elig_idx], elig_idx.size)
+        start, members, xc = _nb_cell_list(x, elig_idx, lo, h, shape)
+        nring = max(1, int(math.ceil(snap_r / h)))
+        args = (xc, members, start, lo, h, shape, pts, faces, snap_r * snap_r, nring)
+        S, L = _nb_fans(x, v, members, *args, per_owner, float(min_quality), dtv, int(seed) & 0x7FFFFFFF)
+        keep = S[:, 0] >= 0
+        S, L = S[keep], L[keep]
+        # every eligible particle a vertex: a fan of its own for those no fan reached
+        lonely = np.ones(n, bool)
+        lonely[S.ravel()] = False
+        lonely = np.flatnonzero(lonely & elig)
+        if lonely.size:
+            S2, L2 = _nb_fans(x, v, lonely, *args, 1.0, float(min_quality), dtv, (int(seed) + 1) & 0x7FFFFFFF)
+            keep = S2[:, 0] >= 0
+            S, L = np.concatenate([S, S2[keep]]), np.concatenate([L, L2[keep]])
+    else:
+        from scipy.spatial import cKDTree
+
+        tree = cKDTree(x[elig_idx])
+        S, L = _np_fans(x, v, elig_idx, tree, elig_idx, pts, faces, snap_r, per_owner, float(min_quality), dtv, seed)
+        lonely = np.ones(n, bool)
+        lonely[S.ravel()] = False
+        lonely = np.flatnonzero(lonely & elig)
+        if lonely.size:
+            S2, L2 = _np_fans(x, v, lonely, tree, elig_idx, pts, faces, snap_r, 1.0, float(min_quality), dtv, seed + 1)
+            S, L = np.concatenate([S, S2]), np.concatenate([L, L2])
+    return S, L.reshape(-1, d, d)
+
+
+def combine_incident(
+    x: np.ndarray,
+    v: np.ndarray,
+    S: np.ndarray,
+    L: np.ndarray,
+    edge: float,
+    *,
+    combine: str = "robust",
+    outlier_factor: float = OUTLIER_FACTOR,
+    iterations: int = 3,
+    fallback: bool = True,
+    use_numba: Optional[bool] = None,
+) -> ParticleField:
+    """The per-particle field from incident simplices S with gradients L (see the module docstring)."""
+    if combine not in ("mean", "robust"):
+        raise ValueError(f"combine must be 'mean' or 'robust', got {combine!r}")
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    n, d = x.shape
+    numba_ok = HAVE_NUMBA if use_numba is None else (bool(use_numba) and HAVE_NUMBA)
+    Lf = np.ascontiguousarray(L.reshape(-1, d * d))
+    S = np.ascontiguousarray(S, dtype=np.int64)
+    outlier = np.zeros(n, bool)
+    info: Dict[str, Any] = {"n_simplices": int(S.shape[0])}
+    start = rows = None
+    if numba_ok and S.shape[0]:
+        start, rows = _nb_csr(S, n)
+    if combine == "robust" and S.shape[0]:
+        if numba_ok:
+            Lmed = np.full((n, d * d), np.nan)
+            res = np.full(n, np.nan)
+            around = np.full(n, np.nan)
+            new = np.ones(n, bool)
+        for it in range(int(iterations)):
+            use = ~outlier[S].any(axis=1)
+            if numba_ok:  # after the first pass only within two rings of the new outliers
+                a_med = new if it == 0 else _nb_expand(new, S, start, rows)
+                a_res = a_med if it == 0 else _nb_expand(a_med, S, start, rows)
+                _nb_median(Lf, start, rows, use, a_med, Lmed)
+                _nb_residuals(x, v, S, Lmed, start, rows, use, a_res, res)
+                _nb_neighbour_median(res, S, start, rows, use, a_res, around)
+            else:
+                p, r, gstart = _np_groups(S[use], n)
+                Lmed = _np_group_median(Lf[use][r], p, gstart, n)
+                res, around = _np_residuals(x, v, S[use], Lmed, n)
+            finite = np.isfinite(res)
+            if it == 0:
+                floor = float(np.median(res[finite])) if finite.any() else 0.0
+                g = np.sum(Lmed * Lmed, axis=1)
+                g = float(np.sqrt(np.mean(g[np.isfinite(g)]))) if np.isfinite(g).any() else 0.0
+                tiny = 1e-6 * edge * g + 1e-300  # rounding level of a linear field's residuals
+            with np.errstate(invalid="ignore"):
+                new = finite & (res > outlier_factor * (np.where(np.isfinite(around), around, 0.0) + floor) + tiny)
+            new &= ~outlier
+            outlier |= new
+            info[f"n_outliers_pass{it + 1}"] = int(new.sum())
+            if not new.any():
+                break
+        info["n_outliers"] = int(outlier.sum())
+        info["residual_median"] = floor
+    clean = ~outlier[S].any(axis=1) if S.shape[0] else np.zeros(0, bool)
+    if numba_ok and S.shape[0]:
+        tot, cnt = _nb_mean(Lf, S, clean, n)
+    elif S.shape[0]:
+        tot, cnt = _np_mean(Lf, S, clean, n)
+    else:
+        tot, cnt = np.zeros((n, d * d)), np.zeros(n, np.int64)
+    Lp = np.full((n, d * d), np.nan)
+    has = cnt > 0
+    Lp[has] = tot[has] / cnt[has, None]
+    fb = np.zeros(n, bool)
+    if fallback and has.any() and not has.all():  # the nearest particle that has a value, within one edge
+        src = np.flatnonzero(has)
+        mi = np.flatnonzero(~has)
+        if numba_ok:
+            lo, h, shape = _grid_geometry(x[src], src.size)
+            cstart, members, xc = _nb_cell_list(x, src, lo, h, shape)
+            near = _nb_nearest(x, mi, xc, members, cstart, lo, h, shape, float(edge) ** 2,
+                               max(1, int(math.ceil(edge / h))))
+            hit = near >= 0
+            Lp[mi[hit]] = Lp[near[hit]]
+        else:
+            from scipy.spatial import cKDTree
+
+            dist, near = cKDTree(x[src]).query(x[mi], k=1, distance_upper_bound=edge)
+            hit = np.isfinite(dist)
+            Lp[mi[hit]] = Lp[src[near[hit]]]
+        fb[mi[hit]] = True
+    valid = np.isfinite(Lp).all(axis=1)
+    info["n_fallback"] = int(fb.sum())
+    info["n_invalid"] = int((~valid).sum())
+    return ParticleField(L=Lp.reshape(n, d, d), valid=valid, count=cnt, outlier=outlier, fallback=fb,
+                         simplices=S, simplex_L=L.reshape(-1, d, d), clean=clean, edge=float(edge), info=info)
+
+
+def particle_field(
+    x: np.ndarray,
+    v: np.ndarray,
+    edge: float,
+    *,
+    per_point: float = PER_POINT,
+    exclude: Optional[np.ndarray] = None,
+    combine: str = "robust",
+    outlier_factor: float = OUTLIER_FACTOR,
+    min_quality: float = 0.6,
+    snap_tolerance: float = 0.3,
+    dt: Optional[float] = None,
+    seed: int = 0,
+    fallback: bool = True,
+    use_numba: Optional[bool] = None,
+) -> ParticleField:
+    """L, D, W at every particle from ~`per_point` random simplices of edge `edge` incident to it.
+
+    x, v : (N, d) positions and velocities (or the midpoint and (x1 - x0)/dt of two frames, with `dt`
+    given so that simplices that turn inside out are drawn again). exclude : (N,) particles that may not
+    be vertices (rattlers from contact data); they still get a value (fallback). See the module docstring.
+    """
+    S, L = incident_simplices(x, v, edge, per_point=per_point, exclude=exclude, min_quality=min_quality,
+                              snap_tolerance=snap_tolerance, dt=dt, seed=seed, use_numba=use_numba)
+    return combine_incident(x, v, S, L, edge, combine=combine, outlier_factor=outlier_factor, fallback=fallback,
+                            use_numba=use_numba)
+
+
+@dataclass
+class GridField:
+    """A field on a regular grid (VTK image data): node (i, j, k) at origin + (i, j, k) * spacing.
+
+    L : (nx*ny*nz, d, d) in VTK order (x fastest), NaN where no simplex contains the node; count : simplices
+    per node; shape : (nx, ny, nz) (nz = 1 in 2D); origin : (3,); spacing : float.
+    """
+
+    L: np.ndarray
+    count: np.ndarray
+    shape: Tuple[int, int, int]
+    origin: np.ndarray
+    spacing: float
+
+    def point_data(self) -> Dict[str, np.ndarray]:
+        from reftri.core.kinematics import shear_flow
+
+        L = self.L
+        out = {"L": L, "D": 0.5 * (L + np.swapaxes(L, 1, 2)), "W": 0.5 * (L - np.swapaxes(L, 1, 2)),
+               "tr_L": np.trace(L, axis1=1, axis2=2)}
+        sf = shear_flow(L)
+        out["gdot_max"] = sf[0]
+        if L.shape[-1] == 2:
+            out["theta_deg"] = np.degrees(sf[1])
+        out["count"] = self.count.astype(np.int32)
+        return out
+
+
+def grid_field(x: np.ndarray, pf: ParticleField, spacing: float, *, use_numba: Optional[bool] = None) -> GridField:
+    """The mean of L over the clean simplices of `pf` that contain each node of a regular grid of `spacing`
+    over the particles' bounding box (see the module docstring)."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    n, d = x.shape
+    if not (np.isfinite(spacing) and spacing > 0):
+        raise ValueError(f"grid spacing must be positive, got {spacing}")
+    lo = x.min(axis=0)
+    span = x.max(axis=0) - lo
+    shape = (np.floor(span / spacing + 1e-9).astype(np.int64) + 1)
+    if np.prod(shape) > 5e7:
+        raise ValueError(f"a grid of spacing {spacing:g} over this specimen has {int(np.prod(shape))} nodes; "
+                         "choose a coarser spacing")
+    S = pf.simplices
+    Lf = np.ascontiguousarray(pf.simplex_L.reshape(-1, d * d))
+    numba_ok = HAVE_NUMBA if use_numba is None else (bool(use_numba) and HAVE_NUMBA)
+    if numba_ok:
+        tot, cnt = _nb_grid(x, S, Lf, pf.clean, lo, float(spacing), shape)
+    else:
+        tot, cnt = _np_grid(x, S[pf.clean], Lf[pf.clean], lo, float(spacing), shape)
+    L = np.full_like(tot, np.nan)
+    has = cnt > 0
+    L[has] = tot[has] / cnt[has, None]
+    shape3 = tuple(int(s) for s in shape) + ((1,) if d == 2 else ())
+    origin = np.zeros(3)
+    origin[:d] = lo
+    return GridField(L=L.reshape(-1, d, d), count=cnt, shape=shape3, origin=origin, spacing=float(spacing))
+
+
+def _np_grid(x, S, Lf, lo, h, shape):
+    """numpy version of `_nb_grid`: nodes of each simplex's bounding box, barycentric test (vectorized)."""
+    d = x.shape[1]
+    nn = int(np.prod(shape))
+    tot = np.zeros((nn, Lf.shape[1]))
+    cnt = np.zeros(nn, np.int64)
+    if S.shape[0] == 0:
+        return tot, cnt
+    xs = x[S]
+    bl = np.maximum(0, np.ceil((xs.min(axis=1) - lo) / h)).astype(np.int64)
+    bh = np.minimum(shape - 1, np.floor((xs.max(axis=1) - lo) / h)).astype(np.int64)
+    ext = np.maximum(bh - bl + 1, 0)
+    k = ext.prod(axis=1)
+    r = np.repeat(np.arange(S.shape[0]), k)
+    local = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k)
+    idx = np.empty((r.size, d), np.int64)
+    for a in range(d):
+        stride = np.prod(ext[r, a + 1:], axis=1) if a + 1 < d else np.ones(r.size, np.int64)
+        idx[:, a] = bl[r, a] + (local // stride) % ext[r, a]
+    p = lo + idx * h - xs[r, 0]
+    E = np.swapaxes(xs[:, 1:] - xs[:, :1], 1, 2)
+    inv = np.linalg.inv(E)
+    lam = np.einsum("mab,mb->ma", inv[r], p)
+    inside = (lam >= -1e-12).all(axis=1) & (lam.sum(axis=1) <= 1 + 1e-12)
+    node = idx[:, 0] + shape[0] * (idx[:, 1] + (shape[1] * idx[:, 2] if d == 3 else 0))
+    node, r = node[inside], r[inside]
+    cnt += np.bincount(node, minlength=nn)
+    for a in range(Lf.shape[1]):
+        tot[:, a] = np.bincount(node, weights=Lf[r, a], minlength=nn)
+    return tot, cnt
