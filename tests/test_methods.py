@@ -285,7 +285,7 @@ def test_dem_frames_roundtrip(tmp_path):
 
 
 def test_registry_and_errors(homog):
-    assert set(ESTIMATORS) == {"reftri", "delaunay", "lsq", "cg", "yade_tw"}
+    assert set(ESTIMATORS) == {"reftri", "delaunay", "lsq", "cg", "yade_tw", "ovito"}
     with pytest.raises(TypeError):
         get_estimator("lsq", radius=3)
     with pytest.raises(ValueError):

@@ -85,6 +85,8 @@ DEFAULT_SERIES: Tuple[Series, ...] = (
     Series("cg lucy corrected", "cg", dict(correct=True), "width", (2, 4, 6), 4),
     Series("cg gauss corrected", "cg", dict(correct=True, kernel="gaussian"), "width", (4,)),
     Series("yade_tw", "yade_tw", {}, None, (None,), "-"),
+    Series("reftri field", "reftri", dict(field="incident"), "edge", (1.4, 2.8, 4.2, 5.6), 2.8),
+    Series("ovito", "ovito", {}, "cutoff", (2, 4, 6, 8), 4),
 )
 
 QUICK_SERIES: Tuple[Series, ...] = (
@@ -96,6 +98,8 @@ QUICK_SERIES: Tuple[Series, ...] = (
     Series("cg lucy", "cg", {}, "width", (4,), 4),
     Series("cg lucy corrected", "cg", dict(correct=True), "width", (4,), 4),
     Series("yade_tw", "yade_tw", {}, None, (None,), "-"),
+    Series("reftri field", "reftri", dict(field="incident"), "edge", (2.8,), 2.8),
+    Series("ovito", "ovito", {}, "cutoff", (4,), 4),
 )
 
 ACCURACY_CASES: Dict[str, Callable[..., C.Case]] = {
@@ -668,6 +672,10 @@ def make_plan(args: argparse.Namespace) -> Plan:
     yade = (not args.no_yade) and (not quick or args.yade)
     if not yade:
         series = tuple(s for s in series if s.method != "yade_tw")
+    from reftri.analysis.methods.ovito import OvitoAtomicStrain
+
+    if not OvitoAtomicStrain.available()[0]:  # the optional extra: in the chart only where it is installed
+        series = tuple(s for s in series if s.method != "ovito")
     acc = list(ACCURACY_CASES)
     stab = list(STABILITY_CASES)
     incs = QUICK_INCREMENTS if quick else INCREMENTS

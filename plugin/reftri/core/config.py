@@ -25,6 +25,7 @@ GROUPS = {
     "rate": "rate and persistence",
     "statistics": "statistics",
     "output": "output files",
+    "fields": "per-particle fields",
 }
 
 #: quantities the statistics know (`reftri.core.quantities`); tensor components L11..W33 besides
@@ -115,6 +116,23 @@ class TrackerConfig:
                                   "that run's files (and only those) first")
     compression: Optional[str] = option(None, group="output", choices=(None, "zlib", "lzma"),
                                         help="VTU compression (None, raw binary, is ~7x faster than 'zlib')")
+    # ---------------------------------------------------------------- per-particle fields (core.particle_fields)
+    point_fields: bool = option(
+        False, group="fields", cli="--point-fields",
+        help="per-particle L, D, W, tr L, gdot_max as VTU point data field_*: the robust combination of about "
+             "field_per_point simplices incident to each particle")
+    field_edge: Optional[float] = option(
+        None, group="fields", unit="length", cli="--field-edge",
+        help="edge length of the field's simplices; None: edge_length (fans of edge 0.7 R match a least-squares "
+             "cutoff R)")
+    field_per_point: float = option(8.0, group="fields", cli="--field-per-point",
+                                    help="mean number of simplices per particle of the field")
+    field_combine: str = option("robust", group="fields", cli="--field-combine", choices=("robust", "mean"),
+                                help="robust: particles moving unlike their neighbours (rattlers) left out; or mean")
+    field_grid: Optional[float] = option(
+        None, group="fields", unit="field edge lengths", cli="--field-grid",
+        help="also the field on a regular grid of this spacing: a VTI series field_<step>.vti with field.pvd "
+             "beside the VTU series (None: no grid)")
 
     def __post_init__(self) -> None:
         from reftri.core.quantities import QUANTITY_NAMES
@@ -133,6 +151,12 @@ class TrackerConfig:
         self.count = int(self.count)
         if int(self.tiling_every) < 1:
             raise ValueError(f"tiling_every must be >= 1, got {self.tiling_every}")
+        if self.field_edge is not None and not (self.field_edge > 0):
+            raise ValueError(f"field_edge must be positive, got {self.field_edge}")
+        if not (self.field_per_point > 0):
+            raise ValueError(f"field_per_point must be positive, got {self.field_per_point}")
+        if self.field_grid is not None and not (self.field_grid > 0):
+            raise ValueError(f"field_grid must be positive (grid spacing in field edge lengths), got {self.field_grid}")
         if int(self.vtu_every) < 0:
             raise ValueError(f"vtu_every must be >= 0, got {self.vtu_every}")
         if self.vtu_count is not None and int(self.vtu_count) <= 0:

@@ -11,7 +11,8 @@ averaged in), a per-point ``count`` and diagnostics in ``info``.
 name       method                                                  knobs
 ========== ======================================================= =========================================
 reftri     random reference simplices (the project's, sec. 5),     edge (d50), per_point, prefer_large,
-           mean of the simplices containing each point             exclude_rattlers, radius_quantile
+           mean of the simplices containing each point, or         exclude_rattlers, radius_quantile,
+           (field='incident') the per-particle field product       field, combine
 delaunay   Delaunay simplices of all centres, area-weighted        min_quality, weight
            mean of those sharing each particle
 lsq        least-squares neighbourhood fit L = W V^-1              cutoff (spacings), radius_scaled,
@@ -20,6 +21,8 @@ cg         kernel coarse-graining, gradient of p / rho             width (spacin
            (Goldhirsch, MercuryCG)                                 exclude_rattlers
 yade_tw    YADE TesselationWrapper.computeDeformations             z_offset (2D lift), increment
            (real YADE in a subprocess; particle centres only)
+ovito      OVITO's AtomicStrainModifier (optional ``ovito``        cutoff (spacings)
+           package; least squares of F in the reference frame)
 ========== ======================================================= =========================================
 
 Two frames: every central-difference estimator also flags a point whose
@@ -48,12 +51,14 @@ from reftri.core.frame import Frame
 from ._common import Estimate, Estimator, MethodUnavailable, MotionData, motion_data
 from .cg import CoarseGraining
 from .lsq import LeastSquares
+from .ovito import OvitoAtomicStrain
 from .simplices import DelaunaySimplices, ReferenceSimplices
 from .yade_tw import YadeTesselation
 
 #: name -> estimator class
 ESTIMATORS: Dict[str, Type[Estimator]] = {
-    cls.name: cls for cls in (ReferenceSimplices, DelaunaySimplices, LeastSquares, CoarseGraining, YadeTesselation)
+    cls.name: cls for cls in (ReferenceSimplices, DelaunaySimplices, LeastSquares, CoarseGraining, YadeTesselation,
+                              OvitoAtomicStrain)
 }
 
 
@@ -92,5 +97,5 @@ def grid_points(x: np.ndarray, spacing: float, *, margin: float = 0.0) -> np.nda
 __all__ = [
     "ESTIMATORS", "Estimate", "Estimator", "MethodUnavailable", "MotionData", "motion_data", "get_estimator",
     "estimate", "grid_points", "ReferenceSimplices", "DelaunaySimplices", "LeastSquares", "CoarseGraining",
-    "YadeTesselation",
+    "YadeTesselation", "OvitoAtomicStrain",
 ]

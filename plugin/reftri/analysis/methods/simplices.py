@@ -22,6 +22,19 @@ simplex centroid within one edge length (``fallback=True``, counted in
 ``info['n_fallback']``), else it is invalid. Degenerate simplices (flagged by the
 kernel) never contribute.
 
+Incident fans (``reftri`` with ``field='incident'``): the per-particle field product
+--------------------------------------------------------------------------------
+`reftri.core.particle_fields`: at each particle the combination (``combine``:
+'robust', default, or 'mean') of about ``per_point`` simplices of edge ``edge *
+d50`` that have the particle as a vertex, drawn as fans sharing their snapped
+vertices (compiled with numba when it is importable). The robust combination
+leaves out particles whose motion the neighbours' field does not explain
+(rattlers without contact data). Edge for edge its kernel is wider than the
+containing one: incident simplices of edge 0.7 E have the band accuracy of
+containing ones of edge E (and of a least-squares cutoff of E spacings).
+At points that are not particles: the mean over the field's simplices
+containing the point.
+
 Delaunay simplices (``delaunay``), per query point
 ---------------------------------------------------
 All Delaunay simplices of the centres (the paper's smallest-possible baseline).
@@ -141,6 +154,8 @@ class ReferenceSimplices(Estimator):
             snap_tolerance=0.3,
             fallback=True,
             seed=0,
+            field="containing",  # or 'incident': the per-particle field product (core.particle_fields)
+            combine="robust",  # field='incident' only: 'robust' or 'mean'
         )
 
     def _compute(self, data: MotionData, q: np.ndarray, at_particles: bool):
@@ -149,6 +164,10 @@ class ReferenceSimplices(Estimator):
         info: Dict[str, Any] = {}
         edge = float(p["edge"]) * data.d50
         exclude = rattlers_to_exclude(data, p["exclude_rattlers"], info)
+        if p["field"] == "incident":
+            return self._incident(data, q, at_particles, edge, exclude, info)
+        if p["field"] != "containing":
+            raise ValueError(f"reftri: field must be 'containing' or 'incident', got {p['field']!r}")
         vol = data.volume
         if vol <= 0:
             return _invalid(q, d, "flat particle set (zero hull volume): no simplex possible")
@@ -191,6 +210,31 @@ class ReferenceSimplices(Estimator):
             n[miss[hit]] = 1
             info["n_fallback"] = int(hit.sum())
         return Lq, valid, n, info
+
+
+    def _incident(self, data: MotionData, q: np.ndarray, at_particles: bool, edge: float, exclude, info):
+        from reftri.core.particle_fields import grid_field, particle_field
+
+        p = self.params
+        d = data.dim
+        pf = particle_field(data.x, data.v, edge, per_point=float(p["per_point"]), exclude=exclude,
+                            combine=p["combine"], min_quality=float(p["min_quality"]),
+                            snap_tolerance=float(p["snap_tolerance"]), dt=data.dt, seed=int(p["seed"]),
+                            fallback=bool(p["fallback"]))
+        info.update(pf.info)
+        if at_particles:
+            return pf.L, pf.valid, pf.count, info
+        # arbitrary points: the clean simplices containing each point
+        qi, sj, _ = _containing_pairs(q, data.x[pf.simplices[pf.clean]])
+        Lc = pf.simplex_L[pf.clean]
+        Q = q.shape[0]
+        n = np.bincount(qi, minlength=Q)
+        Lq = np.full((Q, d, d), np.nan)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            for a in range(d):
+                for b in range(d):
+                    Lq[:, a, b] = np.bincount(qi, weights=Lc[:, a, b].take(sj), minlength=Q) / n
+        return Lq, n > 0, n, info
 
 
 class DelaunaySimplices(Estimator):
