@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, Optional, Tuple
 
@@ -154,11 +155,15 @@ def _fan(d: int, edge: float) -> Tuple[np.ndarray, np.ndarray]:
 
 
 def _grid_geometry(x: np.ndarray, n_cells_wanted: int):
-    """Origin, cell size and shape of a cell list over `x` with about `n_cells_wanted` cells."""
+    """Origin, cell size and shape of a cell list over `x` with about `n_cells_wanted` cells (a flat axis,
+    e.g. the plane of a coplanar 3D set, gets one cell)."""
     lo = x.min(axis=0)
-    span = np.maximum(x.max(axis=0) - lo, 1e-12)
-    d = x.shape[1]
-    h = float((np.prod(span) / max(n_cells_wanted, 1)) ** (1.0 / d))
+    span = x.max(axis=0) - lo
+    top = float(span.max()) if span.size else 0.0
+    if not top > 0:
+        return lo.astype(np.float64), 1.0, np.ones(x.shape[1], dtype=np.int64)
+    wide = span > 1e-9 * top
+    h = float((np.prod(span[wide]) / max(n_cells_wanted, 1)) ** (1.0 / wide.sum()))
     shape = np.maximum(1, np.ceil(span / h).astype(np.int64) + 1)
     return lo.astype(np.float64), h, shape
 
@@ -857,7 +862,9 @@ def combine_incident(
     Lf = np.ascontiguousarray(L.reshape(-1, d * d))
     S = np.ascontiguousarray(S, dtype=np.int64)
     outlier = np.zeros(n, bool)
-    info: Dict[str, Any] = {"n_simplices": int(S.shape[0])}
+    t_start = time.perf_counter()
+    timings: Dict[str, float] = {}
+    info: Dict[str, Any] = {"n_simplices": int(S.shape[0]), "timings": timings}
     start = rows = None
     if numba_ok and S.shape[0]:
         start, rows = _nb_csr(S, n)
@@ -872,9 +879,16 @@ def combine_incident(
             if numba_ok:  # after the first pass only within two rings of the new outliers
                 a_med = new if it == 0 else _nb_expand(new, S, start, rows)
                 a_res = a_med if it == 0 else _nb_expand(a_med, S, start, rows)
+                t0 = time.perf_counter()
                 _nb_median(Lf, start, rows, use, a_med, Lmed)
+                t1 = time.perf_counter()
                 _nb_residuals(x, v, S, Lmed, start, rows, use, a_res, res)
+                t2 = time.perf_counter()
                 _nb_neighbour_median(res, S, start, rows, use, a_res, around)
+                t3 = time.perf_counter()
+                timings[f"median{it + 1}"] = t1 - t0
+                timings[f"residuals{it + 1}"] = t2 - t1
+                timings[f"neighbours{it + 1}"] = t3 - t2
             else:
                 p, r, gstart = _np_groups(S[use], n)
                 Lmed = _np_group_median(Lf[use][r], p, gstart, n)
@@ -894,6 +908,7 @@ def combine_incident(
                 break
         info["n_outliers"] = int(outlier.sum())
         info["residual_median"] = floor
+    t_mean = time.perf_counter()
     clean = ~outlier[S].any(axis=1) if S.shape[0] else np.zeros(0, bool)
     if numba_ok and S.shape[0]:
         tot, cnt = _nb_mean(Lf, S, clean, n)
@@ -904,6 +919,8 @@ def combine_incident(
     Lp = np.full((n, d * d), np.nan)
     has = cnt > 0
     Lp[has] = tot[has] / cnt[has, None]
+    timings["mean"] = time.perf_counter() - t_mean
+    t_fb = time.perf_counter()
     fb = np.zeros(n, bool)
     if fallback and has.any() and not has.all():  # the nearest particle that has a value, within one edge
         src = np.flatnonzero(has)
@@ -922,6 +939,8 @@ def combine_incident(
             hit = np.isfinite(dist)
             Lp[mi[hit]] = Lp[src[near[hit]]]
         fb[mi[hit]] = True
+    timings["fallback"] = time.perf_counter() - t_fb
+    timings["combine"] = time.perf_counter() - t_start
     valid = np.isfinite(Lp).all(axis=1)
     info["n_fallback"] = int(fb.sum())
     info["n_invalid"] = int((~valid).sum())
@@ -951,10 +970,34 @@ def particle_field(
     given so that simplices that turn inside out are drawn again). exclude : (N,) particles that may not
     be vertices (rattlers from contact data); they still get a value (fallback). See the module docstring.
     """
+    t_start = time.perf_counter()
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    numba_ok = HAVE_NUMBA if use_numba is None else (bool(use_numba) and HAVE_NUMBA)
+    perm = None
+    if numba_ok and x.ndim == 2 and x.shape[0] > 1 and np.isfinite(x).all():
+        # work in spatial (cell) order whatever the given order: neighbours sit close in memory
+        lo, h, shape = _grid_geometry(x, x.shape[0])
+        perm = _nb_cell_list(x, np.arange(x.shape[0]), lo, h, shape)[1]
+        x, v = x[perm], v[perm]
+        if exclude is not None:
+            exclude = np.asarray(exclude, dtype=bool)[perm]
+    t0 = time.perf_counter()
     S, L = incident_simplices(x, v, edge, per_point=per_point, exclude=exclude, min_quality=min_quality,
                               snap_tolerance=snap_tolerance, dt=dt, seed=seed, use_numba=use_numba)
-    return combine_incident(x, v, S, L, edge, combine=combine, outlier_factor=outlier_factor, fallback=fallback,
-                            use_numba=use_numba)
+    t1 = time.perf_counter()
+    pf = combine_incident(x, v, S, L, edge, combine=combine, outlier_factor=outlier_factor, fallback=fallback,
+                          use_numba=use_numba)
+    pf.info["timings"]["order"] = t0 - t_start
+    pf.info["timings"]["simplices"] = t1 - t0
+    if perm is not None:  # back to the given order
+        for name in ("L", "valid", "count", "outlier", "fallback"):
+            a = getattr(pf, name)
+            back = np.empty_like(a)
+            back[perm] = a
+            setattr(pf, name, back)
+        pf.simplices = perm[pf.simplices]
+    return pf
 
 
 @dataclass
