@@ -11,7 +11,8 @@ At each resolution R (in mean spacings a) OVITO runs with cutoff R a, reftri wit
 edge ``--edge-factor`` x R a (default 0.7: equal band accuracy, see the README), ``--per-point`` simplices
 per particle and the robust combination. Both are timed in ONE process, interleaved (A B B A ...), on the
 same arrays, in the given (random) particle order and in spatial order (sorted by cells of 2 spacings, as
-DEM codes store particles); the figure is the median wall time. OVITO uses its own threads (all cores
+DEM codes store particles); the figures are the median wall time and the median CPU time of the process (all
+its threads: on a machine shared with other jobs the CPU time is the steadier measure). OVITO uses its own threads (all cores
 unless OVITO_THREAD_COUNT is set before the run; ``--ovito-threads 1`` re-runs this script in a child
 with it set), reftri numba's (both cores). Errors: RMS of |L - L_exact|_F / scale over the particles that
 are not rattlers, band: over all.
@@ -139,38 +140,43 @@ def main(argv=None) -> int:
                 run_reftri()  # warm-up (and numba compilation, cached on disk)
                 if have_ovito:
                     run_ovito()
-                tr, to = [], []
+                tr, to, cr, co = [], [], [], []
                 for k in range(args.repeats):
-                    pair = ((run_reftri, tr), (run_ovito, to)) if have_ovito else ((run_reftri, tr),)
-                    for fn, acc in (pair if k % 2 == 0 else pair[::-1]):
+                    pair = ((run_reftri, tr, cr), (run_ovito, to, co)) if have_ovito else ((run_reftri, tr, cr),)
+                    for fn, acc, cpu in (pair if k % 2 == 0 else pair[::-1]):
+                        c = time.process_time()
                         t = time.perf_counter()
                         out = fn()
                         acc.append(time.perf_counter() - t)
+                        cpu.append(time.process_time() - c)  # all threads of this process
                         if fn is run_reftri:
                             Lr = out
                         else:
                             Lo = out
                 inv = np.argsort(perm)
                 okm = scored[perm]
-                row = dict(case=name, R=R, order=order, reftri_ms=1e3 * np.median(tr),
+                row = dict(case=name, R=R, order=order, reftri_ms=1e3 * np.median(tr), reftri_cpu=1e3 * np.median(cr),
                            reftri_rms=rms(Lr, Lx[perm], okm & np.isfinite(Lr).all(axis=(1, 2)), scale))
                 if have_ovito:
-                    row.update(ovito_ms=1e3 * np.median(to),
+                    row.update(ovito_ms=1e3 * np.median(to), ovito_cpu=1e3 * np.median(co),
                                ovito_rms=rms(Lo, Lx[perm], okm & np.isfinite(Lo).all(axis=(1, 2)), scale),
                                ovito_invalid=int((~np.isfinite(Lo).all(axis=(1, 2))).sum()))
                 del inv
                 rows.append(row)
-                line = (f"{name:8s} R={R:g}a {order:7s}  reftri {row['reftri_ms']:7.1f} ms  RMS {row['reftri_rms']:.4f}")
+                line = (f"{name:8s} R={R:g}a {order:7s}  reftri {row['reftri_ms']:7.1f} ms (CPU {row['reftri_cpu']:6.1f})"
+                        f"  RMS {row['reftri_rms']:.4f}")
                 if have_ovito:
-                    line += (f"   OVITO {row['ovito_ms']:7.1f} ms  RMS {row['ovito_rms']:.4f}   "
-                             f"speed-up {row['ovito_ms'] / row['reftri_ms']:.2f}x")
+                    line += (f"   OVITO {row['ovito_ms']:7.1f} ms (CPU {row['ovito_cpu']:6.1f})  RMS {row['ovito_rms']:.4f}"
+                             f"   speed-up wall {row['ovito_ms'] / row['reftri_ms']:.2f}x CPU "
+                             f"{row['ovito_cpu'] / row['reftri_cpu']:.2f}x")
                 print(line, flush=True)
     if have_ovito:
-        print("\n| case | R | order | OVITO ms | reftri ms | speed-up | RMS OVITO | RMS reftri |")
+        print("\n| case | R | order | OVITO wall / CPU ms | reftri wall / CPU ms | speed-up wall / CPU | RMS OVITO | RMS reftri |")
         print("|---|---|---|---|---|---|---|---|")
         for r in rows:
-            print(f"| {r['case']} | {r['R']:g}a | {r['order']} | {r['ovito_ms']:.1f} | {r['reftri_ms']:.1f} | "
-                  f"{r['ovito_ms'] / r['reftri_ms']:.2f}x | {r['ovito_rms']:.4f} | {r['reftri_rms']:.4f} |")
+            print(f"| {r['case']} | {r['R']:g}a | {r['order']} | {r['ovito_ms']:.1f} / {r['ovito_cpu']:.1f} | "
+                  f"{r['reftri_ms']:.1f} / {r['reftri_cpu']:.1f} | {r['ovito_ms'] / r['reftri_ms']:.2f}x / "
+                  f"{r['ovito_cpu'] / r['reftri_cpu']:.2f}x | {r['ovito_rms']:.4f} | {r['reftri_rms']:.4f} |")
     print(f"load at end {os.getloadavg()[0]:.2f}")
     return 0
 

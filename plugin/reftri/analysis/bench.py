@@ -267,6 +267,10 @@ def run_one(case: C.Case, series: Series, knob: Any, params: Dict[str, Any], rep
     }
     est_obj = get_estimator(series.method, **params)
     slow = series.method == "yade_tw"
+    if params.get("field") == "incident":  # compiled kernels: compile (or load) them before timing and tracing
+        from reftri.core.particle_fields import warm_up
+
+        warm_up(case.frame.dim)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")

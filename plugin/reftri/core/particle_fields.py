@@ -24,12 +24,17 @@ Combination (`combine_incident`) at each particle p:
   vertex of. First the componentwise median Lmed_p over p's simplices; then
   p's residual r_p = median over its simplex neighbours j of
   |v_p - v_j - Lmed_j (x_p - x_j)|, the part of p's motion that the robust
-  field of its neighbours does not explain, against the neighbourhood's own
-  rate s_p = median over p's simplices of the relative rate |v_j - v_k| /
-  |x_j - x_k| of the other vertices. p is an *outlier* when
-  r_p > outlier_factor (s_p E + median r). The field is then the mean over the
-  simplices without an outlier vertex: exact for a linear field at every other
-  particle.
+  field of its neighbours does not explain.
+  p is an *outlier* when r_p > outlier_factor (median of r_j over its simplex
+  neighbours + the median of r over all particles): its motion is far less
+  affine than that of the particles around it (a scale-free, local test: in a
+  rigid region nothing is flagged; at the sharp edge of a shear band some
+  particles are, and take a neighbour's value, which keeps the edge sharp).
+  The field is then the mean over the simplices without an outlier vertex:
+  exact for a linear field at every other particle. Up to ``iterations`` passes: after the first, the medians and
+  residuals are recomputed without the outliers found so far, for the
+  particles whose residual exceeded ``candidate_share`` of the limit (a rattler
+  next to a rattler shows once its neighbour is left out).
 
 A particle with no simplex left (an outlier, an excluded rattler, a particle
 no simplex could reach) takes the value of the nearest particle that has one,
@@ -171,7 +176,7 @@ def _grid_geometry(x: np.ndarray, n_cells_wanted: int):
 # ----------------------------------------------------------------------------- numba kernels
 if HAVE_NUMBA:
 
-    @njit(cache=True, inline="always")
+    @njit(cache=True)
     def _hash01(seed, a, b):
         """Uniform [0, 1) from (seed, a, b): splitmix64 of a combined counter."""
         z = np.uint64(seed) * np.uint64(0x9E3779B97F4A7C15) + np.uint64(a) * np.uint64(0xBF58476D1CE4E5B9) \
@@ -217,7 +222,7 @@ if HAVE_NUMBA:
                 xc[k, a] = x[members[k], a]
         return start, members, xc
 
-    @njit(cache=True, fastmath=True, inline="always")
+    @njit(cache=True, fastmath=True)
     def _nb_snap(p, xc, members, start, lo, h, shape, r2max, nring):
         """The nearest member particle to point p within sqrt(r2max), or -1.
 
@@ -272,7 +277,7 @@ if HAVE_NUMBA:
                 break
         return bi
 
-    @njit(cache=True, fastmath=True, inline="always")
+    @njit(cache=True, fastmath=True)
     def _nb_simplex(x, v, vs, d, dt, L):
         """L = V X^-1 of the simplex with vertex indices vs (eq. 1) into L (d*d,); returns its quality
         (1 equilateral, <= 0 flipped or flat; -1 if it turns inside out between x -/+ v dt/2)."""
@@ -446,7 +451,7 @@ if HAVE_NUMBA:
                 fill[p] += 1
         return start, rows
 
-    @njit(cache=True, inline="always")
+    @njit(cache=True)
     def _nb_sort_median(buf, k):
         """Median of buf[:k] (insertion sort in place; k is small)."""
         for m in range(1, k):
@@ -848,7 +853,8 @@ def combine_incident(
     *,
     combine: str = "robust",
     outlier_factor: float = OUTLIER_FACTOR,
-    iterations: int = 3,
+    iterations: int = 5,
+    candidate_share: float = 0.01,
     fallback: bool = True,
     use_numba: Optional[bool] = None,
 ) -> ParticleField:
@@ -876,9 +882,9 @@ def combine_incident(
             new = np.ones(n, bool)
         for it in range(int(iterations)):
             use = ~outlier[S].any(axis=1)
-            if numba_ok:  # after the first pass only within two rings of the new outliers
-                a_med = new if it == 0 else _nb_expand(new, S, start, rows)
-                a_res = a_med if it == 0 else _nb_expand(a_med, S, start, rows)
+            if numba_ok:  # after the first pass only for the candidates (and their neighbours' medians)
+                a_res = new if it == 0 else cand
+                a_med = new if it == 0 else _nb_expand(cand, S, start, rows)
                 t0 = time.perf_counter()
                 _nb_median(Lf, start, rows, use, a_med, Lmed)
                 t1 = time.perf_counter()
@@ -900,8 +906,11 @@ def combine_incident(
                 g = float(np.sqrt(np.mean(g[np.isfinite(g)]))) if np.isfinite(g).any() else 0.0
                 tiny = 1e-6 * edge * g + 1e-300  # rounding level of a linear field's residuals
             with np.errstate(invalid="ignore"):
-                new = finite & (res > outlier_factor * (np.where(np.isfinite(around), around, 0.0) + floor) + tiny)
-            new &= ~outlier
+                limit = outlier_factor * (np.where(np.isfinite(around), around, 0.0) + floor) + tiny
+                new = finite & (res > limit) & ~outlier
+                # next pass: the particles whose residual is notable (once the new outliers are left out of
+                # their neighbours' fits, a rattler next to a rattler shows)
+                cand = finite & ~outlier & ~new & (res > candidate_share * limit)
             outlier |= new
             info[f"n_outliers_pass{it + 1}"] = int(new.sum())
             if not new.any():
@@ -998,6 +1007,19 @@ def particle_field(
             setattr(pf, name, back)
         pf.simplices = perm[pf.simplices]
     return pf
+
+
+def warm_up(d: int = 2) -> None:
+    """Compile (or load from numba's on-disk cache) every kernel for d dimensions on a tiny example, so that a
+    timed or memory-traced first call does not include the compilation (tens of seconds the first time)."""
+    if not HAVE_NUMBA:
+        return
+    rng = np.random.default_rng(0)
+    x = rng.random((400, d)) * 400 ** (1.0 / d)
+    v = x @ np.eye(d)[::-1]
+    v[:5] += 10.0
+    pf = particle_field(x, v, 2.0, dt=1e-3, exclude=np.arange(400) < 3)
+    grid_field(x, pf, 1.0)
 
 
 @dataclass
