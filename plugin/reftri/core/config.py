@@ -26,7 +26,6 @@ GROUPS = {
     "statistics": "statistics",
     "fields": "per-particle fields",
     "output": "output files",
-    "fields": "per-particle fields",
 }
 
 #: quantities the statistics know (`reftri.core.quantities`); tensor components L11..W33 besides
@@ -103,22 +102,6 @@ class TrackerConfig:
         help="resample until the CI half-width of adaptive_quantity is below this (None: a fixed count)")
     adaptive_quantity: str = option("D22", group="statistics", help="quantity that adaptive_tolerance applies to")
     adaptive_batch: int = option(500, group="statistics", help="simplices added per adaptive round")
-    # ---------------------------------------------------------------- fields
-    point_fields: bool = option(
-        False, group="fields", cli="--point-fields",
-        help="per-particle L, D, W, tr L, gdot_max (field_* point data of the VTU series): the robust combination "
-             "of about field_per_point simplices incident to each particle (reftri.core.particle_fields)")
-    field_edge: Optional[float] = option(None, group="fields", unit="length", cli="--field-edge",
-                                         help="edge length of the field's simplices; None: the statistics edge length")
-    field_per_point: float = option(8.0, group="fields", cli="--field-per-point",
-                                    help="mean number of simplices per particle of the field")
-    field_combine: str = option("robust", group="fields", cli="--field-combine", choices=("robust", "mean"),
-                                help="combination of a particle's simplices: 'robust' leaves rattler-like outliers "
-                                     "out, 'mean' averages them all")
-    field_grid: Optional[float] = option(
-        None, group="fields", unit="field edge lengths", cli="--field-grid",
-        help="also the field on a regular grid of this spacing, a VTI series field_<step>.vti with field.pvd "
-             "beside the VTU series (None: no grid)")
     # ---------------------------------------------------------------- output
     out: Optional[str] = option(None, group="output", cli="--out",
                                 help="run folder for the VTU/PVD series, stats.csv and summary.json")
@@ -183,12 +166,6 @@ class TrackerConfig:
                 raise ValueError(f"unknown quantity {q!r}; known: {sorted(QUANTITY_NAMES)}")
         if "all" in self.regions:
             raise ValueError("region name 'all' is reserved for the whole specimen")
-        if self.field_edge is not None and not (self.field_edge > 0):
-            raise ValueError(f"field_edge must be positive, got {self.field_edge}")
-        if not (self.field_per_point > 0):
-            raise ValueError(f"field_per_point must be positive, got {self.field_per_point}")
-        if self.field_grid is not None and not (self.field_grid > 0):
-            raise ValueError(f"field_grid must be positive (grid spacing in field edge lengths), got {self.field_grid}")
 
     @classmethod
     def options(cls) -> List[dataclasses.Field]:

@@ -71,7 +71,7 @@ class StepResult:
     files: Dict[str, str] = field(default_factory=dict)  #: what sinks wrote for this step (e.g. 'vtu')
     #: per-particle fields (config.point_fields): name -> (N, ...) arrays in the order of `points`
     point_data: Dict[str, np.ndarray] = field(default_factory=dict)
-    grid: Any = None  #: the field on a regular grid (config.field_grid): a particle_fields.GridField
+    grid: Any = None  #: the field on a regular grid (config.field_grid): a core.particle_fields.GridField
 
 
 class Sink(Protocol):
@@ -231,20 +231,20 @@ class Tracker:
             point_extra=point_extra,
         )
         if c.point_fields or c.field_grid is not None:
-            self._particle_fields(result, exclude, dt)
+            self._particle_fields(result, dt)
         for sink in self.sinks:
             sink.write(result)
         self.n_steps += 1
         self.last = result
         return result
 
-    def _particle_fields(self, r: StepResult, exclude: np.ndarray, dt: Optional[float]) -> None:
+    def _particle_fields(self, r: StepResult, dt: Optional[float]) -> None:
         """The per-particle field (and grid) of `core.particle_fields` into r.point_data / r.grid."""
         from reftri.core.particle_fields import grid_field, particle_field
 
         c = self.config
         edge = float(c.field_edge or self.edge_length)
-        pf = particle_field(r.points, r.velocities, edge, per_point=c.field_per_point, exclude=exclude,
+        pf = particle_field(r.points, r.velocities, edge, per_point=c.field_per_point, exclude=r.excluded,
                             combine=c.field_combine, dt=dt, seed=int(self.rng.integers(2 ** 31)))
         if c.point_fields:
             r.point_data = pf.point_data()

@@ -93,7 +93,7 @@ class VtuSeriesSink:
         if "coordination" in r.point_extra:
             point_data[schema.POINT_ARRAY_COORDINATION] = r.point_extra["coordination"]
         point_data["excluded"] = np.asarray(r.excluded).astype(np.int8)
-        point_data.update(r.point_data)  # per-particle fields (config.point_fields)
+        point_data.update(r.point_data)  # per-particle fields (config.point_fields): field_*
         cell_data: Dict[str, Any] = {
             "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
             "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
@@ -125,21 +125,35 @@ class VtuSeriesSink:
 
 
 class VtiSeriesSink:
-    """The per-particle field on a regular grid (config.field_grid): ``field_<step>.vti`` and ``field.pvd``."""
+    """The gridded field of each output step (StepResult.grid, config.field_grid) as a VTI series
+    `field_<step>.vti` with `field.pvd`, on the steps the VTU series writes."""
 
-    def __init__(self, out: Path, name: str = "field"):
+    def __init__(self, out: Path, name: str = "field", *, every: int = 1):
         from reftri.io.vti import ImageSeriesWriter
 
         self.writer = ImageSeriesWriter(Path(out), name)
+        self.every = int(every)
+        self.n_seen = 0
+        self._unwritten: Optional[StepResult] = None
 
     def write(self, result: StepResult) -> None:
-        g = result.grid
-        if g is not None:
-            path = self.writer.write(result.time, result.step, g.shape, g.origin, g.spacing, g.point_data())
-            result.files["vti"] = str(path)
+        if not self.every or result.grid is None:
+            return
+        if self.n_seen % self.every == 0:
+            self._write(result)
+            self._unwritten = None
+        else:
+            self._unwritten = result
+        self.n_seen += 1
+
+    def _write(self, r: StepResult) -> None:
+        g = r.grid
+        r.files["vti"] = str(self.writer.write(r.time, r.step, g.shape, g.origin, g.spacing, g.point_data()))
 
     def close(self, summary: Dict[str, Any]) -> None:
-        pass
+        if self._unwritten is not None:
+            self._write(self._unwritten)
+            self._unwritten = None
 
 
 class StatsCsvSink:
@@ -189,11 +203,15 @@ def run_folder_sinks(config: TrackerConfig, *, overwrite: Optional[bool] = None,
         prepare_run_folder(out, config.name, overwrite=ow)
     else:
         out.mkdir(parents=True, exist_ok=True)
-    sinks: List[Any] = [VtuSeriesSink(out, config.name, every=config.vtu_every, count=config.vtu_count,
-                                      compression=config.compression)]
+    sinks = [
+        VtuSeriesSink(out, config.name, every=config.vtu_every, count=config.vtu_count,
+                      compression=config.compression),
+        StatsCsvSink(out / schema.STATS_NAME),
+        SummaryJsonSink(out / schema.SUMMARY_NAME, config),
+    ]
     if config.field_grid is not None:
-        sinks.append(VtiSeriesSink(out))
-    return sinks + [StatsCsvSink(out / schema.STATS_NAME), SummaryJsonSink(out / schema.SUMMARY_NAME, config)]
+        sinks.insert(1, VtiSeriesSink(out, "field", every=config.vtu_every))
+    return sinks
 
 
 def config_without_output(config: TrackerConfig) -> TrackerConfig:
