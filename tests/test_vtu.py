@@ -120,7 +120,7 @@ def test_interrupted_write_leaves_valid_files(tmp_path, monkeypatch):
     for _, p in entries:
         assert pv.read(p).n_cells > 0
     assert not (tmp_path / "reftri_000000099.vtu").exists()
-    assert list(tmp_path.glob(".reftri_000000099.vtu.tmp*"))  # the half-written file kept its temporary name
+    assert not list(tmp_path.glob(".reftri_000000099.vtu.tmp*"))  # and the half-written temporary file is removed
 
 
 @pytest.mark.paraview
