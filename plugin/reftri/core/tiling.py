@@ -22,7 +22,6 @@ post-stratified means (`stats.area_summary`) weigh each cell by its area of mate
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Dict, List, Optional
 
