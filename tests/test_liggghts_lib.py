@@ -324,3 +324,34 @@ def test_triaxial3d_small_runs(tmp_path):
     assert np.allclose(rows[1:, 7], 1e5, rtol=0.05)
     assert rows[-1, 5] == pytest.approx(0.02, rel=1e-3)
     assert rows[-1, 9] > 1.5
+
+
+@needs_lib
+@pytest.mark.liggghts
+@pytest.mark.parametrize("route", ["raw", "command"])
+def test_set_with_a_variable_after_a_negative_set(tiny, tmp_path, route):
+    """LIGGGHTS 3.8.0 tests a `set` value it never assigned when the value is a variable (an uninitialised
+    member of the Set object on the stack): after `set ... x -1.0` the same stack slot holds -1, and
+    `set group all diameter v_dia` stops with "Invalid diameter" (what happened at random, one run in four,
+    on 45,000 spheres on two ranks). `Liggghts.command` puts a valid value there first."""
+    script = textwrap.dedent(f"""
+        from reftri.sim.liggghts_lib import Liggghts
+        lmp = Liggghts(screen={str(tmp_path / 's.txt')!r}, log={str(tmp_path / 'l.txt')!r})
+        lmp.file({str(tiny)!r})
+        lmp.command("variable d2 atom 0.0021")
+        lmp.command("group zero id 0")
+        raw = lambda c: lmp._lib.lammps_command(lmp._h, c.encode())
+        raw("set group zero x -1.0")
+        if {route!r} == "raw":
+            raw("set group all diameter v_d2")
+        else:
+            lmp.command("set group all diameter v_d2")
+        print("SET", lmp.gather(("id", "radius"))["radius"].max())
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    screen = (tmp_path / "s.txt").read_text(errors="replace")
+    if route == "raw":
+        assert r.returncode == 1 and "Invalid diameter in set command" in screen
+    else:
+        assert r.returncode == 0, screen[-2000:]
+        assert float(r.stdout.split("SET", 1)[1]) == 0.00105

@@ -130,17 +130,21 @@ def test_frame_gathered_from_1_and_2_ranks_is_the_same(tmp_path):
 
 def test_tilted_cell_unwrapped_and_given_as_data(tmp_path):
     """A triclinic cell: the library's state (image flags, box, tilt) unwrapped through the tilt equals
-    LIGGGHTS' own dump xu yu bit for bit, and `cell()` (frame.extra['cell']) holds the box, the tilts and the
-    periodicity. (Runs through the library stop at the first run's set-up on this cell, at random: LIGGGHTS
-    3.8.0 reads uninitialised memory in AtomVecSphere::pack_border_vel for triclinic granular ghosts
-    (valgrind); the `liggghts` binary happens to pass, so the dump comes from it, the state from a library
-    session that does not run.)"""
+    LIGGGHTS' own dump xu yu, and `cell()` (frame.extra['cell']) holds the box, the tilts and the
+    periodicity. The run's set-up on this cell reads uninitialised heap memory (LIGGGHTS 3.8.0,
+    AtomVecSphere::pack_border_vel): through the library it dies in most runs unless the child's allocations
+    are zeroed (liggghts_lib)."""
+    import pyvista as pv
     import textwrap
 
     inp = write_state(tmp_path, tilt=0.004)
-    p = subprocess.run([LIGGGHTS, "-in", inp.name, "-log", "none", "-screen", "none"], cwd=tmp_path,
-                       capture_output=True, text=True, timeout=120)
-    assert p.returncode == 0, p.stdout[-2000:]
+    p = reftri_cli("liggghts", inp, "--out", tmp_path / "run", "--count", 50)
+    assert p.returncode == 0, p.stderr[-3000:]
+    mesh = pv.read(read_pvd(tmp_path / "run" / "reftri.pvd")[0][1])
+    dump = np.loadtxt(tmp_path / "dump.0.txt", skiprows=9)  # written by that run: the same state
+    assert np.array_equal(mesh.point_data["id"], dump[:, 0].astype(int))
+    assert np.array_equal(mesh.points[:, :2], dump[:, 1:3])  # unwrapped through the tilt as LIGGGHTS does
+    assert np.array_equal(mesh.point_data["coordination"], dump[:, 8].astype(int))
     setup = inp.read_text().split("neighbor")[0]  # up to read_data: no run
     script = textwrap.dedent(f"""
         import json, os, numpy as np
@@ -179,8 +183,7 @@ def test_tilted_cell_unwrapped_and_given_as_data(tmp_path):
     np.testing.assert_allclose(xu[:, 0], expect_x, rtol=0, atol=3e-17)
     np.testing.assert_allclose(xu[:, 1], expect_y, rtol=0, atol=3e-17)
     assert np.abs(xu[:300, 0] - st["x"][:300]).min() > 0.02  # the images did count
-    dump = np.loadtxt(tmp_path / "dump.0.txt", skiprows=9)  # LIGGGHTS' own xu yu zu of the state
-    assert np.array_equal(ids, dump[:, 0].astype(int))
+    assert np.array_equal(ids, dump[:, 0].astype(int))  # LIGGGHTS' own xu yu zu after its run's set-up
     np.testing.assert_allclose(xu, dump[:, 1:4], rtol=0, atol=3e-17)
 
 

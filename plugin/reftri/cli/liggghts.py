@@ -140,8 +140,12 @@ class _Usage(Exception):
 
 
 def run(args: argparse.Namespace) -> int:
+    from reftri.sim.liggghts_lib import ZEROED_HEAP, reexec_with_zeroed_heap
     from reftri.sim.liggghts_mpi import launched_by_mpirun, world
 
+    if launched_by_mpirun():
+        reexec_with_zeroed_heap()  # LIGGGHTS reads uninitialised memory (liggghts_lib); before MPI starts
+        os.environ.pop(ZEROED_HEAP[0], None)  # read at start-up: the worker need not inherit it
     comm = world() if launched_by_mpirun() else None
     rank = 0 if comm is None else comm.Get_rank()
     error = None
@@ -149,8 +153,8 @@ def run(args: argparse.Namespace) -> int:
         plan = _Plan(args, rank)
     except _Usage as exc:
         error = str(exc)
-    if comm is not None:  # rank 0 checked the run folder: every rank stops if it refused
-        error = comm.bcast(error, root=0)
+    if comm is not None:  # every rank stops if one refused (rank 0 checked the run folder)
+        error = next((e for e in comm.allgather(error) if e is not None), None)
     if error is not None:
         if rank == 0:
             _say(error)

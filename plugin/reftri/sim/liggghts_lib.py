@@ -77,6 +77,20 @@ Debian's LIGGGHTS-PUBLIC 3.8.0 (``/usr/lib/x86_64-linux-gnu/libliggghts.so.3``):
   the same step, and after it a variable using that compute evaluates
   between runs instead of failing with "Compute used in variable between
   runs is not current" (which ends the process).
+* LIGGGHTS 3.8.0 reads memory it never initialised (valgrind: "Conditional jump or move depends on
+  uninitialised value(s)"), which a fresh ``liggghts`` process survives (the kernel's pages are zero and
+  its stack holds LIGGGHTS' own earlier frames) and a Python process, whose heap and stack hold Python's
+  leftovers, does not, at random, depending on what it did before:
+  - ``set ... diameter v_NAME`` tests a value the ``Set`` object (on the stack) never assigns when the
+    value is a variable: "Invalid diameter in set command" on one rank of two (45,000 spheres; the
+    other rank then waits in an ``MPI_Allreduce`` for ever; 1 run in 4 here). `Liggghts.command` gives
+    such a ``set`` a ``set`` with a number on an empty group just before, from the same stack depth,
+    which leaves a valid value in that place (6 of 6 runs then pass);
+  - the first run on a triclinic granular box reads uninitialised heap memory in
+    ``AtomVecSphere::pack_border_vel`` and dies in ``MPI_Sendrecv`` with "invalid rank" (most runs here).
+    With ``MALLOC_PERTURB_=255`` glibc fills every allocation with zeros, and it passes every time:
+    `LiggghtsProcess` starts its child with it, and ``reftri liggghts`` under mpirun re-executes each
+    rank with it before MPI starts (`reexec_with_zeroed_heap`).
 * For a ``mesh/surface/stress/servo`` fix, global vector components 1-3
   (``extract_fix(id, 0..2)``) are the force of the particles on the mesh,
   4-6 the torque, 7-9 the current centre (``com`` plus the servo's
@@ -148,6 +162,7 @@ _IMGMASK, _IMGMAX, _IMGBITS = 1023, 512, 10
 _THERMO_COMPUTES = {"thermo_temp": ("temp", "ke")}
 
 _NO_GROUP = b"__reftri_no_such_group__"
+_SET_WITH_VARIABLE = re.compile(r"^\s*set\s.*\sv_\w")
 _opened_in_this_process = False
 
 
@@ -234,6 +249,32 @@ def _error_lines(text: str) -> str:
 
 
 # ------------------------------------------------------------- process plumbing
+#: glibc fills each allocated block with (value ^ 0xff): 255 gives zeros, as fresh pages are
+ZEROED_HEAP = ("MALLOC_PERTURB_", "255")
+
+
+def heap_is_zeroed() -> bool:
+    """Whether this process started with `ZEROED_HEAP` (glibc reads it once, at start-up)."""
+    return os.environ.get(ZEROED_HEAP[0]) == ZEROED_HEAP[1]
+
+
+def reexec_with_zeroed_heap() -> None:
+    """Execute this process again (same pid, same command line) with `ZEROED_HEAP` set, unless it has it.
+
+    For an MPI rank, before MPI is initialised (the launcher knows the rank by its pid and environment,
+    both kept). See the module docstring for why LIGGGHTS needs it."""
+    import sys
+
+    if heap_is_zeroed() or os.environ.get("REFTRI_REEXECUTED"):
+        return
+    env = dict(os.environ)
+    env[ZEROED_HEAP[0]] = ZEROED_HEAP[1]
+    env["REFTRI_REEXECUTED"] = "1"
+    for f in (sys.stdout, sys.stderr):
+        f.flush()
+    os.execve(sys.executable, list(sys.orig_argv), env)
+
+
 _libc = ctypes.CDLL(None)
 _EXIT_CALLBACK = ctypes.CFUNCTYPE(None, ctypes.c_int, ctypes.c_void_p)
 _exit_callbacks: List[Any] = []  # keeps the ctypes callbacks alive
@@ -563,7 +604,14 @@ class Liggghts:
         if "\n" in cmd.strip():
             raise LiggghtsError("command() takes one line; use commands() for several")
         self._note_variables(cmd)
-        self._lib.lammps_command(self._handle(), cmd.strip().encode())
+        h = self._handle()
+        if _SET_WITH_VARIABLE.match(cmd):
+            # LIGGGHTS 3.8 tests a value the `set` command object never assigned when the value is a variable
+            # (an uninitialised member, on the stack): a `set` with a number just before, from here (the same
+            # stack depth), leaves a valid value there. See the module docstring.
+            self.define("reftri_none_", "group reftri_none_ id 0")
+            self._lib.lammps_command(h, b"set group reftri_none_ diameter 1.0")
+        self._lib.lammps_command(h, cmd.strip().encode())
         self._note_state(cmd)
 
     def commands(self, lines: Union[str, Iterable[str]]) -> None:
@@ -1042,7 +1090,15 @@ class LiggghtsProcess:
         kwargs = dict(screen=self.screen, log=self.log, args=list(args),
                       variables=dict(variables or {}), library=library)
         self._proc = ctx.Process(target=_serve, args=(child, kwargs, self.stderr), daemon=True)
-        self._proc.start()
+        old = os.environ.get(ZEROED_HEAP[0])
+        os.environ[ZEROED_HEAP[0]] = ZEROED_HEAP[1]  # the child only (see the module docstring)
+        try:
+            self._proc.start()
+        finally:
+            if old is None:
+                os.environ.pop(ZEROED_HEAP[0], None)
+            else:
+                os.environ[ZEROED_HEAP[0]] = old
         child.close()
         self._lock = threading.Lock()
         self._unanswered = 0  # calls whose reply was not read (the caller was interrupted)
