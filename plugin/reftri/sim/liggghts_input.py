@@ -344,6 +344,7 @@ class InputDriver:
         self._jump_skip = False
         self._pair_granular = False
         self._quit = False
+        self._told: set = set()
 
     # ----------------------------------------------------------------------------------------- reading
     def __iter__(self) -> Iterator[OutputPoint]:
@@ -582,7 +583,10 @@ class InputDriver:
         except (KeyError, ValueError, TypeError):
             pass
         e = max(1, math.ceil(nsteps / DEFAULT_OUTPUTS_PER_RUN))
-        self.on_message(f"output every {e} steps ({DEFAULT_OUTPUTS_PER_RUN} per hooked run; --every N to choose)")
+        if e not in self._told:
+            self._told.add(e)
+            self.on_message(f"output every {e} steps ({DEFAULT_OUTPUTS_PER_RUN} per hooked run; --every N to "
+                            "choose)")
         return e
 
     def _run(self, toks: List[Token], where: Line, force_hooked: bool = False) -> Iterator[OutputPoint]:
