@@ -225,7 +225,8 @@ class _Progress:
             "hooked" if rec.hooked else "not hooked")
         if what == "start":
             self.bar.reset(total=max(rec.steps, 1))
-            self.bar.set_description(f"run #{rec.ordinal} ({rec.where}{'' if rec.hooked else ', not hooked'})")
+            self.bar.set_description(f"run #{rec.ordinal} ({Path(rec.where).name}"
+                                     f"{'' if rec.hooked else ', not hooked'})")
             if self.verbose:
                 self.write(f"reftri liggghts: run #{rec.ordinal} at {rec.where}: {rec.steps} steps from step "
                            f"{rec.first_step} ({'hooked' if rec.hooked else 'not hooked'})")

@@ -78,7 +78,11 @@ class MpiSession:
         """`Liggghts.snapshot` on every rank, the particles of all ranks gathered on rank 0."""
         args = (coordination_compute, tuple(computes), tuple(variables))
         self.comm.bcast(("snapshot", args, {}), root=0)
-        snap = self.lig.snapshot(*args)
+        try:
+            snap = self.lig.snapshot(*args)
+        except (LiggghtsError, KeyError, ValueError, TypeError):
+            _gather_columns(np.zeros((len(STATE_COLUMNS), 0)), self.comm)  # the others are gathering
+            raise
         snap["state"] = _gather_columns(snap["state"], self.comm)
         return snap
 
@@ -93,13 +97,15 @@ class MpiSession:
 
 
 def _gather(lig: Liggghts, comm: Any, coordination_compute: Optional[str]) -> np.ndarray:
+    error = None
     try:
         local = lig.local_state(coordination_compute)
-    except LiggghtsError:
-        local = np.zeros((len(STATE_COLUMNS), 0))
-        if comm.Get_rank() == 0:
-            raise
-    return _gather_columns(local, comm)
+    except LiggghtsError as exc:  # every rank still takes part in the gather, then rank 0 reports
+        local, error = np.zeros((len(STATE_COLUMNS), 0)), exc
+    out = _gather_columns(local, comm)
+    if error is not None and comm.Get_rank() == 0:
+        raise error
+    return out
 
 
 def _gather_columns(local: np.ndarray, comm: Any) -> np.ndarray:
