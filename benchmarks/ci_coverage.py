@@ -43,7 +43,8 @@ from reftri.core.kinematics import simplex_fields  # noqa: E402
 from reftri.core.quantities import quantity  # noqa: E402
 from reftri.core import region_stats  # noqa: E402
 from reftri.core.regions import Box  # noqa: E402
-from reftri.core.sampling import material_tiling_simplices, sample_simplices, tiling_measure  # noqa: E402
+from reftri.core.sampling import sample_simplices  # noqa: E402
+from reftri.core.tiling import MaterialCells, material_tiling_simplices, tiling_measure  # noqa: E402
 from reftri.analysis.validation3d import integrated_gradient  # noqa: E402
 
 CI = 0.95
@@ -115,10 +116,12 @@ def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None)
     s = sample_simplices(x, radii, edge, count, seed=rng, exclude=exclude, warn=False)
     fields = simplex_fields(x, v, s)
     q = quantity(fields, name)
-    _, tc, tv = tiling
-    stats = region_stats.region_statistics({name: q}, x[s].mean(axis=1), fields, {"r": region}, ci=CI, ci_method="t",
-                              cell_size=edge, points=x, tiling=lambda: (tc, tv), velocities=v, simplices=s,
-                              block_size=edge)["r"]
+    cells = MaterialCells(1)  # the Tracker's cell weights (tiling.MaterialCells)
+    rmax = float(np.max(radii))
+    stats = region_stats.region_statistics(
+        {name: q}, x[s].mean(axis=1), fields, {"r": region}, ci=CI, ci_method="t", cell_size=edge, points=x,
+        cell_grid=lambda rname, pts: cells.grid(rname, pts, edge, rmax), velocities=v, simplices=s,
+        block_size=edge)["r"]
     hw = lambda summ: (summ.mean, 0.5 * (summ.ci_high - summ.ci_low))  # noqa: E731
     out = {("plain", "plain"): hw(stats.plain[name]), ("area", "stratified"): hw(stats.area[name])}
     if stats.plain_block:

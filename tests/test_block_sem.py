@@ -90,7 +90,7 @@ def test_on_strongly_correlated_data_it_is_larger_and_right():
     The known answer of a realization is the material's own mean, the exact piecewise-linear field of a
     Delaunay tiling of all centres."""
     from reftri.analysis.validation3d import integrated_gradient
-    from reftri.core.sampling import material_tiling_simplices, tiling_measure
+    from reftri.core.tiling import material_tiling_simplices, tiling_measure
 
     rng = np.random.default_rng(4)
     x = jittered(rng, 3, 12)

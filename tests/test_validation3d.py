@@ -13,7 +13,7 @@ import pytest
 
 from reftri.analysis import validation3d as v3
 from reftri.core.regions import Box
-from reftri.core.sampling import material_tiling_simplices, tiling_measure
+from reftri.core.tiling import material_tiling_simplices, tiling_measure
 from reftri.io.boundary import BoundaryTable
 from conftest import ROOT
 
@@ -169,12 +169,15 @@ def test_liggghts_plane_strain_prism_checks_x_and_y_and_skips_the_fixed_z(tmp_pa
     assert 0.8 < y["walls"]["median_ratio"] < 1.2
 
 
-def test_area_mean_in_3d_weighs_cells_by_their_volume_of_material():
-    """The Tracker's area mean in 3D (tiling volumes as cell weights): with four times as many tetrahedra in the
-    bottom half, the plain mean leans to the bottom half's rate; the area mean is the volume average."""
-    from reftri.core.sampling import material_tiling, sample_simplices
-    from reftri.core.stats import CellGrid, area_summary
+@pytest.mark.parametrize("weights", ["tracker", "delaunay"])
+def test_area_mean_in_3d_weighs_cells_by_their_volume_of_material(weights):
+    """The area mean in 3D, with the Tracker's cell weights (tiling.MaterialCells) and with a Delaunay tiling's:
+    with four times as many tetrahedra in the bottom half, the plain mean leans to the bottom half's rate; the
+    area mean is the volume average."""
     from reftri.core.kinematics import velocity_gradient
+    from reftri.core.sampling import sample_simplices
+    from reftri.core.stats import CellGrid, area_summary
+    from reftri.core.tiling import MaterialCells, material_tiling
 
     rng = np.random.default_rng(5)
     x = packing(rng, 12)
@@ -186,9 +189,14 @@ def test_area_mean_in_3d_weighs_cells_by_their_volume_of_material():
     s = np.concatenate([sample_simplices(x, radii, 2.5, 2000, seed=1, region=lo_box),
                         sample_simplices(x, radii, 2.5, 500, seed=2, region=hi_box)])
     d22 = velocity_gradient(x, v, s)[:, 1, 1]
+    cell = (x[:, 1].max() - x[:, 1].min()) / 4
     tc, tv = material_tiling(x, radii)
-    grid = CellGrid.over(x, (x[:, 1].max() - x[:, 1].min()) / 4, tc, tv)
-    assert grid.weight.sum() == pytest.approx(tv.sum())
+    if weights == "delaunay":
+        grid = CellGrid.over(x, cell, tc, tv)
+        assert grid.weight.sum() == pytest.approx(tv.sum())
+    else:
+        grid = MaterialCells(1).grid("all", x, cell, float(radii.max()))  # ends half a fine cell beyond the centres
+        assert tv.sum() < grid.weight.sum() < 1.2 * tv.sum()
     a = area_summary(d22, grid.index(x[s].mean(axis=1)), grid.weight)
     assert d22.mean() == pytest.approx(-1.2, abs=0.02)
     assert a.mean == pytest.approx(-1.5, abs=0.02)

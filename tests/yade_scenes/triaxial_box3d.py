@@ -15,8 +15,8 @@ Then `reftri validate OUT` checks D11, D22 and D33 of the run against d ln(span)
 Measured with 3,000 spheres (11 x 22 x 11 diameters, --strain 0.10 --outputs 50 --count 3000 --persistent 3000,
 about 5 min on a busy 2-core machine): sigma_y / sigma_x peaks at 3.1 at 3 % axial strain and softens to 2.5;
 compaction to 0.5 % then dilation to -5.1 % volumetric strain at 10 %; middle D22 / wall
-rate 1.022, the lateral D11 and D33 1.058 and 1.066 (the exact tiling of the centres 1.070 and 1.054: the
-particles touching the walls move with them, README "3D runs"); eq. 14 +1.8 %. No shear band is sought here
+rate 1.026, the lateral D11 and D33 1.062 and 1.059 (the exact tiling of the centres 1.070 and 1.054: the
+particles touching the walls move with them, README "3D runs"); eq. 14 +0.3 %. No shear band is sought here
 (the validation needs rates, not a band); `yade_scripts/triaxial3d.py` is the users' scene.
 """
 import argparse

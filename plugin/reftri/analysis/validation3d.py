@@ -36,8 +36,8 @@ The box must be several edges wide, since the tetrahedra centred in it stand for
 larger on every side: the default is 0.8 of the specimen in every axis (on the LIGGGHTS prism, 1.6 edges deep,
 the 2D default 0.7 x 0.8 x 0.7 read -8.2 %, 0.8 -3.6 %, 0.9 -1.5 %).
 
-Measured (README, "3D runs"): the exact tiling reads 1.02-1.04 of the wall rate along the platens and 1.05-1.07
-across stress-controlled lateral walls 11-12 diameters apart (the centre layers say 1.04-1.05 and 1.09-1.10);
+Measured (README, "3D runs"): the exact tiling reads 1.02-1.05 of the wall rate along the platens and 1.05-1.07
+across stress-controlled lateral walls 11-12 diameters apart (the centre layers say 1.04-1.06 and 1.09-1.10);
 the area mean is within 3 % of the exact tiling on every axis.
 
 Targets (issue 16): on each checked axis the median ratio within 3 % of 1, and every step within 10 % or its
@@ -55,7 +55,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial import Delaunay
 
-from reftri.core.sampling import material_tiling, material_tiling_simplices, tiling_measure
+from reftri.core.tiling import material_tiling, material_tiling_simplices, tiling_measure
 from reftri.core.stats import CellGrid
 from reftri.io import schema
 from reftri.io.boundary import BoundaryTable

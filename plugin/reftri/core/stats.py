@@ -460,6 +460,23 @@ def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     return out
 
 
+def _solve_spd(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Solve the symmetric positive definite systems A X = B, (K, p, p) and (K, p, q), by Gaussian elimination
+    without pivoting (stable for SPD), in array operations: np.linalg.solve on small stacked systems goes
+    through LAPACK, whose BLAS threads spin on a busy machine (measured: 0.2 to 30 ms of CPU for 16 systems of
+    4 x 4, against 0.1 ms here)."""
+    M = np.concatenate([A, B], axis=2).astype(float, copy=True)
+    p = A.shape[1]
+    for k in range(p):
+        M[:, k] /= M[:, k, k][:, None]
+        for i in range(k + 1, p):
+            M[:, i] -= M[:, i, k][:, None] * M[:, k]
+    for k in range(p - 1, -1, -1):
+        for i in range(k):
+            M[:, i] -= M[:, i, k][:, None] * M[:, k]
+    return M[:, :, p:]
+
+
 #: the fits of `local_affine_field` take the (2 r + 1)^d block of cells around each cell. 1, measured by
 #: benchmarks/ci_coverage.py: with 0 (a cell's own particles) the fits follow non-affine swirls correlated over
 #: less than a cell and the CI misses them (3D swirls: 87 % coverage instead of 98 %), though it halves the
@@ -505,20 +522,19 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
 
     XXb, XVb = block_sum(XX), block_sum(XV)
     prior = (d + 1) / float(n)
-    XXg, XVg = z1.T @ z1, z1.T @ v
-    coef = np.linalg.solve(XXb + prior * XXg, XVb + prior * XVg)  # (*shape, p, d)
-    coef = coef.reshape(C, p, d)
+    # einsum, not @: a BLAS product starts its threads, which on a busy machine costs more than the product
+    XXg, XVg = np.einsum("na,nb->ab", z1, z1), np.einsum("na,nd->ad", z1, v)
+    coef = _solve_spd((XXb + prior * XXg).reshape(C, p, p), (XVb + prior * XVg).reshape(C, p, d))
     # multilinear blend between the cell centres (k + 1/2) h
     base = np.clip(np.floor(u - 0.5).astype(np.int64), 0, shape - 1)
     frac = np.clip(u - 0.5 - base, 0.0, 1.0)
-    field = np.zeros_like(v)
-    for corner in np.ndindex(*([2] * d)):
-        c = np.asarray(corner)
-        node = np.minimum(base + c, shape - 1)
-        w = np.prod(np.where(c == 1, frac, 1.0 - frac), axis=1)
-        idx = np.ravel_multi_index(tuple(node.T), tuple(shape))
-        field += w[:, None] * np.einsum("na,nad->nd", z1, coef[idx])
-    return field
+    corners = np.array(list(np.ndindex(*([2] * d))))  # (2^d, d)
+    node = np.minimum(base[:, None, :] + corners[None], shape - 1)  # (n, 2^d, d)
+    w = np.prod(np.where(corners[None] == 1, frac[:, None, :], 1.0 - frac[:, None, :]), axis=2)  # (n, 2^d)
+    idx = np.ravel_multi_index(tuple(np.moveaxis(node, 2, 0)), tuple(shape))  # (n, 2^d)
+    values = coef.reshape(C, p * d)  # each cell's fit evaluated at every particle, then blended
+    blended = np.einsum("nc,ncj->nj", w, values[idx]).reshape(n, p, d)
+    return np.einsum("na,nad->nd", z1, blended)
 
 
 @dataclass(frozen=True)
@@ -600,15 +616,17 @@ class ParticleBlocks:
         r, a = rows[use], a[use]
         vec = A.reshape(Q, d * d).T  # (d*d, Q)
         m = r.size
-        share = (self.vertex_noise[r].reshape(m * (d + 1), d * d) @ vec).reshape(m, d + 1, Q) * a[:, None, None]
-        # share: w_p . dv_p by simplex, vertex and quantity (2D products: a stack of small ones is slower)
+        # per block, sum_p w_p . dv_p = vec . (sum over the block's vertices of a_s noise_k (outer) b_k): d*d sums
+        # of the (simplex, vertex) shares, then one small product for all quantities
         lab = self.vertex_label[r].ravel()
+        vn = self.vertex_noise[r] * a[:, None, None]  # (m, d+1, d*d)
+        vn = vn.reshape(m * (d + 1), d * d)
+        S = np.stack([np.bincount(lab, weights=vn[:, j], minlength=self.n_labels) for j in range(d * d)], axis=1)
         used = np.bincount(lab, minlength=self.n_labels) > 0
         B = int(used.sum())
-        flat = (lab[:, None] * Q + np.arange(Q)).ravel()
-        sums = np.bincount(flat, weights=share.reshape(-1), minlength=self.n_labels * Q).reshape(self.n_labels, Q)
-        var_noise = B / (B - 1) * np.sum(sums[used] ** 2, axis=0) if B > 1 else np.full(Q, np.nan)
-        t = self.field_gradient[r] @ vec  # (m, Q): the smooth field's value of each simplex
+        sums = np.einsum("bj,jq->bq", S[used], vec)
+        var_noise = B / (B - 1) * np.sum(sums ** 2, axis=0) if B > 1 else np.full(Q, np.nan)
+        t = np.einsum("mj,jq->mq", self.field_gradient[r], vec)  # (m, Q): the smooth field's value of each simplex
         st = np.zeros(a.size, dtype=np.int64) if strata is None else np.asarray(strata, dtype=np.int64).ravel()[use]
         cnt = np.bincount(st)
         occ = cnt > 0
