@@ -69,6 +69,29 @@ except ImportError:  # pragma: no cover - exercised where numba is absent
     _numba = None
     HAVE_NUMBA = False
 
+#: below this many particles (or active particles of a later robust pass) the kernels run on one thread: waking
+#: the second thread costs more than the work (about 15 ms a launch on a loaded 2-core machine, measured)
+PARALLEL_MIN = 20000
+
+
+class _threads:
+    """Run the numba kernels on `k` threads inside the block (k None: unchanged)."""
+
+    def __init__(self, k):
+        self.k = k
+        self.old = None
+
+    def __enter__(self):
+        if self.k is not None and HAVE_NUMBA:
+            self.old = _numba.get_num_threads()
+            _numba.set_num_threads(max(1, min(int(self.k), self.old)))
+        return self
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            _numba.set_num_threads(self.old)
+
+
 #: default mean number of simplices per particle
 PER_POINT = 8.0
 #: outlier threshold of the robust combination, in units of the neighbourhood's own relative motion
@@ -886,11 +909,12 @@ def combine_incident(
                 a_res = new if it == 0 else cand
                 a_med = new if it == 0 else _nb_expand(cand, S, start, rows)
                 t0 = time.perf_counter()
-                _nb_median(Lf, start, rows, use, a_med, Lmed)
-                t1 = time.perf_counter()
-                _nb_residuals(x, v, S, Lmed, start, rows, use, a_res, res)
-                t2 = time.perf_counter()
-                _nb_neighbour_median(res, S, start, rows, use, a_res, around)
+                with _threads(1 if it > 0 and a_med.sum() < PARALLEL_MIN else None):
+                    _nb_median(Lf, start, rows, use, a_med, Lmed)
+                    t1 = time.perf_counter()
+                    _nb_residuals(x, v, S, Lmed, start, rows, use, a_res, res)
+                    t2 = time.perf_counter()
+                    _nb_neighbour_median(res, S, start, rows, use, a_res, around)
                 t3 = time.perf_counter()
                 timings[f"median{it + 1}"] = t1 - t0
                 timings[f"residuals{it + 1}"] = t2 - t1
@@ -992,11 +1016,12 @@ def particle_field(
         if exclude is not None:
             exclude = np.asarray(exclude, dtype=bool)[perm]
     t0 = time.perf_counter()
-    S, L = incident_simplices(x, v, edge, per_point=per_point, exclude=exclude, min_quality=min_quality,
-                              snap_tolerance=snap_tolerance, dt=dt, seed=seed, use_numba=use_numba)
-    t1 = time.perf_counter()
-    pf = combine_incident(x, v, S, L, edge, combine=combine, outlier_factor=outlier_factor, fallback=fallback,
-                          use_numba=use_numba)
+    with _threads(1 if x.shape[0] < PARALLEL_MIN else None):
+        S, L = incident_simplices(x, v, edge, per_point=per_point, exclude=exclude, min_quality=min_quality,
+                                  snap_tolerance=snap_tolerance, dt=dt, seed=seed, use_numba=use_numba)
+        t1 = time.perf_counter()
+        pf = combine_incident(x, v, S, L, edge, combine=combine, outlier_factor=outlier_factor, fallback=fallback,
+                              use_numba=use_numba)
     pf.info["timings"]["order"] = t0 - t_start
     pf.info["timings"]["simplices"] = t1 - t0
     if perm is not None:  # back to the given order
