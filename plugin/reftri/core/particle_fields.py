@@ -850,7 +850,8 @@ def incident_simplices(
         lonely[S.ravel()] = False
         lonely = np.flatnonzero(lonely & elig)
         if lonely.size:
-            S2, L2 = _nb_fans(x, v, lonely, *args, 1.0, float(min_quality), dtv, (int(seed) + 1) & 0x7FFFFFFF)
+            with _threads(1 if lonely.size < PARALLEL_MIN else None):
+                S2, L2 = _nb_fans(x, v, lonely, *args, 1.0, float(min_quality), dtv, (int(seed) + 1) & 0x7FFFFFFF)
             keep = S2[:, 0] >= 0
             S, L = np.concatenate([S, S2[keep]]), np.concatenate([L, L2[keep]])
     else:
@@ -961,8 +962,9 @@ def combine_incident(
         if numba_ok:
             lo, h, shape = _grid_geometry(x[src], src.size)
             cstart, members, xc = _nb_cell_list(x, src, lo, h, shape)
-            near = _nb_nearest(x, mi, xc, members, cstart, lo, h, shape, float(edge) ** 2,
-                               max(1, int(math.ceil(edge / h))))
+            with _threads(1 if mi.size < PARALLEL_MIN else None):
+                near = _nb_nearest(x, mi, xc, members, cstart, lo, h, shape, float(edge) ** 2,
+                                   max(1, int(math.ceil(edge / h))))
             hit = near >= 0
             Lp[mi[hit]] = Lp[near[hit]]
         else:
