@@ -496,13 +496,19 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     v = np.asarray(v, dtype=float)
     n, d = x.shape
-    lo = x.min(axis=0)
-    span = np.maximum(x.max(axis=0) - lo, 1e-300)
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    # a particle far from the rest must not size the grid (issue #13: one at 1e9 asked for 1e16 cells): the grid
+    # spans where the particles are, and the few outside it join its edge cells
+    if np.sum(np.log(np.maximum(1.0, (hi - lo) / cell))) > np.log(1000.0 * n + 1e6):
+        lo, hi = np.quantile(x, 0.001, axis=0), np.quantile(x, 0.999, axis=0)
+        pad = 0.01 * (hi - lo) + cell
+        lo, hi = lo - pad, hi + pad
+    span = np.maximum(hi - lo, 1e-300)
     shape = np.maximum(1, np.round(span / cell)).astype(np.int64)
     h = span / shape
     centre = lo + 0.5 * span
-    z1 = np.c_[np.ones(n), (x - centre) / float(cell)]  # scaled coordinates: well-conditioned normal equations
-    u = (x - lo) / h
+    z1 = np.c_[np.ones(n), np.clip(x - centre, -span, span) / float(cell)]  # scaled: well-conditioned equations
+    u = np.clip((x - lo) / h, -1.0, shape + 1.0)  # the few particles outside the grid (issue #13) stay near its edge
     k = np.clip(np.floor(u).astype(np.int64), 0, shape - 1)
     flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
     C = int(np.prod(shape))
@@ -580,11 +586,21 @@ class ParticleBlocks:
         G = np.where(self.valid[:, None, None], G, 0.0)
         side = float(cell if block is None else block)
         lo = x.min(axis=0) if n else np.zeros(d)
-        span = (x.max(axis=0) - lo) if n else np.zeros(d)
-        shape = np.maximum(1, np.floor(span / side).astype(np.int64) + 1)
-        k = np.clip(np.floor((x - lo) / side).astype(np.int64), 0, shape - 1)
-        label = np.ravel_multi_index(tuple(k.T), tuple(shape)) if n else np.empty(0, dtype=np.int64)
-        self.n_labels = int(np.prod(shape))
+        with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
+            kf = np.floor(np.clip((x - lo) / side, 0.0, 2.0 ** 52))
+        k = kf.astype(np.int64)
+        shape = (k.max(axis=0) + 1) if n else np.ones(d, dtype=np.int64)
+        if n and np.sum(np.log(shape.astype(float))) <= np.log(8.0 * n + 64):
+            label = np.ravel_multi_index(tuple(k.T), tuple(shape))
+            self.n_labels = int(np.prod(shape))
+        elif n:
+            # a particle far from the rest (issue #13): number only the occupied blocks, not the empty space
+            _, label = np.unique(k, axis=0, return_inverse=True)
+            label = label.reshape(-1).astype(np.int64)
+            self.n_labels = int(label.max()) + 1
+        else:
+            label = np.empty(0, dtype=np.int64)
+            self.n_labels = 1
         self.vertex_label = label[s]  # (M, d+1)
         self.vertex_noise = (self.noise[s][:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
         fs = self.field[s]
