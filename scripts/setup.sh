@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs what is missing, idempotently: Debian yade, liggghts, paraview, xvfb, python3-numba (needs root or sudo),
 # and a virtual environment .venv made from /usr/bin/python3 with --system-site-packages
-# (YADE runs on the system Python; the venv adds meshio, pyvista, pytest, tqdm and reftri itself).
+# (YADE runs on the system Python; the venv adds meshio, pyvista, pytest, tqdm, ovito and reftri itself).
 set -euo pipefail
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 VENV="${REFTRI_VENV:-$ROOT/.venv}"
@@ -34,11 +34,13 @@ for name in ("numpy", "scipy", "matplotlib"):
     except ImportError:
         pass
 PY
+# [test] for the test suite; [ovito] for OVITO's AtomicStrainModifier beside reftri (bench, fields tests)
+EXTRAS="test,ovito"
 STAMP="$VENV/.reftri-installed"
-if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ]; then
+if [ ! -f "$STAMP" ] || [ "$ROOT/pyproject.toml" -nt "$STAMP" ] || [ "$(cat "$STAMP")" != "$EXTRAS" ]; then
   echo "setup: installing Python dependencies into $VENV"
-  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -c "$CONSTRAINTS" -e "$ROOT[test]"
-  touch "$STAMP"
+  "$VENV/bin/python" -m pip install -q --disable-pip-version-check -c "$CONSTRAINTS" -e "$ROOT[$EXTRAS]"
+  echo "$EXTRAS" > "$STAMP"
 fi
 # compile the numba kernels once (about 15 s the first time; cached next to the sources afterwards)
 "$VENV/bin/python" -c "from reftri.core.compiled import warm_up; warm_up()" \
