@@ -115,6 +115,9 @@ def test_compiled_and_kdtree_paths_give_the_same_simplices(monkeypatch):
     and numpy. The same random draws give the same simplices (2D, 3D, prefer_large, a region, avoid, a stray
     particle that makes the grids hashed)."""
     pytest.importorskip("numba")
+    from reftri.core.neighbours import numba_kernels
+
+    assert numba_kernels() is not None  # loaded: every call below takes the compiled path, however small
     x2, r2 = holey_specimen()
     x3, r3 = packing(3000, 3)
     far = x3.copy()

@@ -16,7 +16,7 @@ from reftri.core.tiling import material_volumes
 def warm_up() -> bool:
     """Compile (or load from numba's cache) every kernel of the sampler and the area means, 2D and 3D, dense
     and hashed grids; False without numba."""
-    if numba_kernels() is None:
+    if numba_kernels(work=None) is None:
         return False
 
     rng = np.random.default_rng(0)

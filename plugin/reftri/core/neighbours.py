@@ -28,10 +28,22 @@ import numpy as np
 _KERNELS = None  # the compiled module, False when numba is not importable
 
 
-def numba_kernels():
-    """The compiled kernels module, or None without numba (REFTRI_NO_NUMBA=1 forces None, for tests)."""
+#: below this much work (about one unit per particle and per vertex snapped) a call is done without the compiled
+#: kernels unless they are loaded already: importing numba and loading them costs about 0.35 s of CPU once, more
+#: than the whole sampling of a small scene (a few hundred particles, a hundred simplices); the results are the
+#: same either way
+COMPILED_MIN_WORK = 8000
+
+
+def numba_kernels(work: Optional[float] = None):
+    """The compiled kernels module, or None without numba (REFTRI_NO_NUMBA=1 forces None, for tests).
+
+    With `work` below COMPILED_MIN_WORK, None unless the kernels are loaded already.
+    """
     global _KERNELS
     if os.environ.get("REFTRI_NO_NUMBA"):
+        return None
+    if _KERNELS is None and work is not None and work < COMPILED_MIN_WORK:
         return None
     if _KERNELS is None:
         try:
@@ -47,8 +59,8 @@ def numba_kernels():
 def column_bounds(x: np.ndarray, cand: Optional[np.ndarray] = None) -> Tuple[np.ndarray, np.ndarray]:
     """Per-axis (min, max) of x (or of x[cand]): one compiled pass where numba is, else column by column
     (both several times faster than x.min(axis=0) on an (N, 3) array, which reads the columns strided)."""
-    kern = numba_kernels()
     x = np.asarray(x, dtype=np.float64)
+    kern = numba_kernels(x.shape[0] if cand is None else len(cand))
     if kern is not None and x.flags.c_contiguous:
         if x.shape[0] == 0 or (cand is not None and len(cand) == 0):
             return np.full(x.shape[1], np.inf), np.full(x.shape[1], -np.inf)
@@ -82,14 +94,16 @@ class SnapIndex:
 
     def __init__(self, x: np.ndarray, cand: np.ndarray, radius: float, *, lo: Optional[np.ndarray] = None,
                  hi: Optional[np.ndarray] = None, use_numba: Optional[bool] = None,
-                 dense_limit: Optional[int] = None, mark: Optional[Tuple[float, np.ndarray]] = None):
+                 dense_limit: Optional[int] = None, mark: Optional[Tuple[float, np.ndarray]] = None,
+                 work: Optional[float] = None):
+        """use_numba: None (compiled when numba is there and `work` is worth it, `numba_kernels`), True, False."""
         x = np.ascontiguousarray(x, dtype=np.float64)  # one compiled variant: C-contiguous float64
         self.x = x
         self.cand = np.ascontiguousarray(cand, dtype=np.int64)
         self.radius = float(radius)
         self.d = x.shape[1]
         self.marked: Optional[np.ndarray] = None
-        kern = numba_kernels()
+        kern = numba_kernels(None if use_numba else work)
         if use_numba and kern is None:
             raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
         self._k = kern if use_numba is not False else None

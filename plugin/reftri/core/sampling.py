@@ -412,7 +412,8 @@ def sample_simplices(
     snap = snap_tolerance * edge_length
     reach = float(np.linalg.norm(template, axis=1).max()) + snap  # circumradius + snap distance
     coarse = grid_dims(blo, bhi, reach, limit=max(4 * cand.size, 1 << 16))
-    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse))
+    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse),
+                      work=cand.size + (d + 1) * 1.25 * count)
     support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked)
     k_near = 1 if prefer_large <= 0 else min(4, cand.size)
     score_radius = radii / radii[cand].max() if k_near > 1 else None

@@ -165,7 +165,7 @@ def material_volumes(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fin
     if p.shape[0] == 0 or not rmax > 0:
         return out
     cap = max(16 * p.shape[0], 1 << 20) if max_fine_cells is None else int(max_fine_cells)
-    kern = numba_kernels() if use_numba is not False else None
+    kern = numba_kernels(None if use_numba else p.shape[0]) if use_numba is not False else None
     if use_numba and kern is None:
         raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
     if grid.sparse:
