@@ -183,7 +183,8 @@ def read_table(path: Path):
 
 def test_shipped_dumps_lie_within_the_old_confidence_intervals(tmp_path):
     """`reftri dumps` on tests/data/biaxial_small as its README says (resample, velocity, seed 7): every mean
-    column (plain and area, 'all' and 'middle') against the baseline of the code before: within the old 95 %
+    column (plain and area, 'all' and 'middle') against what the code before the new sampler wrote
+    (before_sampler_resample_velocity.csv, the baseline made at 1bca98a): within the old 95 %
     CI at 98 % of (step, column) pairs here (the bar: 85 %), and no column off to one side (mean of
     (new - old) / sqrt(sem_old^2 + sem_new^2) over the steps within +-0.6 here; the bar: +-1)."""
     from reftri.cli import main as reftri_main
@@ -193,7 +194,7 @@ def test_shipped_dumps_lie_within_the_old_confidence_intervals(tmp_path):
                       str(DATA / "boundary.txt"), "--dim", "2", "--mode", "resample", "--rate", "velocity",
                       "--seed", "7", "--count", "600", "--middle", "0.5", "1.0", "--edge-diameters", "4"])
     assert rc == 0
-    base = read_table(DATA / "baseline_resample_velocity.csv")
+    base = read_table(DATA / "before_sampler_resample_velocity.csv")  # stats.csv of the code before (1bca98a)
     new = read_table(out / "stats.csv")
     assert len(new) == len(base)
     cols = [c for c in base[0] if c.endswith("_mean") and c in new[0]]
