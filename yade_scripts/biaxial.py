@@ -227,11 +227,16 @@ OPTIONS = [
     ("save_positions", "flag", False, "save positions/step_XXXX.npz at every output step"),
     ("prep_cache", str, "", "npz file: load the compacted packing if it exists, else save it there"),
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
-    ("edge_length", float, -1.0, "reftri: reference triangle edge length / d50 (the disk diameter); <0: 8 for clumps, "
-     "6 for disks, i.e. about 5.5-6 mean particle diameters either way (a 3-disk clump's equal-volume diameter is "
-     "1.44 d50; method.md sec. 5: 4-6 diameters resolve a band). Disks: 6 lowers the per-step scatter of the "
-     "middle-portion mean by about a quarter against 5. Clumps, default run: with 6, 7, 8 d50 the per-step check "
-     "passed at 93, 94, 94 of 94 steps and eq. 14 at 15 %% was +9.6, +4.6, -0.6 %%"),
+    ("edge_diameters", float, -1.0, "reftri: reference triangle edge length in mean particle diameters (reftri's one "
+     "unit of triangle size: 2 x the mean radius of the grains at the first output step, a clump counted as the "
+     "sphere of its members' volume, 1.44 d50 for a 3-disk clump); <0: the scene's default, an edge of 8 d50 for "
+     "clumps (5.5 mean particle diameters) and 6 d50 for disks (6.0), the log prints the exact figure. method.md "
+     "sec. 5: 4-6 diameters resolve a band. Disks: 6 lowers the per-step scatter of the middle-portion mean by "
+     "about a quarter against 5. Clumps, default run: with edges of 6, 7, 8 d50 (4.2, 4.9, 5.5 mean particle "
+     "diameters) the per-step check passed at 93, 94, 94 of 94 steps and eq. 14 at 15 %% was +9.6, +4.6, -0.6 %%"),
+    ("edge_length", float, -1.0, "deprecated, use --edge-diameters: the edge in disk diameters d50 (this scene's "
+     "old unit; in reftri's own commands --edge-length is a length). Still honoured, with a note giving the "
+     "--edge-diameters equivalent"),
     ("count", int, 12000, "reftri: reference triangles per output step for the statistics (with 3000 the "
      "middle-portion mean D22 misses 'within 10 %% of -2 v_bc/H or inside the 95 %% CI' at 1-3 of 94 steps, "
      "with 6000 at about one; see README)"),
@@ -283,8 +288,13 @@ def parse_args(argv=None):
         a.n = 1200 if a.grains == "clumps" else 3000
     if a.min_contacts < 0:
         a.min_contacts = 0 if a.grains == "clumps" else 2
-    if a.edge_length <= 0:
-        a.edge_length = 8.0 if a.grains == "clumps" else 6.0
+    a.edge_d50 = None  # the deprecated --edge-length (in d50): honoured, converted when the engine is added
+    if a.edge_length > 0:
+        if a.edge_diameters > 0:
+            ap.error("--edge-length (deprecated, in d50) and --edge-diameters: give only --edge-diameters")
+        a.edge_d50 = a.edge_length
+    elif a.edge_diameters <= 0:
+        a.edge_d50 = 8.0 if a.grains == "clumps" else 6.0  # the scene's default edge (numbers kept)
     if a.platen_friction < 0:
         a.platen_friction = a.friction
     if a.bottom_friction < 0:
@@ -1045,7 +1055,20 @@ def add_reftri(scene):
     xc = 0.5 * (xy[:, 0].min() + xy[:, 0].max())
     yc = 0.5 * (xy[:, 1].min() + xy[:, 1].max())
     middle = reftri.Box([xc - 0.5 * a.middle * W0, yc - H0], [xc + 0.5 * a.middle * W0, yc + H0])
-    O.engines += [reftri.yade.engine(iterPeriod=scene.period, edge_length=a.edge_length * a.d50,
+    d_mean = mean_particle_diameter()
+    if a.edge_d50 is not None:  # the scene's default edge (in d50, numbers kept) or the deprecated --edge-length
+        size = dict(edge_length=a.edge_d50 * a.d50)
+        edge_text = (f"{a.edge_d50:g} d50 = {a.edge_d50 * a.d50 / d_mean:.3f} mean particle diameters "
+                     f"({a.edge_d50 * a.d50:.4g} m)")
+        if a.edge_length > 0:
+            scene.log(f"note: --edge-length {a.edge_length:g} is deprecated (it is in disk diameters d50 here, a "
+                      f"length in reftri's commands): the same triangles are "
+                      f"--edge-diameters {a.edge_d50 * a.d50 / d_mean:.4g} (mean particle diameters)")
+    else:
+        size = dict(edge_diameters=a.edge_diameters)
+        edge_text = (f"{a.edge_diameters:g} mean particle diameters ({a.edge_diameters * d_mean:.4g} m, "
+                     f"{a.edge_diameters * d_mean / a.d50:.3f} d50)")
+    O.engines += [reftri.yade.engine(iterPeriod=scene.period, **size,
                                      count=a.count, out=scene.out, scalars=reftri_scalars, rate=a.rate,
                                      mode=a.mode, regions={"middle": middle}, seed=a.seed, worker=a.worker, overwrite=a.overwrite,
                                      persistent_count=a.persistent_count,
@@ -1053,10 +1076,25 @@ def add_reftri(scene):
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None,
                                      min_contacts=a.min_contacts,  # 0: none excluded (coordination still recorded)
                                      rattler_every=5)]  # quasi-static: contacts change slowly
-    scene.log(f"reftri measurement engine added: {a.count} triangles of edge {a.edge_length} d50, rate {a.rate}, "
+    scene.log(f"reftri measurement engine added: {a.count} triangles of edge {edge_text}, rate {a.rate}, "
               f"mode {a.mode}, middle = central {a.middle:.0%} of the width")
     return True
 
+
+
+def mean_particle_diameter() -> float:
+    """reftri's unit of triangle size for this scene: 2 x the mean radius of the grains the engine sees (spheres
+    that are not clump members, and clumps as the sphere of their members' volume), as `reftri.yade` reads them."""
+    radii = []
+    for b in O.bodies:
+        if b is None or b.isClumpMember:
+            continue
+        if b.isClump:
+            vol = sum(O.bodies[i].shape.radius ** 3 for i in b.shape.members.keys())
+            radii.append(vol ** (1.0 / 3.0))
+        elif type(b.shape).__name__ == "Sphere":
+            radii.append(b.shape.radius)
+    return 2.0 * float(np.mean(radii))
 
 
 def refuse_an_earlier_run(a) -> None:

@@ -87,7 +87,10 @@ OPTIONS = [
     ("seed", int, 1, "random seed of the packing"),
     ("prep_cache", str, "", "file (.yade.gz): load the compacted state if it exists, else save it there"),
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
-    ("edge_diameters", float, 5.0, "reftri: tetrahedron edge length / d50"),
+    ("edge_diameters", float, -1.0, "reftri: tetrahedron edge length in mean particle diameters (reftri's one unit "
+     "of triangle size: 2 x the mean radius of the spheres at the first output step, after compaction); <0: the "
+     "scene's default, an edge of 5 d50 (the nominal diameter above), which the log gives in mean particle "
+     "diameters"),
     ("count", int, 3000, "reftri: tetrahedra per output step for the statistics"),
     ("vtu_count", int, 0, "reftri: of which this many are written to each VTU; 0: all"),
     ("persistent_count", int, 0, "reftri: also follow this many persistent tetrahedra (OUT/persistent/)"),
@@ -316,13 +319,21 @@ def add_reftri(scene):
     c = [0.5 * (u + v) for u, v in zip(lo, hi)]
     half = [0.5 * a.middle * (hi[0] - lo[0]), 2.0 * (hi[1] - lo[1]), 0.5 * a.middle * (hi[2] - lo[2])]
     middle = reftri.Box([c[k] - half[k] for k in range(3)], [c[k] + half[k] for k in range(3)])
-    O.engines += [reftri.yade.engine(iterPeriod=a.period, edge_length=a.edge_diameters * a.d50, count=a.count,
+    d_mean = 2.0 * float(np.mean([b.shape.radius for b in O.bodies
+                                  if b is not None and not b.isClumpMember and type(b.shape).__name__ == "Sphere"]))
+    if a.edge_diameters > 0:
+        size = dict(edge_diameters=a.edge_diameters)
+        edge_text = f"{a.edge_diameters:g} mean particle diameters ({a.edge_diameters * d_mean:.4g} m)"
+    else:  # the scene's default edge, 5 nominal d50 (numbers kept)
+        size = dict(edge_length=5.0 * a.d50)
+        edge_text = f"5 d50 = {5.0 * a.d50 / d_mean:.3f} mean particle diameters ({5.0 * a.d50:.4g} m)"
+    O.engines += [reftri.yade.engine(iterPeriod=a.period, **size, count=a.count,
                                      out=scene.out, scalars=reftri_scalars, rate=a.rate_mode,
                                      regions={"middle": middle}, seed=a.seed, worker=a.worker, overwrite=a.overwrite,
                                      quantities=("D11", "D22", "D33", "D12", "tr_L", "gdot_max"),
                                      persistent_count=a.persistent_count,
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None, rattler_every=5)]
-    scene.log(f"reftri engine added: {a.count} tetrahedra of edge {a.edge_diameters} d50 per output step, "
+    scene.log(f"reftri engine added: {a.count} tetrahedra of edge {edge_text} per output step, "
               f"rate {a.rate_mode}, middle = central {a.middle:.0%} of width and depth")
     return True
 
