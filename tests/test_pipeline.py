@@ -193,3 +193,81 @@ def test_selftest_passes():
     from reftri.cli import main
 
     assert main(["selftest"]) == 0
+
+
+# ------------------------------------------------------------------ the adapters' own options (one registry)
+def test_readme_adapter_tables_are_the_registry():
+    """Every generated table of the README (TrackerConfig's and each adapter's) is the registry's output."""
+    from reftri.cli.options import README_TABLES, update_readme
+
+    text = (ROOT / "README.md").read_text()
+    for marker in README_TABLES:
+        assert f"<!-- {marker}:begin -->" in text, marker
+    assert update_readme(text) == text, \
+        "README's generated tables differ from the registry: run `reftri options --readme README.md`"
+
+
+def test_engine_signature_docstring_and_checks_come_from_the_registry():
+    import inspect
+
+    from reftri.core.adapter_config import ENGINE_DEFAULT_OUT, EngineOptions
+    from reftri.sim import yade
+
+    sig = inspect.signature(yade.engine).parameters
+    assert list(sig)[:4] == ["iterPeriod", "edge_length", "count", "out"]  # positional, as scripts use them
+    assert sig["iterPeriod"].default == EngineOptions().iterPeriod
+    assert sig["edge_length"].default == TrackerConfig().edge_length and sig["count"].default == TrackerConfig().count
+    assert sig["out"].default == ENGINE_DEFAULT_OUT
+    doc = yade.engine.__doc__
+    for f in dataclasses.fields(EngineOptions) + dataclasses.fields(TrackerConfig):
+        assert f"  {f.name}" in doc, f"engine docstring lacks {f.name}"
+        assert f.metadata["help"][:40] in doc
+    # the engine's keyword set is exactly EngineOptions' fields (besides iterPeriod, positional)
+    assert yade._ENGINE_KEYWORDS == {f.name for f in dataclasses.fields(EngineOptions)} - {"iterPeriod"}
+    assert not yade._ENGINE_KEYWORDS & {f.name for f in dataclasses.fields(TrackerConfig)}
+    for bad, what in ((dict(iterPeriod=0), "iterPeriod"), (dict(iterPeriod=2.5), "iterPeriod"),
+                      (dict(worker="thread"), "worker"), (dict(on_error="ignore"), "on_error"),
+                      (dict(label="not a name"), "label"), (dict(dim=4), "dim"), (dict(max_pending=0), "max_pending"),
+                      (dict(persistent_count=-1), "persistent_count")):
+        with pytest.raises(ValueError, match=what):
+            EngineOptions(**bad)
+    assert EngineOptions(iterPeriod=20.0).iterPeriod == 20
+
+
+@pytest.mark.parametrize("command", ["liggghts", "dumps", "watch"])
+def test_every_adapter_flag_sets_its_option(command):
+    """Each of the command's own flags (`reftri.core.adapter_config`) lands in its option, by its name."""
+    from reftri.cli import dumps, liggghts
+    from reftri.cli.options import adapter_options
+    from reftri.core.adapter_config import DumpsOptions, LiggghtsOptions, WatchOptions
+
+    configure, classes, positional = {
+        "liggghts": (liggghts.configure_parser, [LiggghtsOptions], "in.x"),
+        "dumps": (dumps.configure_dumps, [DumpsOptions], "d.*"),
+        "watch": (dumps.configure_watch, [WatchOptions, DumpsOptions], "dir"),
+    }[command]
+    p = argparse.ArgumentParser()
+    configure(p)
+    for cls in classes:
+        defaults = adapter_options(p.parse_args([positional, "--out", "o"]), cls)
+        assert defaults == cls(), "the flags' defaults are the registry's"
+        for f in dataclasses.fields(cls):
+            flag, t = f.metadata["cli"], str(f.type)
+            if "bool" in t:
+                args = [flag]
+                want = not f.default
+            elif f.metadata["argparse"].get("nargs") == 2:
+                args, want = [flag, "a", "1", flag, "b", "2"], [["a", "1"], ["b", "2"]]
+            elif f.metadata["argparse"].get("action") == "append":
+                args, want = [flag, "a", flag, "b=c"], ["a", "b=c"]
+            elif "int" in t:
+                args, want = [flag, "7"], 7
+            elif "float" in t:
+                args, want = [flag, "0.25"], 0.25
+            else:
+                args, want = [flag, "somewhere"], "somewhere"
+            got = adapter_options(p.parse_args([positional, "--out", "o", *args]), cls)
+            assert getattr(got, f.name) == want, (command, flag)
+            for alias in f.metadata["aliases"]:
+                got = adapter_options(p.parse_args([positional, "--out", "o", alias]), cls)
+                assert getattr(got, f.name) == want, (command, alias)

@@ -255,3 +255,48 @@ def test_area_weights_are_recomputed_every_tiling_every_steps():
         if tr.step(f) is not None:
             computed.append(tr._tiling.computed["all"])
     assert computed[:4] == [0, 0, 0, 0] and computed[4] == 4 and computed[5] == 4  # particle 1 gone at step 4
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_delaunay_sampling_is_the_tiling_of_the_vertex_particles(d):
+    """sampling='delaunay' (fig. 13's baseline through the Tracker): the Delaunay simplices of the particles that
+    may be vertices, with the kernel's fields and the same statistics as the kernel gives directly."""
+    from reftri.core.kinematics import simplex_fields
+    from reftri.core.sampling import delaunay_simplices
+    from reftri.core.stats import summarize
+
+    rng = np.random.default_rng(3)
+    x, r = packing(400 if d == 2 else 343, d, seed=5)
+    v = np.sin(x) @ rng.normal(size=(d, d))  # a non-linear field: simplices differ
+    exclude = np.zeros(len(x), bool)
+    exclude[::17] = True  # not vertices (as rattlers are)
+    box = reftri.Box([2.0] * d, [5.0] * d)
+    frame = reftri.Frame(np.arange(len(x)), x, v, r, extra={"exclude": exclude})
+    tr = reftri.Tracker(sampling="delaunay", regions={"mid": box}, quantities=("D11", "tr_L"), area_cell=0.0,
+                        exclude_rattlers=False)
+    res = tr.step(frame)
+    keep = np.flatnonzero(~exclude)
+    want = keep[delaunay_simplices(x[keep])]
+    assert sorted(map(tuple, np.sort(res.simplices, axis=1))) == sorted(map(tuple, np.sort(want, axis=1)))
+    assert not np.isin(res.simplices, np.flatnonzero(exclude)).any()
+    f = simplex_fields(x, v, want)
+    inside = box.contains(x[want].mean(axis=1))
+    direct = summarize(np.where(f.valid, f.D[:, 0, 0], np.nan)[inside])
+    got = res.statistics["mid"].plain["D11"]
+    assert got.n == direct.n and got.mean == pytest.approx(direct.mean, rel=1e-12)
+    assert got.std == pytest.approx(direct.std, rel=1e-12)
+
+
+def test_delaunay_sampling_is_exact_for_a_linear_field_and_refuses_persistence():
+    x, r = packing(300, 2, seed=2)
+    L0 = np.array([[0.01, 0.03], [-0.02, -0.015]])
+    res = reftri.Tracker(sampling="delaunay", exclude_rattlers=False).step(reftri.Frame(np.arange(300), x, x @ L0.T, r))
+    ok = res.fields.valid
+    assert ok.sum() > 400
+    np.testing.assert_allclose(res.fields.L[ok], np.broadcast_to(L0, (ok.sum(), 2, 2)), atol=1e-12)
+    with pytest.raises(ValueError, match="resample"):
+        reftri.TrackerConfig(sampling="delaunay", mode="persistent")
+    with pytest.raises(ValueError, match="adaptive"):
+        reftri.TrackerConfig(sampling="delaunay", adaptive_tolerance=1e-3)
+    with pytest.raises(ValueError, match="sampling"):
+        reftri.TrackerConfig(sampling="voronoi")

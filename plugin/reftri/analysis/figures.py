@@ -554,14 +554,15 @@ def _component(name: str) -> Tuple[int, int]:
     return int(name[1]) - 1, int(name[2]) - 1
 
 
-def _tracker_statistics(frame, edge: float, count: int, rng: np.random.Generator, region, rname: str,
-                        component: str) -> Dict[str, float]:
+def _tracker_statistics(frame, edge: Optional[float], count: int, rng: np.random.Generator, region, rname: str,
+                        component: str, sampling: str = "random") -> Dict[str, float]:
     """One step of a file-less `Tracker` at edge length `edge`: the statistics of `component` in the region.
 
     The Tracker samples `count` simplices (the frame's ``extra['exclude']`` particles, the run's own
-    exclusions as its VTU recorded them, are no vertices; no contact counts are looked for),
-    computes their fields and summarizes them (method.md secs. 4-5), as it does for the run itself; the
-    generator `rng` is shared, so successive calls draw fresh simplices.
+    exclusions as its VTU recorded them, are no vertices; no contact counts are looked for), or with
+    sampling='delaunay' takes the Delaunay tiling of the vertex particles, computes their fields and
+    summarizes them (method.md secs. 4-5), as it does for the run itself; the generator `rng` is shared, so
+    successive calls draw fresh simplices. Also the mean edge length of the simplices taken.
     """
     import warnings
 
@@ -569,13 +570,15 @@ def _tracker_statistics(frame, edge: float, count: int, rng: np.random.Generator
 
     regions = {rname: region} if region is not None else {}
     tracker = Tracker(TrackerConfig(edge_length=edge, count=int(count), regions=regions, quantities=(component,),
-                                    area_cell=0.0, seed=rng, exclude_rattlers=False), sinks=[])
+                                    area_cell=0.0, seed=rng, exclude_rattlers=False, sampling=sampling), sinks=[])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # fewer simplices than asked: n_simplices says so
         r = tracker.step(frame)
     s = r.statistics[rname].plain[component]
+    xs = r.points[r.simplices]
+    mean_edge = float(np.linalg.norm(xs[:, 1:, :] - xs[:, :1, :], axis=2).mean()) if len(xs) else float("nan")
     return {"n_simplices": int(r.simplices.shape[0]), "n": int(s.n), "mean": s.mean, "std": s.std,
-            "ci_lo": s.ci_low, "ci_hi": s.ci_high}
+            "ci_lo": s.ci_low, "ci_hi": s.ci_high, "mean_edge": mean_edge}
 
 
 def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[str], path: Path, *,
@@ -584,12 +587,10 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
     """Mean and standard deviation of D22 against simplex edge length, and Delaunay (paper fig. 13).
 
     Recomputed from the particle positions and velocities stored in the VTU points: random simplices of
-    each edge length (rattlers excluded) by one step of a file-less `reftri.Tracker` (the run's own
-    pipeline, `_tracker_statistics`), Delaunay of all centres.
+    each edge length (rattlers excluded), and the Delaunay tiling of all centres (sampling='delaunay'), each
+    by one step of a file-less `reftri.Tracker` (the run's own pipeline, `_tracker_statistics`).
     """
     from reftri.core.frame import Frame
-    from reftri.core.kinematics import simplex_fields
-    from reftri.core.sampling import delaunay_simplices
     from reftri.core.stats import summarize
 
     ci, cj = _component(component)
@@ -619,16 +620,12 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
                 continue
             rows.append({"kind": "random", "edge_d": float(k), "edge": edge, "mean": st["mean"], "std": st["std"],
                          "ci_lo": st["ci_lo"], "ci_hi": st["ci_hi"], "n": st["n"]})
-        # Delaunay of all centres (rattlers included: that is the point, paper sec. 5)
-        s = delaunay_simplices(x)
-        f = simplex_fields(x, v, s)
-        vals = np.where(f.valid, f.D[:, ci, cj], np.nan)
-        cen = x[s].mean(axis=1)
-        inside = reg.contains(cen) if reg is not None else np.ones(len(cen), dtype=bool)
-        sm = summarize(vals[inside])
-        e_len = np.linalg.norm(x[s][:, 1:, :] - x[s][:, :1, :], axis=2).mean()
-        dl = {"kind": "delaunay", "edge_d": float(e_len / d), "edge": float(e_len), "mean": sm.mean,
-              "std": sm.std, "ci_lo": sm.ci_low, "ci_hi": sm.ci_high, "n": sm.n}
+        # Delaunay of all centres (rattlers included: that is the point, paper sec. 5), by the same Tracker
+        every = Frame(snap.ids, x, v, radii, time=snap.time, step=snap.step, source=snap.path.name)
+        st = _tracker_statistics(every, None, 1, np.random.default_rng(0), reg, rname, component,
+                                 sampling="delaunay")  # count and the generator do not apply
+        dl = {"kind": "delaunay", "edge_d": float(st["mean_edge"] / d), "edge": st["mean_edge"], "mean": st["mean"],
+              "std": st["std"], "ci_lo": st["ci_lo"], "ci_hi": st["ci_hi"], "n": st["n"]}
         # the run's own simplices, from the VTU cell data (their statistics are in stats.csv)
         own = None
         if "D" in snap.cell_data and snap.cells.size:

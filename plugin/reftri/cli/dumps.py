@@ -21,27 +21,13 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterable, Iterator
 
-from reftri.cli.options import add_tracker_options, tracker_config
+from reftri.cli.options import add_options, add_tracker_options, tracker_config
+from reftri.core.adapter_config import DumpsOptions, WatchOptions
 
-from reftri.io.sources import COORDINATION_COLUMNS
 
 
 def configure_common(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--timestep", type=float, default=None,
-                   help="the simulation's time step dt (LIGGGHTS timestep, YADE O.dt): time = step * dt (default: "
-                        "read from the boundary table, else a time in the files, else time = step, with a warning)")
-    p.add_argument("--boundary", default=None,
-                   help="boundary table (header line, one row per output step; columns step or time, and e.g. "
-                        "H v_bc D22_bc stress_ratio) whose values are written beside each statistics row")
-    p.add_argument("--coordination-column", default=None,
-                   help=f"per-atom contact count column for rattler exclusion (default: the first of "
-                        f"{', '.join(COORDINATION_COLUMNS)} present)")
-    p.add_argument("--name-pattern", default=None,
-                   help="file pattern inside a directory (default: every file; meshes, bounding boxes and files "
-                        "that are not dumps are left aside by their content)")
-    p.add_argument("--no-check-order", dest="check_order", action="store_false",
-                   help="accept frames whose step does not increase (a reset_timestep, a restarted run)")
-    p.add_argument("-v", "--verbose", action="store_true", help="a line per output step")
+    add_options(p, DumpsOptions)  # the commands' own flags, defined once (reftri.core.adapter_config)
     add_tracker_options(p)
 
 
@@ -52,9 +38,7 @@ def configure_dumps(p: argparse.ArgumentParser) -> None:
 
 def configure_watch(p: argparse.ArgumentParser) -> None:
     p.add_argument("directory", help="the folder (or glob) LIGGGHTS writes its dumps into")
-    p.add_argument("--stop-file", default=None, help="stop when this file exists (e.g. `shell touch` at the end)")
-    p.add_argument("--idle-timeout", type=float, default=60.0, help="stop after this many seconds without data")
-    p.add_argument("--interval", type=float, default=0.5, help="polling interval in seconds")
+    add_options(p, WatchOptions)
     configure_common(p)
 
 

@@ -37,42 +37,13 @@ import time
 from pathlib import Path
 from typing import Any, Dict, Iterator, List, Optional
 
-from reftri.cli.options import add_tracker_options, tracker_config
+from reftri.cli.options import add_options, add_tracker_options, tracker_config
+from reftri.core.adapter_config import LiggghtsOptions
 
 
 def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="the LIGGGHTS input script (unmodified; run from its directory unless --workdir)")
-    p.add_argument("--runs", default="last", metavar="SPEC",
-                   help="which runs are hooked: last (default: every execution of the input's last run "
-                        "command, in the text), all, none, or ordinals and sites, comma-separated: 3 (the "
-                        "third run executed), 2-5, FILE:LINE, :LINE (a line of the input itself)")
-    p.add_argument("--every", type=int, default=None,
-                   help="steps between output steps in hooked runs (default: the input's variable "
-                        "reftri_every, else 20 output steps per hooked run)")
-    p.add_argument("--steps", type=int, default=None,
-                   help="add a hooked run of this many steps after the input (default: none, unless no run "
-                        "was hooked and the input has the variables nsteps and reftri_every, the old "
-                        "dorun convention)")
-    p.add_argument("--var", nargs=2, action="append", default=[], metavar=("NAME", "VALUE"),
-                   help="an index variable for the input, as liggghts -var NAME VALUE; repeatable")
-    p.add_argument("--boundary", default=None,
-                   help="a boundary table written beforehand (header line, one row per output step), read at "
-                        "each output step (LIGGGHTS buffers fix print files, so the input's own record of the "
-                        "running simulation is not usable: use --scalar-var / reftri_scalars for that)")
-    p.add_argument("--scalar-var", action="append", default=[], metavar="NAME[=VARIABLE]",
-                   help="an equal-style variable evaluated at every output step and written to the statistics "
-                        "as NAME; repeatable. The input can declare them itself: "
-                        'variable reftri_scalars string "NAME=VARIABLE ..."')
-    p.add_argument("--coordination-compute", default=None, metavar="ID",
-                   help="a per-atom compute of contact counts for rattler exclusion (default: compute "
-                        "contact/atom, defined by reftri for granular pair styles)")
-    p.add_argument("--timestep", type=float, default=None,
-                   help="time = step * DT (default: LIGGGHTS' elapsed simulation time)")
-    p.add_argument("--workdir", default=None, help="directory to run in (default: the input's directory)")
-    p.add_argument("--inline", action="store_true",
-                   help="run the tracker in this process between chunks (default: in a worker process, "
-                        "concurrently with LIGGGHTS)")
-    p.add_argument("-v", "--verbose", action="store_true", help="a line per run and per output step")
+    add_options(p, LiggghtsOptions)  # the command's own flags, defined once (reftri.core.adapter_config)
     add_tracker_options(p)
 
 

@@ -12,7 +12,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from reftri.core.config import GROUPS, TrackerConfig, default_text, iter_options
+from reftri.core.config import GROUPS, TrackerConfig, default_of, default_text, iter_options
 from reftri.core.frame import Frame
 from reftri.core.regions import Box
 
@@ -23,6 +23,8 @@ _SPECIAL = ("--region", "--middle", "--keep-rattlers", "--dim")
 def _type_of(f: dataclasses.Field):
     d = f.default
     t = str(f.type)
+    if t.startswith("List[") or t.startswith("list["):  # repeatable (action='append'): the element type
+        t = t[5:]
     if "int" in t and "float" not in t:
         return int
     if "float" in t:
@@ -66,6 +68,45 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
                    help="do not exclude particles with fewer than --min-contacts contacts (needs a contact count)")
     v.add_argument("--dim", type=int, choices=[2, 3], default=None,
                    help="2 for quasi-2D scenes (one layer of spheres at z = 0), 3, or automatic")
+
+
+def add_options(p: argparse.ArgumentParser, of: Any) -> None:
+    """The flags of an adapter's options dataclass (`reftri.core.adapter_config`), in an argument group.
+
+    Types from the field's annotation; a bool option is a switch (store_true, or store_false when it is True
+    by default: ``--no-check-order``); `argparse` metadata adds keywords (nargs, action, metavar);
+    deprecated flags work and say so in their help.
+    """
+    for g, title in of.GROUPS.items():
+        grp = p.add_argument_group(title)
+        for f in iter_options(g, of):
+            m = f.metadata
+            if not m.get("cli"):
+                continue
+            unit = f" [{m['unit']}]" if m.get("unit") else ""
+            extra = dict(m.get("argparse") or {})
+            flags = [*m.get("aliases", ()), m["cli"]]
+            kw: Dict[str, Any] = dict(dest=f.name, help=f"{m['help']}{unit}")
+            kind = _type_of(f)
+            if kind is None:
+                kw["action"] = "store_false" if f.default is True else "store_true"
+            else:
+                if "action" not in extra or extra["action"] != "store_true":
+                    kw["type"] = kind
+                kw["default"] = default_of(of, f.name)
+                if m.get("choices"):
+                    kw["choices"] = m["choices"]
+                if f.default not in (None, dataclasses.MISSING) and extra.get("action") != "append":
+                    kw["help"] += f" (default {default_text(f)})"
+            kw.update(extra)
+            grp.add_argument(*flags, **kw)
+            for old in m.get("deprecated", ()):
+                grp.add_argument(old, **{**kw, "help": f"deprecated name of {m['cli']}"})
+
+
+def adapter_options(args: argparse.Namespace, of: Any) -> Any:
+    """The options dataclass `of` filled from parsed arguments (every field that has a flag)."""
+    return of(**{f.name: getattr(args, f.name) for f in iter_options(None, of) if hasattr(args, f.name)})
 
 
 def parse_regions(specs: List[str]) -> Dict[str, Box]:
@@ -115,11 +156,50 @@ def tracker_config(args: argparse.Namespace, *, has_velocities: bool, first: Opt
 
 # ------------------------------------------------------------------------------- `reftri options`
 def configure_parser(p: argparse.ArgumentParser) -> None:
+    from reftri.core.adapter_config import ADAPTER_OPTIONS
+
     p.add_argument("--markdown", action="store_true", help="the README's Markdown table")
+    p.add_argument("--readme", default=None, metavar="README.md",
+                   help="rewrite every generated table of this file (between <!-- NAME:begin/end --> markers)")
+    p.add_argument("--of", choices=["tracker", *ADAPTER_OPTIONS], default="tracker",
+                   help="whose options: tracker (TrackerConfig, every adapter's; default), engine (the YADE "
+                        "engine's own keywords), liggghts, dumps, watch (those commands' own flags)")
+
+
+#: the README's generated tables: marker (between <!-- NAME:begin --> and <!-- NAME:end -->) -> `--of` name
+README_TABLES = {"options": "tracker", "engine-options": "engine", "liggghts-options": "liggghts",
+                 "dumps-options": "dumps", "watch-options": "watch"}
+
+
+def update_readme(text: str) -> str:
+    """`text` (the README) with every generated table replaced by the registry's (`reftri options --readme`)."""
+    import re
+
+    for marker, name in README_TABLES.items():
+        pattern = re.compile(rf"(<!-- {marker}:begin -->\n)(.*?)(<!-- {marker}:end -->)", re.S)
+        if not pattern.search(text):
+            raise ValueError(f"README has no <!-- {marker}:begin --> ... <!-- {marker}:end --> block")
+        text = pattern.sub(lambda m: m.group(1) + option_table_of(name) + m.group(3), text)
+    return text
+
+
+def option_table_of(name: str, markdown: bool = True) -> str:
+    """The option table of `name` ('tracker' or a key of ADAPTER_OPTIONS), as `reftri options --of` prints it."""
+    from reftri.core.adapter_config import ADAPTER_OPTIONS
+    from reftri.core.config import options_table
+
+    if name == "tracker":
+        return options_table(markdown=markdown)
+    return options_table(markdown=markdown, of=ADAPTER_OPTIONS[name], keyword="keyword" if name == "engine" else "name")
 
 
 def run(args: argparse.Namespace) -> int:
-    from reftri.core.config import options_table
+    if args.readme:
+        from pathlib import Path
 
-    print(options_table(markdown=args.markdown), end="")
+        path = Path(args.readme)
+        path.write_text(update_readme(path.read_text()))
+        print(f"reftri options: the generated tables of {path} rewritten from the registry")
+        return 0
+    print(option_table_of(args.of, markdown=args.markdown), end="")
     return 0

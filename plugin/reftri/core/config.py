@@ -3,7 +3,8 @@
 Every field carries its help, unit, group and command-line flag in its metadata (`option(...)`). The command
 line of `reftri liggghts`, `reftri dumps` and `reftri watch` (`reftri.cli.options`), the keywords of
 `reftri.yade.engine(...)` (which are these field names) and the option table of the README
-(`reftri options --markdown`, checked by tests/test_options.py) are all made from it.
+(`reftri options --markdown`, checked by tests/test_pipeline.py) are all made from it. What each adapter adds
+(the engine's own keywords, the commands' own flags) is defined the same way in `reftri.core.adapter_config`.
 
 Triangle size: `edge_length` in length units, or `edge_diameters` times the *mean particle diameter*
 (2 x the mean radius of the first frame's particles, after the dimension is chosen). That is the one unit of
@@ -34,13 +35,35 @@ DEFAULT_QUANTITIES = ("D11", "D22", "D12", "W12", "tr_L", "gdot_max")
 
 def option(default: Any = dataclasses.MISSING, *, help: str, group: str, unit: str = "", cli: Optional[str] = None,
            choices: Optional[Sequence[Any]] = None, default_factory: Any = dataclasses.MISSING,
-           aliases: Sequence[str] = ()) -> Any:
-    """A dataclass field with its documentation: `cli` is the command-line flag (None: not on the command line)."""
+           aliases: Sequence[str] = (), deprecated: Sequence[str] = (),
+           argparse: Optional[Mapping[str, Any]] = None) -> Any:
+    """A dataclass field with its documentation: `cli` is the command-line flag (None: not on the command line).
+
+    `aliases`: more flags of the same option (e.g. ``-v``); `deprecated`: old flags that still work, with a
+    deprecation note in their help; `argparse`: extra keywords of ``add_argument`` (nargs, action, metavar).
+    """
     meta = {"help": help, "group": group, "unit": unit, "cli": cli, "choices": tuple(choices) if choices else None,
-            "aliases": tuple(aliases)}
+            "aliases": tuple(aliases), "deprecated": tuple(deprecated), "argparse": dict(argparse or {})}
     if default_factory is not dataclasses.MISSING:
         return field(default_factory=default_factory, metadata=meta)
     return field(default=default, metadata=meta)
+
+
+def check_choices(options: Any) -> None:
+    """Raise ValueError for a field of the dataclass `options` whose value is not one of its `choices`."""
+    for f in dataclasses.fields(options):
+        choices = f.metadata.get("choices")
+        if choices and getattr(options, f.name) not in choices:
+            raise ValueError(f"{f.name} must be one of {', '.join(map(repr, choices))}, "
+                             f"got {getattr(options, f.name)!r}")
+
+
+def default_of(cls: Any, name: str) -> Any:
+    """The registered default of option `name` of the options dataclass `cls` (for signatures built from it)."""
+    f = {g.name: g for g in dataclasses.fields(cls)}[name]
+    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
+        return f.default_factory()  # type: ignore[misc]
+    return f.default
 
 
 @dataclass
@@ -71,6 +94,10 @@ class TrackerConfig:
     degenerate_quality: float = option(DEGENERATE_QUALITY, group="vertices",
                                        help="simplices below this |quality| are flagged degenerate, not averaged in")
     sample_region: RegionLike = option(None, group="vertices", help="sample simplices only in this region")
+    sampling: str = option("random", group="vertices", cli="--sampling", choices=("random", "delaunay"),
+                           help="random reference simplices (the method), or the Delaunay tiling of every vertex "
+                                "particle, the smallest simplices possible (paper fig. 13's baseline; count does not "
+                                "apply; mode='resample' only)")
     seed: Optional[int] = option(None, group="vertices", cli="--seed", help="random seed of the sampling")
     # ---------------------------------------------------------------- rate
     rate: str = option("velocity", group="rate", cli="--rate", choices=("velocity", "increment"),
@@ -137,11 +164,11 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         from reftri.core.quantities import QUANTITY_NAMES
 
-        for f in dataclasses.fields(self):
-            choices = f.metadata.get("choices")
-            if choices and getattr(self, f.name) not in choices:
-                raise ValueError(f"{f.name} must be one of {', '.join(map(repr, choices))}, "
-                                 f"got {getattr(self, f.name)!r}")
+        check_choices(self)
+        if self.sampling == "delaunay" and self.mode != "resample":
+            raise ValueError("sampling='delaunay' tiles each frame afresh: it needs mode='resample'")
+        if self.sampling == "delaunay" and self.adaptive_tolerance is not None:
+            raise ValueError("sampling='delaunay' takes every Delaunay simplex: adaptive_tolerance does not apply")
         if self.edge_length is not None and not (self.edge_length > 0):
             raise ValueError(f"edge_length must be positive, got {self.edge_length}")
         if not (self.edge_diameters > 0):
@@ -177,8 +204,9 @@ class TrackerConfig:
         return dataclasses.replace(self, **changes)
 
 
-def iter_options(group: Optional[str] = None) -> Iterator[dataclasses.Field]:
-    for f in TrackerConfig.options():
+def iter_options(group: Optional[str] = None, of: Any = None) -> Iterator[dataclasses.Field]:
+    """The option fields of `of` (default: TrackerConfig), all or those of one group."""
+    for f in dataclasses.fields(of or TrackerConfig):
         if group is None or f.metadata.get("group") == group:
             yield f
 
@@ -194,29 +222,49 @@ def default_text(f: dataclasses.Field) -> str:
         return ", ".join(map(str, d))
     if isinstance(d, dict):
         return "{}" if not d else repr(d)
+    if isinstance(d, list):
+        return "[]" if not d else repr(d)
     return repr(d) if isinstance(d, str) else str(d)
 
 
-def options_table(markdown: bool = True) -> str:
-    """The table of every option (name, command-line flag, default, unit, meaning), grouped as `GROUPS`."""
+def flags_text(f: dataclasses.Field) -> str:
+    """The flags of an option as the tables show them: `--flag`, aliases, deprecated ones marked."""
+    m = f.metadata
+    if not m.get("cli"):
+        return ""
+    out = [f"`{m['cli']}`"] + [f"`{a}`" for a in m.get("aliases", ())]
+    out += [f"`{a}` (deprecated)" for a in m.get("deprecated", ())]
+    return ", ".join(out)
+
+
+def options_table(markdown: bool = True, *, of: Any = None, groups: Optional[Mapping[str, str]] = None,
+                  keyword: str = "keyword") -> str:
+    """The table of every option of `of` (default: TrackerConfig, grouped as `GROUPS`): name, command-line
+    flag, default, unit, meaning. `reftri options` prints it; the README's tables are its output."""
+    of = of or TrackerConfig
+    groups = groups if groups is not None else getattr(of, "GROUPS", GROUPS)
     lines: List[str] = []
-    for g, title in GROUPS.items():
-        fs = list(iter_options(g))
+    with_flags = any(f.metadata.get("cli") for f in iter_options(None, of))  # the engine's keywords have none
+    for g, title in groups.items():
+        fs = list(iter_options(g, of))
         if not fs:
             continue
         if markdown:
-            lines += [f"*{title.capitalize()}*", "", "| keyword | flag | default | unit | meaning |",
-                      "|---|---|---|---|---|"]
+            if len(groups) > 1:
+                lines += [f"*{title[:1].upper() + title[1:]}*", ""]
+            flag_head = " flag |" if with_flags else ""
+            lines += [f"| {keyword} |{flag_head} default | unit | meaning |",
+                      "|---|---|---|---|---|" if with_flags else "|---|---|---|---|"]
             for f in fs:
                 m = f.metadata
-                flag = f"`{m['cli']}`" if m.get("cli") else ""
-                lines.append(f"| `{f.name}` | {flag} | `{default_text(f)}` | {m.get('unit', '')} | {m['help']} |")
+                flag = f" {flags_text(f)} |" if with_flags else ""
+                lines.append(f"| `{f.name}` |{flag} `{default_text(f)}` | {m.get('unit', '')} | {m['help']} |")
             lines.append("")
         else:
             lines.append(title)
             for f in fs:
                 m = f.metadata
-                flag = f" ({m['cli']})" if m.get("cli") else ""
+                flag = f" ({flags_text(f).replace('`', '')})" if m.get("cli") else ""
                 unit = f" [{m['unit']}]" if m.get("unit") else ""
                 lines.append(f"  {f.name}{flag} = {default_text(f)}{unit}: {m['help']}")
     return "\n".join(lines).rstrip() + "\n"

@@ -36,7 +36,7 @@ from reftri.core.persistent import PersistentSimplices
 from reftri.core.quantities import QUANTITIES, quantity
 from reftri.core.region_stats import MIN_SIMPLICES_FOR_CI, RegionStatistics, region_statistics
 from reftri.core.regions import resolve_region
-from reftri.core.sampling import rattler_mask, sample_simplices
+from reftri.core.sampling import delaunay_simplices, rattler_mask, sample_simplices
 from reftri.core.stats import CellGrid
 from reftri.core.tiling import MaterialCells
 
@@ -275,6 +275,11 @@ class Tracker:
 
     def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray, exclude: np.ndarray) -> np.ndarray:
         c = self.config
+        if c.sampling == "delaunay":  # the tiling of every vertex particle (sample_region, if any, by centroid)
+            keep = np.flatnonzero(~exclude)
+            idx = keep[delaunay_simplices(points[keep])]
+            region = resolve_region(c.sample_region, ref)
+            return idx if region is None else idx[region.contains(points[idx].mean(axis=1))]
         if c.adaptive_tolerance is None or c.mode == "persistent":
             return self._sample(points, ref, int(c.count), None, exclude)
         from reftri.core.stats import adaptive_sample

@@ -39,6 +39,7 @@ are written by `reftri.io.vtu` (raw binary; meshio when compressed).
 """
 from __future__ import annotations
 
+import dataclasses
 import operator
 import sys
 import time
@@ -48,15 +49,12 @@ from typing import Any, Callable, Dict, List, Mapping, Optional
 
 import numpy as np
 
+from reftri.core.adapter_config import DEFAULT_LABEL, ENGINE_DEFAULT_OUT, EngineOptions
+from reftri.core.config import default_of, options_table
 from reftri.core.frame import Frame
 from reftri.core.tracker import TrackerConfig
 from reftri.sim import yade_stop
 from reftri.sim.worker import TrackerWorker, WorkerError
-
-#: the engine's default label. YADE makes every engine label a builtin name, so a label that names a
-#: package ('reftri') shadows it in a script that did `from reftri.yade import engine` and later calls
-#: `reftri.yade.close()` (the name `reftri` is then the PyRunner); this one names no module.
-DEFAULT_LABEL = "reftri_engine"
 
 #: label -> hook; the PyRunner command looks the hook up here, so it survives O.load in the same process
 _HOOKS: Dict[str, "YadeHook"] = {}
@@ -467,116 +465,84 @@ def _close_all(summary: Dict[str, Any]) -> List[str]:
     return lines
 
 
-def _check_period(iterPeriod: Any) -> int:
-    try:
-        n = operator.index(iterPeriod)
-    except TypeError:
-        if isinstance(iterPeriod, float) and iterPeriod.is_integer():
-            n = int(iterPeriod)
-        else:
-            raise ValueError(f"iterPeriod must be a whole number of iterations >= 1, got {iterPeriod!r}") from None
-    if n < 1:
-        raise ValueError(f"iterPeriod must be >= 1 (iterations between output steps), got {iterPeriod!r}")
-    return n
-
-
 def _check_label(label: Any) -> None:
-    if not isinstance(label, str) or not label.isidentifier():
-        raise ValueError(f"label must be a Python identifier, got {label!r}")
-    if label in sys.modules:
+    if isinstance(label, str) and label in sys.modules:
         warnings.warn(f"engine label {label!r} is the name of a module: YADE makes engine labels builtins, so in a "
                       f"script without `import {label}` the name {label!r} becomes this PyRunner (default "
                       f"label: {DEFAULT_LABEL!r})", RuntimeWarning, stacklevel=3)
 
 
 def engine(
-    iterPeriod: int = 1000,
-    edge_length: Optional[float] = None,
-    count: int = 3000,
-    out: Optional[str] = "reftri_run/",
-    *,
-    label: str = DEFAULT_LABEL,
-    dim: Any = "auto",
-    particles: Any = "spheres",
-    group_mask: Optional[int] = None,
-    scalars: Optional[Callable[[], Mapping[str, Any]]] = None,
-    on_error: str = "stop",
-    rattler_every: int = 1,
-    rescan_every: int = 20,
-    verbose: bool = False,
-    worker: str = "process",
-    max_pending: int = 4,
-    persistent_count: int = 0,
-    persistent_vtu_every: int = 1,
-    **tracker_options: Any,
+    iterPeriod: int = default_of(EngineOptions, "iterPeriod"),
+    edge_length: Optional[float] = default_of(TrackerConfig, "edge_length"),
+    count: int = default_of(TrackerConfig, "count"),
+    out: Optional[str] = ENGINE_DEFAULT_OUT,
+    **options: Any,
 ):
-    """A YADE `PyRunner` to append to `O.engines`: reference simplices at every `iterPeriod` iterations.
-
-    Public options (scripts outside this repo use them): `iterPeriod` (a whole number >= 1), `edge_length`
-    (None: 5 mean diameters), `count` (simplices per output step), `out` (run folder).
-
-    More options:
-    - rate='velocity' | 'increment' (central difference of positions between firings, method.md sec. 2);
-    - mode='resample' | 'persistent' (same particles across steps, with integrals, sec. 4);
-    - regions={'middle': reftri.Box(lo, hi) or a callable of the frame}, sample_region=...;
-    - radius_quantile, prefer_large (reference particles by size), exclude_rattlers (True: particles
-      with fewer than d contacts in YADE's contact network are not vertices), min_contacts;
-      rattler_every: recount contacts every this many firings (default 1; counting takes about 1 ms
-      per 3,000 bodies, as long as reading the positions; in a quasi-static scene, where rattlers
-      change slowly, 5 saves most of it);
-    - particles='spheres' (default), or a callable body -> bool; group_mask (body.mask & group_mask);
-    - dim='auto' (2 when every particle has 'z' in blockedDOFs), 2 or 3;
-    - scalars: a callable returning a dict of boundary quantities, called at each firing (the frame's
-      own time) and passed on raw with the frame;
-    - on_error='stop' (default: the error is printed once with the iteration of the step that failed,
-      summary.json is written with it, and the exception stops YADE: `O.run` raises and `yade -x` exits 1)
-      or 'log' (each failed step printed once and logged to out/error.log; the run and the later steps go
-      on); files already written stay complete either way;
-    - persistent_count=N: also follow N persistent simplices (same frames, read once) with their time
-      integrals int tr(L) dt, int D dt, gamma_max (method.md sec. 4), written to OUT/persistent/;
-      persistent_vtu_every=K writes their VTU every K firings and at the end (large sets);
-    - worker='process' (default: sampling, statistics and files run in a worker process at nice 19;
-      the engine only reads state and hands the Frame over) or 'inline' (all in YADE's thread);
-      max_pending: frames the worker may be behind before YADE waits for it (the waiting is reported once
-      with numbers and recorded in summary.json);
-    - label: the PyRunner's label (default 'reftri_engine'; YADE makes it a builtin name);
-    - seed, ci, ci_method, area_cell, quantities, vtu_every, vtu_count, compression, adaptive_tolerance: see
-      TrackerConfig (vtu_count applies to the resampled series only).
-    Returns the PyRunner; `reftri.yade.hook(label)` gives the hook, `reftri.yade.close(label)` writes summary.json.
-    In `yade -x`, Ctrl-C and SIGTERM pause YADE, write summary.json ("interrupted") and exit 130 / 143
-    (`reftri.sim.yade_stop`); an engine not closed by the script is closed at exit.
-    """
+    # the docstring is made from the registry: see _engine_doc below
     _, wrapper = _yade()
-    period = _check_period(iterPeriod)
-    _check_label(label)
-    if worker not in ("process", "inline"):
-        raise ValueError(f"worker must be 'process' or 'inline', got {worker!r}")
-    config = TrackerConfig(edge_length=edge_length, count=count, out=out, **tracker_options)
+    _check_label(options.get("label", DEFAULT_LABEL))
+    own = {k: options.pop(k) for k in list(options) if k in _ENGINE_KEYWORDS}
+    eo = EngineOptions(iterPeriod=iterPeriod, **own)
+    config = TrackerConfig(edge_length=edge_length, count=count, out=out, **options)
+    label = eo.label
     if label in _HOOKS and not _HOOKS[label].closed:
         for old in _HOOKS[label].sinks:  # a script that re-creates its engine (e.g. after O.load) replaces the old
             old.abort()
         _HOOKS[label].closed = True
-    hint = (f"fewer simplices per step (count={count}"
-            + (f", persistent_count={persistent_count}" if persistent_count else "")
-            + f"), a larger iterPeriod (now {period}), vtu_every=K or a smaller vtu_count, or a free core")
-    options = dict(inline=(worker == "inline"), stop_on_error=(on_error == "stop"), max_pending=max_pending,
-                   slow_hint=hint, name=f"reftri engine {label!r}", stop_requested=yade_stop.stop_requested)
+    hint = (f"fewer simplices per step (count={config.count}"
+            + (f", persistent_count={eo.persistent_count}" if eo.persistent_count else "")
+            + f"), a larger iterPeriod (now {eo.iterPeriod}), vtu_every=K or a smaller vtu_count, or a free core")
+    worker_options = dict(inline=(eo.worker == "inline"), stop_on_error=(eo.on_error == "stop"),
+                          max_pending=eo.max_pending, slow_hint=hint, name=f"reftri engine {label!r}",
+                          stop_requested=yade_stop.stop_requested)
     h = YadeHook(
-        TrackerWorker(config, **options), label=label, dim=dim, particles=particles, group_mask=group_mask,
-        scalars=scalars, on_error=on_error, rattler_every=rattler_every, rescan_every=rescan_every, verbose=verbose,
+        TrackerWorker(config, **worker_options), label=label, dim=eo.dim, particles=eo.particles,
+        group_mask=eo.group_mask, scalars=eo.scalars, on_error=eo.on_error, rattler_every=eo.rattler_every,
+        rescan_every=eo.rescan_every, verbose=eo.verbose,
     )
-    if persistent_count:
-        pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": int(persistent_count),
+    if eo.persistent_count:
+        pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": eo.persistent_count,
                                  "out": None if out is None else str(Path(out) / "persistent"),
-                                 "vtu_every": int(persistent_vtu_every), "vtu_count": None,
+                                 "vtu_every": eo.persistent_vtu_every, "vtu_count": None,
                                  "area_cell": 0.0})  # region means come from the resampled set
-        h.sinks.append(TrackerWorker(pconf, **options))
+        h.sinks.append(TrackerWorker(pconf, **worker_options))
     _HOOKS[label] = h
     yade_stop.install(_close_all)
     # initRun: the first firing is at the iteration the engine is added (the initial state; with
     # rate='increment' it primes the central difference)
-    return wrapper.PyRunner(command=f"import reftri.yade as _rt; _rt.fire({label!r})", iterPeriod=period,
+    return wrapper.PyRunner(command=f"import reftri.yade as _rt; _rt.fire({label!r})", iterPeriod=eo.iterPeriod,
                             label=label, initRun=True)
+
+
+_ENGINE_KEYWORDS = frozenset(f.name for f in dataclasses.fields(EngineOptions)) - {"iterPeriod"}
+
+_ENGINE_DOC_HEAD = f"""A YADE `PyRunner` to append to `O.engines`: reference simplices at every `iterPeriod` iterations.
+
+    engine(iterPeriod={default_of(EngineOptions, "iterPeriod")}, edge_length={default_of(TrackerConfig, "edge_length")}, \
+count={default_of(TrackerConfig, "count")}, out={ENGINE_DEFAULT_OUT!r}, **options)
+
+The first four may be given by position (scripts outside this repo do). `out` defaults to {ENGINE_DEFAULT_OUT!r}
+for the engine (None: no files). The keywords are the engine's own (`reftri.core.adapter_config.EngineOptions`)
+and every option of `TrackerConfig` (`reftri.core.config`); both tables below are made from those definitions,
+like the README's. Triangle size: `edge_length` in length units, or `edge_diameters` times the mean particle
+diameter (2 x the mean radius of the first frame's particles; a clump counts as the sphere of its members'
+volume).
+
+Returns the PyRunner; `reftri.yade.hook(label)` gives the hook, `reftri.yade.close(label)` writes summary.json.
+In `yade -x`, Ctrl-C and SIGTERM pause YADE, write summary.json ("interrupted") and exit 130 / 143
+(`reftri.sim.yade_stop`); an engine not closed by the script is closed at exit.
+
+"""
+
+
+def _engine_doc() -> str:
+    return (_ENGINE_DOC_HEAD + options_table(markdown=False, of=EngineOptions) + "\n"
+            + "Options of TrackerConfig (every one is a keyword of the engine):\n\n"
+            + options_table(markdown=False))
+
+
+engine.__doc__ = _engine_doc()
 
 
 def _registered(label: Optional[str]) -> YadeHook:
