@@ -397,7 +397,7 @@ def chart(rows: List[Dict[str, Any]], case: str, path: Path, *, metric: str = "r
         ax.set_title(f"{case}, N = {n}")
         ax.grid(True, which="both", alpha=0.3)
     fig.legend(list(handles.values()), list(handles.keys()), loc="center right", fontsize=8)
-    fig.suptitle("accuracy against time, one series per method; knob at each point\n(edge in d50, per_point "
+    fig.suptitle("accuracy against time, one series per method; knob at each point\n(edge in mean particle diameters, per_point "
                  "simplices, cutoff / width in spacings); circled: Pareto front", fontsize=9)
     fig.tight_layout(rect=(0, 0, 1 - 2.6 / (6.2 * len(sizes) + 2.8), 1))
     fig.savefig(path, dpi=110)

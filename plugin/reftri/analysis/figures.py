@@ -689,9 +689,14 @@ def fig13_size_effect(run: RunData, snaps: Sequence[Snapshot], labels: Sequence[
 # ----------------------------------------------------------------------------- fig. 14
 def fig14_symbols(run: RunData, snap: Snapshot, label: str, path: Path, *, component: str = "D22",
                   dpi: int = 110) -> Dict[str, Any]:
-    """D22 symbol maps: circles positive, squares negative, area proportional to |D22| (paper fig. 14)."""
-    from reftri.core.kinematics import simplex_fields
-    from reftri.core.sampling import delaunay_simplices
+    """D22 symbol maps: circles positive, squares negative, area proportional to |D22| (paper fig. 14).
+
+    (b) is the Delaunay tiling of all centres, by one step of a file-less `reftri.Tracker` (sampling='delaunay').
+    """
+    import warnings
+
+    from reftri.core.frame import Frame
+    from reftri.core.tracker import Tracker, TrackerConfig
 
     ci, cj = _component(component)
     if "D" not in snap.cell_data:
@@ -703,10 +708,15 @@ def fig14_symbols(run: RunData, snap: Snapshot, label: str, path: Path, *, compo
     sets.append(("(a) the run's simplices" + (f", edge {run.edge_length() / snap.mean_diameter:.1f} d"
                                               if np.isfinite(run.edge_length()) else ""),
                  snap.centroids[ok], snap.tensor("D", ci, cj)[ok]))
-    s = delaunay_simplices(snap.x)
-    f = simplex_fields(snap.x, snap.velocity, s)
+    radii = np.where(np.isfinite(snap.radii), snap.radii, np.nanmedian(snap.radii))
+    every = Frame(snap.ids, snap.x, snap.velocity, radii, time=snap.time, step=snap.step, source=snap.path.name)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        r = Tracker(TrackerConfig(sampling="delaunay", exclude_rattlers=False, quantities=(component,), area_cell=0.0),
+                    sinks=[]).step(every)
+    f = r.fields
     sets.append(("(b) Delaunay triangles of all centres" if snap.dim == 2 else "(b) Delaunay tetrahedra",
-                 snap.x[s].mean(axis=1)[f.valid], f.D[f.valid, ci, cj]))
+                 r.centroids[f.valid], f.D[f.valid, ci, cj]))
     a, b = snap.plane_axes()
     ext = np.ptp(snap.x[:, [a, b]], axis=0)
     aspect = float(ext[1] / ext[0]) if ext[0] > 0 else 1.0

@@ -10,9 +10,9 @@ averaged in), a per-point ``count`` and diagnostics in ``info``.
 ========== ======================================================= =========================================
 name       method                                                  knobs
 ========== ======================================================= =========================================
-reftri     random reference simplices (the project's, sec. 5),     edge (d50), per_point, prefer_large,
-           mean of the simplices containing each point, or         exclude_rattlers, radius_quantile,
-           (field='incident') the per-particle field product       field, combine
+reftri     random reference simplices (the project's, sec. 5),     edge (mean particle diameters),
+           by the Tracker; mean of those containing each point,    per_point, prefer_large, exclude_rattlers,
+           or (field='incident') the per-particle field product    radius_quantile, field, combine
 delaunay   Delaunay simplices of all centres, area-weighted        min_quality, weight
            mean of those sharing each particle
 lsq        least-squares neighbourhood fit L = W V^-1              cutoff (spacings), radius_scaled,

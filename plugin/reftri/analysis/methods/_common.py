@@ -72,8 +72,14 @@ class MotionData:
 
     @property
     def d50(self) -> float:
-        """Median particle diameter (the length unit of simplex edges, method.md sec. 5)."""
+        """Median particle diameter (a length scale of the velocity-spread time steps of yade_tw and ovito)."""
         return float(2.0 * np.median(self.radii)) if self.n else float("nan")
+
+    @property
+    def mean_diameter(self) -> float:
+        """Mean particle diameter, 2 x the mean radius: reftri's one unit of simplex edges (as the Tracker's
+        `edge_diameters`, method.md sec. 5)."""
+        return float(2.0 * np.mean(self.radii)) if self.n else float("nan")
 
     @property
     def volume(self) -> float:

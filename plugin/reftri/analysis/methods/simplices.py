@@ -7,8 +7,9 @@ query points.
 Reference simplices (``reftri``), per query point
 -------------------------------------------------
 ``M = per_point * hull volume / simplex volume`` random near-equilateral
-simplices of edge ``edge * d50`` are sampled with `reftri.sample_simplices`
-(vertices snapped to particles; large particles preferred with
+simplices of edge ``edge`` mean particle diameters (reftri's one unit of triangle size, the Tracker's
+``edge_diameters``: 2 x the mean radius) are sampled, and their L computed, by one step of a file-less
+`reftri.Tracker` (the pipeline of every run; vertices snapped to particles; large particles preferred with
 ``prefer_large``; rattlers excluded with ``exclude_rattlers``, using the
 frame's ``extra['coordination']`` through `reftri.rattler_mask`, i.e. fewer
 than d contacts). On average ``per_point`` simplices then cover any point of the
@@ -54,7 +55,6 @@ import numpy as np
 from scipy.spatial import Delaunay, cKDTree
 
 from reftri.core.kinematics import FLAG_DEGENERATE, gradient_and_quality
-from reftri.core.sampling import sample_simplices
 from ._common import Estimator, MotionData, accumulate, rattlers_to_exclude, simplex_volume
 
 
@@ -137,6 +137,32 @@ def inverted_between_frames(data: MotionData, s: np.ndarray) -> np.ndarray:
     return _orientation(data.x0, s) * _orientation(data.x1, s) <= 0.0
 
 
+def _tracker_simplices(data: MotionData, edge: float, count: int, exclude: Optional[np.ndarray],
+                       p: Dict[str, Any]):
+    """One step of a file-less `reftri.Tracker` on the data: its simplices (vertex indices), L and kernel flags.
+
+    The same sampler and kernel as every run (`Tracker.step`), at the estimator's seed; rattlers (`exclude`)
+    are no vertices. Its statistics are not used here: the estimator averages L at query points instead.
+    """
+    import warnings
+
+    from reftri.core.frame import Frame
+    from reftri.core.tracker import Tracker, TrackerConfig
+
+    if float(p["snap_tolerance"]) != 0.3:
+        raise ValueError("reftri: snap_tolerance applies to field='incident' only (the Tracker snaps within 0.3 "
+                         "edge lengths)")
+    config = TrackerConfig(edge_length=edge, count=count, seed=p["seed"], exclude_rattlers=False,
+                           radius_quantile=float(p["radius_quantile"]), prefer_large=float(p["prefer_large"]),
+                           min_quality=float(p["min_quality"]), quantities=(), area_cell=0.0)  # no statistics
+    frame = Frame(data.ids, data.x, data.v, data.radii,
+                  extra={} if exclude is None else {"exclude": np.asarray(exclude, dtype=bool)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # fewer simplices than asked: n_simplices says so
+        r = Tracker(config, sinks=[]).step(frame)
+    return r.simplices, r.fields.L, r.fields.flags
+
+
 class ReferenceSimplices(Estimator):
     """The project's method: random near-equilateral reference simplices (see the module docstring)."""
 
@@ -145,13 +171,13 @@ class ReferenceSimplices(Estimator):
     @classmethod
     def defaults(cls) -> Dict[str, Any]:
         return dict(
-            edge=4.0,  # edge length in median diameters d50
+            edge=4.0,  # edge length in mean particle diameters (the Tracker's edge_diameters)
             per_point=8.0,  # mean number of simplices covering a point
             prefer_large=0.0,
             exclude_rattlers=False,
             radius_quantile=0.0,
             min_quality=0.6,
-            snap_tolerance=0.3,
+            snap_tolerance=0.3,  # field='incident' only (the Tracker samples with the sampler's default, 0.3)
             fallback=True,
             seed=0,
             field="containing",  # or 'incident': the per-particle field product (core.particle_fields)
@@ -162,7 +188,7 @@ class ReferenceSimplices(Estimator):
         p = self.params
         d = data.dim
         info: Dict[str, Any] = {}
-        edge = float(p["edge"]) * data.d50
+        edge = float(p["edge"]) * data.mean_diameter
         exclude = rattlers_to_exclude(data, p["exclude_rattlers"], info)
         if p["field"] == "incident":
             return self._incident(data, q, at_particles, edge, exclude, info)
@@ -172,16 +198,11 @@ class ReferenceSimplices(Estimator):
         if vol <= 0:
             return _invalid(q, d, "flat particle set (zero hull volume): no simplex possible")
         count = int(math.ceil(float(p["per_point"]) * vol / simplex_volume(d, edge)))
-        s = sample_simplices(
-            data.x, data.radii, edge, count, seed=p["seed"], exclude=exclude,
-            radius_quantile=p["radius_quantile"], prefer_large=p["prefer_large"],
-            min_quality=p["min_quality"], snap_tolerance=p["snap_tolerance"], warn=False,
-        )
+        s, L, flags = _tracker_simplices(data, edge, count, exclude, p)
         info["n_simplices"] = int(s.shape[0])
         info["n_requested"] = count
         if s.shape[0] == 0:
             return _invalid(q, d, f"no simplex of edge {edge:g} could be placed")
-        L, _, flags = gradient_and_quality(data.x, data.v, s)
         good = (flags & FLAG_DEGENERATE) == 0
         info["n_degenerate"] = int((~good).sum())
         inverted = inverted_between_frames(data, s)
