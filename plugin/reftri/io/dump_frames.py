@@ -154,23 +154,6 @@ def _list_particles(rows: np.ndarray, ids: Optional[np.ndarray], raw: RawFrame, 
     return ", ".join(parts) + (f" and {more} more" if more > 0 else "")
 
 
-def _empty_frame(fields: Dict[str, object]) -> Frame:
-    """A Frame without particles (e.g. before LIGGGHTS's fix insert/pour has inserted any).
-
-    ``Frame.check`` may fail on (0, d) arrays, so when it does the frame is assembled without the
-    checks, which have nothing to check anyway.
-    """
-    try:
-        return Frame(**fields)  # type: ignore[arg-type]
-    except ValueError:
-        frame = object.__new__(Frame)
-        for name, value in fields.items():
-            object.__setattr__(frame, name, value)
-        frame.ids = np.asarray(frame.ids, dtype=np.int64).reshape(-1)
-        frame.radii = np.asarray(frame.radii, dtype=np.float64).reshape(-1)
-        return frame
-
-
 class FrameBuilder:
     """Turns raw frames into Frames; holds the per-series state (dim, order, what was said once).
 
@@ -284,8 +267,8 @@ class FrameBuilder:
                 extra["assumptions"] = notes
         fields = dict(ids=sids, x=x, v=v, radii=np.ascontiguousarray(radii, dtype=np.float64), time=float(t),
                       step=int(raw.step), source=where, extra=extra)
-        if n == 0:
-            frame = _empty_frame(fields)
+        if n == 0:  # e.g. before LIGGGHTS's fix insert/pour has inserted any: a valid Frame without particles
+            frame = Frame(**fields)
         else:
             try:
                 frame = Frame(**fields)
