@@ -134,3 +134,30 @@ def test_run_folder_finds_the_tracker_files(tmp_path):
     (one / "inspect" / "a.pvd").write_text("")
     assert S.run_folder(one, skip=("inspect",)) == one / "series"
     assert S.run_folder(one) is None  # two candidates, neither named reftri: ambiguous
+
+
+def test_boundary_columns_are_what_is_not_the_trackers_own():
+    cols = ["step", "time", "dt", "n_simplices", "edge_length", "all_n", "middle_n", "all_D22_mean",
+            "middle_D22_area_block_ci_hi", "all_theta_w_share_hi", "middle_theta_w_mean_lo", "H", "v_bc", "sigma_n",
+            "D22_bc"]
+    assert S.boundary_columns(cols) == ["H", "v_bc", "sigma_n", "D22_bc"]
+    assert S.is_statistics_column("middle_n", ["middle"]) and not S.is_statistics_column("sigma_n", ["middle"])
+
+
+def test_dem_npz_from_a_run_folder_reads_boundary_columns_by_name(tmp_path):
+    """cases.dem_npz_from_run: boundary.csv columns by name (any order), D22_bc by eq. 17 at the midpoint H."""
+    from reftri.analysis.cases import dem_frames, dem_npz_from_run
+
+    rng = np.random.default_rng(0)
+    (tmp_path / "positions").mkdir()
+    ids = np.arange(200)
+    x0 = rng.uniform(0, 10, (200, 2))
+    for k, t in ((0, 0.0), (1, 0.5)):
+        np.savez(tmp_path / "positions" / f"step_{k:04d}.npz", ids=ids, x=x0 * (1 - 0.01 * k), radii=np.full(200, 0.3),
+                 v=-0.02 * x0, time=t)
+    (tmp_path / "boundary.csv").write_text("time,v_bc,stress_ratio,H\n0,0.05,1.0,10.0\n0.5,0.05,1.1,9.9\n")
+    out = dem_npz_from_run(str(tmp_path), 0, 1, str(tmp_path / "dem.npz"))
+    d = np.load(out)
+    assert float(d["D22_bc"]) == pytest.approx(-2 * 0.05 / 9.95, rel=1e-12)
+    assert float(d["dt"]) == 0.5
+    assert dem_frames(out).meta["D22_bc"] == pytest.approx(-2 * 0.05 / 9.95)

@@ -475,17 +475,22 @@ def dem_npz_from_run(run_dir: str, step0: int, step1: int, out: str) -> str:
 
     D22_bc is taken from ``boundary.csv`` as -2 v_bc / H at the midpoint of the two steps.
     """
-    import csv
     import os
+    from pathlib import Path
+
+    from reftri.core.boundary import platen_rate
+    from reftri.io.boundary import BoundaryTable
 
     a = np.load(os.path.join(run_dir, "positions", f"step_{step0:04d}.npz"))
     b = np.load(os.path.join(run_dir, "positions", f"step_{step1:04d}.npz"))
     if not np.array_equal(a["ids"], b["ids"]):
         raise ValueError("the two steps hold different particles")
-    with open(os.path.join(run_dir, "boundary.csv")) as f:
-        rows = list(csv.DictReader(f))
-    H = 0.5 * (float(rows[step0]["H"]) + float(rows[step1]["H"]))
-    v_bc = float(rows[step0]["v_bc"])
+    table = BoundaryTable.read(Path(run_dir) / "boundary.csv")  # columns by name; rows are the output steps
+    for name in ("H", "v_bc"):
+        if name not in table.columns:
+            raise ValueError(f"{run_dir}/boundary.csv has no column {name}")
+    H = 0.5 * (float(table.columns["H"][step0]) + float(table.columns["H"][step1]))
+    v_bc = float(table.columns["v_bc"][step0])
     np.savez(out, ids=a["ids"], x0=a["x"], x1=b["x"], radii=a["radii"], dt=float(b["time"] - a["time"]),
-             D22_bc=-2.0 * v_bc / H, v=0.5 * (a["v"] + b["v"]))
+             D22_bc=platen_rate(v_bc, H), v=0.5 * (a["v"] + b["v"]))
     return out

@@ -51,12 +51,15 @@ def add_tracker_options(p: argparse.ArgumentParser) -> None:
             continue
         kind = _type_of(f)
         if kind is None:
-            g.add_argument(flag, dest=f.name, action="store_true", help=f"{m['help']}{unit}")
-            continue
-        req = f.name == "out"
-        g.add_argument(flag, dest=f.name, type=kind, default=None if req else f.default, required=req,
-                       choices=m.get("choices"),
-                       help=f"{m['help']}{unit}" + ("" if req or f.default is None else f" (default {default})"))
+            kw: Dict[str, Any] = dict(dest=f.name, action="store_true", help=f"{m['help']}{unit}")
+        else:
+            req = f.name == "out"
+            kw = dict(dest=f.name, type=kind, default=None if req else f.default, required=req,
+                      choices=m.get("choices"),
+                      help=f"{m['help']}{unit}" + ("" if req or f.default is None else f" (default {default})"))
+        g.add_argument(*m.get("aliases", ()), flag, **kw)
+        for old in m.get("deprecated", ()):  # renamed flags keep working
+            g.add_argument(old, **{**kw, "required": False, "help": f"deprecated name of {flag}"})
     s = groups["statistics"]
     s.add_argument("--region", action="append", default=[], metavar="NAME=X0,Y0,X1,Y1",
                    help="a statistics window (axis-aligned box; 6 numbers in 3D); repeatable")

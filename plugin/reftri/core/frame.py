@@ -181,23 +181,31 @@ def is_planar(x: np.ndarray, v: Optional[np.ndarray] = None) -> bool:
     return v is None or np.asarray(v).shape[1] < 3 or not np.asarray(v)[:, 2].any()
 
 
-def choose_dim(frame: "Frame", requested: Optional[int] = None, *, planar: Optional[bool] = None) -> "Frame":
-    """The frame in the dimension of the analysis: `requested` (2 or 3), or 2 when the frame is planar.
+def decide_dim(requested: Optional[int], planar: bool) -> int:
+    """The dimension of the analysis: `requested` (2 or 3), else 2 for a planar (quasi-2D) particle set.
 
-    `planar` overrides the test on the data (the YADE adapter knows it from ``blockedDOFs``). A 3D request
-    on a 2D frame is an error; every adapter decides the dimension through this function.
+    The one decision; `choose_dim` applies it to a Frame, the YADE adapter to its scene (planar: every sphere
+    has 'z' in ``blockedDOFs``, known before any position is read).
     """
     if requested not in (None, 2, 3):
         raise ValueError(f"dim must be 2, 3 or None (automatic), got {requested!r}")
+    return int(requested) if requested is not None else (2 if planar else 3)
+
+
+def choose_dim(frame: "Frame", requested: Optional[int] = None, *, planar: Optional[bool] = None) -> "Frame":
+    """The frame in the dimension of the analysis: `requested` (2 or 3), or 2 when the frame is planar.
+
+    `planar` overrides the test on the data (`is_planar`). A 3D request on a 2D frame is an error. The file
+    and LIGGGHTS sources decide the dimension through this function, the YADE engine through `decide_dim`.
+    """
     if requested == 3 and frame.dim == 2:
         raise FrameError(f"dim=3 asked for, but {frame.source or 'the frame'} has 2D positions")
     if frame.dim == 2:
+        decide_dim(requested, True)  # checks `requested`
         return frame
-    if requested == 2:
-        return frame.as_2d()
-    if requested is None and (planar if planar is not None else is_planar(frame.x, frame.v)):
-        return frame.as_2d()
-    return frame
+    if requested is None and planar is None:
+        planar = is_planar(frame.x, frame.v)
+    return frame.as_2d() if decide_dim(requested, bool(planar)) == 2 else frame
 
 
 @dataclass

@@ -156,6 +156,24 @@ def parse_stat_column(name: str) -> Optional[StatColumn]:
     return StatColumn(m.group("region"), m.group("quantity"), est, m.group("stat"))
 
 
+_DIRECTION_RE = re.compile(r"^.+_theta_w_(?:" + "|".join(DIRECTION_KEYS) + r")$")
+
+
+def is_statistics_column(name: str, regions: Iterable[str] = ()) -> bool:
+    """Whether a stats.csv column is one of the Tracker's own (a step column, a statistic, a region's count
+    ``<region>_n`` for a region of `regions` or with statistics, a direction mean), not a boundary column."""
+    if name in STEP_COLUMNS or parse_stat_column(name) is not None or _DIRECTION_RE.match(name):
+        return True
+    return name.endswith("_n") and name[:-2] in set(regions)
+
+
+def boundary_columns(columns: Iterable[str]) -> List[str]:
+    """The boundary (scalar) columns of a stats.csv: every column that is not the Tracker's own."""
+    columns = list(columns)
+    regions = set(stats_regions(columns)) | {"all"}
+    return [c for c in columns if not is_statistics_column(c, regions)]
+
+
 def stats_regions(columns: Iterable[str]) -> List[str]:
     """The regions with statistics in a table's columns, 'all' first."""
     names = {p.region for p in map(parse_stat_column, columns) if p is not None}

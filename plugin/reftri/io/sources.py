@@ -195,7 +195,7 @@ class RunFolderSource:
         self.dim = dim
 
     def _scalars(self) -> Dict[int, Dict[str, Any]]:
-        from reftri.io.schema import STATS_NAME, STEP_COLUMNS, count_column, parse_stat_column
+        from reftri.io.schema import STATS_NAME, boundary_columns
         from reftri.io.vtu import read_csv
 
         stats = self.pvd.parent / STATS_NAME
@@ -204,8 +204,7 @@ class RunFolderSource:
         cols = read_csv(stats)
         if "step" not in cols:
             return {}
-        names = [c for c in cols if c not in STEP_COLUMNS and parse_stat_column(c) is None
-                 and not c.endswith("_n") and "_theta_w_" not in c]
+        names = boundary_columns(cols)
         out: Dict[int, Dict[str, Any]] = {}
         for i, s in enumerate(cols["step"]):
             out[int(s)] = {c: float(cols[c][i]) for c in names if np.isfinite(cols[c][i])}
@@ -214,6 +213,7 @@ class RunFolderSource:
     def __iter__(self) -> Iterator[SourceItem]:
         import meshio
 
+        from reftri.io.schema import vtu_step
         from reftri.io.vtu import read_pvd
 
         scalars = self._scalars()
@@ -222,7 +222,9 @@ class RunFolderSource:
             pd = m.point_data
             if "id" not in pd or "radius" not in pd:
                 raise ValueError(f"{path}: not a reftri VTU (point arrays id and radius missing)")
-            step = int(str(Path(path).stem).rsplit("_", 1)[-1])
+            step = vtu_step(path)
+            if step is None:
+                raise ValueError(f"{path}: not a reftri VTU name (<name>_<step>.vtu)")
             x = np.asarray(m.points, dtype=float)
             v = np.asarray(pd["velocity"], dtype=float) if "velocity" in pd else None
             extra = {}

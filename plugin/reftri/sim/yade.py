@@ -51,7 +51,7 @@ import numpy as np
 
 from reftri.core.adapter_config import DEFAULT_LABEL, ENGINE_DEFAULT_OUT, EngineOptions
 from reftri.core.config import default_of, options_table
-from reftri.core.frame import Frame
+from reftri.core.frame import Frame, decide_dim
 from reftri.core.tracker import TrackerConfig
 from reftri.sim import yade_stop
 from reftri.sim.worker import TrackerWorker, WorkerError
@@ -178,11 +178,8 @@ class YadeHook:
         self._ids = ids
         self._radii = radii
         self._n_slots = len(O.bodies)
-        if self.dim == "auto":
-            blocked = [("z" in s.blockedDOFs) for s in self._states]
-            self._dim = 2 if all(blocked) else 3
-        else:
-            self._dim = int(self.dim)
+        planar = self.dim == "auto" and all("z" in s.blockedDOFs for s in self._states)
+        self._dim = decide_dim(None if self.dim == "auto" else int(self.dim), planar)  # the one 2D rule
         self._coordination = None
 
     def _stale(self, O) -> bool:
