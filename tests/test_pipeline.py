@@ -231,7 +231,7 @@ def test_engine_signature_docstring_and_checks_come_from_the_registry():
                       (dict(persistent_count=-1), "persistent_count")):
         with pytest.raises(ValueError, match=what):
             EngineOptions(**bad)
-    assert EngineOptions(iterPeriod=20.0).iterPeriod == 20
+    assert EngineOptions(iterPeriod=20.0).iterPeriod == 20 and EngineOptions(persistent_vtu_every=0).persistent_vtu_every == 0
 
 
 @pytest.mark.parametrize("command", ["liggghts", "dumps", "watch"])

@@ -89,16 +89,18 @@ class EngineOptions:
                                    help="also follow this many persistent simplices (same frames, read once) with "
                                         "their time integrals (method.md sec. 4), written to OUT/persistent/; 0: none")
     persistent_vtu_every: int = option(1, group="engine", unit="firings",
-                                       help="write the persistent simplices' VTU every this many firings and the last")
+                                       help="write the persistent simplices' VTU every this many firings and the last "
+                                            "(0: never)")
 
     def __post_init__(self) -> None:
         check_choices(self)
         self.iterPeriod = whole_number("iterPeriod", self.iterPeriod, 1, "iterations between output steps")
         if not isinstance(self.label, str) or not self.label.isidentifier():
             raise ValueError(f"label must be a Python identifier, got {self.label!r}")
-        for name in ("rattler_every", "rescan_every", "max_pending", "persistent_vtu_every"):
+        for name in ("rattler_every", "rescan_every", "max_pending"):
             setattr(self, name, whole_number(name, getattr(self, name), 1))
-        self.persistent_count = whole_number("persistent_count", self.persistent_count, 0)
+        for name in ("persistent_count", "persistent_vtu_every"):
+            setattr(self, name, whole_number(name, getattr(self, name), 0))
 
 
 @dataclass
