@@ -89,8 +89,8 @@ OPTIONS = [
     ("no_reftri", "flag", False, "do not add the reftri measurement engine"),
     ("edge_diameters", float, -1.0, "reftri: tetrahedron edge length in mean particle diameters (reftri's one unit "
      "of triangle size: 2 x the mean radius of the spheres at the first output step, after compaction); <0: the "
-     "scene's default, an edge of 5 d50 (the nominal diameter above), which the log gives in mean particle "
-     "diameters"),
+     "scene's default, an edge of 5 d50 (the nominal diameter above; 4.5 mean particle diameters of the "
+     "default compacted packing, the log gives the figure)"),
     ("count", int, 3000, "reftri: tetrahedra per output step for the statistics"),
     ("vtu_count", int, 0, "reftri: of which this many are written to each VTU; 0: all"),
     ("persistent_count", int, 0, "reftri: also follow this many persistent tetrahedra (OUT/persistent/)"),
