@@ -13,6 +13,9 @@ from typing import Dict
 
 import numpy as np
 
+from reftri.core.boundary import platen_rate
+
+
 def _demo_field(x: np.ndarray, t: float, p: Dict[str, float], rng: np.random.Generator, rattler: np.ndarray,
                 noise: bool = True) -> np.ndarray:
     """Velocities of the demo: homogeneous compression + a 55 deg band nucleating from parallel bands."""
@@ -23,7 +26,7 @@ def _demo_field(x: np.ndarray, t: float, p: Dict[str, float], rng: np.random.Gen
     r = x - centre
     share = 1.0 / (1.0 + math.exp(-(tau - 0.5) / 0.07))  # platen motion taken up by the main band
     nucleation = math.exp(-(((tau - 0.28) / 0.13) ** 2))  # parallel bands, both directions, then gone
-    rate = 2.0 * p["v_bc"] / H  # -D22 of the boundary estimate (eq. 17)
+    rate = -platen_rate(p["v_bc"], H)  # -D22 of the boundary estimate (eq. 17)
     v = np.zeros_like(x)
     # the platens' approach is shared: main band 0.8 share, parallel bands 0.67 nucleation, the rest homogeneous
     d22 = -max(1.0 - 0.8 * share - 0.666 * nucleation, 0.1) * rate
