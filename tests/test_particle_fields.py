@@ -87,14 +87,34 @@ def test_shear_band_inside_and_outside():
     edge = 2.5
     for combine in ("mean", "robust"):
         pf = PF.particle_field(f.x, f.v, edge, combine=combine)
-        inside = np.abs(s) < 5.0 - 1.3 * edge - 0.5  # vertices snap up to 0.3 edge off
-        outside = np.abs(s) > 5.0 + 1.3 * edge + 0.5
+        reach = (1.0 + PF.SNAP_TOLERANCE) * edge  # vertices snap up to SNAP_TOLERANCE edge off
+        inside = np.abs(s) < 5.0 - reach - 0.5
+        outside = np.abs(s) > 5.0 + reach + 0.5
         assert inside.sum() > 100 and outside.sum() > 1000
         np.testing.assert_allclose(pf.L[inside], c.L_exact[inside], atol=1e-9)
         np.testing.assert_allclose(pf.L[outside], 0.0, atol=1e-9)
         g = pf.point_data()["field_gdot_max"]
         np.testing.assert_allclose(g[inside], 1.0, atol=1e-9)
         np.testing.assert_allclose(pf.point_data()["field_theta_deg"][inside], c.meta["angle_deg"], atol=1e-6)
+
+
+@pytest.mark.parametrize("use_numba", NUMBA_PATHS)
+def test_robust_keeps_band_edges(use_numba):
+    """No rattler in a sharp band: the robust combination must not leave out the particles at the band's edges
+    (their motion is that of the field on their own side), and so be no less accurate than the plain mean."""
+    c = cases.shear_band(6000, half_width=5.0)
+    f = c.frame
+
+    def rms(pf):
+        return float(np.sqrt(np.mean(np.linalg.norm(pf.L - c.L_exact, axis=(1, 2)) ** 2)))
+
+    for edge in (1.4, 2.0, 3.0) if use_numba is not False else (2.0,):
+        mean = PF.particle_field(f.x, f.v, edge, combine="mean", use_numba=use_numba)
+        rob = PF.particle_field(f.x, f.v, edge, use_numba=use_numba)
+        first = PF.particle_field(f.x, f.v, edge, rescue=False, use_numba=use_numba)
+        assert first.outlier.mean() > 0.03  # the residual test alone flags the band's edges ...
+        assert rob.outlier.mean() < 0.01  # ... the rescue gives them back
+        assert rob.valid.all() and rms(rob) <= rms(mean)
 
 
 def test_grid_field_homogeneous_and_band():

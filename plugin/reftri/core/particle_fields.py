@@ -7,6 +7,7 @@ Sampling (`incident_simplices`). Each eligible particle i owns, on average,
 ``per_point / (d + 1)`` simplices: a regular simplex of edge E with one vertex
 at x_i and a uniformly random orientation, whose other d ideal vertices are
 snapped to the nearest eligible particle within ``snap_tolerance * E``
+(`SNAP_TOLERANCE` = 0.5: every fan vertex finds one even at an edge of one spacing)
 (method.md sec. 5: vertices attached to particle centres). A simplex whose
 snapped shape has quality below ``min_quality``, repeats a particle, or (given
 ``dt``) turns inside out between x - v dt/2 and x + v dt/2 is drawn again. Each
@@ -35,6 +36,14 @@ Combination (`combine_incident`) at each particle p:
   residuals are recomputed without the outliers found so far, for the
   particles whose residual exceeded ``candidate_share`` of the limit (a rattler
   next to a rattler shows once its neighbour is left out).
+  Then the *rescue* (``rescue=True``): the residual test also flags particles
+  at the sharp edge of a shear band (half their neighbours move with the other
+  side's gradient), and leaving them out coarsens the edge. An outlier whose
+  motion IS explained by at least one clean neighbour j (the smallest
+  |v_p - v_j - Lmed_j (x_p - x_j)|, with Lmed_j now the median over j's
+  simplices without outliers, so p's own simplices play no part) within the
+  limit it exceeded is given back; a rattler moves as no neighbour's field
+  says and stays out.
 
 A particle with no simplex left (an outlier, an excluded rattler, a particle
 no simplex could reach) takes the value of the nearest particle that has one,
@@ -94,6 +103,10 @@ class _threads:
 
 #: default mean number of simplices per particle
 PER_POINT = 8.0
+#: snap radius of a fan's ideal vertices, as a fraction of the edge. 0.3 (the statistics sampler's) leaves most
+#: fan vertices unsnapped when the edge is 1-1.5 spacings (2 a resolution: 3.2 simplices per particle instead of
+#: 8, and a coarser, lopsided star); 0.5 reaches a particle nearly always (benchmarks/fields_vs_ovito.py)
+SNAP_TOLERANCE = 0.5
 #: outlier threshold of the robust combination, in units of the neighbourhood's own relative motion
 OUTLIER_FACTOR = 3.0
 
@@ -582,6 +595,34 @@ if HAVE_NUMBA:
                             k += 1
                 out[p] = _nb_sort_median(buf, k) if k > 0 else np.nan
 
+    @njit(cache=True, parallel=True)
+    def _nb_best_residuals(x, v, S, Lmed, start, rows, outlier, active, res):
+        """For the `active` particles p: res[p] = min over p's simplex neighbours j that are not outliers (all of
+        p's simplices) of |v_p - v_j - Lmed_j (x_p - x_j)|, NaN without such a neighbour."""
+        n = start.shape[0] - 1
+        d = x.shape[1]
+        kv = S.shape[1]
+        for p in prange(n):
+            if not active[p]:
+                continue
+            best = np.inf
+            for m in range(start[p], start[p + 1]):
+                r = rows[m]
+                for u in range(kv):
+                    j = S[r, u]
+                    if j == p or outlier[j] or not np.isfinite(Lmed[j, 0]):
+                        continue
+                    s2 = 0.0
+                    for a in range(d):
+                        pred = v[j, a]
+                        for b in range(d):
+                            pred += Lmed[j, a * d + b] * (x[p, b] - x[j, b])
+                        t = v[p, a] - pred
+                        s2 += t * t
+                    if s2 < best:
+                        best = s2
+            res[p] = math.sqrt(best) if best < np.inf else np.nan
+
     @njit(cache=True)
     def _nb_expand(mask, S, start, rows):
         """The particles of `mask` and every particle that shares a simplex with one of them."""
@@ -788,6 +829,21 @@ def _np_residuals(x, v, S, Lmed, n):
     return res, around
 
 
+def _np_best_residuals(x, v, S, Lmed, outlier, n):
+    """numpy version of `_nb_best_residuals` for the outliers."""
+    d = x.shape[1]
+    k = S.shape[1]
+    P = np.concatenate([S[:, u] for u in range(k) for w in range(k) if u != w])
+    J = np.concatenate([S[:, w] for u in range(k) for w in range(k) if u != w])
+    keep = outlier[P] & ~outlier[J] & np.isfinite(Lmed[J, 0])
+    P, J = P[keep], J[keep]
+    pred = v[J] + np.einsum("mab,mb->ma", Lmed[J].reshape(-1, d, d), x[P] - x[J])
+    best = np.full(n, np.inf)
+    np.minimum.at(best, P, np.linalg.norm(v[P] - pred, axis=1))
+    best[~np.isfinite(best)] = np.nan
+    return best
+
+
 def _np_mean(L, S, use, n):
     Sk = S[use]
     Lk = L[use]
@@ -809,7 +865,7 @@ def incident_simplices(
     per_point: float = PER_POINT,
     exclude: Optional[np.ndarray] = None,
     min_quality: float = 0.6,
-    snap_tolerance: float = 0.3,
+    snap_tolerance: float = SNAP_TOLERANCE,
     dt: Optional[float] = None,
     seed: int = 0,
     use_numba: Optional[bool] = None,
@@ -880,6 +936,7 @@ def combine_incident(
     iterations: int = 5,
     candidate_share: float = 0.01,
     fallback: bool = True,
+    rescue: bool = True,
     use_numba: Optional[bool] = None,
 ) -> ParticleField:
     """The per-particle field from incident simplices S with gradients L (see the module docstring)."""
@@ -904,6 +961,7 @@ def combine_incident(
             res = np.full(n, np.nan)
             around = np.full(n, np.nan)
             new = np.ones(n, bool)
+        limit_of = np.full(n, np.nan)  # the limit each outlier exceeded when it was flagged
         for it in range(int(iterations)):
             use = ~outlier[S].any(axis=1)
             if numba_ok:  # after the first pass only for the candidates (and their neighbours' medians)
@@ -936,10 +994,31 @@ def combine_incident(
                 # next pass: the particles whose residual is notable (once the new outliers are left out of
                 # their neighbours' fits, a rattler next to a rattler shows)
                 cand = finite & ~outlier & ~new & (res > candidate_share * limit)
+            limit_of[new] = limit[new]
             outlier |= new
             info[f"n_outliers_pass{it + 1}"] = int(new.sum())
             if not new.any():
                 break
+        if rescue and outlier.any():
+            # a particle at the sharp edge of a band moves as the field on its own side says; a rattler as none:
+            # keep an outlier only if no clean neighbour's robust field (fitted without the outliers) explains it
+            t0 = time.perf_counter()
+            use = ~outlier[S].any(axis=1)
+            best = np.full(n, np.nan)
+            if numba_ok:
+                a_med = _nb_expand(outlier, S, start, rows) & ~outlier
+                with _threads(1 if a_med.sum() < PARALLEL_MIN else None):
+                    _nb_median(Lf, start, rows, use, a_med, Lmed)
+                    _nb_best_residuals(x, v, S, Lmed, start, rows, outlier, outlier, best)
+            else:
+                p, r, gstart = _np_groups(S[use], n)
+                Lmed = _np_group_median(Lf[use][r], p, gstart, n)
+                best = _np_best_residuals(x, v, S, Lmed, outlier, n)
+            with np.errstate(invalid="ignore"):
+                back = outlier & (best <= limit_of)
+            outlier &= ~back
+            info["n_rescued"] = int(back.sum())
+            timings["rescue"] = time.perf_counter() - t0
         info["n_outliers"] = int(outlier.sum())
         info["residual_median"] = floor
     t_mean = time.perf_counter()
@@ -993,10 +1072,11 @@ def particle_field(
     combine: str = "robust",
     outlier_factor: float = OUTLIER_FACTOR,
     min_quality: float = 0.6,
-    snap_tolerance: float = 0.3,
+    snap_tolerance: float = SNAP_TOLERANCE,
     dt: Optional[float] = None,
     seed: int = 0,
     fallback: bool = True,
+    rescue: bool = True,
     use_numba: Optional[bool] = None,
 ) -> ParticleField:
     """L, D, W at every particle from ~`per_point` random simplices of edge `edge` incident to it.
@@ -1023,7 +1103,7 @@ def particle_field(
                                   snap_tolerance=snap_tolerance, dt=dt, seed=seed, use_numba=use_numba)
         t1 = time.perf_counter()
         pf = combine_incident(x, v, S, L, edge, combine=combine, outlier_factor=outlier_factor, fallback=fallback,
-                              use_numba=use_numba)
+                              rescue=rescue, use_numba=use_numba)
     pf.info["timings"]["order"] = t0 - t_start
     pf.info["timings"]["simplices"] = t1 - t0
     if perm is not None:  # back to the given order

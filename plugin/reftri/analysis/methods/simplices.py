@@ -149,7 +149,7 @@ def _tracker_simplices(data: MotionData, edge: float, count: int, exclude: Optio
     from reftri.core.frame import Frame
     from reftri.core.tracker import Tracker, TrackerConfig
 
-    if float(p["snap_tolerance"]) != 0.3:
+    if p["snap_tolerance"] is not None and float(p["snap_tolerance"]) != 0.3:
         raise ValueError("reftri: snap_tolerance applies to field='incident' only (the Tracker snaps within 0.3 "
                          "edge lengths)")
     config = TrackerConfig(edge_length=edge, count=count, seed=p["seed"], exclude_rattlers=False,
@@ -177,7 +177,8 @@ class ReferenceSimplices(Estimator):
             exclude_rattlers=False,
             radius_quantile=0.0,
             min_quality=0.6,
-            snap_tolerance=0.3,  # field='incident' only (the Tracker samples with the sampler's default, 0.3)
+            snap_tolerance=None,  # field='incident' only; None: core.particle_fields.SNAP_TOLERANCE (the Tracker
+            # samples field='containing' with the sampler's default, 0.3)
             fallback=True,
             seed=0,
             field="containing",  # or 'incident': the per-particle field product (core.particle_fields)
@@ -234,13 +235,14 @@ class ReferenceSimplices(Estimator):
 
 
     def _incident(self, data: MotionData, q: np.ndarray, at_particles: bool, edge: float, exclude, info):
-        from reftri.core.particle_fields import grid_field, particle_field
+        from reftri.core.particle_fields import SNAP_TOLERANCE, grid_field, particle_field
 
         p = self.params
         d = data.dim
+        snap = SNAP_TOLERANCE if p["snap_tolerance"] is None else float(p["snap_tolerance"])
         pf = particle_field(data.x, data.v, edge, per_point=float(p["per_point"]), exclude=exclude,
                             combine=p["combine"], min_quality=float(p["min_quality"]),
-                            snap_tolerance=float(p["snap_tolerance"]), dt=data.dt, seed=int(p["seed"]),
+                            snap_tolerance=snap, dt=data.dt, seed=int(p["seed"]),
                             fallback=bool(p["fallback"]))
         info.update(pf.info)
         if at_particles:
