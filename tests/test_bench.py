@@ -53,6 +53,60 @@ def test_bench_dem_frames_and_missing_path(tmp_path, capsys):
     assert "skipped" in capsys.readouterr().err
 
 
+def test_bench_default_runs_the_shipped_dem_frames(tmp_path):
+    """Without --dem-frames the bench runs the shipped 2D and 3D DEM frames (small files in the package), scores
+    every estimator against the windowed Delaunay reference and charts error against time for each."""
+    from reftri.analysis.bench import DEM_DEFAULT, DEM_DIR
+
+    for f in DEM_DEFAULT:
+        assert (DEM_DIR / f).stat().st_size < 1_000_000
+    out = tmp_path / "b"
+    assert main(["bench", "--quick", "--cases", "dem", "--series", "lsq,delaunay,reftri field,ovito", "--out",
+                 str(out), "--no-progress"]) == 0
+    rows = list(csv.DictReader(open(out / "results.csv")))
+    assert {r["case"] for r in rows} == {"dem_biaxial2d", "dem_triaxial3d"}
+    assert {r["dim"] for r in rows} == {"2", "3"}
+    for r in rows:
+        assert r["status"] == "ok", r["note"]
+        assert float(r["rms"]) >= 0 and float(r["time_median_s"]) > 0 and int(r["n_scored"]) > 100
+        if r["method"] == "delaunay":  # the window-0 reference is the Delaunay star itself
+            assert float(r["rms"]) < 1e-12 and float(r["window"]) == 0
+        else:
+            assert float(r["window"]) > 1 and 0.01 < float(r["rms"]) < 10
+    lsq = {(r["case"], float(r["knob_value"])): float(r["rms"]) for r in rows if r["series"] == "lsq"}
+    for case in ("dem_biaxial2d", "dem_triaxial3d"):  # a wider window averages out more of the non-affine motion
+        assert lsq[(case, 4.0)] < lsq[(case, 2.0)]
+        png = out / f"chart_{case}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10000
+    assert "DEM frames: error against the Delaunay reference" in (out / "summary.md").read_text()
+
+
+def test_dem_reference_exact_for_linear_and_band():
+    from reftri.analysis.dem_reference import DelaunayReference
+
+    c = cases.homogeneous(2000)
+    ref = DelaunayReference(c.frame.x, c.frame.v)
+    for w in (0.0, 2.0, 5.0):
+        Lw = ref.window_mean(w * ref.spacing)
+        ok = np.isfinite(Lw).all(axis=(1, 2))
+        assert ok.mean() > 0.99 and np.abs(Lw[ok] - c.L_exact[ok]).max() < 1e-12
+    b = cases.shear_band(4000, half_width=5.0)
+    f = b.frame
+    ref = DelaunayReference(f.x, f.v)
+    ang = np.radians(b.meta["angle_deg"])
+    s = (f.x - 0.5 * (f.x.min(0) + f.x.max(0))) @ np.array([np.cos(ang), np.sin(ang)])
+    inner = np.all((f.x > f.x.min(0) + 6) & (f.x < f.x.max(0) - 6), axis=1)
+    for w in (1.0, 2.0):  # windows that stay on one side of the band's edges see one linear field
+        Lw = ref.window_mean(w)
+        ins, out = inner & (np.abs(s) < 5 - w - 1.5), inner & (np.abs(s) > 5 + w + 1.5)
+        assert ins.sum() > 50 and out.sum() > 200
+        np.testing.assert_allclose(Lw[ins], b.L_exact[ins], atol=1e-12)
+        np.testing.assert_allclose(Lw[out], 0.0, atol=1e-12)
+        edge = inner & (np.abs(np.abs(s) - 5) < 0.3)  # across an edge: a mixture, strictly between
+        g = np.abs(Lw[edge][:, 0, 1]) / abs(b.L_exact[ins][0, 0, 1])
+        assert 0.2 < np.median(g) < 0.8
+
+
 def test_pareto_and_scoring():
     assert pareto([(1, 5), (2, 3), (3, 4), (0.5, 9), (4, 1)]) == [(0.5, 9), (1, 5), (2, 3), (4, 1)]
     c = cases.collinear(200)

@@ -102,6 +102,10 @@ QUICK_SERIES: Tuple[Series, ...] = (
     Series("ovito", "ovito", {}, "cutoff", (4,), 4),
 )
 
+#: DEM frames `reftri bench` runs by default (in reftri/analysis/data; how they were made: its README.md)
+DEM_DIR = Path(__file__).resolve().parent / "data"
+DEM_DEFAULT = ("dem_biaxial2d.npz", "dem_triaxial3d.npz")
+
 ACCURACY_CASES: Dict[str, Callable[..., C.Case]] = {
     "homogeneous": C.homogeneous,
     "shear_band": C.shear_band,
@@ -140,8 +144,57 @@ def rotation_case(n: int, angle_deg: float) -> C.Case:
 
 
 # ----------------------------------------------------------------------------- scoring
-def score(case: C.Case, est: Estimate) -> Dict[str, float]:
-    """Errors of an estimate against the case's exact L (relative to case.scale), counting invalid points apart."""
+def dem_reference(case: C.Case):
+    """The case's `DelaunayReference` (built once per case, on the estimators' own evaluation configuration and
+    velocities: the central difference of the two frames) and the spacing and d50 of that configuration."""
+    ref = case.meta.get("_reference")
+    if ref is None:
+        from reftri.analysis.dem_reference import DelaunayReference
+        from reftri.analysis.methods._common import motion_data
+
+        data, present = motion_data(case.frame, case.frame1, case.dt)
+        ref = (DelaunayReference(data.x, data.v), data.spacing, data.d50, present)
+        case.meta["_reference"] = ref
+    return ref
+
+
+def score_dem(case: C.Case, est: Estimate, method: str, params: Dict[str, Any]) -> Dict[str, float]:
+    """DEM frames: the RMS over the middle portion of |L - L_ref|_F / |L_macro|_F, L_ref the Delaunay tiling's
+    field averaged over the estimator's window (`reftri.analysis.dem_reference`); and the mean D22 of the middle
+    portion against the boundary estimate D22_bc where the file has one."""
+    from reftri.analysis.dem_reference import window_radius
+
+    nan = float("nan")
+    ref, spacing, d50, present = dem_reference(case)
+    ev = case.masks["evaluate"] & present
+    w = window_radius(method, params, spacing, d50)
+    Lref = ref.window_mean(w)
+    scale = float(np.linalg.norm(ref.macroscopic(ev)))
+    use = ev & np.isfinite(Lref).all(axis=(1, 2))
+    ok = use & est.valid
+    out: Dict[str, float] = {"n_scored": int(use.sum()), "window": w / spacing, "scale": scale,
+                             "frac_invalid": float(1.0 - ok.sum() / use.sum()) if use.any() else nan,
+                             "frac_invalid_all": est.fraction_invalid, "nan_leaks": int(est.info.get("nan_leaks", 0)),
+                             "rms_band_in": nan, "rms_band_out": nan}
+    if ok.any() and scale > 0:
+        e = np.linalg.norm(est.L[ok] - Lref[ok], axis=(1, 2)) / scale
+        out.update(rms=float(np.sqrt(np.mean(e * e))), err_median=float(np.median(e)), err_max=float(e.max()))
+    else:
+        out.update(rms=nan, err_median=nan, err_max=nan)
+    D22 = est.L[:, 1, 1]
+    m = ev & est.valid
+    bc = case.meta.get("D22_bc", nan)
+    mean_mid = float(D22[m].mean()) if m.any() else nan
+    whole = float(D22[est.valid].mean()) if est.valid.any() else nan
+    out.update(err_mean=abs(mean_mid - bc) / abs(bc) if _finite(bc) and bc != 0 else nan, mean_D22_middle=mean_mid,
+               mean_D22_all=whole, D22_bc=bc)
+    return out
+
+
+def score(case: C.Case, est: Estimate, method: Optional[str] = None,
+          params: Optional[Dict[str, Any]] = None) -> Dict[str, float]:
+    """Errors of an estimate against the case's exact L (relative to case.scale), counting invalid points apart;
+    DEM frames (no exact L): `score_dem` with the estimator's `method` and `params`."""
     ev = case.masks["evaluate"]
     exact = case.L_exact
     defined = np.isfinite(exact).all(axis=(1, 2))
@@ -155,15 +208,7 @@ def score(case: C.Case, est: Estimate) -> Dict[str, float]:
     }
     nan = float("nan")
     if case.kind == "dem":
-        D22 = est.L[:, 1, 1]
-        m = ev & est.valid
-        bc = case.meta["D22_bc"]
-        mean_mid = float(D22[m].mean()) if m.any() else nan
-        whole = float(D22[est.valid].mean()) if est.valid.any() else nan
-        out.update(err_mean=abs(mean_mid - bc) / abs(bc), rms=nan, rms_band_in=nan, rms_band_out=nan,
-                   err_median=nan, err_max=nan, mean_D22_middle=mean_mid, mean_D22_all=whole, D22_bc=bc,
-                   frac_invalid=float(1.0 - m.sum() / ev.sum()) if ev.any() else nan)
-        return out
+        return score_dem(case, est, method or "", params or {})
     if not ok.any():
         out.update(err_mean=nan, rms=nan, rms_band_in=nan, rms_band_out=nan, err_median=nan, err_max=nan)
     else:
@@ -261,7 +306,7 @@ def machine_info() -> Dict[str, Any]:
 
 def run_one(case: C.Case, series: Series, knob: Any, params: Dict[str, Any], repeats: int) -> Dict[str, Any]:
     row: Dict[str, Any] = {
-        "case": case.name, "kind": case.kind, "series": series.label, "method": series.method,
+        "case": case.name, "kind": case.kind, "dim": case.frame.dim, "series": series.label, "method": series.method,
         "knob": series.knob or "", "knob_value": "" if knob is None else knob,
         "params": json.dumps(params, sort_keys=True), "N": case.n,
     }
@@ -281,7 +326,7 @@ def run_one(case: C.Case, series: Series, knob: Any, params: Dict[str, Any], rep
     except Exception as exc:  # a crash is a result: reported, never fatal
         row.update(status="exception", note=f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}")
         return row
-    row.update(score(case, est))
+    row.update(score(case, est, series.method, params))
     row.update(time_median_s=float(np.median(times)), time_min_s=float(np.min(times)), runs=len(times),
                mem_peak_mb=peak, status="ok", load_1min=_load())
     notes = [f"{k}={v}" for k, v in est.info.items() if k in ("reason", "rattlers", "n_fallback", "n_zero_tensors",
@@ -296,7 +341,7 @@ COLUMNS = [
     "case", "kind", "series", "method", "knob", "knob_value", "N", "err_mean", "rms", "rms_band_in", "rms_band_out",
     "err_median", "err_max", "frac_invalid", "frac_invalid_region", "frac_invalid_all", "nan_leaks", "time_median_s",
     "time_min_s", "runs", "mem_peak_mb", "status", "note", "params", "n_scored", "mean_D22_middle", "mean_D22_all",
-    "D22_bc", "load_1min",
+    "D22_bc", "dim", "window", "scale", "load_1min",
 ]
 
 
@@ -359,7 +404,11 @@ def chart(rows: List[Dict[str, Any]], case: str, path: Path, *, metric: str = "r
     tab = plt.get_cmap("tab10")
     cmap = lambda k: tab(k % 10) if k < 10 else ("k", "olive", "navy", "teal")[k % 4]  # noqa: E731
     markers = "os^vD<>pPX*hd"
-    floor = 1e-13  # errors below are exact to rounding; drawn on the floor line
+    dem = any(r.get("kind") == "dem" for r in sel)
+    # errors below are exact to rounding (DEM frames: the Delaunay star IS the window-0 reference); drawn on the
+    # floor line
+    floor = 1e-3 if dem else 1e-13
+    floor_text = ("the reference itself (Delaunay star, window 0)" if dem else "exact to rounding (<= 1e-13)")
     handles = {}
     for ax, n in zip(axes[0], sizes):
         pts = []
@@ -387,13 +436,14 @@ def chart(rows: List[Dict[str, Any]], case: str, path: Path, *, metric: str = "r
         if any(e <= floor for _, e in pts):
             ax.axhline(floor, color="0.5", ls=":", lw=1)
             ax.set_ylim(bottom=floor / 30)
-            ax.text(0.99, floor / 1.5, "exact to rounding (<= 1e-13)", transform=ax.get_yaxis_transform(), fontsize=7,
+            ax.text(0.99, floor / 1.5, floor_text, transform=ax.get_yaxis_transform(), fontsize=7,
                     va="top", ha="right", color="0.4")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("wall time per full field [s] (median)")
         ax.set_ylabel("|mean D22 - D22_bc| / |D22_bc| (middle portion)" if metric == "err_mean"
-                      else "RMS field error / |L| (scored particles)")
+                      else "RMS |L - L_ref| / |L_macro| (middle portion)\nL_ref: Delaunay field over each "
+                           "estimator's window" if dem else "RMS field error / |L| (scored particles)")
         ax.set_title(f"{case}, N = {n}")
         ax.grid(True, which="both", alpha=0.3)
     fig.legend(list(handles.values()), list(handles.keys()), loc="center right", fontsize=8)
@@ -613,29 +663,32 @@ def targets(rows: List[Dict[str, Any]], sizes: Sequence[int]) -> List[str]:
 
 
 def dem_summary(rows: List[Dict[str, Any]], names: Sequence[str], series: Sequence[Series]) -> List[str]:
-    """Mean D22 of every representative configuration against the boundary estimate, per DEM case."""
+    """Per DEM case: every configuration's error against the windowed Delaunay reference and its time, and the
+    mean D22 of the middle portion against the boundary estimate where the file has one."""
     out = []
     for name in names:
         rs = [r for r in rows if r["case"] == name]
         if not rs:
             continue
         bc = next((r["D22_bc"] for r in rs if _finite(r.get("D22_bc"))), float("nan"))
-        out.append(f"### {name}: N = {rs[0]['N']}, D22_bc = {bc:.4g} (method.md eq. 17)")
+        dim = next((r.get("dim") for r in rs if r.get("dim")), "")
+        out.append(f"### {name}: {dim}D, N = {rs[0]['N']}" + (f", D22_bc = {bc:.4g} (method.md eq. 17)" if _finite(bc)
+                                                                 else ", no boundary estimate in the file"))
         out.append("")
-        out.append("| series | knob | mean D22 middle / D22_bc | mean D22 whole / D22_bc | flagged (middle) | time [s] |")
-        out.append("|---|---|---|---|---|---|")
+        out.append("| series | knob | window [spacings] | RMS vs reference | mean D22 middle / D22_bc | flagged (middle) "
+                   "| time [s] |")
+        out.append("|---|---|---|---|---|---|---|")
         for s in series:
-            if s.representative is None:
-                continue
             for r in rs:
-                if r["series"] != s.label or r.get("status") != "ok" or (s.knob and r["knob_value"] != s.representative):
+                if r["series"] != s.label:
                     continue
                 kn = f"{r['knob']}={r['knob_value']}" if r["knob"] else "-"
-                out.append(f"| {s.label} | {kn} | {r['mean_D22_middle'] / bc:.4f} | "
-                           f"{r['mean_D22_all'] / bc:.4f} | {r['frac_invalid']:.1%} | {r['time_median_s']:.3g} |")
-            for r in rs:
-                if r["series"] == s.label and r.get("status") != "ok" and (not s.knob or r["knob_value"] == s.representative):
-                    out.append(f"| {s.label} | {r['knob']}={r['knob_value']} | {r.get('status')}: {r.get('note', '')[:80]} | | | |")
+                if r.get("status") != "ok":
+                    out.append(f"| {s.label} | {kn} | | {r.get('status')}: {r.get('note', '')[:80]} | | | |")
+                    continue
+                ratio = r["mean_D22_middle"] / bc if _finite(bc) else float("nan")
+                out.append(f"| {s.label} | {kn} | {r.get('window', float('nan')):.2f} | {r['rms']:.3g} | {ratio:.4f} | "
+                           f"{r['frac_invalid']:.1%} | {r['time_median_s']:.3g} |")
         out.append("")
     return out
 
@@ -651,8 +704,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cases", default=None, help="comma-separated cases (default: all accuracy and stability cases)")
     p.add_argument("--series", default=None, help="comma-separated series labels or method names (default: all)")
     p.add_argument("--dem-frames", action="append", default=None, metavar="PATH",
-                   help=".npz with ids, x0, x1 (or v), radii, dt, D22_bc: DEM frames scored on mean D22 in the "
-                        "middle portion (repeatable; see reftri.analysis.cases.dem_npz_from_run)")
+                   help=".npz with ids, x0, x1 (or v), radii, dt [, D22_bc]: DEM frames scored against the Delaunay "
+                        "field over each estimator's window, in the middle portion (repeatable; default: the "
+                        "shipped frames of the 2D biaxial and 3D triaxial scenes, " + ", ".join(DEM_DEFAULT) +
+                        "; see reftri.analysis.cases.dem_npz_from_run)")
+    p.add_argument("--no-dem-frames", action="store_true", help="skip the DEM frames (the shipped ones included)")
     p.add_argument("--no-yade", action="store_true", help="skip YADE's TesselationWrapper")
     p.add_argument("--yade", action="store_true", help="run YADE even with --quick")
     p.add_argument("--yade-n", type=int, default=3500,
@@ -691,8 +747,14 @@ def make_plan(args: argparse.Namespace) -> Plan:
         incs = incs if "increment" in want else ()
         rots = rots if "rotation" in want else ()
     repeats = args.repeats if args.repeats is not None else (1 if quick else 3)
+    dem = list(args.dem_frames) if args.dem_frames else [str(DEM_DIR / f) for f in DEM_DEFAULT]
+    if getattr(args, "no_dem_frames", False):
+        dem = []
+    elif args.cases and not args.dem_frames:  # the shipped frames: by name, or all with 'dem'
+        want = {c.strip() for c in args.cases.split(",")}
+        dem = [p for p in dem if "dem" in want or Path(p).stem in want]
     plan = Plan(sizes=sizes, series=series, accuracy=acc, stability=stab, increments=incs, rotations=rots,
-                repeats=repeats, yade=yade, yade_n=args.yade_n, dem=list(args.dem_frames or []),
+                repeats=repeats, yade=yade, yade_n=args.yade_n, dem=dem,
                 stability_n=min(sizes), quick=quick)
     return plan
 
@@ -734,8 +796,8 @@ def run(args: argparse.Namespace) -> int:
         work.append((make, cname, -1, plan.series, plan.repeats, False))
     if missing_dem:
         dem_note = "DEM frames skipped: " + ", ".join(missing_dem) + " not found"
-    elif not plan.dem:
-        dem_note = "DEM frames skipped: no --dem-frames PATH given (npz with ids, x0, x1 or v, radii, dt, D22_bc)"
+    elif not plan.dem and (args.dem_frames or getattr(args, "no_dem_frames", False)):
+        dem_note = "DEM frames skipped (--no-dem-frames)"
     if dem_note:
         print(f"reftri bench: {dem_note}", file=sys.stderr)
 
@@ -773,7 +835,7 @@ def run(args: argparse.Namespace) -> int:
     charts = []
     can_chart = matplotlib_available()
     for name in plan.accuracy + dem_names if can_chart else ():
-        p = chart(rows, name, out / f"chart_{name}.png", metric="err_mean" if name.startswith("dem") else "rms")
+        p = chart(rows, name, out / f"chart_{name}.png")
         if p:
             charts.append(p)
     stab_md = stability_markdown(rows, plan.series, plan)
@@ -800,12 +862,13 @@ def run(args: argparse.Namespace) -> int:
         summary.append("")
     summary += ["## Targets", ""] + tg
     if dem_names:
-        summary += ["## DEM frames: mean D22 against the boundary estimate", "",
-                    "Middle portion = the central half of the specimen's width and height (method.md sec. 6); "
-                    "coordination counted from overlaps when the file has none. Representative knobs only (every "
-                    "configuration is in results.csv and the chart). The boundary estimate is not the truth in the "
-                    "middle portion once deformation localizes; the spread across knobs of one method is mostly "
-                    "sampling noise of the mean.", ""]
+        summary += ["## DEM frames: error against the Delaunay reference at matched resolution", "",
+                    "Reference (reftri.analysis.dem_reference): the exact piecewise-linear field of a Delaunay tiling "
+                    "of all centres, averaged over each estimator's own window (a disk or ball of radius its cutoff, "
+                    "kernel width or simplex edge; 0 for the Delaunay star and YADE's tessellation); errors "
+                    "|L - L_ref|_F / |L_macro|_F, RMS over the middle portion (the central half of every axis; "
+                    "method.md sec. 6). Coordination counted from overlaps when the file has none. The boundary "
+                    "estimate is not the truth in the middle portion once deformation localizes.", ""]
         summary += dem_summary(rows, dem_names, plan.series)
     summary += ["## Files", ""] + [f"- {p.name}" for p in charts] + ["- results.csv", "- stability.md", ""]
     if not can_chart:

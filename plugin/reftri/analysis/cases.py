@@ -445,7 +445,7 @@ def dem_frames(path: str, *, window: float = 0.5) -> Case:
     d = np.load(path)
     ids = d["ids"]
     r = d["radii"]
-    D22_bc = float(d["D22_bc"])
+    D22_bc = float(d["D22_bc"]) if "D22_bc" in d.files else float("nan")
     dt = float(d["dt"]) if "dt" in d.files else None
     if "x0" in d.files and "x1" in d.files:
         x0, x1 = d["x0"], d["x1"]
@@ -459,14 +459,13 @@ def dem_frames(path: str, *, window: float = 0.5) -> Case:
         coord = d["coordination"] if "coordination" in d.files else contact_coordination(x_eval, r, 1e-3 * 2 * np.median(r))
         frame = Frame(ids=ids, x=x_eval, v=d["v"], radii=r, source=str(path), extra={"coordination": coord})
         frame1, dt = None, None
-    x_eval = x_eval[:, :2]
-    lo, hi = x_eval.min(axis=0), x_eval.max(axis=0)
+    lo, hi = x_eval.min(axis=0), x_eval.max(axis=0)  # the central `window` of every axis
     mid, half = 0.5 * (lo + hi), 0.5 * window * (hi - lo)
     middle = np.all(np.abs(x_eval - mid) <= half, axis=1)
     n = ids.shape[0]
     d_ = frame.dim
     return Case("dem", frame, np.full((n, d_, d_), np.nan), {"evaluate": middle, "middle": middle}, abs(D22_bc),
-                f"DEM frames {path}: mean D22 in the middle portion vs the boundary estimate",
+                f"DEM frames {path}: the middle portion's field vs the Delaunay field over each estimator's window",
                 frame1=frame1, dt=dt, kind="dem", meta={"D22_bc": D22_bc, "path": str(path)})
 
 

@@ -1172,11 +1172,7 @@ def grid_field(x: np.ndarray, pf: ParticleField, spacing: float, *, use_numba: O
                          "choose a coarser spacing")
     S = pf.simplices
     Lf = np.ascontiguousarray(pf.simplex_L.reshape(-1, d * d))
-    numba_ok = HAVE_NUMBA if use_numba is None else (bool(use_numba) and HAVE_NUMBA)
-    if numba_ok:
-        tot, cnt = _nb_grid(x, S, Lf, pf.clean, lo, float(spacing), shape)
-    else:
-        tot, cnt = _np_grid(x, S[pf.clean], Lf[pf.clean], lo, float(spacing), shape)
+    tot, cnt = raster_simplices(x, S, Lf, pf.clean, lo, spacing, shape, use_numba=use_numba)
     L = np.full_like(tot, np.nan)
     has = cnt > 0
     L[has] = tot[has] / cnt[has, None]
@@ -1184,6 +1180,23 @@ def grid_field(x: np.ndarray, pf: ParticleField, spacing: float, *, use_numba: O
     origin = np.zeros(3)
     origin[:d] = lo
     return GridField(L=L.reshape(-1, d, d), count=cnt, shape=shape3, origin=origin, spacing=float(spacing))
+
+
+def raster_simplices(x: np.ndarray, S: np.ndarray, L: np.ndarray, use: np.ndarray, lo: np.ndarray, spacing: float,
+                     shape: np.ndarray, *, use_numba: Optional[bool] = None) -> Tuple[np.ndarray, np.ndarray]:
+    """Sum of L (M, d, d) over the simplices S (M, d+1) in `use` that contain each node lo + i * spacing of a grid
+    of `shape` (barycentric test; a node on a shared face counts for each), and their count: ((nodes, d*d),
+    (nodes,)), nodes in VTK order (x fastest). The kernel of `grid_field`."""
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    d = x.shape[1]
+    S = np.ascontiguousarray(S, dtype=np.int64)
+    Lf = np.ascontiguousarray(np.asarray(L, dtype=np.float64).reshape(-1, d * d))
+    use = np.ascontiguousarray(use, dtype=bool)
+    shape = np.asarray(shape, dtype=np.int64)
+    lo = np.asarray(lo, dtype=np.float64)
+    if (HAVE_NUMBA if use_numba is None else (bool(use_numba) and HAVE_NUMBA)):
+        return _nb_grid(x, S, Lf, use, lo, float(spacing), shape)
+    return _np_grid(x, S[use], Lf[use], lo, float(spacing), shape)
 
 
 def _np_grid(x, S, Lf, lo, h, shape):
