@@ -81,6 +81,9 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="N = 5000, 3 repeats")
     p.add_argument("--ovito-threads", type=int, default=None,
                    help="set OVITO_THREAD_COUNT (re-runs this script in a child process with it set)")
+    p.add_argument("--reftri-threads", type=int, default=None,
+                   help="numba threads for reftri (default: all); with --ovito-threads 1 and --reftri-threads 1 the "
+                        "CPU times compare the work of each on one core, the steadiest figure on a loaded machine")
     p.add_argument("--no-ovito", action="store_true")
     args = p.parse_args(argv)
     if args.ovito_threads is not None and os.environ.get("OVITO_THREAD_COUNT") != str(args.ovito_threads):
@@ -107,6 +110,8 @@ def main(argv=None) -> int:
     try:
         import numba
 
+        if args.reftri_threads:
+            numba.set_num_threads(min(args.reftri_threads, numba.config.NUMBA_NUM_THREADS))
         threads = numba.get_num_threads()
     except ImportError:
         threads = 1

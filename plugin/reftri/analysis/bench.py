@@ -144,6 +144,10 @@ def rotation_case(n: int, angle_deg: float) -> C.Case:
 
 
 # ----------------------------------------------------------------------------- scoring
+#: windows (in spacings) tried for the best-matching window of an estimator on DEM frames
+BEST_WINDOWS = (0.0,) + tuple(np.round(np.arange(1.0, 10.01, 0.5), 2))
+
+
 def dem_reference(case: C.Case):
     """The case's `DelaunayReference` (built once per case, on the estimators' own evaluation configuration and
     velocities: the central difference of the two frames) and the spacing and d50 of that configuration."""
@@ -179,8 +183,19 @@ def score_dem(case: C.Case, est: Estimate, method: str, params: Dict[str, Any]) 
     if ok.any() and scale > 0:
         e = np.linalg.norm(est.L[ok] - Lref[ok], axis=(1, 2)) / scale
         out.update(rms=float(np.sqrt(np.mean(e * e))), err_median=float(np.median(e)), err_max=float(e.max()))
+        # and the window this estimator agrees with best (its effective resolution, measured)
+        best = (nan, nan)
+        for wk in BEST_WINDOWS:
+            Lk = ref.window_mean(wk * spacing)
+            okk = ok & np.isfinite(Lk).all(axis=(1, 2))
+            if okk.sum() < 0.9 * ok.sum():
+                continue
+            ek = float(np.sqrt(np.mean(np.sum((est.L[okk] - Lk[okk]) ** 2, axis=(1, 2))))) / scale
+            if not ek >= best[0]:
+                best = (ek, wk)
+        out.update(rms_best=best[0], window_best=best[1])
     else:
-        out.update(rms=nan, err_median=nan, err_max=nan)
+        out.update(rms=nan, err_median=nan, err_max=nan, rms_best=nan, window_best=nan)
     D22 = est.L[:, 1, 1]
     m = ev & est.valid
     bc = case.meta.get("D22_bc", nan)
@@ -341,7 +356,7 @@ COLUMNS = [
     "case", "kind", "series", "method", "knob", "knob_value", "N", "err_mean", "rms", "rms_band_in", "rms_band_out",
     "err_median", "err_max", "frac_invalid", "frac_invalid_region", "frac_invalid_all", "nan_leaks", "time_median_s",
     "time_min_s", "runs", "mem_peak_mb", "status", "note", "params", "n_scored", "mean_D22_middle", "mean_D22_all",
-    "D22_bc", "dim", "window", "scale", "load_1min",
+    "D22_bc", "dim", "window", "scale", "window_best", "rms_best", "load_1min",
 ]
 
 
@@ -675,19 +690,20 @@ def dem_summary(rows: List[Dict[str, Any]], names: Sequence[str], series: Sequen
         out.append(f"### {name}: {dim}D, N = {rs[0]['N']}" + (f", D22_bc = {bc:.4g} (method.md eq. 17)" if _finite(bc)
                                                                  else ", no boundary estimate in the file"))
         out.append("")
-        out.append("| series | knob | window [spacings] | RMS vs reference | mean D22 middle / D22_bc | flagged (middle) "
-                   "| time [s] |")
-        out.append("|---|---|---|---|---|---|---|")
+        out.append("| series | knob | window [spacings] | RMS vs reference | best window, its RMS | mean D22 middle / "
+                   "D22_bc | flagged (middle) | time [s] |")
+        out.append("|---|---|---|---|---|---|---|---|")
         for s in series:
             for r in rs:
                 if r["series"] != s.label:
                     continue
                 kn = f"{r['knob']}={r['knob_value']}" if r["knob"] else "-"
                 if r.get("status") != "ok":
-                    out.append(f"| {s.label} | {kn} | | {r.get('status')}: {r.get('note', '')[:80]} | | | |")
+                    out.append(f"| {s.label} | {kn} | | {r.get('status')}: {r.get('note', '')[:80]} | | | | |")
                     continue
                 ratio = r["mean_D22_middle"] / bc if _finite(bc) else float("nan")
-                out.append(f"| {s.label} | {kn} | {r.get('window', float('nan')):.2f} | {r['rms']:.3g} | {ratio:.4f} | "
+                out.append(f"| {s.label} | {kn} | {r.get('window', float('nan')):.2f} | {r['rms']:.3g} | "
+                           f"{r.get('window_best', float('nan')):g}, {r.get('rms_best', float('nan')):.3g} | {ratio:.4f} | "
                            f"{r['frac_invalid']:.1%} | {r['time_median_s']:.3g} |")
         out.append("")
     return out
@@ -867,7 +883,8 @@ def run(args: argparse.Namespace) -> int:
                     "of all centres, averaged over each estimator's own window (a disk or ball of radius its cutoff, "
                     "kernel width or simplex edge; 0 for the Delaunay star and YADE's tessellation); errors "
                     "|L - L_ref|_F / |L_macro|_F, RMS over the middle portion (the central half of every axis; "
-                    "method.md sec. 6). Coordination counted from overlaps when the file has none. The boundary "
+                    "method.md sec. 6). That window is a rule, not a measurement: 'best window' is the window (0, "
+                    "1-10 spacings) the estimator agrees with best, its effective resolution, and the RMS there. Coordination counted from overlaps when the file has none. The boundary "
                     "estimate is not the truth in the middle portion once deformation localizes.", ""]
         summary += dem_summary(rows, dem_names, plan.series)
     summary += ["## Files", ""] + [f"- {p.name}" for p in charts] + ["- results.csv", "- stability.md", ""]
