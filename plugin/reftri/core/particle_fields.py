@@ -624,6 +624,18 @@ if HAVE_NUMBA:
             res[p] = math.sqrt(best) if best < np.inf else np.nan
 
     @njit(cache=True)
+    def _nb_clean_rows(S, outlier):
+        """True for the rows of S without an outlier vertex."""
+        out = np.empty(S.shape[0], np.bool_)
+        for r in range(S.shape[0]):
+            ok = True
+            for m in range(S.shape[1]):
+                if outlier[S[r, m]]:
+                    ok = False
+            out[r] = ok
+        return out
+
+    @njit(cache=True)
     def _nb_expand(mask, S, start, rows):
         """The particles of `mask` and every particle that shares a simplex with one of them."""
         n = start.shape[0] - 1
@@ -829,6 +841,13 @@ def _np_residuals(x, v, S, Lmed, n):
     return res, around
 
 
+def _clean_rows(S: np.ndarray, outlier: np.ndarray, numba_ok: bool) -> np.ndarray:
+    """True for the simplices (rows of S) without an outlier vertex."""
+    if numba_ok and S.shape[0]:
+        return _nb_clean_rows(S, outlier)
+    return ~outlier[S].any(axis=1)
+
+
 def _np_best_residuals(x, v, S, Lmed, outlier, n):
     """numpy version of `_nb_best_residuals` for the outliers."""
     d = x.shape[1]
@@ -963,7 +982,7 @@ def combine_incident(
             new = np.ones(n, bool)
         limit_of = np.full(n, np.nan)  # the limit each outlier exceeded when it was flagged
         for it in range(int(iterations)):
-            use = ~outlier[S].any(axis=1)
+            use = _clean_rows(S, outlier, numba_ok)
             if numba_ok:  # after the first pass only for the candidates (and their neighbours' medians)
                 a_res = new if it == 0 else cand
                 a_med = new if it == 0 else _nb_expand(cand, S, start, rows)
@@ -1003,7 +1022,7 @@ def combine_incident(
             # a particle at the sharp edge of a band moves as the field on its own side says; a rattler as none:
             # keep an outlier only if no clean neighbour's robust field (fitted without the outliers) explains it
             t0 = time.perf_counter()
-            use = ~outlier[S].any(axis=1)
+            use = _clean_rows(S, outlier, numba_ok)
             best = np.full(n, np.nan)
             if numba_ok:
                 a_med = _nb_expand(outlier, S, start, rows) & ~outlier
@@ -1022,7 +1041,7 @@ def combine_incident(
         info["n_outliers"] = int(outlier.sum())
         info["residual_median"] = floor
     t_mean = time.perf_counter()
-    clean = ~outlier[S].any(axis=1) if S.shape[0] else np.zeros(0, bool)
+    clean = _clean_rows(S, outlier, numba_ok) if S.shape[0] else np.zeros(0, bool)
     if numba_ok and S.shape[0]:
         tot, cnt = _nb_mean(Lf, S, clean, n)
     elif S.shape[0]:
