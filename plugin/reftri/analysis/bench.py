@@ -18,6 +18,10 @@ traced). Outputs in ``--out``:
   bias, exception), and the error of large increments between frames.
 * ``summary.md``: the machine, the targets (met or not, with numbers) and notes.
 
+DEM frames (by default the shipped ones of the 2D biaxial and 3D triaxial scenes, `DEM_DEFAULT`; or
+``--dem-frames``) have no exact L: every estimator is scored against the Delaunay tiling's field averaged over
+its own window (`reftri.analysis.dem_reference`, `score_dem`) and charted like the synthetic cases.
+
 Errors are relative: |L_est - L_exact|_F / scale with scale = |L0|_F (or the
 band's lam). Invalid points are counted, never scored (so NaN cannot leak into
 a mean). Timings are wall-clock on a shared machine: noisy; medians are used.
