@@ -805,7 +805,7 @@ def run(args: argparse.Namespace) -> int:
     missing_dem = [p for p in plan.dem if not os.path.exists(p)]
     for k, path in enumerate(p for p in plan.dem if os.path.exists(p)):
         stem = Path(path).stem
-        cname = "dem" if len(plan.dem) == 1 else (stem if stem.startswith("dem") else f"dem_{stem}")
+        cname = "dem" if args.dem_frames and len(plan.dem) == 1 else (stem if stem.startswith("dem") else f"dem_{stem}")
         dem_names.append(cname)
 
         def make(path=path, cname=cname):
