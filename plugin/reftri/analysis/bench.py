@@ -154,14 +154,15 @@ BEST_WINDOWS = (0.0,) + tuple(np.round(np.arange(1.0, 10.01, 0.5), 2))
 
 def dem_reference(case: C.Case):
     """The case's `DelaunayReference` (built once per case, on the estimators' own evaluation configuration and
-    velocities: the central difference of the two frames) and the spacing and d50 of that configuration."""
+    velocities: the central difference of the two frames), the spacing and mean particle diameter of that
+    configuration and the particles present in both frames."""
     ref = case.meta.get("_reference")
     if ref is None:
         from reftri.analysis.dem_reference import DelaunayReference
         from reftri.analysis.methods._common import motion_data
 
         data, present = motion_data(case.frame, case.frame1, case.dt)
-        ref = (DelaunayReference(data.x, data.v), data.spacing, data.d50, present)
+        ref = (DelaunayReference(data.x, data.v), data.spacing, data.mean_diameter, present)
         case.meta["_reference"] = ref
     return ref
 
@@ -173,9 +174,9 @@ def score_dem(case: C.Case, est: Estimate, method: str, params: Dict[str, Any]) 
     from reftri.analysis.dem_reference import window_radius
 
     nan = float("nan")
-    ref, spacing, d50, present = dem_reference(case)
+    ref, spacing, diameter, present = dem_reference(case)
     ev = case.masks["evaluate"] & present
-    w = window_radius(method, params, spacing, d50)
+    w = window_radius(method, params, spacing, diameter)
     Lref = ref.window_mean(w)
     scale = float(np.linalg.norm(ref.macroscopic(ev)))
     use = ev & np.isfinite(Lref).all(axis=(1, 2))

@@ -434,13 +434,15 @@ def sparse_region(n: int = 3000, *, radius: float = 8.0, keep: int = 5, seed: in
 
 # ----------------------------------------------------------------------------- DEM frames
 def dem_frames(path: str, *, window: float = 0.5) -> Case:
-    """DEM frames from an .npz with ids, x0 and x1 (or v), radii, dt, D22_bc [, coordination, x].
+    """DEM frames from an .npz with ids, x0 and x1 (or v), radii, dt [, D22_bc, coordination, x].
 
-    No exact L per particle: the case is scored on the mean D22 over the middle
-    portion (the central `window` fraction of the specimen's width and height,
-    away from the bulging sides; method.md sec. 6) against the boundary estimate
-    D22_bc = -2 v_bc / H. Coordination, if not in the file, is counted from
-    overlaps (gap < 1e-3 d50), as DEM contacts are.
+    No exact L per particle: the bench scores the middle portion (the central
+    `window` fraction of every axis, away from the bulging sides; method.md
+    sec. 6) against the Delaunay tiling's field averaged over each estimator's
+    window (`reftri.analysis.dem_reference`), and its mean D22 against the
+    boundary estimate D22_bc = -2 v_bc / H where the file has one (NaN if not).
+    Coordination, if not in the file, is counted from overlaps (gap < 1e-3 d50),
+    as DEM contacts are.
     """
     d = np.load(path)
     ids = d["ids"]

@@ -27,16 +27,17 @@ from reftri.core.kinematics import velocity_gradient
 LONG_EDGE = 4.0
 
 
-def window_radius(method: str, params: Dict[str, Any], spacing: float, d50: float) -> float:
+def window_radius(method: str, params: Dict[str, Any], spacing: float, mean_diameter: float) -> float:
     """The window (disk or ball radius, length units) that matches an estimator's resolution: its own length
     knob. lsq / ovito: the neighbour cutoff (x spacing); cg: the kernel width (x spacing); reftri (simplices
-    containing the point, or incident to the particle): the simplex edge (x d50); delaunay and yade_tw: 0."""
+    containing the point, or incident to the particle): the simplex edge (x the mean particle diameter, the
+    estimator's unit); delaunay and yade_tw: 0."""
     if method in ("lsq", "ovito"):
         return float(params.get("cutoff", 4.0)) * spacing
     if method == "cg":
         return float(params.get("width", 4.0)) * spacing
     if method == "reftri":
-        return float(params.get("edge", 4.0)) * d50
+        return float(params.get("edge", 4.0)) * mean_diameter
     return 0.0
 
 
