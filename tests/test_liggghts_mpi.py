@@ -278,6 +278,13 @@ def test_biaxial_small_on_two_ranks_valid_output_and_validation(tmp_path):
     assert "median middle-D22 / D22_bc" in v.stdout, v.stdout + v.stderr
     s = json.loads((out / "summary.json").read_text())
     assert s["mpi_ranks"] == 2 and s["n_steps"] == 11
+    # every rank's CPU over the hooked run: LIGGGHTS' runs, the snapshots within the total
+    (acc,) = s["hooked_run_cpu"]
+    assert acc["ordinal"] == s["hooked_runs"][0] and len(acc["ranks"]) == 2
+    for r in acc["ranks"]:
+        assert 0 < r["snapshot"] < r["total"] and 0 < r["run"] < r["total"]
+        assert r["run"] + r["snapshot"] <= r["total"] + 1e-6
+    assert 0 < s["hook_cpu_seconds"] and s["read_cpu_seconds"] <= s["hook_cpu_seconds"]
 
 
 @needs_mpi

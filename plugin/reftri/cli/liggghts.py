@@ -231,6 +231,9 @@ class _Driver:
         self.source: Any = None
         self.worker: Any = None
         self.hook_seconds = 0.0
+        self.hook_cpu_seconds = 0.0  # CPU of this thread handing frames over (reading them: the source's)
+        self.hooked_run_cpu: List[Dict[str, Any]] = []  # MPI: every rank's CPU accounts over each hooked run
+        self._cpu_at_start: Optional[List[Dict[str, float]]] = None
         self.startup_seconds = 0.0
         self.t_start = time.perf_counter()
         self.t_first_frame: Optional[float] = None
@@ -316,13 +319,21 @@ class _Driver:
     def _on_run(self, rec: Any, what: str) -> None:
         if self._progress_run is not None:
             self._progress_run(rec, what)
+        if self.comm is not None and rec.hooked:  # every rank's CPU over the hooked run (one collective call)
+            accounts = self.session.cpu_accounts()
+            if what == "start":
+                self._cpu_at_start = accounts
+            elif self._cpu_at_start is not None:
+                self.hooked_run_cpu.append({"ordinal": rec.ordinal, "ranks": [
+                    {k: b[k] - a[k] for k in b} for a, b in zip(self._cpu_at_start, accounts)]})
+                self._cpu_at_start = None
 
     def _loop(self, progress: _Progress) -> int:
         from reftri.sim.worker import TrackerWorker
 
         self._progress_run = progress.run
         for frame, scalars in self.source:
-            th = time.perf_counter()
+            th, ch = time.perf_counter(), time.thread_time()
             if self.worker is None:
                 config = tracker_config(self.args, has_velocities=True, first=frame)
                 with _signals_blocked():  # the worker starts with SIGINT/SIGTERM blocked: this process decides
@@ -331,6 +342,7 @@ class _Driver:
             self.worker.submit(frame, scalars=scalars)  # raw: the Tracker aligns them and derives D22_bc
             dt = time.perf_counter() - th
             self.hook_seconds += dt
+            self.hook_cpu_seconds += time.thread_time() - ch
             if self.source.n_frames == 1:
                 self.startup_seconds = dt + self.source.read_seconds
             progress.frame(self.source.last_point, frame, self.worker)
@@ -353,6 +365,13 @@ class _Driver:
             # during the hooked runs (all reading happens in them): hook time after the first frame (which
             # starts the worker) over LIGGGHTS' time (their wall time less the hook's)
             out["hook_fraction_steady"] = (hook - self.startup_seconds) / max(hooked_s - hook, 1e-12)
+            # CPU of rank 0's main thread in the hook: reading frames (the gather) and handing them over
+            out["hook_cpu_seconds"] = self.hook_cpu_seconds + self.source.read_cpu_seconds
+        if self.hooked_run_cpu:
+            # per hooked run and rank, main-thread CPU: in LIGGGHTS' run commands ("run"), in snapshots
+            # ("snapshot": pack, Gatherv, unpack) and in all ("total": the rest is the driver, the hand-over on
+            # rank 0 and, on the others, waiting for rank 0's next call)
+            out["hooked_run_cpu"] = self.hooked_run_cpu
         out.update(more)
         return out
 

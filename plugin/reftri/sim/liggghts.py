@@ -99,6 +99,7 @@ class LiggghtsSource:
                                   on_run=on_run, on_message=on_message)
         self.rattlers = rattlers
         self.read_seconds = 0.0  #: time spent reading frames (LIGGGHTS waiting)
+        self.read_cpu_seconds = 0.0  #: CPU of this thread in it (on rank 0 under MPI: its share of the gather)
         self.n_frames = 0
         self.n_empty = 0
         self.appended_steps: Optional[int] = None
@@ -157,7 +158,7 @@ class LiggghtsSource:
 
     def read(self, point: OutputPoint) -> SourceItem:
         """The frame and scalars of the state LIGGGHTS is paused at (one library call: `snapshot`)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         self.last_point = point
         pairs = self._scalar_pairs(point)
         computes: List[str] = []
@@ -178,6 +179,7 @@ class LiggghtsSource:
             scalars.update(BoundaryTable.read(self.boundary).at(step=frame.step, time=frame.time))
         scalars.update({name: float(v) for (name, _), v in zip(pairs, snap["values"])})
         self.read_seconds += time.perf_counter() - t0
+        self.read_cpu_seconds += time.thread_time() - c0
         if frame.n:
             self.n_frames += 1
         else:
@@ -234,5 +236,6 @@ class LiggghtsSource:
             "frames_read": self.n_frames,
             "frames_without_particles": self.n_empty,
             "read_seconds": self.read_seconds,
+            "read_cpu_seconds": self.read_cpu_seconds,
             "coordination_compute": self.coordination_compute,
         }

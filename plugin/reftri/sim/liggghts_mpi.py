@@ -14,18 +14,25 @@ array and rank 0 receives them with one ``MPI_Gatherv``; `unpack_state` orders t
 against it (benchmarks/liggghts_gather.py): it needs consecutive ids 1..N (no deleted or inserted particles),
 gathers one field per call, reaches only atom fields (not a compute), and sums an N-row buffer over all ranks
 with ``MPI_Allreduce``, so every rank allocates and receives the whole system.
+
+CPU accounting (`MpiSession.cpu_accounts`): every rank counts the CPU time of its main thread
+(``time.thread_time``) spent in LIGGGHTS ``run`` commands (``run``), in snapshots (``snapshot``: packing the
+local particles, the Gatherv, on rank 0 the unpacking) and in all (``total``, since the session opened; on a
+follower the rest is mostly waiting for rank 0's next call, which Open MPI does spinning), so that the
+hook's cost can be set against LIGGGHTS' own (benchmarks/paper_scale.py).
 """
 from __future__ import annotations
 
 import os
 import sys
-from typing import Any, Callable, Dict, Optional, Sequence
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence
 
 import numpy as np
 
 from reftri.sim.liggghts_lib import STATE_COLUMNS, Liggghts, LiggghtsError
 
-__all__ = ["launched_by_mpirun", "world", "MpiSession", "follow"]
+__all__ = ["launched_by_mpirun", "world", "MpiSession", "follow", "CpuAccount"]
 
 #: environment variables set by Open MPI, MPICH/Hydra or a PMIx launcher (srun --mpi=pmix) in each rank
 _LAUNCHER_VARIABLES = ("OMPI_COMM_WORLD_SIZE", "PMI_SIZE", "PMIX_RANK", "PMI_RANK", "MPI_LOCALNRANKS")
@@ -46,6 +53,22 @@ def world() -> Any:
     return MPI.COMM_WORLD
 
 
+class CpuAccount:
+    """CPU seconds of this rank's main thread: in ``run`` commands, in snapshots, and in all since creation."""
+
+    def __init__(self) -> None:
+        self.t0 = time.thread_time()
+        self.run = 0.0
+        self.snapshot = 0.0
+
+    @staticmethod
+    def is_run(name: str, args: Sequence[Any]) -> bool:
+        return name == "command" and bool(args) and str(args[0]).split(None, 1)[:1] == ["run"]
+
+    def as_dict(self) -> Dict[str, float]:
+        return {"run": self.run, "snapshot": self.snapshot, "total": time.thread_time() - self.t0}
+
+
 class MpiSession:
     """Rank 0's view of LIGGGHTS on all ranks: every method of `Liggghts` is broadcast, then called here.
 
@@ -58,10 +81,22 @@ class MpiSession:
         self.size = int(comm.Get_size())
         self.screen, self.log = lig.screen, lig.log
         self._closed = False
+        self.cpu = CpuAccount()
 
     def _call(self, name: str, *args: Any, **kw: Any) -> Any:
         self.comm.bcast((name, args, kw), root=0)
-        return getattr(self.lig, name)(*args, **kw)
+        if not CpuAccount.is_run(name, args):
+            return getattr(self.lig, name)(*args, **kw)
+        t0 = time.thread_time()
+        try:
+            return getattr(self.lig, name)(*args, **kw)
+        finally:
+            self.cpu.run += time.thread_time() - t0
+
+    def cpu_accounts(self) -> List[Dict[str, float]]:
+        """Every rank's `CpuAccount` (rank 0 first): one collective call."""
+        self.comm.bcast(("cpu_accounts", (), {}), root=0)
+        return self.comm.gather(self.cpu.as_dict(), root=0)
 
     def __getattr__(self, name: str) -> Callable[..., Any]:
         if name.startswith("_") or not callable(getattr(Liggghts, name, None)):
@@ -78,13 +113,17 @@ class MpiSession:
         """`Liggghts.snapshot` on every rank, the particles of all ranks gathered on rank 0."""
         args = (coordination_compute, tuple(computes), tuple(variables))
         self.comm.bcast(("snapshot", args, {}), root=0)
+        t0 = time.thread_time()
         try:
-            snap = self.lig.snapshot(*args)
-        except (LiggghtsError, KeyError, ValueError, TypeError):
-            _gather_columns(np.zeros((len(STATE_COLUMNS), 0)), self.comm)  # the others are gathering
-            raise
-        snap["state"] = _gather_columns(snap["state"], self.comm)
-        return snap
+            try:
+                snap = self.lig.snapshot(*args)
+            except (LiggghtsError, KeyError, ValueError, TypeError):
+                _gather_columns(np.zeros((len(STATE_COLUMNS), 0)), self.comm)  # the others are gathering
+                raise
+            snap["state"] = _gather_columns(snap["state"], self.comm)
+            return snap
+        finally:
+            self.cpu.snapshot += time.thread_time() - t0
 
     def close(self) -> None:
         if self._closed:
@@ -134,25 +173,33 @@ def follow(lig: Liggghts, comm: Any) -> int:
     Errors are rank 0's to report (it makes the same call on the same state); a follower only keeps in
     step with it. Returns 0.
     """
+    cpu = CpuAccount()
     while True:
         name, args, kw = comm.bcast(None, root=0)
         if name == "__close__":
             lig.close()
             return 0
+        if name == "cpu_accounts":
+            comm.gather(cpu.as_dict(), root=0)
+            continue
         if name == "gather_state":
             _gather(lig, comm, *args, **kw)
             continue
+        t0 = time.thread_time()
         if name == "snapshot":
             try:
                 local = lig.snapshot(*args, **kw)["state"]
             except (LiggghtsError, KeyError, ValueError, TypeError):
                 local = np.zeros((len(STATE_COLUMNS), 0))
             _gather_columns(local, comm)
+            cpu.snapshot += time.thread_time() - t0
             continue
         try:
             getattr(lig, name)(*args, **kw)
         except (LiggghtsError, KeyError, ValueError, TypeError, OSError):
             pass
+        if CpuAccount.is_run(name, args):
+            cpu.run += time.thread_time() - t0
 
 
 def exit_quietly_on_error_all() -> None:
