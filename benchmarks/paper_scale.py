@@ -168,6 +168,15 @@ def main() -> None:
     print(f"hook CPU {r['hook_cpu_seconds']:.3f} s = {100 * r['hook_fraction_cpu']:.3f} % of LIGGGHTS' "
           f"{r['liggghts_cpu_seconds']:.1f} s; worker {100 * r['worker_fraction_cpu']:.3f} %; together "
           f"{100 * r['total_fraction_cpu']:.3f} % (target: at most 1 %)")
+    per_step = r["liggghts_cpu_seconds"] / sh["steps"]
+    per_output = (r["hook_cpu_seconds"] + r["worker_cpu_seconds"]) / r["n_steps"]
+    r["min_interval_for_1pct"] = per_output / (0.01 * per_step)
+    print(f"per output step: hook + worker {1e3 * per_output:.0f} ms of CPU; LIGGGHTS {1e3 * per_step:.1f} ms of CPU "
+          f"per timestep (both ranks): at most 1 % with an output step every {r['min_interval_for_1pct']:.0f} "
+          f"timesteps or more (this run: {sh['every']})")
+    print(f"wall: the shear run's {sh['seconds']:.1f} s less LIGGGHTS' loop time {lt['shear']['seconds']:.1f} s: "
+          f"{sh['seconds'] - lt['shear']['seconds']:.2f} s ({100 * (sh['seconds'] / lt['shear']['seconds'] - 1):.2f} %) "
+          "outside LIGGGHTS' runs (snapshots, hand-over, the driver)")
     print(f"worker keeping up: LIGGGHTS waited {r['engine_wait_seconds']:.2f} s for it ({r['engine_waits']} waits)")
     if (plain_dir / "summary.json").exists():
         p = analyse(plain_dir)
