@@ -484,7 +484,7 @@ def _solve_spd(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 _FIT_REACH = 1
 
 
-def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
+def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[np.ndarray] = None) -> np.ndarray:
     """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
 
     The particles' bounding box is cut into cells of about `cell` (round(span / cell) per axis); each cell gets
@@ -492,6 +492,10 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
     fit of all particles by the weight of d + 1 of them, so that sparse blocks stay defined), and a particle's
     value is the multilinear blend of the fits of the 2^d cell centres around it: continuous, and exact for an
     affine field. What the fits leave, v - field, is the non-affine motion below the scale `cell`.
+
+    `at`: indices of the particles where the field is wanted (default: all). The fits still use every
+    particle; only the blend is restricted, so the values at those particles are the same to the last bit
+    (the Tracker needs the field at the simplices' vertices only: 10^6 particles, 12,000 triangles).
     """
     x = np.asarray(x, dtype=float)
     v = np.asarray(v, dtype=float)
@@ -499,7 +503,8 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
     lo, hi = x.min(axis=0), x.max(axis=0)
     # a particle far from the rest must not size the grid (issue #13: one at 1e9 asked for 1e16 cells): the grid
     # spans where the particles are, and the few outside it join its edge cells
-    if np.sum(np.log(np.maximum(1.0, (hi - lo) / cell))) > np.log(1000.0 * n + 1e6):
+    outside = bool(np.sum(np.log(np.maximum(1.0, (hi - lo) / cell))) > np.log(1000.0 * n + 1e6))
+    if outside:
         lo, hi = np.quantile(x, 0.001, axis=0), np.quantile(x, 0.999, axis=0)
         pad = 0.01 * (hi - lo) + cell
         lo, hi = lo - pad, hi + pad
@@ -507,8 +512,11 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
     shape = np.maximum(1, np.round(span / cell)).astype(np.int64)
     h = span / shape
     centre = lo + 0.5 * span
-    z1 = np.c_[np.ones(n), np.clip(x - centre, -span, span) / float(cell)]  # scaled: well-conditioned equations
-    u = np.clip((x - lo) / h, -1.0, shape + 1.0)  # the few particles outside the grid (issue #13) stay near its edge
+    # scaled: well-conditioned equations; the clips only matter for particles outside the grid (issue #13)
+    z1 = np.c_[np.ones(n), (np.clip(x - centre, -span, span) if outside else x - centre) / float(cell)]
+    u = (x - lo) / h
+    if outside:
+        u = np.clip(u, -1.0, shape + 1.0)  # the few particles outside the grid stay near its edge
     k = np.clip(np.floor(u).astype(np.int64), 0, shape - 1)
     flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
     C = int(np.prod(shape))
@@ -532,6 +540,9 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float) -> np.ndarray:
     XXg, XVg = np.einsum("na,nb->ab", z1, z1), np.einsum("na,nd->ad", z1, v)
     coef = _solve_spd((XXb + prior * XXg).reshape(C, p, p), (XVb + prior * XVg).reshape(C, p, d))
     # multilinear blend between the cell centres (k + 1/2) h
+    if at is not None:
+        at = np.asarray(at, dtype=np.int64)
+        u, z1, n = u[at], z1[at], at.size
     base = np.clip(np.floor(u - 0.5).astype(np.int64), 0, shape - 1)
     frac = np.clip(u - 0.5 - base, 0.0, 1.0)
     corners = np.array(list(np.ndindex(*([2] * d))))  # (2^d, d)
@@ -579,8 +590,13 @@ class ParticleBlocks:
         if v.shape != x.shape:
             raise ValueError(f"velocities have shape {v.shape}, positions {x.shape}")
         self.d = d
-        self.field = local_affine_field(x, v, cell) if field is None else np.asarray(field, dtype=float)
-        self.noise = v - self.field
+        if field is None:  # the field at the vertices only (`local_affine_field` with `at`: the same values)
+            at, inverse = np.unique(s, return_inverse=True)
+            field_at = local_affine_field(x, v, cell, at=at)
+            fs = field_at[inverse.reshape(s.shape)]  # (M, d+1, d)
+        else:
+            fs = np.asarray(field, dtype=float)[s]
+        noise_s = v[s] - fs
         G = shape_gradients(x, s) if gradients is None else np.asarray(gradients, dtype=float)
         self.valid = np.isfinite(G).all(axis=(1, 2))
         G = np.where(self.valid[:, None, None], G, 0.0)
@@ -602,8 +618,7 @@ class ParticleBlocks:
             label = np.empty(0, dtype=np.int64)
             self.n_labels = 1
         self.vertex_label = label[s]  # (M, d+1)
-        self.vertex_noise = (self.noise[s][:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
-        fs = self.field[s]
+        self.vertex_noise = (noise_s[:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
         self.field_gradient = sum(fs[:, k, :, None] * G[:, k, None, :] for k in range(d + 1)).reshape(s.shape[0], d * d)
 
     def sem(self, rows: np.ndarray, weights: np.ndarray, component: np.ndarray,
