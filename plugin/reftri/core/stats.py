@@ -521,9 +521,17 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
     C = int(np.prod(shape))
     p = d + 1
-    XX = np.stack([np.bincount(flat, weights=z1[:, a] * z1[:, b], minlength=C) for a in range(p) for b in range(p)],
-                  axis=1).reshape((*shape, p, p))
-    XV = np.stack([np.bincount(flat, weights=z1[:, a] * v[:, b], minlength=C) for a in range(p) for b in range(d)],
+    # z1 z1^T is symmetric (a product of two doubles does not depend on their order): the upper triangle's sums
+    # serve the lower; the first column of z1 is 1, so its products are the other columns themselves
+    sums = {}
+    for a in range(p):
+        for b in range(a, p):
+            w = z1[:, b] if a == 0 else z1[:, a] * z1[:, b]
+            sums[a, b] = sums[b, a] = np.bincount(flat, weights=w, minlength=C)
+    XX = np.stack([sums[a, b] for a in range(p) for b in range(p)], axis=1).reshape((*shape, p, p))
+    del sums
+    XV = np.stack([np.bincount(flat, weights=v[:, b] if a == 0 else z1[:, a] * v[:, b], minlength=C)
+                   for a in range(p) for b in range(d)],
                   axis=1).reshape((*shape, p, d))
 
     def block_sum(a: np.ndarray) -> np.ndarray:
