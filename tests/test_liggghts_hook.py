@@ -1,6 +1,7 @@
 """The LIGGGHTS adapters on real LIGGGHTS 3.8.0: the in-process hook and the dump post-hook (watch mode too)."""
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -227,14 +228,16 @@ def test_no_frame_and_no_simplex_exit_nonzero_with_the_reason(tmp_path):
     assert "Traceback" not in p.stderr
 
 
-@pytest.mark.xfail(run=False, reason="known failure after the merge (issue #13 left open): with the worker behind "
-                   "(stirred_bed.in, 525 output steps), reftri liggghts did not end within 15 s of SIGTERM, and the "
-                   "worker's 'cannot keep up' line makes the stderr more than one line")
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_signal_ends_with_one_line_files_intact_and_summary(tmp_path, signum):
-    """Ctrl-C (SIGINT to the whole process group: the command, the LIGGGHTS child, the worker) or SIGTERM
-    (to the command, as a scheduler sends it): one line, exit status 130/143, no traceback, every VTU of the
-    series readable, summary.json with "interrupted"."""
+    """Ctrl-C (SIGINT to the whole process group: the command, the LIGGGHTS child; the worker has its own
+    session) or SIGTERM (to the command, as a scheduler sends it) while the worker is behind (stirred_bed.in
+    hands a frame over every 20 steps, far faster than the worker's ~0.3 s per step): the command ends within
+    a scheduler's grace period (Slurm's default KillWait is 30 s; it took about 1 s here, idle or loaded),
+    because the worker finishes only the step it is on. stderr: the stop line, and before it at most the
+    worker's one "cannot keep up" line (the same text summary.json records); no traceback from any process.
+    Exit status 130/143, summary.json with "interrupted", every VTU of the series readable, no temporary file.
+    """
     import pyvista as pv
 
     out = tmp_path / "o"
@@ -242,25 +245,67 @@ def test_signal_ends_with_one_line_files_intact_and_summary(tmp_path, signum):
                              str(out), "--var", "dumpdir", str(tmp_path / "d"), "--runs", "all", "--every", "20",
                              "--count", "100", "--keep-rattlers"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
-    t0 = time.time()
-    while not (out / "reftri.pvd").exists() and time.time() - t0 < 300:
-        time.sleep(0.1)
-    time.sleep(1.0)
-    if signum == signal.SIGINT:
-        os.killpg(proc.pid, signum)
-    else:
-        proc.send_signal(signum)
-    so, se = proc.communicate(timeout=300)
+    try:
+        t0 = time.time()
+        while not (out / "reftri.pvd").exists():
+            assert proc.poll() is None and time.time() - t0 < 300, "the run ended before the signal"
+            time.sleep(0.1)
+        time.sleep(1.0)
+        assert proc.poll() is None, "the run ended before the signal"
+        if signum == signal.SIGINT:
+            os.killpg(proc.pid, signum)
+        else:
+            proc.send_signal(signum)
+        t_signal = time.time()
+        try:
+            so, se = proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            pytest.fail("reftri liggghts did not end within 30 s of the signal")
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.communicate()
+    print(f"ended {time.time() - t_signal:.1f} s after the signal")
+    name = signal.Signals(signum).name
     assert proc.returncode == 128 + signum, se[-3000:]
-    lines = [ln for ln in se.splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith(f"reftri liggghts: stopped by {signal.Signals(signum).name}")
+    assert "Traceback" not in se + so and "Error" not in se, se[-3000:]
     s = json.loads((out / "summary.json").read_text())
-    assert s["interrupted"] == signal.Signals(signum).name and s["n_steps"] >= 1
+    assert s["interrupted"] == name and s["n_steps"] >= 1
+    assert s["engine_waits"] >= 1  # the worker was behind: the case this test is about
+    lines = [ln for ln in se.splitlines() if ln.strip()]
+    assert re.fullmatch(rf"reftri liggghts: stopped by {name} at .*stirred_bed\.in:\d+ .*; {s['n_steps']} output "
+                        rf"steps? written to {re.escape(str(out))}(, \d+ handed over not processed)? "
+                        r"\(summary\.json records it\)", lines[-1]), lines
+    assert lines[:-1] == ([s["worker_behind"]] if "worker_behind" in s else []), lines
+    if "worker_behind" in s:
+        assert re.match(r"reftri liggghts: the worker cannot keep up: it needs \d+ ms of CPU per output step",
+                        s["worker_behind"])
+    skipped = s.get("steps_not_processed_at_stop", {"count": 0, "steps": []})
+    assert skipped["count"] <= s["max_in_flight"] and len(skipped["steps"]) == skipped["count"]
     entries = read_pvd(out / "reftri.pvd")
-    assert len(entries) == s["n_steps"] == len(read_csv(out / "stats.csv")["step"])
+    steps = read_csv(out / "stats.csv")["step"]
+    assert len(entries) == s["n_steps"] == len(steps)
+    assert not set(skipped["steps"]) & set(steps.astype(int))
     for _, path in entries:
         assert pv.read(path).n_cells > 0
     assert not list(out.glob(".*tmp*"))
+
+
+def test_relative_out_is_relative_to_the_callers_directory(tmp_path):
+    """--out and --var dumpdir relative: in the directory the command was started from, not the input's."""
+    caller = tmp_path / "caller"
+    caller.mkdir()
+    shutil.copytree(INPUTS / "meshes", tmp_path / "inputs" / "meshes")
+    shutil.copy(INPUTS / "stirred_bed.in", tmp_path / "inputs")
+    shutil.copy(INPUTS / "stirred_bed_materials.in", tmp_path / "inputs")
+    p = subprocess.run([sys.executable, "-m", "reftri", "liggghts", "../inputs/stirred_bed.in", "--out", "rel/o",
+                        "--var", "dumpdir", "d", "--var", "nfinal", "100", "--every", "50", "--count", "30",
+                        "--keep-rattlers"], cwd=caller, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert (caller / "rel" / "o" / "summary.json").is_file() and (caller / "d" / "final.liggghts").is_file()
+    assert len(read_pvd(caller / "rel" / "o" / "reftri.pvd")) == 3  # steps 0, 50, 100 of the production run
+    assert not (tmp_path / "inputs" / "rel").exists() and not (tmp_path / "inputs" / "d").exists()
+    assert f"in {caller / 'rel' / 'o'}" in p.stderr
 
 
 def test_verbose_lines_per_run_and_step(tmp_path):

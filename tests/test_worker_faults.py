@@ -151,3 +151,80 @@ def test_worker_that_cannot_start_is_an_error_not_a_hang(tmp_path):
             w.submit(f)
             time.sleep(0.5)
         w.close()
+
+
+def slow_frames(n=8):
+    """Frames whose step takes the worker a few tenths of a second (5,000 particles, 4,000 simplices)."""
+    x, r = packing(5000, 2, seed=4)
+    L = np.array([[0.0, 0.01], [0.0, -0.01]])
+    for k in range(n):
+        yield Frame(np.arange(len(x)), x + k * 1e-3 * (x @ L.T), x @ L.T, r, time=k * 1e-3, step=k * 10)
+
+
+def wait_for_first_step(w, timeout=120):
+    t0 = time.time()
+    while w.n_done < 1:
+        assert time.time() - t0 < timeout, "the worker finished no step"
+        w._drain()
+        time.sleep(0.01)
+
+
+def check_stopped_series(out, s, n_frames):
+    skipped = s["steps_not_processed_at_stop"]
+    assert s["n_steps"] >= 1 and skipped["count"] >= 1 and s["n_steps"] + skipped["count"] == n_frames
+    steps = [int(p.stem.rsplit("_", 1)[1]) for _, p in read_pvd(out / "reftri.pvd")]
+    assert steps == [10 * k for k in range(s["n_steps"])]  # the steps before the stop, each complete
+    assert skipped["steps"] == [10 * k for k in range(s["n_steps"], n_frames)]
+    assert leftovers(out) == []
+
+
+def test_stop_overtakes_the_queued_frames(tmp_path):
+    """A signal's close (summary with "interrupted"): the worker finishes the step it is on and starts none of
+    the queued ones, however many there are (the stop does not queue behind them); they are listed."""
+    out = tmp_path / "run"
+    w = TrackerWorker(TrackerConfig(edge_length=6.0, count=4000, out=str(out), seed=1), max_pending=8)
+    for f in slow_frames():
+        w.submit(f)
+    wait_for_first_step(w)
+    s = w.close({"interrupted": "SIGTERM"})
+    assert json.loads((out / "summary.json").read_text())["interrupted"] == "SIGTERM"
+    check_stopped_series(out, s, 8)
+    assert s["n_steps"] < 8 - 1  # stopped well before the end (one step runs while the stop arrives)
+
+
+def test_a_stop_requested_while_closing_stops_after_the_current_step(tmp_path):
+    """A signal during the normal close (`stop_requested` turns true while the queued steps are finished):
+    the rest are not processed and summary.json records "interrupted" with the signal's name."""
+    out = tmp_path / "run"
+    w = TrackerWorker(TrackerConfig(edge_length=6.0, count=4000, out=str(out), seed=1), max_pending=8,
+                      stop_requested=lambda: "SIGINT" if w.n_done >= 1 else None)
+    for f in slow_frames():
+        w.submit(f)
+    s = w.close()
+    assert s["interrupted"] == "SIGINT"
+    check_stopped_series(out, s, 8)
+
+
+def test_a_wait_for_room_ended_by_an_exception_counts_no_frame(tmp_path):
+    """A signal's exception inside the back-pressure wait: that frame was not handed over, so nothing is
+    counted in flight for it (the close used to wait for its answer, which never came)."""
+    out = tmp_path / "run"
+    fired = []
+
+    def stop_now():
+        if len(fired) == 0 and w.in_flight >= 1:
+            fired.append(1)
+            raise KeyboardInterrupt  # what Interrupted does, at a random point of the wait
+        return None
+
+    w = TrackerWorker(TrackerConfig(edge_length=6.0, count=4000, out=str(out), seed=1), max_pending=1, stall_timeout=30,
+                      stop_requested=stop_now)
+    gen = slow_frames(3)
+    w.submit(next(gen))
+    with pytest.raises(KeyboardInterrupt):
+        w.submit(next(gen))
+    assert w.n_submitted == 1
+    w.stop_requested = None
+    t0 = time.time()
+    s = w.close()
+    assert s["n_steps"] == 1 and time.time() - t0 < w.stall_timeout

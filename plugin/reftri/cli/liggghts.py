@@ -18,8 +18,11 @@ rank (``MPI_Abort``: a missing file, mostly) kills the job at once, with MPI's m
 names (meshes, data files) are checked before LIGGGHTS sees them.
 
 Signals. SIGINT and SIGTERM end the command at the end of the current LIGGGHTS call (a chunk of a hooked
-run, or a whole unhooked run under mpirun): the worker finishes the steps handed over, summary.json records
-``"interrupted"``, one line is printed, the exit status is 130 or 143. The LIGGGHTS child and the MPI
+run, or a whole unhooked run under mpirun): the worker finishes the step it is on and starts none of the
+queued ones (however far behind it is; summary.json lists them, ``steps_not_processed_at_stop``), summary.json
+records ``"interrupted"``, one line is printed, the exit status is 130 or 143. A signal while the command
+finishes after the last run does the same. The worker's "cannot keep up" report, if it came, is one line of
+its own, printed when it happened (once). The LIGGGHTS child and the MPI
 followers ignore both signals (this process or rank 0 decides). mpirun itself sends SIGTERM to the ranks and
 SIGKILL one second later (``--mca odls_base_sigkill_timeout S`` gives them S seconds).
 
@@ -84,6 +87,9 @@ class _Plan:
         if args.steps is not None and args.steps < 0:
             raise _Usage(f"--steps must be >= 0, got {args.steps}")
         self.out = Path(args.out).resolve()
+        # the command runs in the input's directory (--workdir): the run folder the Tracker writes is the one
+        # named relative to the caller's directory, as every path on our command line
+        args.out = str(self.out)
         if rank == 0:  # a folder holding an earlier run is refused (or cleared) before LIGGGHTS starts
             from reftri.io.sinks import RunFolderError, prepare_run_folder
 
@@ -238,6 +244,7 @@ class _Driver:
         self.t_start = time.perf_counter()
         self.t_first_frame: Optional[float] = None
         self.finished = False
+        self.signals: Any = None  # the SignalState of stop_on_signals (its name once a signal arrived)
 
     # ------------------------------------------------------------------------------------------ main
     def run(self) -> int:
@@ -251,7 +258,7 @@ class _Driver:
         cwd = os.getcwd()
         progress = _Progress(self.args.verbose)
         try:
-            with stop_on_signals():
+            with stop_on_signals() as self.signals:
                 try:
                     os.chdir(self.plan.workdir)
                     self._open()
@@ -337,7 +344,9 @@ class _Driver:
             if self.worker is None:
                 config = tracker_config(self.args, has_velocities=True, first=frame)
                 with _signals_blocked():  # the worker starts with SIGINT/SIGTERM blocked: this process decides
-                    self.worker = TrackerWorker(config, inline=self.args.inline)
+                    self.worker = TrackerWorker(
+                        config, inline=self.args.inline, name="reftri liggghts", stop_requested=self.signals,
+                        slow_hint="fewer simplices per output step (--count) or fewer output steps (--every)")
                 self.t_first_frame = th
             self.worker.submit(frame, scalars=scalars)  # raw: the Tracker aligns them and derives D22_bc
             dt = time.perf_counter() - th
@@ -397,11 +406,15 @@ class _Driver:
 
         summary = self._summary()
         t_close = time.perf_counter()
-        self._close_session()  # MPI followers stop polling: the worker gets the cores to finish on
-        final = self._close_worker(summary)
+        with self.signals.deferred():  # a signal now: the worker stops after its current step (close)
+            self._close_session()  # MPI followers stop polling: the worker gets the cores to finish on
+            final = self._close_worker(summary)
         drain = time.perf_counter() - t_close
         if final is None:
             return 1
+        if self.signals.signum is not None:
+            self._say_stopped(self.signals(), final, " after the last run")
+            return self.signals.exit_status
         out = self.plan.out
         try:
             n = read_csv(out / "stats.csv")["n_simplices"]
@@ -428,13 +441,19 @@ class _Driver:
         from reftri.sim.signals import ignore_after_first
 
         ignore_after_first()
+        if self.worker is not None:  # at once: it finishes its current step while LIGGGHTS ends
+            self.worker.request_stop()
         summary = self._summary(interrupted=exc.name)
         self._close_session(grace=5.0)  # LIGGGHTS may be inside a run: it gets 5 s to end it, then is killed
-        final = self._close_worker(summary) or {}
-        n = final.get("n_steps", 0)
-        _say(f"stopped by {exc.name}{self._at()}; {n} output step{'s' if n != 1 else ''} written to "
-             f"{self.plan.out} (summary.json records it)")
+        final = self._close_worker(summary)
+        self._say_stopped(exc.name, final or {}, self._at())
         return exc.exit_status
+
+    def _say_stopped(self, name: str, final: Dict[str, Any], where: str) -> None:
+        n = final.get("n_steps", 0)
+        left = final.get("steps_not_processed_at_stop", {}).get("count", 0)
+        _say(f"stopped by {name}{where}; {n} output step{'s' if n != 1 else ''} written to {self.plan.out}"
+             + (f", {left} handed over not processed" if left else "") + " (summary.json records it)")
 
     def _fail(self, message: str, status: int = 1) -> int:
         _say(message)

@@ -6,6 +6,10 @@ still written. The command catches `Interrupted`, closes its Tracker (the files 
 summary.json records ``"interrupted": "SIGTERM"``), prints one line and exits with `Interrupted.exit_status`
 (128 + the signal number: 130 for SIGINT, 143 for SIGTERM, as a shell reports it).
 
+`stop_on_signals()` yields a `SignalState`: `state.deferred()` is a block where a signal is only recorded (no
+exception), for a command that is closing anyway and only needs to know (`state()` is the signal's name, or
+None): `reftri liggghts` closes its worker so, telling it to stop after its current step on a signal.
+
 The worker process ignores both signals (`ignore_in_worker`): it finishes the file it is writing and stops when
 its parent tells it to, or when its input ends.
 """
@@ -14,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import threading
-from typing import Iterator
+from typing import Iterator, Optional
 
 
 class Interrupted(Exception):
@@ -36,27 +40,52 @@ class Interrupted(Exception):
         return 128 + self.signum
 
 
+class SignalState:
+    """The first SIGINT/SIGTERM seen inside `stop_on_signals`; calling it gives its name (None: none yet)."""
+
+    def __init__(self) -> None:
+        self.signum: Optional[int] = None
+        self.raising = True
+
+    def __call__(self) -> Optional[str]:
+        return None if self.signum is None else Interrupted(self.signum).name
+
+    @property
+    def exit_status(self) -> Optional[int]:
+        return None if self.signum is None else 128 + self.signum
+
+    @contextlib.contextmanager
+    def deferred(self) -> Iterator["SignalState"]:
+        """A signal inside this block is recorded, not raised (the caller looks at the state after it)."""
+        old, self.raising = self.raising, False
+        try:
+            yield self
+        finally:
+            self.raising = old
+
+    def handler(self, signum: int, _frame) -> None:
+        if self.signum is not None:  # already shutting down: let it finish writing
+            return
+        self.signum = signum
+        if self.raising:
+            raise Interrupted(signum)
+
+
 @contextlib.contextmanager
-def stop_on_signals(*signums: int) -> Iterator[None]:
-    """SIGINT and SIGTERM (or `signums`) raise `Interrupted` inside the block; the old handlers come back after.
+def stop_on_signals(*signums: int) -> Iterator[SignalState]:
+    """SIGINT and SIGTERM (or `signums`) raise `Interrupted` inside the block (once: a second signal is ignored;
+    inside `state.deferred()` none is raised); the old handlers come back after.
 
     Outside the main thread (where Python cannot install handlers) the block runs unchanged.
     """
+    state = SignalState()
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield state
         return
     signums = signums or (signal.SIGINT, signal.SIGTERM)
-    fired = []
-
-    def handler(signum, _frame):
-        if fired:  # already shutting down: let it finish writing
-            return
-        fired.append(signum)
-        raise Interrupted(signum)
-
-    old = {s: signal.signal(s, handler) for s in signums}
+    old = {s: signal.signal(s, state.handler) for s in signums}
     try:
-        yield
+        yield state
     finally:
         for s, h in old.items():
             signal.signal(s, h)

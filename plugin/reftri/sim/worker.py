@@ -24,13 +24,18 @@ failed write leaves no temporary file. summary.json lists the failed steps.
 
 Signals: the worker ignores SIGINT and SIGTERM and runs in its own session, so a
 Ctrl-C at the terminal or a scheduler's SIGTERM reaches only the simulation,
-which closes the worker: the worker finishes the step it is writing, then the
-queued ones, then writes summary.json.
+which stops the worker (`request_stop`, or `close` with a summary holding
+"interrupted"): the worker finishes the step it is on (its files complete), does
+not start the frames still queued (summary.json lists them under
+``steps_not_processed_at_stop``), and writes summary.json. The stop goes through
+a pipe of its own, so it is not queued behind the frames: the wait after a
+signal is one step, not `max_pending` of them, however far behind the worker is.
 """
 from __future__ import annotations
 
 import collections
 import os
+import select
 import pickle
 import queue
 import statistics
@@ -130,6 +135,7 @@ class _StepLog:
         self.stop_on_error = stop_on_error
         self.failures: List[StepFailure] = []
         self.skipped: List[Optional[int]] = []
+        self.skipped_at_stop: List[Optional[int]] = []  # handed over, not started: the run was stopped
 
     @property
     def stopped(self) -> bool:
@@ -143,17 +149,48 @@ class _StepLog:
             out["steps_not_processed"] = {
                 "count": len(self.skipped), "steps": self.skipped[:MAX_LISTED_ERRORS],
                 "why": "handed over after a failed step, with on_error='stop' (the run stops at the failure)"}
+        if self.skipped_at_stop:
+            out["steps_not_processed_at_stop"] = {
+                "count": len(self.skipped_at_stop), "steps": self.skipped_at_stop[:MAX_LISTED_ERRORS],
+                "why": "handed over before the run was stopped (a signal): the worker finished the step it was "
+                       "on and started no other"}
         return out
 
 
-def serve(inp: BinaryIO, out: BinaryIO) -> None:
+class _StopPipe:
+    """The worker's end of the stop pipe: a byte on it means "finish the current step, start no other"."""
+
+    def __init__(self, fd: Optional[int]):
+        self.fd = fd
+        self.requested = False
+
+    def check(self) -> bool:
+        if not self.requested and self.fd is not None:
+            try:
+                ready = select.select([self.fd], [], [], 0)[0]
+                if ready:
+                    data = os.read(self.fd, 64)
+                    if data:
+                        self.requested = True
+                    else:  # the simulation closed its end (it ended): nothing more will come on it
+                        os.close(self.fd)
+                        self.fd = None
+            except OSError:
+                self.fd = None
+        return self.requested
+
+
+def serve(inp: BinaryIO, out: BinaryIO, stop_fd: Optional[int] = None) -> None:
     """The worker loop: (config, options) first, then ('frame', (frame, scalars)) items, then ('close', summary).
 
     Replies, in order: ('row', step, row, cpu_seconds, wall_seconds) or ('error', failure) or
     ('skipped', step) for each frame; ('closed', summary) for the close; ('fatal', failure, what) if the
     Tracker cannot start or summary.json cannot be written (the worker ends after it). A failure is a
     StepFailure's fields as a dict: only builtin types cross the pipe (the worker runs as __main__).
+    A byte on `stop_fd` (the stop pipe): the frames not yet started are answered ('skipped', step) and
+    listed in summary.json (``steps_not_processed_at_stop``).
     """
+    stop = _StopPipe(stop_fd)
     try:
         hello = _recv(inp)
     except EOFError:
@@ -178,6 +215,10 @@ def serve(inp: BinaryIO, out: BinaryIO) -> None:
             break
         if kind == "frame":
             frame, scalars = payload
+            if stop.check():
+                steps.skipped_at_stop.append(frame.step)
+                _send(out, ("skipped", frame.step))
+                continue
             if steps.stopped:
                 steps.skipped.append(frame.step)
                 _send(out, ("skipped", frame.step))
@@ -222,8 +263,9 @@ class TrackerWorker:
     `stop_on_error`: after a failed step the worker processes no further frame (they are listed in
     summary.json); otherwise each failed step is reported and the later ones are processed.
 
-    `stop_requested`: a callable; while it returns True, `submit` does not wait for room (a signal arrived:
-    the simulation must get back to its loop to stop).
+    `stop_requested`: a callable; while it returns a true value (e.g. the signal's name), `submit` does not
+    wait for room (a signal arrived: the simulation must get back to its loop to stop), and `close` stops
+    the worker as `request_stop` does, recording the value as ``"interrupted"`` in summary.json.
     """
 
     def __init__(self, config: TrackerConfig, *, inline: bool = False, max_pending: int = 4, nice: int = 19,
@@ -257,6 +299,8 @@ class TrackerWorker:
         self._submit_times = collections.deque(maxlen=11)  # the last hand-overs (the gaps between them)
         self._first_submit: Optional[float] = None
         self._closed = False
+        self._stop_w: Optional[int] = None  # the write end of the stop pipe (see `request_stop`)
+        self.stop_sent = False
         if config.out is not None:  # a folder holding an earlier run is refused here, in the caller
             prepare_run_folder(Path(config.out), config.name, overwrite=config.overwrite)
         if inline:
@@ -272,10 +316,18 @@ class TrackerWorker:
         env["PYTHONPATH"] = pkg_parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         # start_new_session: a Ctrl-C at the terminal goes to the foreground process group, i.e. to the
         # simulation only, also while the worker is still starting (before it can ignore signals itself)
-        self._proc = subprocess.Popen(
-            [sys.executable, "-m", "reftri.sim.worker", str(int(nice))], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            env=env, start_new_session=True,
-        )
+        stop_r, self._stop_w = os.pipe()  # a stop request is not queued behind the frames (see `request_stop`)
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-m", "reftri.sim.worker", str(int(nice)), str(stop_r)], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, env=env, start_new_session=True, pass_fds=(stop_r,),
+            )
+        except BaseException:
+            os.close(self._stop_w)
+            self._stop_w = None
+            raise
+        finally:
+            os.close(stop_r)
         self._replies: "queue.Queue" = queue.Queue()
         self.threads_cpu = {"sender": 0.0, "reader": 0.0}  # CPU of the two threads in the simulation's process
         self._reader = threading.Thread(target=self._read_replies, daemon=True, name="reftri-worker-reader")
@@ -401,10 +453,10 @@ class TrackerWorker:
         self._handle(item)
 
     def _wait_for_room(self, t0: float) -> None:
-        """Wait until at most max_pending frames are in flight: in short slices, so that a stop request (a
+        """Wait until fewer than max_pending frames are in flight: in short slices, so that a stop request (a
         signal: `stop_requested`) ends the wait at once (the frame is then queued beyond the limit)."""
         deadline = t0 + self.stall_timeout
-        while self.in_flight > self.max_pending:
+        while self.in_flight >= self.max_pending:
             if self.stop_requested is not None and self.stop_requested():
                 return
             left = deadline - time.perf_counter()
@@ -428,26 +480,31 @@ class TrackerWorker:
         """
         if self._closed:
             raise RuntimeError("worker is closed")
-        self.n_submitted += 1
         now = time.perf_counter()
         self._submit_times.append(now - self.wait_seconds)  # the simulation's own clock (waits taken out)
         if self._first_submit is None:
             self._first_submit = now
         if self.inline:
+            self.n_submitted += 1
             self._submit_inline(frame, scalars)
             return
         self._drain()
         if self._send_error is not None:
             raise self._ended()
-        if self.in_flight > self.max_pending:  # back-pressure: at most max_pending frames ahead of the worker
+        waited = False
+        if self.in_flight >= self.max_pending:  # back-pressure: at most max_pending frames ahead of the worker
             t0 = time.perf_counter()
             self.n_waits += 1
+            waited = True
             try:
                 self._wait_for_room(t0)
-            finally:
+            finally:  # also when a signal's exception ends the wait: the frame is then not handed over
                 self.wait_seconds += time.perf_counter() - t0
-            self._report_if_slow()
+        # counted only now: a wait ended by an exception (a signal) leaves no frame counted but never sent
+        self.n_submitted += 1
         self._outgoing.put(("frame", (frame, dict(scalars) if scalars else None)))
+        if waited:
+            self._report_if_slow()
         self._raise_unreported()
 
     def _submit_inline(self, frame: Frame, scalars: Optional[Mapping[str, Any]]) -> None:
@@ -504,6 +561,26 @@ class TrackerWorker:
             out["worker_behind"] = self.slow_reported
         return out
 
+    def request_stop(self) -> None:
+        """Tell the worker to finish the step it is on and start no other (a signal arrived).
+
+        The request goes through a pipe of its own, so it overtakes the queued frames; they are answered as
+        not processed and listed in summary.json (``steps_not_processed_at_stop``) at `close`. The worker,
+        at nice 19 so far, gets this process's priority back where the system allows it (root, or
+        RLIMIT_NICE), so that finishing its step does not wait behind other processes. Idempotent.
+        """
+        if self.inline or self.stop_sent or self._stop_w is None:
+            return
+        self.stop_sent = True
+        try:
+            os.write(self._stop_w, b"s")
+        except OSError:  # the worker is gone: close reports it
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, self._proc.pid, os.getpriority(os.PRIO_PROCESS, 0))
+        except (OSError, AttributeError):  # not permitted: it finishes at nice 19
+            pass
+
     def flush(self, timeout: Optional[float] = None) -> None:
         """Wait until the worker has answered every frame handed over so far (not timed as waiting).
 
@@ -516,8 +593,14 @@ class TrackerWorker:
                 self._wait_for_reply("flush", min(self.stall_timeout, deadline - time.perf_counter()))
         self._raise_unreported()
 
-    def close(self, summary: Optional[Mapping[str, Any]] = None, timeout: float = 600.0) -> Dict[str, Any]:
+    def close(self, summary: Optional[Mapping[str, Any]] = None, timeout: float = 600.0,
+              stop: Optional[bool] = None) -> Dict[str, Any]:
         """Finish the queued steps, write summary.json, and return the summary.
+
+        `stop` (default: True when `summary` holds "interrupted", i.e. a signal stopped the run): the worker
+        finishes the step it is on and processes none of the queued ones (`request_stop`). A stop requested
+        while this waits for the queued steps (`stop_requested` turns true: a signal during the close) does
+        the same, and summary.json records ``"interrupted"``.
 
         Raises WorkerError if steps failed that no `submit` has reported yet, or if summary.json could not be
         written; summary.json (when it could be written) lists every failed step either way.
@@ -526,6 +609,8 @@ class TrackerWorker:
             raise RuntimeError("worker is closed")
         self._closed = True
         summary = dict(summary or {})
+        if stop is None:
+            stop = "interrupted" in summary
         if self.inline:
             summary.update(self._steps.summary())
             summary.update(self.load_summary())
@@ -538,9 +623,27 @@ class TrackerWorker:
         try:
             t0 = time.perf_counter()
             deadline = t0 + timeout
-            while self.in_flight > 0:  # let the worker finish what it has, timing the wait
-                self._wait_for_reply("finishing the queued steps at close",
-                                     min(self.stall_timeout, deadline - time.perf_counter()))
+            if stop:
+                self.request_stop()
+            last = t0
+            while self.in_flight > 0 and not self.stop_sent:  # the worker finishes what it has (timed)
+                why = self.stop_requested() if self.stop_requested is not None else None
+                if why:  # a signal while closing: the steps not started yet are not processed
+                    summary.setdefault("interrupted", why if isinstance(why, str) else "stop requested")
+                    self.request_stop()
+                    break
+                if time.perf_counter() - last > self.stall_timeout:
+                    raise WorkerError(f"the reftri worker finished no step in {self.stall_timeout:.0f} s "
+                                      f"(finishing the queued steps at close; {self.in_flight} frame(s) in "
+                                      "flight): it is stuck or far too slow")
+                if time.perf_counter() > deadline:
+                    raise WorkerError(f"the reftri worker did not finish within {timeout} s")
+                try:
+                    item = self._replies.get(timeout=0.2)
+                except queue.Empty:
+                    continue
+                self._handle(item)
+                last = time.perf_counter()
             self.close_wait_seconds = time.perf_counter() - t0
             summary.update(self.load_summary())
             self._outgoing.put(("close", summary))
@@ -563,6 +666,9 @@ class TrackerWorker:
                 self._proc.stdin.close()
             except OSError:
                 pass
+            if self._stop_w is not None:
+                os.close(self._stop_w)
+                self._stop_w = None
             try:
                 self._proc.wait(10)
             except subprocess.TimeoutExpired:
@@ -574,17 +680,20 @@ class TrackerWorker:
         if not self.inline and self._proc.poll() is None:
             self._proc.kill()
             self._proc.wait(5)
+        if not self.inline and self._stop_w is not None:
+            os.close(self._stop_w)
+            self._stop_w = None
 
 
 def main(argv: List[str]) -> None:
-    """The worker process's entry point (`python -m reftri.sim.worker NICE`)."""
+    """The worker process's entry point (`python -m reftri.sim.worker NICE [STOP_FD]`)."""
     from reftri.sim.signals import ignore_in_worker
 
     ignore_in_worker()  # the simulation handles SIGINT/SIGTERM and then closes the worker (see the docstring)
     if len(argv) > 1 and int(argv[1]):
         os.nice(int(argv[1]))
     try:
-        serve(sys.stdin.buffer, sys.stdout.buffer)
+        serve(sys.stdin.buffer, sys.stdout.buffer, int(argv[2]) if len(argv) > 2 else None)
     except BrokenPipeError:  # the simulation is gone (killed): nothing to report to
         pass
 

@@ -61,9 +61,12 @@ def _pause_yade() -> Optional[int]:
     return int(O.iter)
 
 
-def stop_requested() -> bool:
-    """True once a handled signal arrived (the engines then hand frames over without waiting)."""
-    return bool(_state.get("requested")) or _state["signum"] is not None
+def stop_requested() -> Optional[str]:
+    """The signal's name once a handled signal arrived, else None (the engines then hand frames over without
+    waiting, and a worker being closed stops after its current step)."""
+    if _state["signum"] is not None:
+        return signal_name(_state["signum"])
+    return _state.get("requested") or None
 
 
 def signal_name(signum: int) -> str:
@@ -134,8 +137,9 @@ def _pause_on_wakeup(fd: int) -> None:
             return
         if not data:
             return
-        if any(b in data for b in _SIGNALS):
-            _state["requested"] = True  # an engine waiting for its worker stops waiting (stop_requested)
+        got = [b for b in data if b in _SIGNALS]
+        if got:
+            _state["requested"] = signal_name(got[0])  # an engine waiting for its worker stops waiting
             try:
                 O = _omega()
                 if O.running:
