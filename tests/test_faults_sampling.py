@@ -80,6 +80,29 @@ def test_tracker_statistics_with_a_stray_particle(where):
     assert np.isfinite(row["all_D22_area_sem"]) and np.isfinite(row["middle_D22_area_sem"])
 
 
+@pytest.mark.parametrize("n_far", [1, 3])
+def test_block_errors_of_a_few_hundred_particles_with_strays(n_far):
+    """`reftri dumps` on a 288-particle frame with one particle at x = 1e10 asked for a 43 TiB grid (the
+    affine field's 0.999 quantile of a few hundred points still lay near the stray one); three strays, or
+    two far clusters, must not either: the field's grid stays bounded, the statistics finite."""
+    from reftri.core.stats import local_affine_field
+    from reftri.io.schema import stats_row
+
+    x, r = packing(288, 2)
+    L = np.array([[0.0, 0.02], [0.0, -0.01]])
+    v = x @ L.T
+    x[[5, 77, 200][:n_far], 0] = [1e10, -3e9, 7e12][:n_far]
+    tr = reftri.Tracker(edge_length=3.0, count=100, seed=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r)))
+    assert row["n_simplices"] == 100 and np.isfinite(row["all_D22_area_sem"])
+    assert row["all_D12_mean"] == pytest.approx(0.01, abs=1e-12)
+    two = np.r_[x[:144] , x[144:] + 1e10]  # two clusters far apart: coarser cells, not a huge grid
+    f = local_affine_field(two, two @ L.T, 1.0)
+    assert np.isfinite(f).all()
+
+
 @pytest.mark.parametrize("direction", ["diagonal", "along x"])
 def test_collinear_points_give_one_clear_warning(direction):
     """All-collinear points: 0 simplices plus about 60 "invalid value encountered in cast" warnings."""

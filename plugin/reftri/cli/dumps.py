@@ -44,13 +44,18 @@ def configure_watch(p: argparse.ArgumentParser) -> None:
 
 @contextmanager
 def _console_warnings() -> Iterator[None]:
-    """DumpWarnings as one 'reftri: warning:' line each, not Python's two-line warning format."""
+    """DumpWarnings, and every warning raised in reftri's own code (the sampler's shortfall, ...), as one
+    'reftri: warning:' line each, not Python's two-line warning format with a source line."""
+    import os
+
+    import reftri
     from reftri.io.dumps import DumpWarning
 
     previous = warnings.showwarning
+    package = os.path.dirname(os.path.abspath(reftri.__file__)) + os.sep
 
     def show(message, category, filename, lineno, file=None, line=None):
-        if issubclass(category, DumpWarning):
+        if issubclass(category, DumpWarning) or os.path.abspath(str(filename)).startswith(package):
             print(f"reftri: warning: {message}", file=sys.stderr, flush=True)
         else:
             previous(message, category, filename, lineno, file, line)
@@ -79,7 +84,7 @@ def process(items: Iterable, args: argparse.Namespace, *, progress=None) -> int:
     from reftri.core.frame import FrameError
     from reftri.io.sinks import RunFolderError
     from reftri.io.schema import stats_row
-    from reftri.sim.signals import Interrupted, ignore_after_first, stop_on_signals
+    from reftri.sim.signals import Interrupted, ignore_after_first, ignored, stop_on_signals
 
     tracker = None
     n = n_with_simplices = 0
@@ -93,14 +98,17 @@ def process(items: Iterable, args: argparse.Namespace, *, progress=None) -> int:
                 print(f"reftri {what}: error: cannot write the summary: {exc}", file=sys.stderr)
 
     try:
-        with stop_on_signals():
+        with stop_on_signals() as signals:
             for frame, scalars in items:
                 if tracker is None:
                     tracker = _tracker_for(frame, args)
-                res = tracker.step(frame, scalars=scalars)
+                with signals.deferred():  # a signal waits for the step: its VTU, PVD and stats row, together
+                    res = tracker.step(frame, scalars=scalars)
+                    n += res is not None
+                if signals.signum is not None:
+                    raise Interrupted(signals.signum)
                 if res is None:
                     continue
-                n += 1
                 n_with_simplices += res.counts["n_simplices"] > 0
                 if progress is not None:
                     progress(res)
@@ -118,8 +126,14 @@ def process(items: Iterable, args: argparse.Namespace, *, progress=None) -> int:
         print(f"reftri {what}: error: {exc}", file=sys.stderr)
         if tracker is not None:
             finish({"error": str(exc)})
-            print(f"reftri {what}: {n} steps written to {args.out} before the error", file=sys.stderr)
+            print(f"reftri {what}: {n} step{'s' if n != 1 else ''} written to {args.out} before the error",
+                  file=sys.stderr)
         return 1
+    with ignored():  # the input is done: a signal now would only cut summary.json short
+        return _conclude(tracker, n, n_with_simplices, what, args, finish)
+
+
+def _conclude(tracker, n: int, n_with_simplices: int, what: str, args: argparse.Namespace, finish) -> int:
     if tracker is None:
         print(f"reftri {what}: no frames with particles found", file=sys.stderr)
         return 1

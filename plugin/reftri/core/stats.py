@@ -505,11 +505,22 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     # spans where the particles are, and the few outside it join its edge cells
     outside = bool(np.sum(np.log(np.maximum(1.0, (hi - lo) / cell))) > np.log(1000.0 * n + 1e6))
     if outside:
-        lo, hi = np.quantile(x, 0.001, axis=0), np.quantile(x, 0.999, axis=0)
+        # the grid spans the particles within 10 interquartile ranges of the middle half (any number of strays
+        # up to a quarter of them; an interpolated 0.999 quantile of 288 particles, one at 1e10, still lay most
+        # of the way to it: a 43 TiB grid)
+        q1, q3 = np.quantile(x, 0.25, axis=0), np.quantile(x, 0.75, axis=0)
+        reach = 10.0 * np.maximum(q3 - q1, cell)
+        inside = np.all((x >= q1 - reach) & (x <= q3 + reach), axis=1)
+        core = x[inside] if inside.any() else x
+        lo, hi = core.min(axis=0), core.max(axis=0)
         pad = 0.01 * (hi - lo) + cell
         lo, hi = lo - pad, hi + pad
     span = np.maximum(hi - lo, 1e-300)
     shape = np.maximum(1, np.round(span / cell)).astype(np.int64)
+    max_cells = 64.0 * n + 4096.0
+    if outside and np.sum(np.log(shape.astype(float))) > np.log(max_cells):
+        # still too many (clusters far apart): coarser cells, never a huge grid
+        shape = np.maximum(1, np.floor(shape * (max_cells / np.prod(shape.astype(float))) ** (1.0 / d))).astype(np.int64)
     h = span / shape
     centre = lo + 0.5 * span
     # scaled: well-conditioned equations; the clips only matter for particles outside the grid (issue #13)

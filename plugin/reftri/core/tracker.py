@@ -41,6 +41,8 @@ from reftri.core.stats import CellGrid
 from reftri.core.tiling import MaterialCells
 
 log = logging.getLogger("reftri")
+log.addHandler(logging.NullHandler())  # `assume` prints its line itself: without logging configured, Python's
+# last-resort handler printed every assumption a second time
 
 __all__ = ["Tracker", "TrackerConfig", "StepResult", "Sink", "CollectingSink", "quantity", "QUANTITIES"]
 

@@ -49,6 +49,11 @@ def atomic_write_bytes(path: Path, data) -> None:
             else:
                 fh.writelines(data)
         os.replace(tmp, path)
+    except OSError as exc:
+        _remove_quietly(tmp)
+        if exc.errno is not None and exc.filename in (None, str(tmp)):  # name the file meant, not the temporary
+            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        raise
     except BaseException:
         _remove_quietly(tmp)
         raise

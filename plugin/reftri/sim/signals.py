@@ -91,6 +91,20 @@ def stop_on_signals(*signums: int) -> Iterator[SignalState]:
             signal.signal(s, h)
 
 
+@contextlib.contextmanager
+def ignored(*signums: int) -> Iterator[None]:
+    """SIGINT and SIGTERM ignored inside the block (a command's last writes: summary.json), restored after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {s: signal.signal(s, signal.SIG_IGN) for s in signums or (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
 def ignore_after_first(*signums: int) -> None:
     """Ignore further SIGINT/SIGTERM while an interrupted command writes its summary."""
     for s in signums or (signal.SIGINT, signal.SIGTERM):
