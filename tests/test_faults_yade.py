@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from conftest import YADE, run_yade
@@ -334,3 +335,28 @@ reftri.yade.close("velocity_engine"); reftri.yade.close("increment_engine")
     i = read_csv(out_i / "stats.csv")
     assert len(i["step"]) == 10
     assert max(abs(i["probe_time"] - i["time"])) < 1e-12
+
+
+def test_a_sphere_flung_far_away_is_simply_not_a_vertex(tmp_path):
+    """Case 1 in YADE: one sphere flung 1e4 m away (1e4 diameters here) left every later step with 0 simplices
+    and NaN statistics, and the run exited 0 with a warning. Now every step has its simplices and finite
+    statistics; the flung sphere is no vertex."""
+    out = tmp_path / "o"
+    p = run_yade(script(tmp_path, engine_line() + """
+O.run(31, True)
+O.bodies[37].state.pos = (1e4, 0.3e4, 0)
+O.bodies[37].state.vel = (0, 0, 0)
+O.run(30, True)
+reftri.yade.close()
+print("DONE", O.iter)
+""", out), timeout=300)
+    text = output_of(p)
+    assert p.returncode == 0 and "DONE 61" in text and "Traceback" not in text, text[-3000:]
+    c = read_csv(out / "stats.csv")
+    assert list(c["step"]) == list(range(0, 61, 10))
+    assert (c["n_simplices"] == 30).all() and np.isfinite(c["all_D22_mean"]).all()
+    import meshio
+
+    last = meshio.read(out / "reftri_000000060.vtu")
+    far = np.flatnonzero(last.points[:, 0] > 100)
+    assert len(far) == 1 and not np.isin(far, last.cells[0].data).any()
