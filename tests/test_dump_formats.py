@@ -395,6 +395,10 @@ def test_watch_on_a_folder_that_does_not_exist(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 1
     assert "no such directory" in err and "no frames with particles found" not in err
+    # its parent exists: a file of that name may still appear, so watch waits; then says what did not appear
+    rc = main(["watch", str(tmp_path / "nosuch"), "--out", str(tmp_path / "o"), "--idle-timeout", "0.2"])
+    err = capsys.readouterr().err
+    assert rc == 1 and f"{tmp_path / 'nosuch'} does not exist" in err and "no frames with particles" not in err
 
 
 @pytest.mark.parametrize("content,match", [

@@ -15,6 +15,7 @@ Nothing already written is lost on an error: every output file is replaced atomi
 from __future__ import annotations
 
 import argparse
+import glob
 import sys
 import warnings
 from contextlib import contextmanager
@@ -135,7 +136,12 @@ def process(items: Iterable, args: argparse.Namespace, *, progress=None) -> int:
 
 def _conclude(tracker, n: int, n_with_simplices: int, what: str, args: argparse.Namespace, finish) -> int:
     if tracker is None:
-        print(f"reftri {what}: no frames with particles found", file=sys.stderr)
+        watched = getattr(args, "directory", None)
+        if what == "watch" and watched is not None and not glob.has_magic(watched) and not Path(watched).exists():
+            print(f"reftri watch: no frames: {watched} does not exist (nothing appeared there in "
+                  f"{args.idle_timeout:g} s, --idle-timeout)", file=sys.stderr)
+        else:
+            print(f"reftri {what}: no frames with particles found", file=sys.stderr)
         return 1
     if n_with_simplices == 0:
         reason = (f"no simplex at any of the {n} output steps: is the edge length "
