@@ -389,7 +389,8 @@ class YadeHook:
         return out
 
     def close(self, summary: Optional[Mapping[str, Any]] = None, *, quiet: bool = False) -> Dict[str, Any]:
-        """Wait for the worker to finish the queued steps and write summary.json (engine costs included).
+        """Wait for the worker to finish the queued steps (on a signal, `summary` holding "interrupted": only the step
+        it is on) and write summary.json (engine costs included).
 
         Closing twice returns the first summary (the engine closes itself when it stops on an error, or on
         a signal). Steps that failed while the worker finished (reported only now) are printed; with
@@ -560,8 +561,9 @@ def hook(label: str = DEFAULT_LABEL) -> YadeHook:
 def close(label: str = DEFAULT_LABEL, summary: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
     """Write summary.json for the engine under `label` (call at the end of the script); returns the summary.
 
-    Waits for the worker to finish the queued steps; a Ctrl-C meanwhile takes effect once summary.json is
-    written. Closing an engine that already closed (after an error or a signal) returns its summary.
+    Waits for the worker to finish the queued steps; a Ctrl-C or SIGTERM meanwhile stops the worker after the
+    step it is on (the queued ones are listed in summary.json, `steps_not_processed_at_stop`, with
+    "interrupted") and takes effect once summary.json is written. Closing an engine that already closed (after an error or a signal) returns its summary.
     """
     h = _registered(label)
     with yade_stop.closing():
