@@ -520,7 +520,8 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     max_cells = 64.0 * n + 4096.0
     if outside and np.sum(np.log(shape.astype(float))) > np.log(max_cells):
         # still too many (clusters far apart): coarser cells, never a huge grid
-        shape = np.maximum(1, np.floor(shape * (max_cells / np.prod(shape.astype(float))) ** (1.0 / d))).astype(np.int64)
+        shrink = (max_cells / np.prod(shape.astype(float))) ** (1.0 / d)
+        shape = np.maximum(1, np.floor(shape * shrink)).astype(np.int64)
     h = span / shape
     centre = lo + 0.5 * span
     # scaled: well-conditioned equations; the clips only matter for particles outside the grid (issue #13)

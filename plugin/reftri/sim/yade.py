@@ -563,7 +563,8 @@ def close(label: str = DEFAULT_LABEL, summary: Optional[Mapping[str, Any]] = Non
 
     Waits for the worker to finish the queued steps; a Ctrl-C or SIGTERM meanwhile stops the worker after the
     step it is on (the queued ones are listed in summary.json, `steps_not_processed_at_stop`, with
-    "interrupted") and takes effect once summary.json is written. Closing an engine that already closed (after an error or a signal) returns its summary.
+    "interrupted") and takes effect once summary.json is written. Closing an engine that already closed (after
+    an error or a signal) returns its summary.
     """
     h = _registered(label)
     with yade_stop.closing():
