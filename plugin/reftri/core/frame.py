@@ -12,6 +12,8 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
+from reftri.core.cell import PeriodicCell, minimum_image_increment
+
 
 class FrameError(ValueError):
     """Bad particle data; the message names the source and the particle ids."""
@@ -53,6 +55,9 @@ class Frame:
     source : where the frame came from, used in error messages (file name...).
     extra : per-particle or scalar extras (e.g. ``coordination``) and boundary
         quantities (e.g. ``H``, ``v_bc``) that are passed through to statistics.
+    cell : the periodic cell (`reftri.core.periodic.PeriodicCell`: cell matrix, origin, periodic axes, the
+        rate of the cell matrix when known), or None for an open specimen. With a cell, simplices may join
+        periodic images; `x` should then be continuous in time (unwrapped) and `v` the velocity of `x`.
     """
 
     ids: np.ndarray
@@ -63,6 +68,7 @@ class Frame:
     step: int = 0
     source: str = ""
     extra: Dict[str, Any] = field(default_factory=dict)
+    cell: Optional[PeriodicCell] = None
 
     def __post_init__(self) -> None:
         self.ids = np.asarray(self.ids, dtype=np.int64).reshape(-1)
@@ -147,6 +153,7 @@ class Frame:
             step=self.step,
             source=self.source,
             extra=extra,
+            cell=self.cell,
         )
 
     def as_2d(self) -> "Frame":
@@ -162,6 +169,7 @@ class Frame:
             step=self.step,
             source=self.source,
             extra=dict(self.extra),
+            cell=None if self.cell is None else self.cell.as_2d(),
         )
 
 
@@ -223,6 +231,7 @@ class Increment:
     time: float
     x0: np.ndarray
     x1: np.ndarray
+    cell: Optional[PeriodicCell] = None  #: the cell at the midpoint, its rate (H1 - H0)/dt
 
 
 def central_difference(prev: "Frame", frame: "Frame") -> Increment:
@@ -240,5 +249,11 @@ def central_difference(prev: "Frame", frame: "Frame") -> Increment:
     ref = frame if bool(both.all()) else frame.subset(both)
     x0 = prev.x[j[both]]
     x1 = ref.x
+    cell = None
+    if frame.cell is not None and frame.cell.any_periodic:
+        c0 = prev.cell if prev.cell is not None else frame.cell
+        x0 = minimum_image_increment(x0, x1, c0, frame.cell)
+        cell = PeriodicCell(0.5 * (c0.matrix + frame.cell.matrix), 0.5 * (c0.origin + frame.cell.origin),
+                            frame.cell.periodic, (frame.cell.matrix - c0.matrix) / dt)
     return Increment(ref=ref, points=0.5 * (x0 + x1), velocities=(x1 - x0) / dt, dt=dt,
-                     time=0.5 * (prev.time + frame.time), x0=x0, x1=x1)
+                     time=0.5 * (prev.time + frame.time), x0=x0, x1=x1, cell=cell)

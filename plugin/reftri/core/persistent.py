@@ -21,6 +21,8 @@ class PersistentSimplices:
 
     def __init__(self) -> None:
         self.ids: Optional[np.ndarray] = None  #: (M, d+1) vertex particle ids
+        #: (M, d+1, d) periodic image shift of each vertex (relative to the frames' positions), or None
+        self.shifts: Optional[np.ndarray] = None
         self.serial: Optional[np.ndarray] = None  #: (M,) serial numbers
         self.integrals: Dict[str, np.ndarray] = {}  #: int_tr_L, int_D, gamma_max, born
         self.previous_rates: Optional[Dict[str, np.ndarray]] = None
@@ -42,21 +44,25 @@ class PersistentSimplices:
         return {"int_tr_L": np.zeros(k), "int_D": np.zeros((k, d, d)), "gamma_max": np.zeros(k),
                 "born": np.full(k, float(born))}
 
-    def reset(self, vertex_ids: np.ndarray, d: int, born: float) -> None:
+    def reset(self, vertex_ids: np.ndarray, d: int, born: float, shifts: Optional[np.ndarray] = None) -> None:
         """A fresh set (resample mode every step, persistent mode at the start)."""
         k = vertex_ids.shape[0]
         self.ids = vertex_ids
+        self.shifts = shifts
         self.serial = self._new_serials(k)
         self.integrals = self._zero_integrals(k, d, born)
         self.previous_rates = None
 
-    def replace(self, keep: np.ndarray, new_vertex_ids: np.ndarray, d: int, born: float) -> None:
+    def replace(self, keep: np.ndarray, new_vertex_ids: np.ndarray, d: int, born: float,
+                new_shifts: Optional[np.ndarray] = None) -> None:
         """Keep the simplices where `keep`, append new ones (whose integrals start at zero).
 
         The order becomes kept-then-new, as the row indices the caller uses.
         """
         k_new = new_vertex_ids.shape[0]
         self.ids = np.concatenate([self.ids[keep], new_vertex_ids])
+        if self.shifts is not None:
+            self.shifts = np.concatenate([self.shifts[keep], new_shifts])
         self.serial = np.concatenate([self.serial[keep], self._new_serials(k_new)])
         fresh = self._zero_integrals(k_new, d, born)
         self.integrals = {k: np.concatenate([v[keep], fresh[k]]) for k, v in self.integrals.items()}

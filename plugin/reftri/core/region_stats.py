@@ -109,6 +109,8 @@ def region_statistics(
     velocities: Optional[np.ndarray] = None,
     simplices: Optional[np.ndarray] = None,
     block_size: Optional[float] = None,
+    grid_points: Optional[np.ndarray] = None,
+    same_block: Optional[np.ndarray] = None,
 ) -> Dict[str, RegionStatistics]:
     """Statistics of every region.
 
@@ -120,6 +122,9 @@ def region_statistics(
     With `velocities` and `simplices` (the (N, d) velocities and (M, d+1) vertex rows the simplices' L came
     from) and `block_size` (the side of the smooth field's cells and of the particle blocks), the linear
     quantities also get their particle-block errors.
+    In a periodic cell `points` hold the particles and the image copies the simplices use: `grid_points` (the
+    particles wrapped into the cell) are what the area means' cells cover, and `same_block` maps each point to
+    the particle whose block it shares (an image moves with its particle's non-affine motion).
     """
     out: Dict[str, RegionStatistics] = {}
     names: List[str] = list(values)
@@ -127,13 +132,14 @@ def region_statistics(
     d = points.shape[1]
     linear = {q: A for q in names if (A := linear_component(q, d)) is not None}
     blocks = None
+    gp = points if grid_points is None else grid_points
     if velocities is not None and simplices is not None and block_size and linear and len(centroids):
-        blocks = ParticleBlocks(points, velocities, simplices, cell=block_size)
+        blocks = ParticleBlocks(points, velocities, simplices, cell=block_size, same_block=same_block)
     for rname, reg in regions.items():
         inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
         grid = cells = None
         if cell_size is not None and cell_grid is not None:
-            grid = cell_grid(rname, points if reg is None else points[reg.contains(points)])
+            grid = cell_grid(rname, gp if reg is None else gp[reg.contains(gp)])
             cells = grid.index(centroids[inside])
         elif cell_size is not None:
             if whole_tiling is None:
@@ -142,7 +148,7 @@ def region_statistics(
             if reg is not None and tc is not None:
                 keep = reg.contains(tc)
                 tc, ta = tc[keep], ta[keep]
-            grid = CellGrid.over(points if reg is None else points[reg.contains(points)], cell_size, tc, ta)
+            grid = CellGrid.over(gp if reg is None else gp[reg.contains(gp)], cell_size, tc, ta)
             cells = grid.index(centroids[inside])
         V = np.stack([values[q][inside] for q in names], axis=1) if names else np.empty((int(inside.sum()), 0))
         if ci_method == "t":  # all quantities at once

@@ -602,7 +602,7 @@ class ParticleBlocks:
 
     def __init__(self, x: np.ndarray, v: np.ndarray, simplices: np.ndarray, *, cell: float,
                  block: Optional[float] = None, field: Optional[np.ndarray] = None,
-                 gradients: Optional[np.ndarray] = None):
+                 gradients: Optional[np.ndarray] = None, same_block: Optional[np.ndarray] = None):
         x = np.asarray(x, dtype=float)
         v = np.asarray(v, dtype=float)
         s = np.asarray(simplices, dtype=np.int64)
@@ -637,6 +637,8 @@ class ParticleBlocks:
         else:
             label = np.empty(0, dtype=np.int64)
             self.n_labels = 1
+        if same_block is not None:  # periodic images share their particle's block (its own non-affine motion)
+            label = label[np.asarray(same_block, dtype=np.int64)]
         self.vertex_label = label[s]  # (M, d+1)
         self.vertex_noise = (noise_s[:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
         self.field_gradient = sum(fs[:, k, :, None] * G[:, k, None, :] for k in range(d + 1)).reshape(s.shape[0], d * d)

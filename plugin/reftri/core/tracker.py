@@ -32,6 +32,7 @@ from reftri.core.boundary import BoundaryAligner
 from reftri.core.config import TrackerConfig, config_to_data
 from reftri.core.frame import Frame, central_difference
 from reftri.core.kinematics import SimplexFields, simplex_fields, simplex_quality
+from reftri.core.periodic import PeriodicCell, extend_points, periodic_tiling, sample_periodic_simplices
 from reftri.core.persistent import PersistentSimplices
 from reftri.core.quantities import QUANTITIES, quantity
 from reftri.core.region_stats import MIN_SIMPLICES_FOR_CI, RegionStatistics, region_statistics
@@ -74,6 +75,10 @@ class StepResult:
     #: per-particle fields (config.point_fields): name -> (N, ...) arrays in the order of `points`
     point_data: Dict[str, np.ndarray] = field(default_factory=dict)
     grid: Any = None  #: the field on a regular grid (config.field_grid): a core.particle_fields.GridField
+    #: periodic cell: `points` are the particles (the first n_primary rows) followed by the image copies the
+    #: simplices use (`image_of`: the particle row of each copy); None for an open specimen
+    n_primary: Optional[int] = None
+    image_of: Optional[np.ndarray] = None
 
 
 class Sink(Protocol):
@@ -130,6 +135,7 @@ class Tracker:
         self.aligner = BoundaryAligner(increment=config.rate == "increment")
         self.n_steps = 0
         self._tiling: Optional[MaterialCells] = None  # the area means' cell weights
+        self._cell: Optional[PeriodicCell] = None  # this step's periodic cell (None: open specimen)
         self.last: Optional[StepResult] = None
         self.assumptions: Dict[str, str] = {}  #: what the run assumed (key -> message), in summary.json
         self.closed = False
@@ -161,14 +167,20 @@ class Tracker:
         return excl
 
     def _sample(self, x: np.ndarray, frame: Frame, count: int, avoid_idx: Optional[np.ndarray],
-                exclude: np.ndarray) -> np.ndarray:
+                exclude: np.ndarray, avoid_shifts: Optional[np.ndarray] = None):
+        """(rows, shifts) of `count` fresh simplices; shifts None for an open specimen."""
         c = self.config
         region = resolve_region(c.sample_region, frame)
+        if self._cell is not None:
+            return sample_periodic_simplices(
+                x, frame.radii, self._cell, self.edge_length, count, seed=self.rng, region=region,
+                exclude=exclude, radius_quantile=c.radius_quantile, prefer_large=c.prefer_large,
+                min_quality=c.min_quality, avoid=None if avoid_idx is None else (avoid_idx, avoid_shifts))
         return sample_simplices(
             x, frame.radii, self.edge_length, count, seed=self.rng, region=region,
             exclude=exclude, radius_quantile=c.radius_quantile,
             prefer_large=c.prefer_large, min_quality=c.min_quality, avoid=avoid_idx,
-        )
+        ), None
 
     def _check_dimension(self, frame: Frame) -> None:
         if self.dim is None:
@@ -202,35 +214,56 @@ class Tracker:
                 raise ValueError(f"frame{' ' + frame.source if frame.source else ''} has no velocities; "
                                  "use rate='increment' (central difference of positions)")
             ref, points, vel, dt, t = frame, frame.x, frame.v, None, frame.time
+            cell = frame.cell
         else:
             prev, self.previous = self.previous, frame
             if prev is None:
                 return None
             inc = central_difference(prev, frame)  # particles present in both frames, in this frame's order
             ref, points, vel, dt, t = inc.ref, inc.points, inc.velocities, inc.dt, inc.time
+            cell = inc.cell
+        self._cell = cell if cell is not None and cell.any_periodic else None
+        if self._cell is not None and self._cell.rate is None:
+            self.assume("periodic_cell_rate",
+                        f"the periodic cell of {frame.source or 'the frames'} comes without its rate: images move "
+                        "with their particle's velocity (right only for a cell that does not deform)")
         born = t if c.rate == "velocity" else t - 0.5 * dt
         exclude = self._exclude_mask(ref)
-        idx, n_replaced = self._simplices_for(points, ref, vel, born, exclude)
+        idx, shifts, n_replaced = self._simplices_for(points, ref, vel, born, exclude)
+        n_primary = image_of = grid_points = same_block = None
+        ids, radii = ref.ids, ref.radii
+        coordination = ref.extra.get("coordination")
+        if self._cell is not None:  # the image copies the simplices use become points of their own
+            cl = self._cell
+            ext = extend_points(points, vel, idx, shifts, cl.matrix, cl.rate)
+            n_primary, image_of = points.shape[0], ext.image_of
+            rows = np.concatenate([np.arange(n_primary), image_of])
+            grid_points = cl.wrap(points)[0]
+            same_block = rows
+            points, vel, idx = ext.points, ext.velocities, ext.simplices
+            ids, radii, exclude = ids[rows], radii[rows], exclude[rows]
+            if coordination is not None:
+                coordination = np.asarray(coordination)[rows]
         fields = simplex_fields(points, vel, idx, degenerate_quality=c.degenerate_quality)
         P = self.simplices
         if c.mode == "persistent":
             P.integrate(fields, c.rate, dt, t)
         centroids = points[idx].mean(axis=1)
-        statistics = self._statistics(fields, centroids, points, ref, vel, idx)
+        statistics = self._statistics(fields, centroids, points, ref, vel, idx, grid_points, same_block)
         counts = {
             "n_simplices": int(idx.shape[0]), "n_invalid": int((~fields.valid).sum()),
             "n_flipped": int(((fields.flags & 1) != 0).sum()), "n_replaced": int(n_replaced),
             "edge_length": float(self.edge_length),
         }
         point_extra = {}
-        if "coordination" in ref.extra:
-            point_extra["coordination"] = np.asarray(ref.extra["coordination"])
+        if coordination is not None:
+            point_extra["coordination"] = np.asarray(coordination)
         result = StepResult(
             time=t, step=frame.step, dt=dt, simplex_ids=P.ids, simplex_index=P.serial, simplices=idx,
-            points=points, point_ids=ref.ids, radii=ref.radii, velocities=vel, excluded=exclude,
+            points=points, point_ids=ids, radii=radii, velocities=vel, excluded=exclude,
             fields=fields, centroids=centroids, statistics=statistics, counts=counts,
             scalars=row_scalars or {}, integrals=dict(P.integrals), persistent=c.mode == "persistent",
-            point_extra=point_extra,
+            point_extra=point_extra, n_primary=n_primary, image_of=image_of,
         )
         if c.point_fields or c.field_grid is not None:
             self._particle_fields(result, dt)
@@ -253,36 +286,56 @@ class Tracker:
         if c.field_grid is not None:
             r.grid = grid_field(r.points, pf, c.field_grid * edge)
 
+    def _quality(self, points: np.ndarray, idx: np.ndarray, shifts: Optional[np.ndarray]) -> np.ndarray:
+        if shifts is None:
+            return simplex_quality(points, idx)
+        ext = extend_points(points, None, idx, shifts, self._cell.matrix, None)
+        return simplex_quality(ext.points, ext.simplices)
+
     def _simplices_for(self, points: np.ndarray, ref: Frame, vel: np.ndarray, born: float,
-                       exclude: np.ndarray) -> Tuple[np.ndarray, int]:
-        """Vertex row indices of this step's simplices: fresh ones, or the persistent set with replacements."""
+                       exclude: np.ndarray) -> Tuple[np.ndarray, Optional[np.ndarray], int]:
+        """Vertex rows (and periodic image shifts, None for an open specimen) of this step's simplices: fresh
+        ones, or the persistent set with replacements."""
         c, P, d = self.config, self.simplices, self.dim
-        if c.mode == "resample" or P.empty:
-            idx = self._choose(points, ref, vel, exclude)
-            P.reset(ref.ids[idx], d, born)
-            return idx, 0
+        periodic = self._cell is not None
+        if c.mode == "resample" or P.empty or periodic != (P.shifts is not None):
+            idx, shifts = self._choose(points, ref, vel, exclude)
+            P.reset(ref.ids[idx], d, born, shifts)
+            return idx, shifts, 0
         idx = ref.index_of(P.ids)
+        shifts = P.shifts
         missing = (idx < 0).any(axis=1)
         q = np.full(idx.shape[0], np.nan)
         if (~missing).any():
-            q[~missing] = simplex_quality(points, idx[~missing])
+            q[~missing] = self._quality(points, idx[~missing], None if shifts is None else shifts[~missing])
         bad = missing | ~(np.abs(q) >= c.replace_quality)
         if not bad.any():
-            return idx, 0
+            return idx, shifts, 0
         keep = ~bad
-        new = self._sample(points, ref, int(bad.sum()), idx[keep], exclude)
+        new, new_shifts = self._sample(points, ref, int(bad.sum()), idx[keep], exclude,
+                                       None if shifts is None else shifts[keep])
         idx = np.concatenate([idx[keep], new])
-        P.replace(keep, ref.ids[new], d, born)
-        return idx, int(bad.sum())
+        P.replace(keep, ref.ids[new], d, born, new_shifts)
+        return idx, P.shifts, int(bad.sum())
 
-    def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray, exclude: np.ndarray) -> np.ndarray:
+    def _choose(self, points: np.ndarray, ref: Frame, vel: np.ndarray, exclude: np.ndarray):
         c = self.config
         if c.sampling == "delaunay":  # the tiling of every vertex particle (sample_region, if any, by centroid)
             keep = np.flatnonzero(~exclude)
-            idx = keep[delaunay_simplices(points[keep])]
             region = resolve_region(c.sample_region, ref)
-            return idx if region is None else idx[region.contains(points[idx].mean(axis=1))]
-        if c.adaptive_tolerance is None or c.mode == "persistent":
+            if self._cell is not None:  # the periodic tiling: simplices across the faces join images
+                r, sh = periodic_tiling(points[keep], self._cell)
+                idx = keep[r]
+                if region is not None:
+                    inside = region.contains((points[idx] + self._cell.shift_vectors(sh)).mean(axis=1))
+                    idx, sh = idx[inside], sh[inside]
+                return idx, sh
+            idx = keep[delaunay_simplices(points[keep])]
+            return (idx if region is None else idx[region.contains(points[idx].mean(axis=1))]), None
+        if c.adaptive_tolerance is None or c.mode == "persistent" or self._cell is not None:
+            if c.adaptive_tolerance is not None and self._cell is not None:
+                self.assume("periodic_not_adaptive", "adaptive sampling is not available in a periodic cell: "
+                            f"{int(c.count)} simplices are drawn")
             return self._sample(points, ref, int(c.count), None, exclude)
         from reftri.core.stats import adaptive_sample
 
@@ -291,14 +344,15 @@ class Tracker:
                             c.adaptive_quantity)
 
         res = adaptive_sample(
-            lambda k, taken: self._sample(points, ref, k, taken, exclude), evaluate,
+            lambda k, taken: self._sample(points, ref, k, taken, exclude)[0], evaluate,
             tolerance=c.adaptive_tolerance, batch=c.adaptive_batch, cap=int(c.count), ci=c.ci,
         )
-        return res.simplices if res.simplices.size else np.empty((0, self.dim + 1), dtype=np.int64)
+        return (res.simplices if res.simplices.size else np.empty((0, self.dim + 1), dtype=np.int64)), None
 
     def _statistics(self, fields: SimplexFields, centroids: np.ndarray, points: np.ndarray,
-                    ref: Frame, vel: Optional[np.ndarray] = None,
-                    idx: Optional[np.ndarray] = None) -> Dict[str, RegionStatistics]:
+                    ref: Frame, vel: Optional[np.ndarray] = None, idx: Optional[np.ndarray] = None,
+                    grid_points: Optional[np.ndarray] = None,
+                    same_block: Optional[np.ndarray] = None) -> Dict[str, RegionStatistics]:
         c = self.config
         regions: Dict[str, Any] = {"all": None}
         for name, reg in c.regions.items():
@@ -315,6 +369,7 @@ class Tracker:
             cell_grid=lambda name, region_points: self._material_cells(name, region_points, ref),
             velocities=vel, simplices=idx,  # the particle-block errors (cells of one area cell, else one edge)
             block_size=(c.area_cell if c.area_cell > 0 else 1.0) * self.edge_length,
+            grid_points=grid_points, same_block=same_block,
         )
         for rname, s in stats.items():
             if s.n_valid < MIN_SIMPLICES_FOR_CI:

@@ -50,6 +50,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional
 import numpy as np
 
 from reftri.core.adapter_config import DEFAULT_LABEL, ENGINE_DEFAULT_OUT, EngineOptions
+from reftri.core.cell import PeriodicCell
 from reftri.core.config import default_of, options_table
 from reftri.core.frame import Frame, decide_dim
 from reftri.core.tracker import TrackerConfig
@@ -254,7 +255,7 @@ class YadeHook:
             extra = {k: v[keep] for k, v in extra.items()}
         return Frame(
             ids=ids, x=pos, v=vel, radii=radii, time=O.time, step=O.iter,
-            source=f"YADE iteration {O.iter}", extra=extra,
+            source=f"YADE iteration {O.iter}", extra=extra, cell=periodic_cell(O, d),
         )
 
     def _note_nonfinite(self, bad_ids: np.ndarray, iteration: int) -> None:
@@ -569,3 +570,19 @@ def close(label: str = DEFAULT_LABEL, summary: Optional[Mapping[str, Any]] = Non
     h = _registered(label)
     with yade_stop.closing():
         return h.close(summary)
+
+
+def periodic_cell(O: Any, d: int) -> Optional[PeriodicCell]:
+    """YADE's periodic cell as a `PeriodicCell` (None unless ``O.periodic``).
+
+    The cell vectors are the columns of ``O.cell.hSize``, the origin is (0, 0, 0), and the rate of the cell
+    matrix is ``O.cell.velGrad * O.cell.hSize``. ``b.state.pos`` is unwrapped and ``b.state.vel`` is the total
+    velocity of that position (the mean field ``velGrad * pos`` included, checked with ``homoDeform`` 2 and
+    3): an image at pos + hSize n moves at vel + velGrad hSize n. In 2D the x-y block.
+    """
+    if not O.periodic:
+        return None
+    H = np.array(O.cell.hSize, dtype=float).reshape(3, 3)
+    G = np.array(O.cell.velGrad, dtype=float).reshape(3, 3)
+    Hd = G @ H
+    return PeriodicCell(H[:d, :d], np.zeros(d), np.ones(d, dtype=bool), Hd[:d, :d])
