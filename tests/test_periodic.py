@@ -157,3 +157,23 @@ def test_open_axis_has_no_images():
     assert len(rows)
     assert not shifts[..., 1].any()
     assert shifts[..., 0].any()
+
+
+def test_a_cell_sheared_far_is_reduced():
+    """A cell tilted by several sides (YADE's velGrad keeps tilting hSize) has the same lattice as a reduced
+    one: the simplices are those of the reduced cell, the field still exact, the shifts in the given basis."""
+    H = np.array([[10.0, 37.0, 0.0], [0.0, 9.0, 0.0], [0.0, 0.0, 9.5]])
+    x, v, cell, L, spacing = _scene(H, 1000, seed=8, jitter=0.6)
+    red, U = cell.reduced()
+    assert abs(abs(np.linalg.det(U)) - 1) < 1e-12 and abs(red.matrix[0, 1]) <= 0.5 * 10.0 + 1e-9
+    assert np.allclose(red.matrix, cell.matrix @ U)
+    rows, shifts = sample_periodic_simplices(x, np.full(len(x), 0.4 * spacing), cell, 2.5 * spacing, 1500, seed=2)
+    assert len(rows) == 1500
+    e = extend_points(x, v, rows, shifts, cell.matrix, cell.rate)
+    Ls = velocity_gradient(e.points, e.velocities, e.simplices)
+    ok = np.isfinite(Ls).all(axis=(1, 2))
+    assert ok.mean() > 0.99 and np.abs(Ls[ok] - L).max() < 1e-9 * 6
+    P = e.points[e.simplices]
+    assert np.linalg.norm(P - P.mean(axis=1, keepdims=True), axis=-1).max() < 2.5 * spacing
+    Lm, V = tiling_mean_gradient(x, v, cell)
+    assert abs(V / cell.volume - 1) < 1e-12 and np.abs(Lm - L).max() < 1e-10

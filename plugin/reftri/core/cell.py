@@ -99,6 +99,37 @@ class PeriodicCell:
         """H n for integer shifts n (any leading shape)."""
         return np.asarray(shifts, dtype=float) @ self.matrix.T
 
+    def reduced(self) -> Tuple["PeriodicCell", np.ndarray]:
+        """The same lattice with short, nearly orthogonal periodic vectors: (cell H' = H U, U).
+
+        A cell sheared far (YADE's velGrad keeps tilting hSize; LAMMPS flips its box only past half a side)
+        has long, slanted vectors whose faces are close together; the minimum image is the same through the
+        reduced matrix (pairwise Gauss reduction of the periodic vectors; U unimodular, integer). Shifts n'
+        in the reduced basis are U n' in this one.
+        """
+        d = self.dim
+        H = self.matrix.copy()
+        U = np.eye(d, dtype=np.int64)
+        per = np.flatnonzero(self.periodic)
+        for _ in range(64):
+            changed = False
+            for i in per:
+                for j in per:
+                    if i == j:
+                        continue
+                    bi = H[:, i]
+                    ratio = float(H[:, j] @ bi) / float(bi @ bi)
+                    if abs(ratio) > 0.5 + 1e-9:
+                        mu = int(np.round(ratio))
+                        H[:, j] -= mu * bi
+                        U[:, j] -= mu * U[:, i]
+                        changed = True
+            if not changed:
+                break
+        if np.array_equal(U, np.eye(d, dtype=np.int64)):
+            return self, U
+        return PeriodicCell(H, self.origin, self.periodic, None if self.rate is None else self.rate @ U), U
+
     def as_2d(self) -> "PeriodicCell":
         """The x-y block (for quasi-2D runs in a 3D cell; the z cell vector must be along z)."""
         if self.dim == 2:

@@ -73,6 +73,10 @@ def sample_periodic_simplices(x: np.ndarray, radii: np.ndarray, cell: PeriodicCe
     empty = (np.empty((0, d + 1), dtype=np.int64), np.empty((0, d + 1, d), dtype=np.int64))
     if count <= 0 or n == 0:
         return empty
+    cell, U = cell.reduced()  # shifts are found in the reduced basis and returned in the given one
+    if avoid is not None:
+        Uinv = np.round(np.linalg.inv(U)).astype(np.int64)
+        avoid = (avoid[0], avoid[1] @ Uinv.T)
     xw, nw = cell.wrap(x)
     snap = snap_tolerance * edge_length
     reach = _circumradius(d, edge_length) + snap
@@ -129,8 +133,8 @@ def sample_periodic_simplices(x: np.ndarray, radii: np.ndarray, cell: PeriodicCe
     if warn and r.shape[0] < count:
         warnings.warn(f"sample_periodic_simplices: found {r.shape[0]} of {count} simplices of edge "
                       f"{edge_length:g} in the periodic cell ({n} particles)", RuntimeWarning)
-    # shifts relative to the frame's own positions: x_w = x - H n_w
-    return r.astype(np.int64), (sh - nw[r]).astype(np.int64)
+    # shifts relative to the frame's own positions (x_w = x - H n_w), in the given cell's basis
+    return r.astype(np.int64), ((sh - nw[r]) @ U.T).astype(np.int64)
 
 
 def _keys(rows: np.ndarray, shifts: np.ndarray, n: int) -> np.ndarray:
@@ -197,6 +201,7 @@ def periodic_tiling(x: np.ndarray, cell: PeriodicCell) -> Tuple[np.ndarray, np.n
     """
     x = np.asarray(x, dtype=float)
     n, d = x.shape
+    cell, U = cell.reduced()
     xw, nw = cell.wrap(x)
     spacing = (cell.volume / max(n, 1)) ** (1.0 / d)
     margin = 4.0 * spacing
@@ -216,7 +221,7 @@ def periodic_tiling(x: np.ndarray, cell: PeriodicCell) -> Tuple[np.ndarray, np.n
     flip = vol < 0
     s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
     r, sh = rows[s], shifts[s]
-    return r, sh - nw[r]
+    return r, (sh - nw[r]) @ U.T
 
 
 def tiling_mean_gradient(x: np.ndarray, v: np.ndarray, cell: PeriodicCell) -> Tuple[np.ndarray, float]:
