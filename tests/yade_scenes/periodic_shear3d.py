@@ -1,6 +1,6 @@
 """A periodic YADE cell sheared through O.cell.velGrad (L12 = 6 1/s), with the reftri engine (issue 16 item 5).
 
-Run: python /usr/bin/yade -n -j1 -x periodic_shear3d.py OUT_DIR [RATE] [TILT]
+Run: python /usr/bin/yade -n -j1 -x periodic_shear3d.py OUT_DIR [RATE] [TILT] [SEED] [OUTPUTS]
 RATE: velocity (default) or increment. TILT: initial xy tilt of the cell as a fraction of its side (default 0.3:
 a tilted cell). 500 spheres made by makeCloud(periodic=True) in a cell compressed to a dense packing by
 PeriTriaxController, then sheared at a constant velGrad; the engine records every 100 iterations. At the end the
@@ -19,13 +19,15 @@ from reftri.sim.yade import periodic_cell
 out = sys.argv[1] if len(sys.argv) > 1 else "periodic_shear3d_out"
 rate = sys.argv[2] if len(sys.argv) > 2 else "velocity"
 tilt = float(sys.argv[3]) if len(sys.argv) > 3 else 0.3
+seed = int(sys.argv[4]) if len(sys.argv) > 4 else 3
+outputs = int(sys.argv[5]) if len(sys.argv) > 5 else 16
 
 O.periodic = True
 side = 1.0
 O.cell.hSize = Matrix3(side, tilt * side, 0, 0, side, 0, 0, 0, side)
 O.materials.append(FrictMat(young=5e6, poisson=0.3, frictionAngle=0.3, density=2600, label="mat"))
 sp = pack.SpherePack()
-sp.makeCloud((0, 0, 0), (side, side, side), rMean=0.05, rRelFuzz=0.2, periodic=True, num=500, seed=3)
+sp.makeCloud((0, 0, 0), (side, side, side), rMean=0.05, rRelFuzz=0.2, periodic=True, num=500, seed=seed)
 sp.toSimulation(material="mat")
 # makeCloud fills the orthogonal box: map the centres into the tilted cell
 for b in O.bodies:
@@ -46,7 +48,7 @@ O.run(6000, True)  # compress to a dense packing (stops at the goal, or after 60
 O.engines = O.engines[:3] + [NewtonIntegrator(damping=0.2)]
 O.cell.velGrad = Matrix3(0, 6.0, 0, 0, 0, 0, 0, 0, 0)
 n_shear = int(0.5 / (6.0 * O.dt))  # a shear strain of 0.5
-O.engines += [reftri.yade.engine(iterPeriod=max(1, n_shear // 16), count=1500, out=out, seed=7, rate=rate,
+O.engines += [reftri.yade.engine(iterPeriod=max(1, n_shear // outputs), count=1500, out=out, seed=seed + 4, rate=rate,
                                  quantities=("L12", "L21", "L11", "D12", "tr_L"))]
 n = O.iter
 O.run(n_shear, True)

@@ -33,6 +33,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
+from reftri.core.cell import PeriodicCell
 from reftri.core.frame import Frame, FrameError, is_planar
 from reftri.io.dump_base import DumpError, DumpWarning, RawFrame
 
@@ -145,6 +146,13 @@ def _id_order(ids: np.ndarray) -> Optional[np.ndarray]:
     return np.argsort(ids, kind="stable")
 
 
+def _affine_misfit(x: np.ndarray, v: np.ndarray) -> float:
+    """RMS of v minus its least-squares affine fit in x."""
+    A = np.column_stack([x - x.mean(axis=0), np.ones(len(x))])
+    coef, *_ = np.linalg.lstsq(A, v, rcond=None)
+    return float(np.sqrt(np.mean((v - A @ coef) ** 2)))
+
+
 def _list_particles(rows: np.ndarray, ids: Optional[np.ndarray], raw: RawFrame, limit: int = 5) -> str:
     parts = []
     for r in rows[:limit]:
@@ -179,6 +187,8 @@ class FrameBuilder:
         self.warned_wrapped = False
         self.assumed = False  # the assumptions were recorded (on the first frame with particles)
         self._layouts: Dict[Tuple[Tuple[str, ...], bool], _Layout] = {}
+        self._previous_cell: Optional[Tuple[float, np.ndarray]] = None  # (time, box matrix) of the last frame
+        self._remap_v: Optional[bool] = None  # velocities of the wrapped positions (fix deform ... remap v)
 
     # ------------------------------------------------------------------------------------------------ build
     def build(self, raw: RawFrame, path: str) -> Frame:
@@ -267,6 +277,11 @@ class FrameBuilder:
                 extra["assumptions"] = notes
         fields = dict(ids=sids, x=x, v=v, radii=np.ascontiguousarray(radii, dtype=np.float64), time=float(t),
                       step=int(raw.step), source=where, extra=extra)
+        cell = self._periodic_cell(raw.box, x.shape[1], float(t))
+        if cell is not None:
+            fields["cell"] = cell
+            if v is not None and lay.image is not None and n:
+                fields["v"] = self._unwrapped_velocities(x, v, scols, lay, cell, extra)
         if n == 0:  # e.g. before LIGGGHTS's fix insert/pour has inserted any: a valid Frame without particles
             frame = Frame(**fields)
         else:
@@ -276,6 +291,49 @@ class FrameBuilder:
                 raise DumpError(path, raw.frame_line, str(e)) from None
         self.last = (raw.step, where)
         return frame
+
+    def _periodic_cell(self, box, d: int, t: float) -> Optional[PeriodicCell]:
+        """The dump's box as a `PeriodicCell` when its boundary flags say some axis is periodic (None: open, or
+        a dump that does not say). Its rate: the backward difference of the box since the previous frame
+        (exact for fix deform at a constant rate; None at the first frame). Velocities are taken as those of
+        the unwrapped positions (fix deform ... remap x); with remap v use rate='increment'."""
+        if box is None or box.boundary is None or not any(box.periodic[:d]):
+            return None
+        H = box.matrix
+        cell = PeriodicCell(H[:d, :d], np.asarray(box.lo, dtype=float)[:d], list(box.periodic[:d]))
+        prev, self._previous_cell = self._previous_cell, (t, H)
+        if prev is not None and t > prev[0]:
+            cell.rate = ((H - prev[1]) / (t - prev[0]))[:d, :d]
+        return cell
+
+    def _unwrapped_velocities(self, x: np.ndarray, v: np.ndarray, scols, lay: "_Layout", cell: PeriodicCell,
+                              extra: Dict[str, object]) -> np.ndarray:
+        """The velocities of the unwrapped positions `x`.
+
+        LIGGGHTS' ``fix deform ... remap x`` (its default) leaves an atom's velocity alone when it crosses a
+        periodic face: it belongs to the unwrapped position. ``remap v`` shifts it by the box's rate: it
+        belongs to the wrapped position, and unwrapped it is v + Hdot n (n the image flags). The dump does not
+        say which; the first frame where some particle has crossed decides, once for the series, by which
+        positions (unwrapped or wrapped) the velocities fit an affine field better (the other choice puts
+        jumps of Hdot n into it)."""
+        d = x.shape[1]
+        img = np.zeros((len(x), d))
+        for a, j in enumerate(lay.image[:d]):
+            if j is not None:
+                img[:, a] = scols[j]
+        if not img.any():
+            return v
+        if self._remap_v is None:
+            wrapped = x - img @ cell.matrix.T
+            self._remap_v = _affine_misfit(wrapped, v) < _affine_misfit(x, v)
+        if not self._remap_v:
+            return v
+        if cell.rate is None:
+            extra.setdefault("assumptions", []).append(
+                ("dump_remap_v_first", "velocities of the wrapped positions (fix deform ... remap v) in a frame "
+                 "without the box's rate (the first): they are used as they are"))
+            return v
+        return v + img @ cell.rate.T
 
     # ----------------------------------------------------------------------------------------------- checks
     def _check_finite(self, raw: RawFrame, lay: _Layout, path: str) -> None:

@@ -39,6 +39,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 
 import numpy as np
 
+from reftri.core.cell import PeriodicCell, cell_from_lammps
 from reftri.core.frame import Frame, choose_dim
 from reftri.sim.liggghts_input import InputDriver, OutputPoint, RunRecord
 from reftri.sim.liggghts_lib import LiggghtsError, thermo_computes, unpack_state, unwrap
@@ -91,6 +92,7 @@ class LiggghtsSource:
         self.steps = steps
         self.dim = dim
         self.scalar_vars = list(scalar_vars)
+        self._previous_cell: Optional[Tuple[float, np.ndarray]] = None  # (time, box matrix) of the last frame
         self.boundary = None if boundary is None else Path(boundary)
         self.user_coordination = coordination_compute
         self.timestep = timestep
@@ -195,10 +197,37 @@ class LiggghtsSource:
         extra: Dict[str, Any] = {"cell": cell}
         if self.coordination_compute is not None:
             extra["coordination"] = np.rint(st["coordination"]).astype(np.int64)
-        frame = Frame(st["id"], unwrap(st["x"], st["image"], cell), st["v"], st["radius"], time=t, step=step,
+        periodic, v = self.periodic_cell(cell, st["image"], t), st["v"]
+        if periodic is not None and cell.get("remap_v") and v is not None:
+            if periodic.rate is not None:  # remap v: the velocity of the wrapped position; unwrapped, + Hdot n
+                v = v + st["image"] @ periodic.rate.T
+            else:
+                extra["assumptions"] = [("liggghts_remap_v_first", "fix deform ... remap v: the velocities of the "
+                                         "first frame are those of the wrapped positions (the box's rate is not "
+                                         "known before the second frame)")]
+        frame = Frame(st["id"], unwrap(st["x"], st["image"], cell), v, st["radius"], time=t, step=step,
                       source=f"LIGGGHTS step {step} (run #{point.run.ordinal} at {point.run.where})",
-                      extra=extra)
+                      extra=extra, cell=periodic)
         return choose_dim(frame, self.dim)
+
+    def periodic_cell(self, cell: Dict[str, Any], image: np.ndarray, t: float) -> Optional[PeriodicCell]:
+        """The box as a `PeriodicCell` (None unless some axis is periodic), its rate from the ``fix deform``
+        commands where they give it in closed form, else the backward difference of the box since the
+        previous frame (exact for a constant rate; None at the first).
+
+        A periodicity LIGGGHTS does not tell (after ``read_restart``) is taken from the image flags."""
+        img = np.asarray(image)
+        per = [bool(p) if p is not None else bool(img.size and img[:, a].any())
+               for a, p in enumerate(cell.get(f"periodic_{c}") for c in "xyz")]
+        if not any(per):
+            return None
+        pc = cell_from_lammps(cell, per)
+        prev, self._previous_cell = self._previous_cell, (t, pc.matrix)
+        if cell.get("rate") is not None:  # from the fix deform commands (`Liggghts.cell`)
+            pc.rate = np.asarray(cell["rate"], dtype=float)
+        elif prev is not None and t > prev[0]:
+            pc.rate = (pc.matrix - prev[1]) / (t - prev[0])
+        return pc
 
     def _scalar_pairs(self, point: OutputPoint) -> List[Tuple[str, str]]:
         if self._scalars_run != point.run.ordinal:  # the input's own list, read once per hooked run

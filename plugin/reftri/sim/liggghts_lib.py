@@ -548,6 +548,8 @@ class Liggghts:
         self._known_vars: set = set()
         self._own: set = set()  # variables and computes this object defined (gone after `clear`)
         self.periodic: List[Optional[bool]] = [True, True, True]  # LIGGGHTS' default boundary p p p
+        self.deform_remap: Dict[str, str] = {}  # fix deform id -> its remap keyword (x, v or none)
+        self.deform_commands: Dict[str, str] = {}  # fix deform id -> its command (for the box's rate)
         self._var_values: Dict[str, str] = {str(k): str(v) for k, v in (variables or {}).items()}
         for k, v in (variables or {}).items():
             argv += ["-var", str(k), str(v)]
@@ -651,6 +653,15 @@ class Liggghts:
         if words[0] == "clear":
             self._own.clear()
             self.periodic = [True, True, True]
+            self.deform_remap.clear()
+            self.deform_commands.clear()
+        elif words[0] == "fix" and len(words) >= 4 and words[3] == "deform":
+            remap = words[words.index("remap") + 1] if "remap" in words[4:-1] else "x"
+            self.deform_remap[words[1]] = remap
+            self.deform_commands[words[1]] = _strip_comment(cmd)
+        elif words[0] == "unfix" and len(words) >= 2:
+            self.deform_remap.pop(words[1], None)
+            self.deform_commands.pop(words[1], None)
         elif words[0] == "boundary" and len(words) >= 4:
             self.periodic = [None if "$" in w else w == "p" for w in words[1:4]]
         elif words[0] == "change_box" and "boundary" in words:
@@ -813,7 +824,52 @@ class Liggghts:
             out[t] = self.extract_variable(f"reftri_{t}_")
         for a, per in zip("xyz", self.periodic):
             out[f"periodic_{a}"] = per
+        # velocities of atoms remapped across a periodic face are shifted by the box's rate (fix deform
+        # ... remap v): they belong to the wrapped positions
+        out["remap_v"] = "v" in self.deform_remap.values()
+        out["rate"] = self._deform_rate(out)
         return out
+
+    def _deform_rate(self, box: Mapping[str, Any]) -> Optional[List[List[float]]]:
+        """dH/dt of the box (H: columns a, b, c) from the active ``fix deform`` commands, as far as they say it
+        in closed form: ``x|y|z trate R``, ``xy|xz|yz erate R`` (d(xy)/dt = R ly, R lz for xz, yz: the
+        perpendicular length, constant under shear) and ``trate R``, and ``vel V`` with ``units box``. None if
+        any parameter is of another style (the frame source then takes the backward difference of the box)."""
+        rate = np.zeros((3, 3))
+        lengths = {"x": box["xhi"] - box["xlo"], "y": box["yhi"] - box["ylo"], "z": box["zhi"] - box["zlo"]}
+        where = {"x": (0, 0), "y": (1, 1), "z": (2, 2), "xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
+        perpendicular = {"xy": "y", "xz": "z", "yz": "z"}
+        for cmd in self.deform_commands.values():
+            try:
+                words = self.expand(cmd).split() if "$" in cmd else cmd.split()
+            except LiggghtsError:
+                return None
+            units_box = "units" in words and words[words.index("units") + 1:words.index("units") + 2] == ["box"]
+            i = 5
+            while i < len(words):
+                w = words[i]
+                if w in ("remap", "flip", "units"):
+                    i += 2
+                    continue
+                if w not in where or i + 2 >= len(words) + 1:
+                    return None
+                style = words[i + 1]
+                try:
+                    value = float(words[i + 2])
+                except (IndexError, ValueError):
+                    return None
+                r, c = where[w]
+                current = lengths[w] if len(w) == 1 else box[w]
+                if style == "trate":
+                    rate[r, c] = value * current
+                elif style == "erate" and len(w) == 2:
+                    rate[r, c] = value * lengths[perpendicular[w]]
+                elif style == "vel" and units_box:
+                    rate[r, c] = value
+                else:
+                    return None
+                i += 3
+        return rate.tolist()
 
     def invoke_computes(self, ids: Sequence[str]) -> List[str]:
         """Make these computes current at this step (``lammps_extract_compute`` invokes a compute that is
