@@ -38,6 +38,7 @@ class PeriodicCell:
             self.rate = np.asarray(self.rate, dtype=float).reshape(d, d)
         if not np.all(np.isfinite(self.matrix)) or not abs(np.linalg.det(self.matrix)) > 0:
             raise ValueError(f"cell matrix must be finite and invertible, got {self.matrix.tolist()}")
+        self._inverse = np.linalg.inv(self.matrix)
 
     @property
     def dim(self) -> int:
@@ -54,7 +55,8 @@ class PeriodicCell:
 
     @property
     def inverse(self) -> np.ndarray:
-        return np.linalg.inv(self.matrix)
+        """H^-1 (computed once: the cell is not changed after it is made)."""
+        return self._inverse
 
     @property
     def heights(self) -> np.ndarray:

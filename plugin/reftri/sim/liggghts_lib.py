@@ -658,7 +658,11 @@ class Liggghts:
         elif words[0] == "fix" and len(words) >= 4 and words[3] == "deform":
             remap = words[words.index("remap") + 1] if "remap" in words[4:-1] else "x"
             self.deform_remap[words[1]] = remap
-            self.deform_commands[words[1]] = _strip_comment(cmd)
+            text = _strip_comment(cmd)
+            try:  # expanded once, now, as LIGGGHTS just read it (rank 0 gets the text)
+                self.deform_commands[words[1]] = self.expand(text) if "$" in text else text
+            except LiggghtsError:
+                self.deform_commands[words[1]] = ""
         elif words[0] == "unfix" and len(words) >= 2:
             self.deform_remap.pop(words[1], None)
             self.deform_commands.pop(words[1], None)
@@ -840,9 +844,8 @@ class Liggghts:
         where = {"x": (0, 0), "y": (1, 1), "z": (2, 2), "xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
         perpendicular = {"xy": "y", "xz": "z", "yz": "z"}
         for cmd in self.deform_commands.values():
-            try:
-                words = self.expand(cmd).split() if "$" in cmd else cmd.split()
-            except LiggghtsError:
+            words = cmd.split()
+            if len(words) < 5 or "$" in cmd:
                 return None
             units_box = "units" in words and words[words.index("units") + 1:words.index("units") + 2] == ["box"]
             i = 5
