@@ -100,8 +100,11 @@ def point_arrays(run_dir: Path):
     entries = read_pvd(run_dir / "reftri.pvd")
     assert len(entries) == 1
     m = pv.read(entries[0][1])
-    return {"id": m.point_data["id"], "x": m.points, "v": m.point_data["velocity"],
-            "radius": m.point_data["radius"], "coordination": m.point_data["coordination"]}
+    # the box is periodic in x and y: the particles come first, then the image copies the simplices use
+    # (which depend on the random sample)
+    k = len(np.unique(m.point_data["id"]))
+    return {"id": m.point_data["id"][:k], "x": m.points[:k], "v": m.point_data["velocity"][:k],
+            "radius": m.point_data["radius"][:k], "coordination": m.point_data["coordination"][:k]}
 
 
 @needs_mpi
@@ -142,9 +145,16 @@ def test_tilted_cell_unwrapped_and_given_as_data(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     mesh = pv.read(read_pvd(tmp_path / "run" / "reftri.pvd")[0][1])
     dump = np.loadtxt(tmp_path / "dump.0.txt", skiprows=9)  # written by that run: the same state
-    assert np.array_equal(mesh.point_data["id"], dump[:, 0].astype(int))
-    assert np.array_equal(mesh.points[:, :2], dump[:, 1:3])  # unwrapped through the tilt as LIGGGHTS does
-    assert np.array_equal(mesh.point_data["coordination"], dump[:, 8].astype(int))
+    k = len(dump)  # the particles, then the image copies the simplices across the periodic faces use
+    assert np.array_equal(mesh.point_data["id"][:k], dump[:, 0].astype(int))
+    assert np.array_equal(mesh.points[:k, :2], dump[:, 1:3])  # unwrapped through the tilt as LIGGGHTS does
+    assert np.array_equal(mesh.point_data["coordination"][:k], dump[:, 8].astype(int))
+    copies = mesh.point_data["id"][k:]
+    assert copies.size and np.isin(copies, dump[:, 0]).all()
+    st = np.load(tmp_path / "state.npz")
+    H = np.array([[float(st["lx"]), 0.004], [0.0, float(st["ly"])]])  # the cell vectors a, b as columns
+    n = (mesh.points[k:, :2] - mesh.points[copies - 1, :2]) @ np.linalg.inv(H).T  # (ids are 1..N in order)
+    assert np.abs(n - np.round(n)).max() < 1e-9 and np.abs(n).max() >= 1  # copies are off by cell vectors
     setup = inp.read_text().split("neighbor")[0]  # up to read_data: no run
     script = textwrap.dedent(f"""
         import json, os, numpy as np
@@ -227,7 +237,8 @@ run 1500
 def test_periodic_increment_mode_uses_unwrapped_positions(tmp_path):
     """64 spheres moving together through a periodic box (tests/data/dumps/in.periodic): in rate='increment'
     the central difference of unwrapped positions is the rigid translation, L = 0 to rounding; the wrapped
-    positions would jump by a box length at every crossing. The VTU points are LIGGGHTS' xu yu zu."""
+    positions would jump by a box length at every crossing; simplices across the periodic faces (joining image
+    copies, written after the particles) read the same. The VTU points are LIGGGHTS' xu yu zu."""
     import pyvista as pv
 
     (tmp_path / "in.periodic").write_text(PERIODIC)
@@ -245,9 +256,11 @@ def test_periodic_increment_mode_uses_unwrapped_positions(tmp_path):
         d = np.loadtxt(tmp_path / f"dump.{step}.txt", skiprows=9)
         d2 = np.loadtxt(tmp_path / f"dump.{step - 100}.txt", skiprows=9)
         mesh = pv.read(path)
-        np.testing.assert_array_equal(mesh.point_data["id"], d[:, 0].astype(int))
+        k = len(d)  # the particles first, then the image copies that simplices across the faces use
+        np.testing.assert_array_equal(mesh.point_data["id"][:k], d[:, 0].astype(int))
+        assert np.isin(mesh.point_data["id"][k:], d[:, 0]).all()
         # increment mode: the VTU holds the midpoint positions of the two frames
-        np.testing.assert_allclose(mesh.points, 0.5 * (d[:, 1:4] + d2[:, 1:4]), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(mesh.points[:k], 0.5 * (d[:, 1:4] + d2[:, 1:4]), rtol=0, atol=1e-15)
         crossed = max(crossed, int(np.abs(d[:, 4:7]).max()))
     assert crossed >= 1  # particles did cross the periodic boundaries
 

@@ -6,11 +6,12 @@ and the maximum local shear flow rate and direction; statistics over many such
 queries measure the deformation of any region (see method.md).
 
 Public interface: `velocity_gradient`, `velocity_gradient_from_positions`,
-`shear_flow`, `sample_simplices`, `delaunay_simplices`; the pipeline is
-`Frame` -> `Tracker`. Importing this package never imports vtk or pyvista.
+`shear_flow`, `sample_simplices`, `delaunay_simplices` (periodic cells: `PeriodicCell`,
+`sample_periodic_simplices`, `tiling_mean_gradient`); the pipeline is `Frame` -> `Tracker`. Importing this package never imports vtk or pyvista.
 """
 __version__ = "0.1.0"
 
+from .core.cell import PeriodicCell
 from .core.frame import Frame, FrameError
 from .core.kinematics import (
     FLAG_DEGENERATE,
@@ -32,6 +33,7 @@ from .core.kinematics import (
     velocity_gradient,
     velocity_gradient_from_positions,
 )
+from .core.periodic import sample_periodic_simplices, tiling_mean_gradient
 from .core.regions import Box, ParticlePolygon, Polygon
 from .core.sampling import delaunay_simplices, rattler_mask, sample_simplices
 from .core.stats import adaptive_sample, bootstrap_ci, conjugate_direction_means, direction_histogram, summarize
@@ -43,5 +45,6 @@ __all__ = [
     "simplex_fields", "simplex_fields_from_positions", "simplex_quality", "spin", "trace", "velocity_gradient",
     "velocity_gradient_from_positions", "Box", "ParticlePolygon", "Polygon", "delaunay_simplices",
     "rattler_mask", "sample_simplices", "adaptive_sample", "bootstrap_ci", "conjugate_direction_means",
-    "direction_histogram", "summarize", "Tracker", "TrackerConfig",
+    "direction_histogram", "summarize", "Tracker", "TrackerConfig", "PeriodicCell", "sample_periodic_simplices",
+    "tiling_mean_gradient",
 ]
