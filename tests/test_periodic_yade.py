@@ -71,13 +71,13 @@ def test_simplices_span_the_faces_and_cover_the_cell(sheared):
     assert edges.max() < 0.5 * np.linalg.norm(H, axis=0).min() * 1.5 + 0.5  # minimum image, not across the cell
     L = mesh.cell_data["L"].reshape(-1, 3, 3)
     ok = np.isfinite(L).all(axis=(1, 2))
-    rows = np.unique(conn)
-    image = np.zeros(len(ids), bool)
-    first = {}
-    for k, i in enumerate(ids):
-        if i in first:
-            image[k] = True
-        first.setdefault(i, k)
+    image_of = mesh.point_data["image_of"]  # -1: a particle; else the row of the particle copied
+    image = image_of >= 0
+    n = int((~image).sum())
+    assert n == len(np.unique(ids)) and not image[:n].any() and image[n:].all()
+    assert np.array_equal(ids[image], ids[image_of[image]])
+    n_cell = (mesh.points[image] - mesh.points[image_of[image]]) @ np.linalg.inv(H).T
+    assert np.abs(n_cell - np.round(n_cell)).max() < 0.1  # off by cell vectors (H: the cell a few iterations later)
     across = image[conn].any(axis=1)
     assert across.mean() > 0.2
     # the simplices across a face read the same shear as the others

@@ -269,6 +269,9 @@ CELL_ARRAYS_PERSISTENT = ("int_tr_L", "int_D", "gamma_max", "born")
 #: point arrays (coordination where the source knows contact counts)
 POINT_ARRAYS = ("id", "radius", "velocity", "excluded")
 POINT_ARRAY_COORDINATION = "coordination"
+#: periodic runs: -1 for a particle, else the point row of the particle an image copy is of (the copies that
+#: simplices across the periodic faces use come after the particles)
+POINT_ARRAY_IMAGE_OF = "image_of"
 
 # --------------------------------------------------------------------------------------- summary.json
 #: keys every summary.json holds (adapters add their own: engine_seconds, hook_seconds, ...)

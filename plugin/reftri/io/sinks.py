@@ -93,6 +93,9 @@ class VtuSeriesSink:
         if "coordination" in r.point_extra:
             point_data[schema.POINT_ARRAY_COORDINATION] = r.point_extra["coordination"]
         point_data["excluded"] = np.asarray(r.excluded).astype(np.int8)
+        if r.n_primary is not None:
+            point_data[schema.POINT_ARRAY_IMAGE_OF] = np.concatenate(
+                [np.full(r.n_primary, -1, dtype=np.int64), np.asarray(r.image_of, dtype=np.int64)])
         point_data.update(r.point_data)  # per-particle fields (config.point_fields): field_*
         cell_data: Dict[str, Any] = {
             "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
