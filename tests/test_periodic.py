@@ -119,11 +119,14 @@ def test_tracker_velocity_rate_periodic_shear(name):
     assert abs(s.mean - 6.0) < 1e-9
 
 
+@pytest.mark.parametrize("flip", [False, True])
 @pytest.mark.parametrize("wrapped", [False, True])
 @pytest.mark.parametrize("mode", ["resample", "persistent"])
-def test_tracker_increment_rate_periodic_shear(wrapped, mode):
+def test_tracker_increment_rate_periodic_shear(wrapped, mode, flip):
     """Two frames of a homogeneous shear of a tilted cell; positions unwrapped (YADE, LIGGGHTS with image
-    flags) or wrapped into the cell at each frame: the central difference gives L0 (I + L0 dt/2)^-1."""
+    flags) or wrapped into the cell at each frame; with `flip` the last frame's box is given in another basis
+    of the same lattice (b - a: LAMMPS flips a box tilted past half a side): the central difference gives
+    L0 (I + L0 dt/2)^-1."""
     H0 = CELLS["tilted3d"]
     x0, _, cell0, L, spacing = _scene(H0, 1000, seed=6, jitter=0.6)
     dt = 0.01
@@ -132,10 +135,15 @@ def test_tracker_increment_rate_periodic_shear(wrapped, mode):
     for k in (1, 2):
         Fk = np.linalg.matrix_power(F, k)
         cells.append(PeriodicCell(Fk @ H0, Fk @ cell0.origin, cell0.periodic))
-        xs.append(xs[0] @ Fk.T)
+        xs.append(xs[0] @ Fk.T + k * dt * np.array([60.0, -40.0, 30.0]))  # and a drift: faces are crossed
     cells[0] = PeriodicCell(H0, cell0.origin, cell0.periodic)
+    if flip:
+        U = np.array([[1, -1, 0], [0, 1, 0], [0, 0, 1]])
+        cells[2] = PeriodicCell(cells[2].matrix @ U, cells[2].origin, cells[2].periodic)
     if wrapped:
+        images = [c.wrap(xk)[1] for c, xk in zip(cells, xs)]
         xs = [c.wrap(xk)[0] for c, xk in zip(cells, xs)]
+        assert (images[1] != images[0]).any(axis=1).sum() > 10  # particles did cross the faces
     tr = Tracker(TrackerConfig(count=800, edge_length=2.5 * spacing, seed=1, rate="increment", mode=mode,
                                quantities=("L12",)))
     assert tr.step(_frame(xs[0], None, cells[0], 0.0, 0)) is None
@@ -145,6 +153,7 @@ def test_tracker_increment_rate_periodic_shear(wrapped, mode):
         ok = r.fields.valid
         assert ok.mean() > 0.99
         assert np.abs(r.fields.L[ok] - expect).max() < 1e-7 * 6
+
 
 
 def test_open_axis_has_no_images():

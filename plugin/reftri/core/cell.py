@@ -156,10 +156,29 @@ def minimum_image_increment(x0: np.ndarray, x1: np.ndarray, cell0: PeriodicCell,
     """x0 moved by whole cell vectors (of the earlier cell) so that x1 - x0 is the short way round.
 
     Frames whose positions are unwrapped (YADE's ``b.state.pos``, LIGGGHTS with image flags) are unchanged;
-    wrapped positions that jumped across a periodic face come back next to their partner.
+    wrapped positions that jumped across a periodic face come back next to their partner. The later cell is
+    taken in the basis that continues the earlier one (`continuous_matrix`: across a box flip).
     """
-    f = (x1 - x0) @ cell1.inverse.T
+    H1 = continuous_matrix(cell0.matrix, cell1.matrix)
+    f = (x1 - x0) @ np.linalg.inv(H1).T
     n = np.where(cell1.periodic, np.round(f), 0.0)
     if not n.any():
         return x0
-    return x0 - n @ cell0.matrix.T
+    return x0 + n @ cell0.matrix.T
+
+
+def continuous_matrix(H0: np.ndarray, H1: np.ndarray) -> np.ndarray:
+    """H1 in the basis of the same lattice that continues H0: H1 U^-1 with U = round(H0^-1 H1) unimodular.
+
+    A simulator may change the cell vectors between frames without changing the lattice (LAMMPS / LIGGGHTS
+    flip a tilted box past half a side; YADE's ``flipCell``); the rate of the cell and the cell at an
+    increment's midpoint must be taken between matrices of one basis. Where U is not unimodular (not a flip:
+    a jump of the cell itself) H1 is returned unchanged.
+    """
+    H0 = np.asarray(H0, dtype=float)
+    H1 = np.asarray(H1, dtype=float)
+    U = np.round(np.linalg.solve(H0, H1))
+    if np.array_equal(U, np.eye(H0.shape[0])) or abs(abs(np.linalg.det(U)) - 1.0) > 1e-9:
+        return H1
+    return H1 @ np.round(np.linalg.inv(U))
+

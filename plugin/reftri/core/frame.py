@@ -12,7 +12,7 @@ from typing import Any, Dict, Optional
 
 import numpy as np
 
-from reftri.core.cell import PeriodicCell, minimum_image_increment
+from reftri.core.cell import PeriodicCell, continuous_matrix, minimum_image_increment
 
 
 class FrameError(ValueError):
@@ -253,7 +253,8 @@ def central_difference(prev: "Frame", frame: "Frame") -> Increment:
     if frame.cell is not None and frame.cell.any_periodic:
         c0 = prev.cell if prev.cell is not None else frame.cell
         x0 = minimum_image_increment(x0, x1, c0, frame.cell)
-        cell = PeriodicCell(0.5 * (c0.matrix + frame.cell.matrix), 0.5 * (c0.origin + frame.cell.origin),
-                            frame.cell.periodic, (frame.cell.matrix - c0.matrix) / dt)
+        H1 = continuous_matrix(c0.matrix, frame.cell.matrix)  # the same basis across a box flip
+        cell = PeriodicCell(0.5 * (c0.matrix + H1), 0.5 * (c0.origin + frame.cell.origin),
+                            frame.cell.periodic, (H1 - c0.matrix) / dt)
     return Increment(ref=ref, points=0.5 * (x0 + x1), velocities=(x1 - x0) / dt, dt=dt,
                      time=0.5 * (prev.time + frame.time), x0=x0, x1=x1, cell=cell)

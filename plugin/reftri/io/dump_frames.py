@@ -33,7 +33,7 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from reftri.core.cell import PeriodicCell
+from reftri.core.cell import PeriodicCell, continuous_matrix
 from reftri.core.frame import Frame, FrameError, is_planar
 from reftri.io.dump_base import DumpError, DumpWarning, RawFrame
 
@@ -303,7 +303,7 @@ class FrameBuilder:
         cell = PeriodicCell(H[:d, :d], np.asarray(box.lo, dtype=float)[:d], list(box.periodic[:d]))
         prev, self._previous_cell = self._previous_cell, (t, H)
         if prev is not None and t > prev[0]:
-            cell.rate = ((H - prev[1]) / (t - prev[0]))[:d, :d]
+            cell.rate = ((continuous_matrix(prev[1], H) - prev[1]) / (t - prev[0]))[:d, :d]  # across a flip too
         return cell
 
     def _unwrapped_velocities(self, x: np.ndarray, v: np.ndarray, scols, lay: "_Layout", cell: PeriodicCell,

@@ -39,7 +39,7 @@ from typing import Any, Callable, Dict, Iterator, List, Optional, Sequence, Tupl
 
 import numpy as np
 
-from reftri.core.cell import PeriodicCell, cell_from_lammps
+from reftri.core.cell import PeriodicCell, cell_from_lammps, continuous_matrix
 from reftri.core.frame import Frame, choose_dim
 from reftri.sim.liggghts_input import InputDriver, OutputPoint, RunRecord
 from reftri.sim.liggghts_lib import LiggghtsError, thermo_computes, unpack_state, unwrap
@@ -226,7 +226,7 @@ class LiggghtsSource:
         if cell.get("rate") is not None:  # from the fix deform commands (`Liggghts.cell`)
             pc.rate = np.asarray(cell["rate"], dtype=float)
         elif prev is not None and t > prev[0]:
-            pc.rate = (pc.matrix - prev[1]) / (t - prev[0])
+            pc.rate = (continuous_matrix(prev[1], pc.matrix) - prev[1]) / (t - prev[0])  # across a box flip too
         return pc
 
     def _scalar_pairs(self, point: OutputPoint) -> List[Tuple[str, str]]:
