@@ -186,3 +186,17 @@ def test_a_cell_sheared_far_is_reduced():
     assert np.linalg.norm(P - P.mean(axis=1, keepdims=True), axis=-1).max() < 2.5 * spacing
     Lm, V = tiling_mean_gradient(x, v, cell)
     assert abs(V / cell.volume - 1) < 1e-12 and np.abs(Lm - L).max() < 1e-10
+
+
+def test_tracker_delaunay_sampling_tiles_the_periodic_cell():
+    """sampling='delaunay' in a periodic cell: the periodic tiling, which covers the cell once; its simplices
+    read the homogeneous field exactly (slivers are flagged, not averaged in)."""
+    H = CELLS["tilted3d"]
+    x, v, cell, L, spacing = _scene(H, 1000, seed=9, jitter=0.6)
+    tr = Tracker(TrackerConfig(sampling="delaunay", seed=1, quantities=("L12",)))
+    r = tr.step(_frame(x, v, cell))
+    P = r.points[r.simplices]
+    vol = np.linalg.det(P[:, 1:] - P[:, :1]) / 6.0
+    assert vol.min() > 0 and abs(vol.sum() / cell.volume - 1) < 1e-12
+    ok = r.fields.valid
+    assert ok.mean() > 0.9 and np.abs(r.fields.L[ok] - L).max() < 1e-8 * 6
