@@ -16,7 +16,8 @@ def _printed(stdout, tag):
     return line.split()[1:]
 
 
-@pytest.fixture(scope="module", params=[("velocity", "0.3"), ("increment", "0.0")], ids=["velocity-tilted", "increment"])
+@pytest.fixture(scope="module", params=[("velocity", "0.3"), ("increment", "0.0")],
+                ids=["velocity-tilted", "increment"])
 def sheared(request, tmp_path_factory):
     rate, tilt = request.param
     out = tmp_path_factory.mktemp(f"yade_periodic_{rate}")

@@ -7,7 +7,8 @@ queries measure the deformation of any region (see method.md).
 
 Public interface: `velocity_gradient`, `velocity_gradient_from_positions`,
 `shear_flow`, `sample_simplices`, `delaunay_simplices` (periodic cells: `PeriodicCell`,
-`sample_periodic_simplices`, `tiling_mean_gradient`); the pipeline is `Frame` -> `Tracker`. Importing this package never imports vtk or pyvista.
+`sample_periodic_simplices`, `tiling_mean_gradient`); the pipeline is `Frame` -> `Tracker`.
+Importing this package never imports vtk or pyvista.
 """
 __version__ = "0.1.0"
 
