@@ -15,7 +15,10 @@ run: the phase's wall time (with the engine: plus the wait for the worker at clo
 time over the phase, the engine's CPU (YADE's thread + hand-over threads + workers), the waiting the
 engine recorded, and the machine's load (load average, and the CPU the rest of the machine used during
 the run). At the end, per scene and machine state: the paired wall-time changes and the ratio of the
-engine's total CPU to YADE's own (YADE's process CPU in the run without the engine).
+engine's total CPU to YADE's own (YADE's process CPU in the run without the engine); as a check on the figures
+the runs report themselves, the kernel's count of every process of a run (getrusage of the children: YADE and
+the workers it waited for, start-up included), with minus without, over YADE's own; the workers' CPU per output
+step and the waiting.
 
     .venv/bin/python benchmarks/yade_overhead.py [--scenes 2d,3d] [--machine idle,busy] [--repeat 2]
 
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -67,16 +71,21 @@ def run_scene(scene: str, out: Path, cache: Path, engine: bool, extra: Optional[
         cmd.append("--no-reftri")
     busy0, total0 = cpu_jiffies()
     load0 = os.getloadavg()[0]
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=3600)
     wall = time.perf_counter() - t0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # every process of the run (YADE and the workers it waited for), counted by the kernel: the check on the
+    # figures the run reports itself
+    rusage_cpu = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     busy1, total1 = cpu_jiffies()
     if p.returncode != 0:
         raise SystemExit(f"scene failed ({' '.join(cmd)}):\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
     s = json.loads((out / "summary.json").read_text())
     sc = s.get("scene", s)
     row = {"wall": sc["wall_time_s"][phase], "yade_cpu": (sc.get("cpu_time_s") or {})[phase],
-           "process_wall": wall, "load": 0.5 * (load0 + os.getloadavg()[0])}
+           "process_wall": wall, "load": 0.5 * (load0 + os.getloadavg()[0]), "rusage_cpu": rusage_cpu}
     # CPU of the whole machine during the run, in cores (2 = both busy), less this run's own
     machine_cores = (busy1 - busy0) / max(total1 - total0, 1) * os.cpu_count()
     if engine:
@@ -133,14 +142,22 @@ def bench(scene: str, machine: str, repeat: int, tmp: Path) -> Dict:
     walls = [100 * (b["wall"] - a["wall"]) / a["wall"] for a, b in zip(A, B)]
     cpus = [100 * b["engine_cpu"] / a["yade_cpu"] for a, b in zip(A, B)]
     yade_cpu = [100 * (b["yade_cpu"] - a["yade_cpu"]) / a["yade_cpu"] for a, b in zip(A, B)]
+    # the whole runs' CPU (kernel's count over YADE and its workers, start-up included) with minus without
+    rusage = [100 * (b["rusage_cpu"] - a["rusage_cpu"]) / a["yade_cpu"] for a, b in zip(A, B)]
+    steps = [b["n_steps"] for b in B]
+    per_step = [1e3 * b["workers"] / max(b["n_steps"], 1) for b in B]
     res = {"scene": scene, "machine": machine, "wall_change_pct": walls, "engine_cpu_pct_of_yade": cpus,
-           "yade_cpu_change_pct": yade_cpu, "load": [r["load"] for r in A + B],
+           "yade_cpu_change_pct": yade_cpu, "rusage_extra_pct_of_yade": rusage, "worker_ms_per_step": per_step,
+           "waited_s": [b["wait"] for b in B], "load": [r["load"] for r in A + B],
            "others_cores": [r["others_cores"] for r in A + B]}
     target = 1.0 if machine == "idle" else 5.0
     print(f"[{scene} {machine}] wall time with/without the engine, pairs: {', '.join(f'{w:+.1f}' for w in walls)} %, "
           f"median {statistics.median(walls):+.1f} % (target {target:.0f} %); engine's total CPU / YADE's own: "
           f"{', '.join(f'{c:.1f}' for c in cpus)} %, median {statistics.median(cpus):.1f} %; YADE's process CPU "
-          f"change {', '.join(f'{c:+.1f}' for c in yade_cpu)} %; load average {min(res['load']):.1f}-"
+          f"change {', '.join(f'{c:+.1f}' for c in yade_cpu)} %; all processes' CPU (getrusage), with minus without, "
+          f"/ YADE's own: {', '.join(f'{c:.1f}' for c in rusage)} %; worker CPU per output step "
+          f"{', '.join(f'{c:.0f}' for c in per_step)} ms ({steps[0]} steps); waited "
+          f"{', '.join(f'{w:.1f}' for w in res['waited_s'])} s; load average {min(res['load']):.1f}-"
           f"{max(res['load']):.1f}, rest of the machine {min(res['others_cores']):.2f}-"
           f"{max(res['others_cores']):.2f} cores", flush=True)
     return res
@@ -167,7 +184,9 @@ def main(argv=None) -> int:
     print("\nsummary (median of the pairs):")
     for r in results:
         print(f"  {r['scene']} {r['machine']:>4}: wall {statistics.median(r['wall_change_pct']):+.1f} %, engine CPU "
-              f"{statistics.median(r['engine_cpu_pct_of_yade']):.1f} % of YADE's, load average "
+              f"{statistics.median(r['engine_cpu_pct_of_yade']):.1f} % of YADE's (all processes, getrusage: "
+              f"{statistics.median(r['rusage_extra_pct_of_yade']):.1f} %), worker "
+              f"{statistics.median(r['worker_ms_per_step']):.0f} ms CPU per step, load average "
               f"{statistics.median(r['load']):.1f}")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))

@@ -154,3 +154,87 @@ def test_tracker_writes_block_columns_for_linear_quantities_only():
     assert (p.region, p.quantity, p.estimator, p.stat) == ("middle", "D22", "area", "block_ci_lo")
     # the affine part is exact: the means hold L0 well inside their intervals
     assert abs(row["all_D22_area_mean"] - L0[1, 1]) < row["all_D22_area_block_ci_hi"] - row["all_D22_area_mean"]
+
+
+def test_block_sem_off_leaves_out_only_the_block_columns():
+    rng = np.random.default_rng(9)
+    x = jittered(rng, 2, 30) * 0.01
+    v = x @ np.array([[0.1, 0.3], [0.0, -0.2]]).T + 1e-4 * rng.normal(size=x.shape)
+    frame = Frame(np.arange(len(x)), x, v, np.full(len(x), 0.004))
+    rows = {}
+    for mode in ("particles", "off"):
+        tr = Tracker(TrackerConfig(edge_length=0.04, count=800, seed=1, block_sem=mode))
+        rows[mode] = schema.stats_row(tr.step(frame))
+    on, off = rows["particles"], rows["off"]
+    block = {c for c in on if (p := schema.parse_stat_column(c)) is not None and p.stat.startswith("block_")}
+    assert schema.stat_column("all", "D22", "block_sem") in block and schema.stat_column("all", "D22", "block_sem",
+                                                                                        "area") in block
+    assert set(on) - set(off) == block and set(off) <= set(on)
+    for c in off:  # everything else is the same number
+        assert off[c] == on[c] or (off[c] != off[c] and on[c] != on[c]), c
+    with pytest.raises(ValueError, match="block_sem"):
+        TrackerConfig(block_sem="none")
+
+
+def test_a_3d_run_summarizes_every_principal_rate_by_default():
+    rng = np.random.default_rng(10)
+    x = jittered(rng, 3, 11) * 0.01
+    L0 = np.diag([0.1, -0.3, 0.15])
+    frame = Frame(np.arange(len(x)), x, x @ L0.T, np.full(len(x), 0.004))
+    row = schema.stats_row(Tracker(TrackerConfig(edge_length=0.04, count=400, seed=1)).step(frame))
+    cols = list(row)
+    assert {"D11", "D22", "D33"} <= set(schema.stats_quantities(cols))
+    for k, q in enumerate(("D11", "D22", "D33")):
+        assert row[schema.stat_column("all", q, "mean")] == pytest.approx(L0[k, k], rel=1e-9)
+        assert schema.stat_column("all", q, "block_sem", "area") in row
+    # an explicit choice is kept as given; a 2D run's default has no D33
+    row = schema.stats_row(Tracker(TrackerConfig(edge_length=0.04, count=400, seed=1,
+                                                 quantities=("D22",))).step(frame))
+    assert schema.stats_quantities(list(row)) == ["D22"]
+    x2 = jittered(rng, 2, 20) * 0.01
+    f2 = Frame(np.arange(len(x2)), x2, x2 @ L0[:2, :2].T, np.full(len(x2), 0.004))
+    assert "D33" not in schema.stats_quantities(list(schema.stats_row(Tracker(TrackerConfig(
+        edge_length=0.04, count=300, seed=1)).step(f2))))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_compiled_and_array_code_give_the_same_errors(d):
+    from reftri.core.neighbours import numba_kernels
+
+    if numba_kernels() is None:
+        pytest.skip("numba not importable (or REFTRI_NO_NUMBA set): only the array code runs")
+    rng = np.random.default_rng(11)
+    x = jittered(rng, d, 10 if d == 3 else 30)
+    v = x @ rng.normal(size=(d, d)).T + 0.1 * rng.normal(size=x.shape)
+    s = sample_simplices(x, np.full(len(x), 0.4), 3.0, 900, seed=3)
+    s[5] = s[4]
+    s[5, 1] = s[5, 0]  # a degenerate one: weight 0 either way
+    A = np.stack([linear_component(q, d) for q in ("D11", "D22", "D12", "W12", "tr_L")])
+    rows = np.arange(len(s))
+    a = rng.uniform(0.5, 1.5, len(s))
+    strata = rng.integers(0, 7, len(s))
+    got = {}
+    for compiled in (True, False):
+        pb = ParticleBlocks(x, v, s, cell=3.0, use_numba=compiled)
+        assert (pb._k is not None) == compiled
+        got[compiled] = [(e.sem, e.n_blocks, e.noise_sem, e.trend_sem) for st in (None, strata)
+                         for e in pb.sem_columns(rows, a, A, st)]
+    np.testing.assert_allclose(np.array(got[True]), np.array(got[False]), rtol=1e-12)
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_compiled_and_array_smooth_fields_agree(d):
+    from reftri.core.neighbours import numba_kernels
+
+    if numba_kernels() is None:
+        pytest.skip("numba not importable (or REFTRI_NO_NUMBA set): only the array code runs")
+    rng = np.random.default_rng(12)
+    x = jittered(rng, d, 12 if d == 3 else 40)  # > 1000 particles: one far away is beyond the 0.999 quantile
+    v = np.sin(x) + 0.05 * rng.normal(size=x.shape)
+    for cell, far in ((2.5, False), (3.7, False), (2.5, True)):
+        y = x.copy()
+        if far:
+            y[0] = 1e9  # the grid spans where the particles are (issue #13)
+        a = local_affine_field(y, v, cell, use_numba=True)
+        b = local_affine_field(y, v, cell, use_numba=False)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())

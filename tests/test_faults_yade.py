@@ -296,10 +296,11 @@ print("SCRIPT WENT ON", O.iter)
 
 def test_worker_behind_reported_once_with_numbers_nothing_dropped(tmp_path):
     """A worker far slower than the firings (2,000 triangles on 100 disks per step, every 2 iterations): YADE waits for it,
-    which is said once with the numbers, recorded in summary.json, and every step is written."""
+    which is said once with the numbers, recorded in summary.json, and every step is written. (100 steps: the
+    waiting while the worker starts does not count, and more than 1 s must remain after it.)"""
     out = tmp_path / "o"
     p = run_yade(script(tmp_path, engine_line(iterPeriod=2, count=2000, max_pending=2, vtu_count=10) + """
-O.run(80, True)
+O.run(200, True)
 s = reftri.yade.close()
 print("STEPS", s["n_steps"], "WAITED", s["engine_wait_seconds"], s["engine_waits"])
 """, out), timeout=300)
@@ -310,9 +311,9 @@ print("STEPS", s["n_steps"], "WAITED", s["engine_wait_seconds"], s["engine_waits
     assert msg and int(msg.group(1)) > int(msg.group(2)), text[-3000:]
     assert "count=2000" in text  # what to change
     s = json.loads((out / "summary.json").read_text())
-    assert s["n_steps"] == 40 and s["engine_wait_seconds"] > 1.0 and s["engine_waits"] > 5
+    assert s["n_steps"] == 100 and s["engine_wait_seconds"] > 1.0 and s["engine_waits"] > 5
     assert "cannot keep up" in s["worker_behind"]
-    assert len(steps_in_pvd(out)) == 40
+    assert len(steps_in_pvd(out)) == 100
 
 
 def test_scalars_are_the_frames_own_passed_raw(tmp_path):

@@ -228,3 +228,20 @@ def test_a_wait_for_room_ended_by_an_exception_counts_no_frame(tmp_path):
     t0 = time.time()
     s = w.close()
     assert s["n_steps"] == 1 and time.time() - t0 < w.stall_timeout
+
+def test_waiting_while_the_worker_starts_is_not_reported_as_falling_behind(tmp_path, capsys):
+    """The worker's first answers carry its start-up (imports, numba loading its kernels): a simulation that
+    waits only for that is not told that the worker cannot keep up; summary.json records that waiting apart.
+    (slow_report_after=0.05 s: without the start-up rule the start-up's wait alone is reported.)"""
+    out = tmp_path / "run"
+    w = TrackerWorker(TrackerConfig(edge_length=2.4, count=30, out=str(out), seed=1, vtu_every=0), max_pending=2,
+                      slow_report_after=0.05, nice=0)
+    x, r = packing(100, 2)
+    for k in range(16):  # three at once: the third waits for the starting worker; then one every 0.15 s
+        w.submit(Frame(np.arange(100), x + 0.001 * k, np.ones_like(x) * 0.01, r, time=0.1 * k, step=10 * k))
+        if k >= 2:
+            time.sleep(0.15)
+    s = w.close()
+    assert s["engine_startup_wait_seconds"] > 0.05, s
+    assert "worker_behind" not in s and "cannot keep up" not in capsys.readouterr().err
+    assert s["n_steps"] == 16

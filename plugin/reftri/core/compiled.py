@@ -9,13 +9,13 @@ import numpy as np
 
 from reftri.core.neighbours import SnapIndex, numba_kernels
 from reftri.core.sampling import sample_simplices
-from reftri.core.stats import CellGrid
+from reftri.core.stats import CellGrid, ParticleBlocks
 from reftri.core.tiling import material_volumes
 
 
 def warm_up() -> bool:
-    """Compile (or load from numba's cache) every kernel of the sampler and the area means, 2D and 3D, dense
-    and hashed grids; False without numba."""
+    """Compile (or load from numba's cache) every kernel of the sampler, the area means and the particle-block
+    errors, 2D and 3D, dense and hashed grids; False without numba."""
     if numba_kernels(work=None) is None:
         return False
 
@@ -31,4 +31,9 @@ def warm_up() -> bool:
             sample_simplices(y, r, 2.0, 20, seed=1, warn=False, prefer_large=1.0)
             SnapIndex(y, np.arange(400), 0.5).query(y[:5])
         material_volumes(CellGrid.geometry(x, 2.0), x, 0.3)
+        s = sample_simplices(x, r, 2.0, 60, seed=1, warn=False)
+        pb = ParticleBlocks(x, np.sin(x), s, cell=2.0, use_numba=True)  # the particle-block errors
+        rows, a = np.arange(len(s)), np.full(len(s), 1.0 / max(len(s), 1))
+        pb.sem_columns(rows, a, np.eye(d)[None])
+        pb.sem_columns(rows, a, np.eye(d)[None], strata=np.arange(len(s)) % 3)
     return True

@@ -31,6 +31,15 @@ GROUPS = {
 
 #: quantities the statistics know (`reftri.core.quantities`); tensor components L11..W33 besides
 DEFAULT_QUANTITIES = ("D11", "D22", "D12", "W12", "tr_L", "gdot_max")
+#: what the default quantities are in a 3D run: every principal rate of the axes (D33 too)
+DEFAULT_QUANTITIES_3D = ("D11", "D22", "D33", "D12", "W12", "tr_L", "gdot_max")
+
+
+def quantities_for(quantities: Sequence[str], dim: int) -> tuple:
+    """The quantities a run of dimension `dim` summarizes: the default set gains D33 in 3D (the validation
+    checks every principal rate against the walls); any other choice is kept as given."""
+    q = tuple(quantities)
+    return DEFAULT_QUANTITIES_3D if dim == 3 and q == DEFAULT_QUANTITIES else q
 
 
 def option(default: Any = dataclasses.MISSING, *, help: str, group: str, unit: str = "", cli: Optional[str] = None,
@@ -114,10 +123,16 @@ class TrackerConfig:
         help="statistics regions besides 'all' (name -> Box, Polygon, ParticlePolygon or a function of the frame); "
              "command line: --region NAME=X0,Y0,X1,Y1 and --middle FX FY")
     quantities: Sequence[str] = option(DEFAULT_QUANTITIES, group="statistics",
-                                       help="quantities summarized per region (L11..W33, tr_L, gdot_max)")
+                                       help="quantities summarized per region (L11..W33, tr_L, gdot_max); the default "
+                                            "gains D33 in a 3D run")
     ci: float = option(0.95, group="statistics", help="confidence level of the intervals")
     ci_method: str = option("t", group="statistics", choices=("t", "bootstrap"),
                             help="confidence intervals from Student's t or a bootstrap")
+    block_sem: str = option(
+        "particles", group="statistics", cli="--block-sem", choices=("particles", "off"),
+        help="particles: also the particle-block standard error and CI of the linear quantities' plain and area "
+             "means (the *_block_* columns: the particles, in blocks of one area cell, as the units; about "
+             "a fifth of the worker's CPU per step); off: not computed (no *_block_* columns)")
     area_cell: float = option(
         1.0, group="statistics", unit="edge lengths", cli="--area-cell",
         help="cell side of the post-stratified area means written beside the plain means (0: none)")

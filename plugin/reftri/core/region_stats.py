@@ -65,11 +65,11 @@ def _block_summaries(blocks: ParticleBlocks, rows: np.ndarray, V: np.ndarray, pl
     The simplices that count are those valid in every column (invalid simplices are NaN in all of them);
     a column NaN elsewhere too is left out (its block summaries are NaN).
     """
-    ok = np.isfinite(V).all(axis=1)
+    fin = np.isfinite(V)
+    ok = fin.all(axis=1)
     r = rows[ok]
     n = int(ok.sum())
-    Q = V.shape[1]
-    bad = [not np.array_equal(np.isfinite(V[:, j]), ok) for j in range(Q)]
+    bad = (fin != ok[:, None]).any(axis=0).tolist()
 
     def summaries(means: List[float], errs) -> List[Summary]:
         out = []
@@ -82,8 +82,13 @@ def _block_summaries(blocks: ParticleBlocks, rows: np.ndarray, V: np.ndarray, pl
     pb = summaries([p.mean for p in plain], blocks.sem_columns(r, np.full(n, 1.0 / max(n, 1)), components))
     if area is None or cells is None:
         return pb, None
-    c = np.asarray(cells)[ok]
-    u, inv, cnt = np.unique(c, return_inverse=True, return_counts=True)
+    c = np.asarray(cells, dtype=np.int64)[ok]
+    # np.unique(c, return_inverse=True, return_counts=True) of cell numbers, by counting (no sort)
+    counts = np.bincount(c) if c.size else np.zeros(0, dtype=np.int64)
+    u = np.flatnonzero(counts)
+    remap = np.zeros(counts.size, dtype=np.int64)
+    remap[u] = np.arange(u.size)
+    inv, cnt = remap[c], counts[u]
     W = np.ones(u.size) if cell_weight is None else np.asarray(cell_weight, dtype=float)[u]
     if not (n and W.sum() > 0):
         nan = [Summary(n, int(V.shape[0] - n), a.mean, p.std, np.nan, np.nan, np.nan, ci, "block")

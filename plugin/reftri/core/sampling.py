@@ -26,7 +26,6 @@ import warnings
 from typing import Optional, Tuple, Union
 
 import numpy as np
-from scipy.spatial import Delaunay, QhullError
 
 from reftri.core.kinematics import simplex_quality
 from reftri.core.neighbours import CellKeys, SnapIndex, column_bounds, grid_dims, typical_point
@@ -511,6 +510,8 @@ def delaunay_simplices(x: np.ndarray, *, positive: bool = True) -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
     if bad.size:
         raise ValueError(f"delaunay_simplices: non-finite positions for particle indices {bad[:10].tolist()}")
+    from scipy.spatial import Delaunay, QhullError  # here: importing scipy.spatial costs a worker ~0.1 s
+
     try:
         s = Delaunay(x).simplices.astype(np.int64)
     except QhullError:

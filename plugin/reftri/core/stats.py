@@ -434,6 +434,24 @@ def adaptive_sample(
 
 
 # ------------------------------------------------------------------------ particle-block standard error
+def _block_kernels(work: Optional[float], use_numba: Optional[bool] = None):
+    """The compiled kernels of `ParticleBlocks` (`_blocks_numba`), or None: without numba, with use_numba=False,
+    or for little work (below `neighbours.COMPILED_MIN_WORK`)."""
+    from reftri.core.neighbours import COMPILED_MIN_WORK, numba_kernels
+
+    if use_numba is False or (use_numba is None and work is not None and work < COMPILED_MIN_WORK):
+        # by the size alone, not by whether numba is loaded already: the same frame then gives the same digits in
+        # the worker process and inline (the compiled sums differ from the array code's in the last bits)
+        return None
+    if numba_kernels(None if use_numba else work) is None:
+        if use_numba:
+            raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
+        return None
+    from reftri.core import _blocks_numba
+
+    return _blocks_numba
+
+
 def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     """Gradients of the barycentric coordinates of each simplex: (M, d+1, d), NaN for a degenerate one.
 
@@ -484,7 +502,8 @@ def _solve_spd(A: np.ndarray, B: np.ndarray) -> np.ndarray:
 _FIT_REACH = 1
 
 
-def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[np.ndarray] = None) -> np.ndarray:
+def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[np.ndarray] = None, *,
+                       use_numba: Optional[bool] = None) -> np.ndarray:
     """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
 
     The particles' bounding box is cut into cells of about `cell` (round(span / cell) per axis); each cell gets
@@ -496,6 +515,8 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     `at`: indices of the particles where the field is wanted (default: all). The fits still use every
     particle; only the blend is restricted, so the values at those particles are the same to the last bit
     (the Tracker needs the field at the simplices' vertices only: 10^6 particles, 12,000 triangles).
+    use_numba: None (compiled when numba is there and the work is worth it), True, False; the same numbers to
+    rounding.
     """
     x = np.asarray(x, dtype=float)
     v = np.asarray(v, dtype=float)
@@ -524,6 +545,11 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
         shape = np.maximum(1, np.floor(shape * shrink)).astype(np.int64)
     h = span / shape
     centre = lo + 0.5 * span
+    kern = _block_kernels(4 * n if use_numba is None else None, use_numba) if n else None
+    if kern is not None:  # (the clips below change nothing for particles inside the grid)
+        idx = np.empty(0, dtype=np.int64) if at is None else np.ascontiguousarray(at, dtype=np.int64)
+        return kern.affine_field(np.ascontiguousarray(x), np.ascontiguousarray(v), lo, span, shape, h, centre,
+                                 float(cell), _FIT_REACH, idx)
     # scaled: well-conditioned equations; the clips only matter for particles outside the grid (issue #13)
     z1 = np.c_[np.ones(n), (np.clip(x - centre, -span, span) if outside else x - centre) / float(cell)]
     u = (x - lo) / h
@@ -602,7 +628,10 @@ class ParticleBlocks:
 
     def __init__(self, x: np.ndarray, v: np.ndarray, simplices: np.ndarray, *, cell: float,
                  block: Optional[float] = None, field: Optional[np.ndarray] = None,
-                 gradients: Optional[np.ndarray] = None, same_block: Optional[np.ndarray] = None):
+                 gradients: Optional[np.ndarray] = None, same_block: Optional[np.ndarray] = None,
+                 use_numba: Optional[bool] = None):
+        """use_numba: None (the compiled kernels when numba is there and the step is worth it), True, False;
+        the same numbers either way (to rounding)."""
         x = np.asarray(x, dtype=float)
         v = np.asarray(v, dtype=float)
         s = np.asarray(simplices, dtype=np.int64)
@@ -610,16 +639,25 @@ class ParticleBlocks:
         if v.shape != x.shape:
             raise ValueError(f"velocities have shape {v.shape}, positions {x.shape}")
         self.d = d
-        if field is None:  # the field at the vertices only (`local_affine_field` with `at`: the same values)
-            at, inverse = np.unique(s, return_inverse=True)
-            field_at = local_affine_field(x, v, cell, at=at)
-            fs = field_at[inverse.reshape(s.shape)]  # (M, d+1, d)
+        self._k = _block_kernels(s.size if use_numba is None else None, use_numba)
+        # the field at the vertices only (`local_affine_field` with `at`: the same values); particles that are
+        # no vertex keep field and noise 0 (nothing reads them)
+        at = np.unique(s)
+        full = np.zeros_like(v)
+        full[at] = (local_affine_field(x, v, cell, at=at, use_numba=self._k is not None) if field is None
+                    else np.asarray(field, dtype=float)[at])
+        self.field = full
+        self.noise = np.zeros_like(v)
+        self.noise[at] = v[at] - full[at]
+        if gradients is not None:
+            G = np.asarray(gradients, dtype=float)
+        elif self._k is not None and s.shape[0]:
+            G = self._k.shape_gradients(np.ascontiguousarray(x), np.ascontiguousarray(s))
         else:
-            fs = np.asarray(field, dtype=float)[s]
-        noise_s = v[s] - fs
-        G = shape_gradients(x, s) if gradients is None else np.asarray(gradients, dtype=float)
+            G = shape_gradients(x, s)
         self.valid = np.isfinite(G).all(axis=(1, 2))
-        G = np.where(self.valid[:, None, None], G, 0.0)
+        if not self.valid.all():
+            G = np.where(self.valid[:, None, None], G, 0.0)
         side = float(cell if block is None else block)
         lo = x.min(axis=0) if n else np.zeros(d)
         with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
@@ -639,9 +677,16 @@ class ParticleBlocks:
             self.n_labels = 1
         if same_block is not None:  # periodic images share their particle's block (its own non-affine motion)
             label = label[np.asarray(same_block, dtype=np.int64)]
-        self.vertex_label = label[s]  # (M, d+1)
-        self.vertex_noise = (noise_s[:, :, :, None] * G[:, :, None, :]).reshape(s.shape[0], d + 1, d * d)
-        self.field_gradient = sum(fs[:, k, :, None] * G[:, k, None, :] for k in range(d + 1)).reshape(s.shape[0], d * d)
+        self.label = np.ascontiguousarray(label, dtype=np.int64)  # (N,) each particle's block
+        self.simplices = np.ascontiguousarray(s)
+        self.gradients = np.ascontiguousarray(G)  # (M, d+1, d), zero for invalid simplices
+        self.noise = np.ascontiguousarray(self.noise)
+        # the smooth field's gradient per simplex, sum_k field_k (outer) b_k
+        if self._k is not None:
+            self.field_gradient = self._k.field_gradient(np.ascontiguousarray(self.field), self.simplices,
+                                                         self.gradients)
+        else:
+            self.field_gradient = np.einsum("mki,mkj->mij", self.field[s], G).reshape(s.shape[0], d * d)
 
     def sem(self, rows: np.ndarray, weights: np.ndarray, component: np.ndarray,
             strata: Optional[np.ndarray] = None) -> "BlockError":
@@ -667,19 +712,58 @@ class ParticleBlocks:
         if use.sum() < 2:
             return [BlockError(np.nan, 0, np.nan, np.nan)] * Q
         r, a = rows[use], a[use]
-        vec = A.reshape(Q, d * d).T  # (d*d, Q)
-        m = r.size
-        # per block, sum_p w_p . dv_p = vec . (sum over the block's vertices of a_s noise_k (outer) b_k): d*d sums
-        # of the (simplex, vertex) shares, then one small product for all quantities
-        lab = self.vertex_label[r].ravel()
-        vn = self.vertex_noise[r] * a[:, None, None]  # (m, d+1, d*d)
-        vn = vn.reshape(m * (d + 1), d * d)
-        S = np.stack([np.bincount(lab, weights=vn[:, j], minlength=self.n_labels) for j in range(d * d)], axis=1)
-        used = np.bincount(lab, minlength=self.n_labels) > 0
-        B = int(used.sum())
-        sums = np.einsum("bj,jq->bq", S[used], vec)
+        vec = np.ascontiguousarray(A.reshape(Q, d * d).T)  # (d*d, Q)
+        if self._k is not None:
+            sums, B = self._k.noise_block_sums(r, a, self.simplices, self.gradients, self.noise, self.label,
+                                               self.n_labels, vec)
+            if strata is None:
+                st, K = np.zeros(r.size, dtype=np.int64), 1
+            else:
+                st = np.ascontiguousarray(np.asarray(strata, dtype=np.int64).ravel()[use])
+                K = int(st.max()) + 1
+            var_trend = self._k.trend_variance(r, a, st, K, self.field_gradient, vec)
+        else:
+            sums, B, t = self._noise_sums_and_trend(r, a, vec)
+            var_trend = self._trend_variance(a, t, strata, use, Q)
         var_noise = B / (B - 1) * np.sum(sums ** 2, axis=0) if B > 1 else np.full(Q, np.nan)
+        out = []
+        for q in range(Q):
+            vn, vt = float(var_noise[q]), float(var_trend[q])
+            if not np.isfinite(vn):
+                out.append(BlockError(np.nan, B, np.nan, float(np.sqrt(vt))))
+            else:
+                out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
+        return out
+
+    def _noise_sums_and_trend(self, r: np.ndarray, a: np.ndarray, vec: np.ndarray):
+        """The array code of `_blocks_numba.noise_block_sums` and the simplices' values on the smooth field
+        (without numba)."""
+        d, Q = self.d, vec.shape[1]
+        # per block, sum_p w_p . dv_p with w_p = sum over the simplices having p as vertex k of a_s b_k (the
+        # vector each particle's velocity is weighted by, before the component): d sums over the (simplex,
+        # vertex) pairs into the particles, then d*d products per particle and Q sums into the blocks
+        n_pts = self.noise.shape[0]
+        verts = self.simplices[r].ravel()  # (m (d+1),)
+        aG = self.gradients[r] * a[:, None, None]  # (m, d+1, d)
+        w = np.bincount((verts[:, None] * d + np.arange(d)).ravel(), weights=aG.ravel(),
+                        minlength=n_pts * d).reshape(n_pts, d)
+        touched = np.zeros(n_pts, dtype=bool)
+        touched[verts] = True
+        p = np.flatnonzero(touched)
+        lab = self.label[p]
+        used = np.zeros(self.n_labels, dtype=bool)
+        used[lab] = True
+        B = int(np.count_nonzero(used))
+        outer = (self.noise[p][:, :, None] * w[p][:, None, :]).reshape(p.size, d * d)
+        y = np.einsum("pj,jq->pq", outer, vec)  # (particles, Q): w_p . dv_p per quantity
+        sums = np.bincount((lab[:, None] * Q + np.arange(Q)).ravel(), weights=y.ravel(),
+                           minlength=self.n_labels * Q).reshape(self.n_labels, Q)
         t = np.einsum("mj,jq->mq", self.field_gradient[r], vec)  # (m, Q): the smooth field's value of each simplex
+        return sums, B, t
+
+    @staticmethod
+    def _trend_variance(a, t, strata, use, Q) -> np.ndarray:
+        """The stratified variance of the simplices' values on the smooth field (`_blocks_numba.trend_variance`)."""
         st = np.zeros(a.size, dtype=np.int64) if strata is None else np.asarray(strata, dtype=np.int64).ravel()[use]
         cnt = np.bincount(st)
         occ = cnt > 0
@@ -692,15 +776,7 @@ class ParticleBlocks:
         several = c > 1
         pooled = ss[several].sum(axis=0) / (c[several] - 1).sum() if several.any() else np.zeros(Q)
         var_c = np.where(several[:, None], ss / np.maximum(c - 1, 1)[:, None], pooled[None, :])
-        var_trend = (W * W / c) @ var_c
-        out = []
-        for q in range(Q):
-            vn, vt = float(var_noise[q]), float(var_trend[q])
-            if not np.isfinite(vn):
-                out.append(BlockError(np.nan, B, np.nan, float(np.sqrt(vt))))
-            else:
-                out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
-        return out
+        return (W * W / c) @ var_c
 
 
 def particle_block_sem(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, weights: np.ndarray,

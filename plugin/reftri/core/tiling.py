@@ -26,7 +26,6 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional
 
 import numpy as np
-from scipy.spatial import Delaunay, QhullError
 
 from reftri.core.neighbours import numba_kernels
 from reftri.core.stats import CellGrid
@@ -46,6 +45,8 @@ def material_tiling_simplices(x: np.ndarray, radii: np.ndarray, inside: Optional
     d = x.shape[1]
     if x.shape[0] < d + 1:
         return None
+    from scipy.spatial import Delaunay, QhullError  # here: importing scipy.spatial costs a worker ~0.1 s
+
     try:
         s = Delaunay(x).simplices.astype(np.int64)
     except QhullError:  #: flat or degenerate point sets (e.g. a 3D frame of coplanar centres)

@@ -29,7 +29,7 @@ import numpy as np
 
 from reftri import __version__
 from reftri.core.boundary import BoundaryAligner
-from reftri.core.config import TrackerConfig, config_to_data
+from reftri.core.config import TrackerConfig, config_to_data, quantities_for
 from reftri.core.frame import Frame, central_difference
 from reftri.core.kinematics import SimplexFields, simplex_fields, simplex_quality
 from reftri.core.periodic import PeriodicCell, extend_points, periodic_tiling, sample_periodic_simplices
@@ -357,7 +357,7 @@ class Tracker:
         regions: Dict[str, Any] = {"all": None}
         for name, reg in c.regions.items():
             regions[name] = resolve_region(reg, ref)
-        values = {q: quantity(fields, q) for q in c.quantities}
+        values = {q: quantity(fields, q) for q in quantities_for(c.quantities, fields.dim)}
         if c.mode == "persistent":
             for k in ("int_tr_L", "gamma_max"):
                 v = self.simplices.integrals[k].copy()
@@ -367,7 +367,8 @@ class Tracker:
             values, centroids, fields, regions, ci=c.ci, ci_method=c.ci_method,
             cell_size=c.area_cell * self.edge_length if c.area_cell > 0 else None, points=points,
             cell_grid=lambda name, region_points: self._material_cells(name, region_points, ref),
-            velocities=vel, simplices=idx,  # the particle-block errors (cells of one area cell, else one edge)
+            # the particle-block errors (cells of one area cell, else one edge), unless block_sem='off'
+            velocities=vel if c.block_sem != "off" else None, simplices=idx,
             block_size=(c.area_cell if c.area_cell > 0 else 1.0) * self.edge_length,
             grid_points=grid_points, same_block=same_block,
         )

@@ -61,6 +61,10 @@ from reftri.io.sinks import prepare_run_folder, run_folder_sinks
 #: summary.json keeps at most this many failed steps individually (the count is always exact)
 MAX_LISTED_ERRORS = 100
 
+#: the worker's first answers include its start-up (imports; numba loading its kernels, or compiling them on a
+#: first run): waiting until then is not the worker falling behind, and their CPU is not a step's
+STARTUP_STEPS = 2
+
 
 @dataclass
 class StepFailure:
@@ -287,6 +291,8 @@ class TrackerWorker:
         self.n_waits = 0  # submits that waited
         self.close_wait_seconds = 0.0
         self.slow_reported: Optional[str] = None  # the message, once printed
+        self.startup_wait_seconds: Optional[float] = None  # waiting until the worker's first STARTUP_STEPS answers
+        self._n_counted = 0  # steps counted by _count_step
         self.step_cpu = collections.deque(maxlen=50)  # worker CPU of the last processed steps
         self.step_wall = collections.deque(maxlen=50)
         self.steps_cpu_total = 0.0
@@ -423,6 +429,9 @@ class TrackerWorker:
         return None
 
     def _count_step(self, cpu: float, wall: float) -> None:
+        self._n_counted += 1
+        if self._n_counted == STARTUP_STEPS:
+            self.startup_wait_seconds = self.wait_seconds
         self.step_cpu.append(cpu)
         self.step_wall.append(wall)
         self.steps_cpu_total += cpu
@@ -525,31 +534,38 @@ class TrackerWorker:
             self.last_row = row
 
     def _report_if_slow(self) -> None:
-        if self.slow_reported is not None or self.n_submitted < 3:
-            return
+        if self.slow_reported is not None or self.n_submitted < 3 or self.startup_wait_seconds is None:
+            return  # (still starting up)
         elapsed = time.perf_counter() - self._first_submit
-        if self.wait_seconds < max(self.slow_report_after, 0.01 * elapsed):
+        if self.wait_seconds - self.startup_wait_seconds < max(self.slow_report_after, 0.01 * elapsed):
             return
         self.slow_reported = self.slow_message()
         print(self.slow_reported, file=sys.stderr, flush=True)
 
     def slow_message(self) -> str:
         """How far behind the worker is, in numbers, and what to change."""
-        cpu = statistics.median(list(self.step_cpu)[-10:]) if self.step_cpu else float("nan")
-        wall = statistics.median(list(self.step_wall)[-10:]) if self.step_wall else float("nan")
+        # the steps after the start-up (while they are still among the last ones kept)
+        skip = max(0, STARTUP_STEPS - (self._n_counted - len(self.step_cpu)))
+        cpus = list(self.step_cpu)[skip:] or list(self.step_cpu)
+        walls = list(self.step_wall)[skip:] or list(self.step_wall)
+        cpu = statistics.median(cpus[-10:]) if cpus else float("nan")
+        wall = statistics.median(walls[-10:]) if walls else float("nan")
+        startup = self.startup_wait_seconds or 0.0
         t = list(self._submit_times)
         gap = statistics.median(b - a for a, b in zip(t[:-1], t[1:])) if len(t) > 1 else float("nan")
         elapsed = time.perf_counter() - self._first_submit if t else 0.0
         return (f"{self.name}: the worker cannot keep up: it needs {1e3 * cpu:.0f} ms of CPU per output step "
                 f"({1e3 * wall:.0f} ms wall), one is handed over every {1e3 * gap:.0f} ms of simulation; the "
-                f"simulation has waited {self.wait_seconds:.1f} s of {elapsed:.1f} s so far (at most {self.max_pending} steps "
-                f"in flight; nothing is dropped, it waits). The worker runs at nice 19 and gets CPU when a core is "
-                f"idle or the simulation waits. To change: {self.slow_hint}. (Reported once; summary.json "
-                "records the waiting.)")
+                f"simulation has waited {self.wait_seconds:.1f} s of {elapsed:.1f} s so far"
+                + (f" ({startup:.1f} s of it while the worker started)" if startup >= 0.05 else "")
+                + f" (at most {self.max_pending} steps in flight; nothing is dropped, it waits). The worker runs at "
+                f"nice 19 and gets CPU when a core is idle or the simulation waits. To change: {self.slow_hint}. "
+                "(Reported once; summary.json records the waiting.)")
 
     def load_summary(self) -> Dict[str, Any]:
         """The hand-over's figures for summary.json."""
         out = {"engine_wait_seconds": self.wait_seconds, "engine_waits": self.n_waits,
+               "engine_startup_wait_seconds": self.startup_wait_seconds or 0.0,
                "engine_close_wait_seconds": self.close_wait_seconds, "max_in_flight": self.max_pending,
                "worker_steps_cpu_seconds": self.steps_cpu_total, "worker_steps_wall_seconds": self.steps_wall_total}
         if self.step_cpu:

@@ -491,7 +491,9 @@ def engine(
         _HOOKS[label].closed = True
     hint = (f"fewer simplices per step (count={config.count}"
             + (f", persistent_count={eo.persistent_count}" if eo.persistent_count else "")
-            + f"), a larger iterPeriod (now {eo.iterPeriod}), vtu_every=K or a smaller vtu_count, or a free core")
+            + f"), a larger iterPeriod (now {eo.iterPeriod}), vtu_every=K or a smaller vtu_count"
+            + ("" if config.block_sem == "off" else ", block_sem='off' (no particle-block errors)")
+            + ", or a free core")
     worker_options = dict(inline=(eo.worker == "inline"), stop_on_error=(eo.on_error == "stop"),
                           max_pending=eo.max_pending, slow_hint=hint, name=f"reftri engine {label!r}",
                           stop_requested=yade_stop.stop_requested)
