@@ -642,7 +642,8 @@ class ParticleBlocks:
         self._k = _block_kernels(s.size if use_numba is None else None, use_numba)
         # the field at the vertices only (`local_affine_field` with `at`: the same values); particles that are
         # no vertex keep field and noise 0 (nothing reads them)
-        at = np.unique(s)
+        # np.unique(s), by counting (no sort)
+        at = np.flatnonzero(np.bincount(s.ravel(), minlength=n)) if s.size else np.empty(0, dtype=np.int64)
         full = np.zeros_like(v)
         full[at] = (local_affine_field(x, v, cell, at=at, use_numba=self._k is not None) if field is None
                     else np.asarray(field, dtype=float)[at])
