@@ -40,7 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: float = 5.0) -> dict:
+def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: float = 5.0,
+          block_sem: str = "particles") -> dict:
     """One configuration, in this process: returns the figures as a dict."""
 
     import reftri
@@ -75,7 +76,8 @@ def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: flo
         frame.append(time.perf_counter() - t)
     del g
     parts = _time_parts()
-    tracker = Tracker(TrackerConfig(count=count, out=None, seed=seed, edge_diameters=edge_diameters))
+    tracker = Tracker(TrackerConfig(count=count, out=None, seed=seed, edge_diameters=edge_diameters,
+                                    block_sem=block_sem))
     wall, cpu, simplices, split = [], [], [], []
     for f in frames:
         for k in parts:
@@ -120,7 +122,8 @@ def run_config(n: int, d: int, args) -> dict:
     env["PYTHONPATH"] = code + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     count = args.count if n > 10 ** 4 or args.small_count is None else args.small_count
     cmd = [sys.executable, __file__, "--child", str(n), str(d), "--count", str(count), "--steps",
-           str(args.steps), "--seed", str(args.seed), "--edge-diameters", str(args.edge_diameters)]
+           str(args.steps), "--seed", str(args.seed), "--edge-diameters", str(args.edge_diameters),
+           "--block-sem", args.block_sem]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
     if p.returncode != 0:
         raise SystemExit(f"child {n} {d}D failed:\n{p.stderr[-3000:]}")
@@ -189,6 +192,8 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=13, help="steps per run: the first, then the ones averaged")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--edge-diameters", type=float, default=5.0, help="simplex edge in mean diameters")
+    ap.add_argument("--block-sem", default="particles", choices=("particles", "off"),
+                    help="the Tracker's block_sem option ('off': no particle-block errors, whose fits are per particle)")
     ap.add_argument("--small", action="store_true",
                     help="the worker's scenes instead: 2D 1,200 particles with 12,000 triangles of 5.6 diameters "
                          "(the default YADE scene: 8 d50 of its disks), 3D 1,000 with 3,000 tetrahedra of 5 "
@@ -203,7 +208,8 @@ def main(argv=None) -> int:
     ap.add_argument("--child", nargs=2, type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
-        print(json.dumps(child(args.child[0], args.child[1], args.count, args.steps, args.seed, args.edge_diameters)))
+        print(json.dumps(child(args.child[0], args.child[1], args.count, args.steps, args.seed, args.edge_diameters,
+                               args.block_sem)))
         return 0
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; python {platform.python_version()}; code "
