@@ -98,3 +98,10 @@ def test_simulator_folder(dumps_run, tmp_path):
     b = boundary_validation(find_stats(dumps_run), eq14_region=None)
     assert a["median_ratio"] == b["median_ratio"] and not math.isnan(a["median_ratio"])
     assert np.isfinite(a["eq14"]["mean_int_tr_L"])
+
+
+def test_the_table_names_the_strain_it_starts_after(dumps_run):
+    """The header said "after 1% axial strain" whatever --after was."""
+    for after in (0.0, 0.002, 0.01):
+        v = boundary_validation(find_stats(dumps_run), after=after, eq14_region=None)
+        assert format_table(v).splitlines()[0].startswith(f"{v['steps']} output steps after {100 * after:g}% axial")

@@ -130,7 +130,8 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
     whole_plain = d22("all", "mean", "plain")
     whole_m = d22("all", "mean") if d22("all", "mean") is not None else whole_plain
     sel = (ea > after) & np.isfinite(bc) & np.isfinite(m)
-    out: Dict[str, Any] = {"stats": str(stats_csv), "steps": int(sel.sum()), "estimator": estimator}
+    out: Dict[str, Any] = {"stats": str(stats_csv), "steps": int(sel.sum()), "estimator": estimator,
+                           "after": float(after)}
     out.update(_criteria(bc, m, lo, hi, sel))
     out["whole_median_ratio"] = float(np.median(whole_m[sel] / bc[sel])) if sel.any() else float("nan")
     if estimator == "area":
@@ -195,7 +196,7 @@ def verdict(v: Dict[str, Any]) -> List[str]:
 def format_table(v: Dict[str, Any]) -> str:
     est = "area mean (post-stratified)" if v.get("estimator") == "area" else "plain mean"
     lines = [
-        f"{v['steps']} output steps after 1% axial strain ({v['stats']}), D22 {est}:",
+        f"{v['steps']} output steps after {100 * v.get('after', 0.01):g}% axial strain ({v['stats']}), D22 {est}:",
         f"  median middle-D22 / D22_bc = {v['median_ratio']:.4f} ({'within' if v['median_ok'] else 'NOT within'} 5%)",
         f"  steps within 10%: {100 * v['frac_within_10pct']:.1f}%; D22_bc inside the 95% CI: "
         f"{100 * v['frac_bc_inside_ci95']:.1f}%; either: {100 * v['frac_pass_each_step']:.1f}%",
