@@ -8,12 +8,12 @@ VTK, ParaView (pvpython) and pyvista (`pyvista.read`); a `.pvd` lists the steps.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import List, Mapping, Sequence
+from typing import Mapping, Sequence
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from reftri.io.vtu import _prepare, _vtk_array, atomic_write_bytes, atomic_write_text, pvd_text, read_pvd
+from reftri.io.vtu import PvdSeries, _prepare, _vtk_array, atomic_write_bytes
 
 
 def _vti_chunks(shape: Sequence[int], origin: Sequence[float], spacing: float, point_data) -> list:
@@ -55,25 +55,16 @@ def write_vti(path: Path, shape: Sequence[int], origin: Sequence[float], spacing
     atomic_write_bytes(Path(path), _vti_chunks(shape, origin3, spacing, pd))
 
 
-class ImageSeriesWriter:
+class ImageSeriesWriter(PvdSeries):
     """A VTI/PVD time series in one folder: `<name>_<step>.vti` files and `<name>.pvd` (rewritten atomically
     after each file, so it lists only complete steps)."""
 
-    def __init__(self, out: Path, name: str = "field", *, resume: bool = False):
-        self.out = Path(out)
-        self.out.mkdir(parents=True, exist_ok=True)
-        self.name = name
-        self.entries: List[tuple] = []
-        if resume and self.pvd_path.exists():
-            self.entries = [(t, p.name) for t, p in read_pvd(self.pvd_path)]
+    extension = "vti"
 
-    @property
-    def pvd_path(self) -> Path:
-        return self.out / f"{self.name}.pvd"
+    def __init__(self, out: Path, name: str = "field", *, resume: bool = False):
+        super().__init__(out, name, resume=resume)
 
     def write(self, time: float, step: int, shape, origin, spacing, point_data) -> Path:
-        fname = f"{self.name}_{int(step):09d}.vti"
+        fname = self._file_name(step)
         write_vti(self.out / fname, shape, origin, spacing, point_data)
-        self.entries = [e for e in self.entries if e[1] != fname] + [(time, fname)]
-        atomic_write_text(self.pvd_path, pvd_text(self.entries))
-        return self.out / fname
+        return self._publish(time, fname)

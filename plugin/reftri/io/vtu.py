@@ -216,19 +216,20 @@ def read_pvd(path: Path) -> List[tuple]:
     return out
 
 
-class SeriesWriter:
-    """A VTU/PVD time series in one folder: `<name>_<step>.vtu` files and `<name>.pvd`.
+class PvdSeries:
+    """The PVD bookkeeping of a file series in one folder: `<name>.pvd` listing `<name>_<step>.<ext>` files.
 
-    `write(time, step, ...)` writes the VTU atomically and then rewrites the PVD
-    atomically, so the collection only ever lists complete files. Re-opening an
-    existing folder with `resume=True` keeps its entries.
+    `_publish(time, fname)`, called once a file is written atomically, rewrites the PVD atomically, so the
+    collection only ever lists complete files (a step written again replaces its entry). Re-opening an existing
+    folder with `resume=True` keeps its entries.
     """
 
-    def __init__(self, out: Path, name: str = "reftri", *, compression: Optional[str] = None, resume: bool = False):
+    extension = ""
+
+    def __init__(self, out: Path, name: str, *, resume: bool = False):
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.name = name
-        self.compression = compression
         self.entries: List[tuple] = []
         if resume and self.pvd_path.exists():
             self.entries = [(t, p.name) for t, p in read_pvd(self.pvd_path)]
@@ -237,12 +238,33 @@ class SeriesWriter:
     def pvd_path(self) -> Path:
         return self.out / f"{self.name}.pvd"
 
-    def write(self, time: float, step: int, points, simplices, point_data, cell_data) -> Path:
-        fname = f"{self.name}_{int(step):09d}.vtu"
-        write_vtu(self.out / fname, points, simplices, point_data, cell_data, compression=self.compression)
+    def _file_name(self, step: int) -> str:
+        return f"{self.name}_{int(step):09d}.{self.extension}"
+
+    def _publish(self, time: float, fname: str) -> Path:
         self.entries = [e for e in self.entries if e[1] != fname] + [(time, fname)]
         atomic_write_text(self.pvd_path, pvd_text(self.entries))
         return self.out / fname
+
+
+class SeriesWriter(PvdSeries):
+    """A VTU/PVD time series in one folder: `<name>_<step>.vtu` files and `<name>.pvd`.
+
+    `write(time, step, ...)` writes the VTU atomically and then rewrites the PVD
+    atomically, so the collection only ever lists complete files. Re-opening an
+    existing folder with `resume=True` keeps its entries.
+    """
+
+    extension = "vtu"
+
+    def __init__(self, out: Path, name: str = "reftri", *, compression: Optional[str] = None, resume: bool = False):
+        super().__init__(out, name, resume=resume)
+        self.compression = compression
+
+    def write(self, time: float, step: int, points, simplices, point_data, cell_data) -> Path:
+        fname = self._file_name(step)
+        write_vtu(self.out / fname, points, simplices, point_data, cell_data, compression=self.compression)
+        return self._publish(time, fname)
 
 
 class CsvTable:
