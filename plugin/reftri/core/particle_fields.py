@@ -69,6 +69,8 @@ from typing import Any, Dict, Optional, Tuple
 
 import numpy as np
 
+from reftri.core.kinematics import rate_of_deformation, spin
+
 try:  # optional compiled kernels
     import numba as _numba
     from numba import njit, prange
@@ -138,11 +140,11 @@ class ParticleField:
 
     @property
     def D(self) -> np.ndarray:
-        return 0.5 * (self.L + np.swapaxes(self.L, -1, -2))
+        return rate_of_deformation(self.L)
 
     @property
     def W(self) -> np.ndarray:
-        return 0.5 * (self.L - np.swapaxes(self.L, -1, -2))
+        return spin(self.L)
 
     def point_data(self) -> Dict[str, np.ndarray]:
         """Arrays for a VTU's point data: field_L, field_D, field_W, field_tr_L, field_gdot_max (and

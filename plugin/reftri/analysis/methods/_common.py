@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import ConvexHull, cKDTree
 
 from reftri.core.frame import Frame, central_difference
+from reftri.core.kinematics import rate_of_deformation, spin
 from reftri.core.sampling import rattler_mask
 
 
@@ -190,11 +191,11 @@ class Estimate:
 
     @property
     def D(self) -> np.ndarray:
-        return 0.5 * (self.L + np.swapaxes(self.L, -1, -2))
+        return rate_of_deformation(self.L)
 
     @property
     def W(self) -> np.ndarray:
-        return 0.5 * (self.L - np.swapaxes(self.L, -1, -2))
+        return spin(self.L)
 
     @property
     def fraction_invalid(self) -> float:
