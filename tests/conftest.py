@@ -1,10 +1,12 @@
 """Shared fixtures and helpers for the reftri tests."""
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +50,41 @@ def pytest_runtest_makereport(item, call):
 def pytest_make_collect_report(collector):
     outcome = yield
     _fail_skip(outcome.get_result())
+
+
+#: the pvpython script of `pvpython_read_last`: ParaView's own PVD reader, the last time step, every array
+_PV_READ_LAST = textwrap.dedent("""
+    import json, sys
+    from paraview.simple import PVDReader, servermanager
+    from vtk.util.numpy_support import vtk_to_numpy
+    r = PVDReader(FileName=sys.argv[1])
+    r.UpdatePipeline(max(r.TimestepValues))
+    data = servermanager.Fetch(r)
+    if data.IsA('vtkMultiBlockDataSet'):
+        data = data.GetBlock(0)
+    out = {'times': list(r.TimestepValues), 'n_cells': data.GetNumberOfCells(), 'cell': {}, 'point': {}}
+    if data.IsA('vtkImageData'):
+        out.update(dims=list(data.GetDimensions()), spacing=list(data.GetSpacing()), origin=list(data.GetOrigin()))
+    for key, arrays in (('cell', data.GetCellData()), ('point', data.GetPointData())):
+        for i in range(arrays.GetNumberOfArrays()):
+            a = arrays.GetArray(i)
+            out[key][a.GetName()] = vtk_to_numpy(a).tolist()
+    json.dump(out, open(sys.argv[2], 'w'))
+""")
+
+
+def pvpython_read_last(pvd: Path, tmp_path: Path) -> dict:
+    """The last time step of a PVD series as ParaView's pvpython reads it: {'times', 'n_cells', 'cell': {name:
+    list}, 'point': {name: list}} (and 'dims', 'spacing', 'origin' for image data). Skips without pvpython."""
+    if PVPYTHON is None:
+        pytest.skip("ParaView's pvpython is not installed (Debian package paraview)")
+    script, out = tmp_path / "pv_read_last.py", tmp_path / "pv_read_last.json"
+    script.write_text(_PV_READ_LAST)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
+    proc = subprocess.run([PVPYTHON, "--force-offscreen-rendering", str(script), str(pvd), str(out)],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return json.loads(out.read_text())
 
 
 def packing(n: int, d: int, seed: int = 0, spacing: float = 1.0):

@@ -3,17 +3,15 @@ without contact data, the VTI writer read back by pyvista and pvpython, and the 
 `reftri dumps` (VTU point data and the VTI series)."""
 from __future__ import annotations
 
-import json
 import math
 import os
 import subprocess
 import sys
-import textwrap
 
 import numpy as np
 import pytest
 
-from conftest import PVPYTHON, ROOT
+from conftest import PVPYTHON, ROOT, pvpython_read_last
 from reftri.analysis import cases
 from reftri.core import particle_fields as PF
 from reftri.core.sampling import rattler_mask
@@ -178,29 +176,7 @@ def test_vti_pvpython_reads_same_arrays(tmp_path):
     if PVPYTHON is None:
         pytest.skip("ParaView's pvpython is not installed (Debian package paraview)")
     g = write_grid(tmp_path)
-    script = tmp_path / "dump.py"
-    script.write_text(textwrap.dedent(f"""
-        import json
-        from paraview.simple import PVDReader, servermanager
-        from vtk.util.numpy_support import vtk_to_numpy
-        r = PVDReader(FileName={str(tmp_path / 'field.pvd')!r})
-        r.UpdatePipeline(max(r.TimestepValues))
-        data = servermanager.Fetch(r)
-        if data.IsA('vtkMultiBlockDataSet'):
-            data = data.GetBlock(0)
-        out = {{'times': list(r.TimestepValues), 'dims': list(data.GetDimensions()),
-                'spacing': list(data.GetSpacing()), 'origin': list(data.GetOrigin()), 'point': {{}}}}
-        pd = data.GetPointData()
-        for i in range(pd.GetNumberOfArrays()):
-            a = pd.GetArray(i)
-            out['point'][a.GetName()] = vtk_to_numpy(a).tolist()
-        json.dump(out, open({str(tmp_path / 'pv.json')!r}, 'w'))
-    """))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
-    proc = subprocess.run([PVPYTHON, "--force-offscreen-rendering", str(script)], capture_output=True, text=True,
-                          timeout=300, env=env)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    got = json.loads((tmp_path / "pv.json").read_text())
+    got = pvpython_read_last(tmp_path / "field.pvd", tmp_path)
     assert got["times"] == [0.0, 1.0]
     assert tuple(got["dims"]) == g.shape
     np.testing.assert_allclose(got["spacing"], (g.spacing,) * 3)

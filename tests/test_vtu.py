@@ -1,8 +1,4 @@
 """VTU/PVD output: atomic writes, round trip with pyvista and with ParaView's own pvpython."""
-import json
-import os
-import subprocess
-import textwrap
 
 import numpy as np
 import pytest
@@ -11,7 +7,7 @@ import reftri
 from reftri.io.schema import stats_row
 from reftri.io.sinks import run_folder_tracker
 from reftri.io.vtu import read_pvd
-from conftest import PVPYTHON, packing
+from conftest import PVPYTHON, packing, pvpython_read_last
 
 ARRAYS_2D = ["L", "D", "W", "tr_L", "gdot_max", "theta", "quality", "flag", "int_tr_L", "int_D", "gamma_max"]
 
@@ -130,32 +126,7 @@ def test_pvpython_reads_same_arrays(tmp_path):
     import pyvista as pv
 
     make_run(tmp_path, 2)
-    script = tmp_path / "dump.py"
-    script.write_text(textwrap.dedent(f"""
-        import json
-        from paraview.simple import PVDReader, servermanager
-        from vtk.util.numpy_support import vtk_to_numpy
-        r = PVDReader(FileName={str(tmp_path / 'reftri.pvd')!r})
-        r.UpdatePipeline(max(r.TimestepValues))
-        data = servermanager.Fetch(r)
-        if data.IsA('vtkMultiBlockDataSet'):
-            data = data.GetBlock(0)
-        out = {{'times': list(r.TimestepValues), 'n_cells': data.GetNumberOfCells(), 'cell': {{}}, 'point': {{}}}}
-        cd = data.GetCellData()
-        for i in range(cd.GetNumberOfArrays()):
-            a = cd.GetArray(i)
-            out['cell'][a.GetName()] = vtk_to_numpy(a).tolist()
-        pd = data.GetPointData()
-        for i in range(pd.GetNumberOfArrays()):
-            a = pd.GetArray(i)
-            out['point'][a.GetName()] = vtk_to_numpy(a).tolist()
-        json.dump(out, open({str(tmp_path / 'pv.json')!r}, 'w'))
-    """))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PYTHON")}
-    proc = subprocess.run([PVPYTHON, "--force-offscreen-rendering", str(script)], capture_output=True, text=True,
-                          timeout=300, env=env)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    got = json.loads((tmp_path / "pv.json").read_text())
+    got = pvpython_read_last(tmp_path / "reftri.pvd", tmp_path)
     assert got["times"] == [0.0, 1.0, 2.0]
     last = pv.read(read_pvd(tmp_path / "reftri.pvd")[-1][1])
     assert got["n_cells"] == last.n_cells
