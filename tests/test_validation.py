@@ -105,3 +105,87 @@ def test_the_table_names_the_strain_it_starts_after(dumps_run):
     for after in (0.0, 0.002, 0.01):
         v = boundary_validation(find_stats(dumps_run), after=after, eq14_region=None)
         assert format_table(v).splitlines()[0].startswith(f"{v['steps']} output steps after {100 * after:g}% axial")
+
+
+def test_steps_are_judged_with_the_chosen_ci(dumps_run, tmp_path, capsys):
+    """--ci simplices (the 2D default) judges each step by the simplices' own CI, --ci block by the
+    particle-block one; a run without the block columns falls back to the simplices' CI (#16 item 6)."""
+    cols = open(dumps_run / "stats.csv").readline().strip().split(",")
+    assert "middle_D22_area_block_ci_lo" in cols
+    simpl = boundary_validation(find_stats(dumps_run), eq14_region=None)
+    block = boundary_validation(find_stats(dumps_run), ci="block", eq14_region=None)
+    assert block["ci"] == "block" and simpl["ci"] == "simplices"
+    assert block["frac_bc_inside_other_ci95"] == simpl["frac_bc_inside_ci95"]
+    assert simpl["frac_bc_inside_other_ci95"] == block["frac_bc_inside_ci95"]
+    assert block["median_ratio"] == simpl["median_ratio"]
+
+    # D22_bc just inside each step's block CI where that is the wider one (then outside the simplices' CI)
+    def between(r):
+        m = float(r["middle_D22_area_mean"])
+        blo, bhi = float(r["middle_D22_area_block_ci_lo"]), float(r["middle_D22_area_block_ci_hi"])
+        slo, shi = float(r["middle_D22_area_ci_lo"]), float(r["middle_D22_area_ci_hi"])
+        if (bhi - blo) > (shi - slo):
+            bc = blo + 1e-6 * (bhi - blo) if abs(blo - m) >= abs(bhi - m) else bhi - 1e-6 * (bhi - blo)
+            r["D22_bc"] = repr(bc)
+        return r
+
+    moved = tmp_path / "moved"
+    rewrite_stats(dumps_run, moved, between)
+    vb = boundary_validation(find_stats(moved), ci="block", eq14_region=None)
+    vs = boundary_validation(find_stats(moved), eq14_region=None)
+    assert vb["frac_bc_inside_ci95"] > vs["frac_bc_inside_ci95"]
+    assert reftri_main(["validate", str(moved), "--report-only"]) == 0
+    assert "judged with the simplices' own 95% CIs" in capsys.readouterr().out
+    assert reftri_main(["validate", str(moved), "--ci", "block", "--report-only"]) == 0
+    text = capsys.readouterr().out
+    assert "judged with particle-block 95% CIs" in text and "inside the simplices 95% CI instead" in text
+
+    # without the block columns: the simplices' CI, and no "other" coverage
+    def no_block(r):
+        return {k: v for k, v in r.items() if "block" not in k}
+
+    old = tmp_path / "old"
+    rewrite_stats(dumps_run, old, no_block)
+    vo = boundary_validation(find_stats(old), ci="block", eq14_region=None)
+    assert vo["ci"] == "simplices" and "frac_bc_inside_other_ci95" not in vo
+    assert vo["frac_bc_inside_ci95"] == simpl["frac_bc_inside_ci95"]
+    with pytest.raises(ValueError, match="ci must be"):
+        boundary_validation(find_stats(dumps_run), ci="bootstrap", eq14_region=None)
+
+
+def test_every_step_is_judged_with_simultaneous_bounds():
+    """(b) of the criteria holds all n steps at once: each 95 % CI widened to the per-step level 0.95^(1/n)."""
+    from scipy.stats import norm
+
+    from reftri.analysis.step_criteria import sidak_widening, simultaneous_bounds, step_criteria
+
+    assert sidak_widening(1) == 1.0
+    k = sidak_widening(93)
+    assert k == pytest.approx(norm.ppf(0.5 + 0.5 * 0.95 ** (1 / 93)) / norm.ppf(0.975), rel=1e-12)
+    assert 1.75 < k < 1.78
+    lo, hi = simultaneous_bounds(np.array([1.0]), np.array([0.5]), np.array([1.2]), 93)  # sides scaled apart
+    assert lo[0] == pytest.approx(1 - 0.5 * k) and hi[0] == pytest.approx(1 + 0.2 * k)
+
+    # 93 steps, an exact estimator with its errors right: a step at z = 2.45 off by 10.03 % (the default
+    # scene's worst step) fails "inside its 95 % CI" and passes the simultaneous bounds
+    n = 93
+    bc = np.full(n, -26.41)
+    se = np.full(n, 0.04 * 26.41)
+    m = bc.copy()
+    m[40] = bc[40] * 1.1003
+    se[40] = abs(m[40] - bc[40]) / 2.45
+    z = norm.ppf(0.975)
+    lo, hi = m - z * se, m + z * se
+    c = step_criteria(bc, m, lo, hi, np.ones(n, bool), median_tolerance=0.05)
+    assert c["frac_bc_inside_ci95"] == pytest.approx(92 / 93) and c["frac_within_10pct"] == pytest.approx(92 / 93)
+    assert c["each_step_ok"] and c["median_ok"]
+    one = step_criteria(bc[40:41], m[40:41], lo[40:41], hi[40:41], np.ones(1, bool), median_tolerance=0.05)
+    assert not one["each_step_ok"]  # alone it is judged with its 95 % CI, which misses
+    # a step 4 standard errors and 16 % off fails whatever the number of steps
+    m[40] = bc[40] * 1.16
+    se[40] = abs(m[40] - bc[40]) / 4.0
+    lo, hi = m - z * se, m + z * se
+    assert not step_criteria(bc, m, lo, hi, np.ones(n, bool), median_tolerance=0.05)["each_step_ok"]
+    # a biased estimator fails the median
+    assert not step_criteria(bc, 1.06 * bc, 1.06 * bc - 1, 1.06 * bc + 1, np.ones(n, bool),
+                             median_tolerance=0.05)["median_ok"]

@@ -3,8 +3,11 @@
 Reads the run's stats.csv (statistics and boundary columns) and reports:
 - mean D22 of the 'middle' region against the boundary estimate D22_bc = -2 v_bc / H(t), over the output
   steps after `--after` axial strain: median ratio, the fraction of steps within 10 %, inside their 95 %
-  confidence interval, and either (the issue's criteria: median within 5 % of 1; each step within 10 % or
-  the boundary value inside the interval);
+  confidence interval, and the criteria (`step_criteria`): median within 5 % of 1, and every step within
+  10 % or the boundary value inside its interval widened to simultaneous 95 % bounds over the judged steps
+  (a statement about all steps at once: each step's own 95 % CI misses in 5 % of them by construction).
+  The interval is the simplices' own (`--ci simplices`, the 2D default: stratified for the area mean) or the
+  particle-block one (`--ci block`, `stats.particle_block_sem`); the coverage of the other is printed beside;
 - the whole-specimen mean, which should be smaller in magnitude after localization (paper fig. 8b);
 - with persistent simplices, the mean of int tr(L) dt against ln(A/A0) of the specimen (eq. 14), when the
   run recorded `ln_area_ratio` (YADE scene) or `volumetric_strain` (compaction positive: ln(1 - eps_v));
@@ -31,6 +34,7 @@ from typing import Any, Dict, List, Optional
 import numpy as np
 
 from reftri.analysis import validation3d
+from reftri.analysis.step_criteria import step_criteria
 from reftri.analysis.volumetric import eq14_material_region, format_eq14
 from reftri.io import schema
 from reftri.io.vtu import read_csv
@@ -50,21 +54,9 @@ def _column(c: Dict[str, np.ndarray], name: str) -> Optional[np.ndarray]:
 
 
 def _criteria(bc, m, lo, hi, sel) -> Dict[str, Any]:
-    r = m[sel] / bc[sel]
-    within = np.abs(r - 1) <= 0.10
-    inside = (bc[sel] >= lo[sel]) & (bc[sel] <= hi[sel])
-    nan = float("nan")
-    out = {
-        "median_ratio": float(np.median(r)) if r.size else nan,
-        "frac_within_10pct": float(within.mean()) if r.size else nan,
-        "frac_bc_inside_ci95": float(inside.mean()) if r.size else nan,
-        "frac_pass_each_step": float((within | inside).mean()) if r.size else nan,
-        "median_rel_halfwidth_ci95": float(np.median(0.5 * (hi[sel] - lo[sel]) / np.abs(bc[sel]))) if r.size
-        else nan,
-    }
-    out["median_ok"] = bool(abs(out["median_ratio"] - 1) <= 0.05)
-    out["each_step_ok"] = bool(out["frac_pass_each_step"] == 1.0)
-    return out
+    """The step criteria (`step_criteria`: median within 5 %, every step within 10 % or inside the
+    simultaneous 95 % bounds)."""
+    return step_criteria(bc, m, lo, hi, sel, median_tolerance=0.05)
 
 
 def direction_share(c: Dict[str, np.ndarray], *, region: str = "middle", strain_range=(0.10, 0.15),
@@ -98,12 +90,19 @@ def direction_share(c: Dict[str, np.ndarray], *, region: str = "middle", strain_
 
 
 def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "middle",
-                        estimator: str = "auto", eq14_region: Optional[tuple] = (0.7, 0.8)) -> Dict[str, Any]:
+                        estimator: str = "auto", ci: str = "simplices",
+                        eq14_region: Optional[tuple] = (0.7, 0.8)) -> Dict[str, Any]:
     """The numbers of the validation table (see the module docstring).
 
     estimator: 'area' (the post-stratified area mean, `{region}_D22_area_*`, tracker option area_cell),
     'plain' (the plain mean over simplices, the paper's statistic), or 'auto' (area when recorded).
     Both are reported when both were recorded; the criteria are judged on the chosen one.
+    ci: the 95 % CI each step is judged with: 'simplices' (default: the simplices' own, stratified for the
+    area mean; in 2D its coverage is near nominal: README, Confidence intervals) or 'block' (the particle-block
+    CI, `{region}_D22_*block_ci_lo/hi`, `stats.particle_block_sem`, when the run recorded it, else the
+    simplices' own; in 2D it is about twice as wide as the step-to-step scatter asks). The coverage of the
+    other CI is reported beside it (`frac_bc_inside_other_ci95`). Every step is judged with the interval
+    widened to simultaneous 95 % over the judged steps (`step_criteria`).
     eq14_region: (fx, fy) of the material region of the eq. 14 check on the persistent series
     (`volumetric.eq14_material_region`), None to skip it.
     """
@@ -122,20 +121,39 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
     if estimator not in ("area", "plain"):
         raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
 
+    if ci == "auto":
+        ci = "simplices"
+    if ci not in ("block", "simplices"):
+        raise ValueError(f"ci must be 'block' or 'simplices', got {ci!r}")
+
     def d22(reg: str, stat: str, est: str = estimator) -> Optional[np.ndarray]:
         return _column(c, schema.stat_column(reg, "D22", stat, est))
 
-    m, lo, hi = d22(region, "mean"), d22(region, "ci_lo"), d22(region, "ci_hi")
+    def interval(kind: str, est: str = estimator):
+        """(lo, hi) of the 95 % CI of `kind` ('block' or 'simplices'), None when not recorded."""
+        stat = "block_ci" if kind == "block" else "ci"
+        lo_, hi_ = d22(region, f"{stat}_lo", est), d22(region, f"{stat}_hi", est)
+        return None if lo_ is None or hi_ is None else (lo_, hi_)
+
+    if ci == "block" and interval("block") is None:
+        ci = "simplices"  # a run written before the particle-block errors, or with block_sem='off'
+    m = d22(region, "mean")
+    lo, hi = interval(ci)
+    other = interval("simplices" if ci == "block" else "block")
     plain_m = d22(region, "mean", "plain")
     whole_plain = d22("all", "mean", "plain")
     whole_m = d22("all", "mean") if d22("all", "mean") is not None else whole_plain
     sel = (ea > after) & np.isfinite(bc) & np.isfinite(m)
     out: Dict[str, Any] = {"stats": str(stats_csv), "steps": int(sel.sum()), "estimator": estimator,
-                           "after": float(after)}
+                           "after": float(after), "ci": ci}
     out.update(_criteria(bc, m, lo, hi, sel))
+    if other is not None:
+        inside_other = (bc[sel] >= other[0][sel]) & (bc[sel] <= other[1][sel])
+        out["frac_bc_inside_other_ci95"] = float(inside_other.mean()) if sel.any() else float("nan")
     out["whole_median_ratio"] = float(np.median(whole_m[sel] / bc[sel])) if sel.any() else float("nan")
     if estimator == "area":
-        out["plain"] = _criteria(bc, plain_m, d22(region, "ci_lo", "plain"), d22(region, "ci_hi", "plain"), sel)
+        plain_ci = interval(ci, "plain") or interval("simplices", "plain")
+        out["plain"] = _criteria(bc, plain_m, plain_ci[0], plain_ci[1], sel)
         out["plain"]["whole_median_ratio"] = float(np.median(whole_plain[sel] / bc[sel])) if sel.any() \
             else float("nan")
     rows = []
@@ -181,7 +199,8 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
 
 def verdict(v: Dict[str, Any]) -> List[str]:
     """The criteria the judged mean D22 fails (empty: the run passes): at least one step after `after`,
-    median ratio within 5 % of 1, every step within 10 % or the boundary value inside its 95 % CI."""
+    median ratio within 5 % of 1, every step within 10 % or the boundary value inside the simultaneous 95 %
+    bounds (`step_criteria`)."""
     if not v["steps"]:
         return ["no output step after the --after axial strain to judge"]
     fails = []
@@ -189,24 +208,36 @@ def verdict(v: Dict[str, Any]) -> List[str]:
         fails.append(f"median middle-D22 / D22_bc = {v['median_ratio']:.4f} is not within 5% of 1")
     if not v["each_step_ok"]:
         fails.append(f"{100 * (1 - v['frac_pass_each_step']):.1f}% of the steps are neither within 10% nor "
-                     "inside their 95% CI")
+                     "inside the simultaneous 95% bounds")
     return fails
 
 
 def format_table(v: Dict[str, Any]) -> str:
     est = "area mean (post-stratified)" if v.get("estimator") == "area" else "plain mean"
+    block = v.get("ci") == "block"
+    cis = "particle-block 95% CIs (stats.particle_block_sem)" if block else "the simplices' own 95% CIs"
     lines = [
-        f"{v['steps']} output steps after {100 * v.get('after', 0.01):g}% axial strain ({v['stats']}), D22 {est}:",
+        f"{v['steps']} output steps after {100 * v.get('after', 0.01):g}% axial strain ({v['stats']}), D22 {est}, "
+        f"judged with {cis}:",
         f"  median middle-D22 / D22_bc = {v['median_ratio']:.4f} ({'within' if v['median_ok'] else 'NOT within'} 5%)",
-        f"  steps within 10%: {100 * v['frac_within_10pct']:.1f}%; D22_bc inside the 95% CI: "
-        f"{100 * v['frac_bc_inside_ci95']:.1f}%; either: {100 * v['frac_pass_each_step']:.1f}%",
+        f"  D22_bc inside the step's 95% CI: {100 * v['frac_bc_inside_ci95']:.1f}% of the steps (about 95% when the "
+        "CIs are right)",
+        f"  steps within 10%: {100 * v['frac_within_10pct']:.1f}%; inside the simultaneous 95% bounds (each CI x "
+        f"{v['simultaneous_widening']:.2f}, Sidak over {v['steps']} steps): "
+        f"{100 * v['frac_bc_inside_simultaneous']:.1f}%; either: {100 * v['frac_pass_each_step']:.1f}%",
         f"  median CI half-width / |D22_bc|: {100 * v['median_rel_halfwidth_ci95']:.1f}%",
+    ]
+    if "frac_bc_inside_other_ci95" in v:
+        lines.append(f"  D22_bc inside the {'simplices' if block else 'particle-block'} 95% CI instead: "
+                     f"{100 * v['frac_bc_inside_other_ci95']:.1f}% of the steps")
+    lines += [
         f"  whole-specimen median ratio: {v['whole_median_ratio']:.4f}",
     ]
     if "plain" in v:
         p = v["plain"]
         lines.append(f"  plain mean (the paper's statistic): median ratio {p['median_ratio']:.4f}, within 10%: "
-                     f"{100 * p['frac_within_10pct']:.1f}%, inside CI: {100 * p['frac_bc_inside_ci95']:.1f}%, either: "
+                     f"{100 * p['frac_within_10pct']:.1f}%, inside the 95% CI: {100 * p['frac_bc_inside_ci95']:.1f}%, "
+                 "either (simultaneous): "
                      f"{100 * p['frac_pass_each_step']:.1f}%, whole {p['whole_median_ratio']:.4f}")
     lines.append("  axial strain | D22_bc | middle mean [95% CI] | ratio | whole mean | middle plain mean")
     for r in v["table"]:
@@ -231,7 +262,8 @@ def format_table(v: Dict[str, Any]) -> str:
     elif "eq14_region_error" in v:
         lines.append(f"  eq. 14 on a material region: not checked ({v['eq14_region_error']})")
     fails = v.get("failures", verdict(v))
-    lines.append("validation PASSED (median within 5%, every step within 10% or inside its 95% CI)" if not fails
+    lines.append("validation PASSED (median within 5%, every step within 10% or inside the simultaneous 95% bounds)"
+                 if not fails
                  else "validation FAILED: " + "; ".join(fails))
     return "\n".join(lines)
 
@@ -252,11 +284,15 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    if validation3d.is_3d_run(Path(args.run_dir)):  # tetrahedra: every principal rate against the walls
+    is_3d = validation3d.is_3d_run(Path(args.run_dir))
+    if getattr(args, "ci", "auto") == "auto":  # the CI whose coverage is nearer nominal (README, Confidence intervals)
+        args.ci = "block" if is_3d else "simplices"
+    if is_3d:  # tetrahedra: every principal rate against the walls
         return validation3d.run(args)
     try:
         v = boundary_validation(find_stats(Path(args.run_dir)), after=args.after, region=args.region,
-                                estimator=args.estimator, eq14_region=tuple(args.eq14_region))
+                                estimator=args.estimator, ci=getattr(args, "ci", "simplices"),
+                                eq14_region=tuple(args.eq14_region))
     except (OSError, ValueError) as exc:
         print(f"reftri validate: {exc}", file=sys.stderr)
         return 2

@@ -653,9 +653,10 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", choices=["walls", "tiling"], default="walls",
                    help="3D: judge the region means against d ln(span)/dt of the walls (default) or against the exact "
                         "tiling of the region (the volume average of the particles' piecewise-linear velocity field)")
-    p.add_argument("--ci", choices=["block", "simplices"], default="block",
-                   help="3D: judge the steps with the particle-block 95 %% CIs (default, when the run recorded them) or "
-                        "with the simplices' own (plain or stratified)")
+    p.add_argument("--ci", choices=["auto", "block", "simplices"], default="auto",
+                   help="judge the steps with the particle-block 95 %% CIs (when the run recorded them) or with the "
+                        "simplices' own (plain or stratified); auto (default): block in 3D, simplices in 2D, the "
+                        "one whose measured coverage is nearer 95 %% (README, Confidence intervals)")
     p.add_argument("--exact-every", type=int, default=1,
                    help="3D: the exact tiling at every N-th VTU step (default 1)")
 
