@@ -78,6 +78,46 @@ def test_wall_rates_are_those_of_the_increments(tmp_path):
     assert np.median(v3.wall_rates(rows2, None)[0]["rate"]) == pytest.approx(rx, rel=1e-3)
 
 
+def test_wall_layer_profile_finds_a_fast_first_gap_and_the_wall_touching_layers_motion():
+    """A cubic lattice (spacing 1, radii 0.45) whose first gap next to each x wall stretches 3 times as fast as the
+    interior: the tiling's D11 within 1 d of the walls is 3, beyond 2 d it is 1, the whole tiling reads the
+    centre layers' rate 15/11, and the wall-touching layers move apart at 15."""
+    rng = np.random.default_rng(3)
+    g = np.stack(np.meshgrid(np.arange(12), np.arange(6), np.arange(6), indexing="ij"), -1).reshape(-1, 3)
+    x = g.astype(float) + rng.uniform(-1e-4, 1e-4, g.shape)
+    xi = g[:, 0].astype(float)
+    vx = np.where(xi <= 1, 3 * xi, np.where(xi <= 10, 3 + (xi - 1), 12 + 3 * (xi - 10)))
+    v = np.zeros_like(x)
+    v[:, 0] = vx
+    r = np.full(len(x), 0.45)
+    tiling = v3.exact_tiling(x, v, r)
+    prof = v3.wall_layer_profile(x, v, r, 0, tiling)
+    assert prof["near_wall"] == pytest.approx(3.0, rel=1e-3)
+    assert prof["interior"] == pytest.approx(1.0, rel=1e-3)
+    assert 0 < prof["near_fraction"] < 0.2 and 0.5 < prof["interior_fraction"] < 0.9
+    assert prof["layer_dv"] == pytest.approx(15.0, rel=1e-9)
+    assert v3.exact_region_means(x, v, r, {"all": None}, tiling=tiling)["all"][0, 0] == pytest.approx(15 / 11, rel=1e-3)
+    assert v3.centre_layer_gap(x, r, 0) == pytest.approx(11.0, abs=1e-3)
+    # an affine field reads its gradient everywhere across the gap
+    L = np.diag([0.7, -1.0, 0.2])
+    prof = v3.wall_layer_profile(x, x @ L.T, r, 0, v3.exact_tiling(x, x @ L.T, r))
+    assert prof["near_wall"] == pytest.approx(0.7, rel=1e-9) and prof["interior"] == pytest.approx(0.7, rel=1e-9)
+
+
+def test_auto_reference_takes_the_walls_only_where_the_exact_tiling_meets_them():
+    ex = {"median_ratio": 1.02, "centre_layer_ratio_median": 1.09}
+    assert v3.choose_reference("auto", ex)[0] == "walls"
+    # the wall layers' offset (between the wall gap and the centre layers): the walls cannot validate, the tiling does
+    ref, why = v3.choose_reference("auto", dict(ex, median_ratio=1.06))
+    assert ref == "tiling" and "not checkable against the walls" in why
+    # an offset the wall layers do not explain (a wrong dt, a sign): the walls stay, so the check fails
+    for bad in (2.0, 0.9, -1.0, 1.10):
+        assert v3.choose_reference("auto", dict(ex, median_ratio=bad))[0] == "walls"
+    assert v3.choose_reference("walls", dict(ex, median_ratio=1.06))[0] == "walls"
+    assert v3.choose_reference("tiling", ex)[0] == "tiling"
+    assert v3.choose_reference("auto", None)[0] == "walls"
+
+
 def test_criteria_count_steps_within_ten_percent_or_inside_the_ci():
     bc = np.full(6, -1.0)
     m = np.array([-1.0, -1.05, -1.2, -0.85, -1.02, -0.99])
@@ -118,6 +158,10 @@ def test_yade_cuboid_every_axis_is_checked_against_its_walls(yade_run):
         assert "boundary.csv" in c["boundary_source"]
         assert c["walls"]["steps"] >= 5 and np.isfinite(c["walls"]["median_ratio"])
         assert c["exact_tiling"]["steps"] == c["walls"]["steps"]
+        # the particles touching the walls move with them (rigid walls, contact overlaps of ~0.1 % of a radius)
+        assert 0.9 < c["exact_tiling"]["layer_motion"] < 1.1
+        assert (c["reference"], c["reference_why"]) == v3.choose_reference("auto", c["exact_tiling"])
+        assert c["median_ratio"] == c[c["reference"]]["median_ratio"]
         # the walls and the simplices tell the same story to within the size effect of a 7-particle-wide box
         assert 0.7 < c["walls"]["median_ratio"] < 1.4
     # the walls: top and bottom approach at the controller's strain rate, the stress-controlled sides dilate
@@ -141,6 +185,7 @@ def test_validate_cli_on_a_3d_run_prints_and_exits_by_the_verdict(yade_run, tmp_
     for axis in ("x", "y", "z"):
         assert f"d ln s_{axis}/dt" in p.stdout
     assert "exact tiling" in p.stdout and "eq. 14" in p.stdout
+    assert "reference: the " in p.stdout and "across the gap" in p.stdout
 
 
 @pytest.mark.liggghts

@@ -36,9 +36,21 @@ The box must be several edges wide, since the tetrahedra centred in it stand for
 larger on every side: the default is 0.8 of the specimen in every axis (on the LIGGGHTS prism, 1.6 edges deep,
 the 2D default 0.7 x 0.8 x 0.7 read -8.2 %, 0.8 -3.6 %, 0.9 -1.5 %).
 
-Measured (README, "3D runs"): the exact tiling reads 1.02-1.05 of the wall rate along the platens and 1.05-1.07
-across stress-controlled lateral walls 11-12 diameters apart (the centre layers say 1.04-1.06 and 1.09-1.10);
-the area mean is within 3 % of the exact tiling on every axis.
+Why the walls and the tiling differ (`wall_layer_profile`, reported for every checked axis). The particles
+touching the walls move with them (their relative speed 0.98-1.00 of the walls'), so the strip between each
+wall and the touching centres, half a diameter thick, does not deform along the axis, and all of the walls'
+motion is taken up by the material between the centres; that would make it deform at s / s_c of the wall
+rate. It does less: the tiling's surface also runs through outer particles that do not touch the walls and lag,
+and the gap between the touching layer and the next one (tetrahedra centred within 1 d of the walls, 6-14 %
+of the volume) deforms at 1.3-1.5 of the wall rate while the material beyond 2 d deforms at 0.98-1.06 of it.
+The exact tiling of the specimen reads 1 + (0.7-0.75) d/s of the wall rate (lateral walls of the YADE cuboid
+8.4 and 10.5 diameters apart: 1.08-1.09 and 1.07); the tetrahedra (edges of about 5 d) cannot resolve a
+layer one diameter thick and the area mean reads 1 + (0.5-0.57) d/s, about 2.5 % below the exact tiling.
+So at these sizes no span measured on the walls (gap, centre layers, radius or overlap of the touching
+particles) is the reference for the sampled material, and `choose_reference` ('auto', the default) judges an
+axis whose exact tiling is more than 3 % off the wall rate against the exact tiling, which for a region spanning
+the gap is the divergence theorem on the sampled material's own surface; the wall figures are still printed.
+Against the walls the area mean meets the 3 % median from s >= 0.5 d / 0.03, about 17 diameters.
 
 Targets (issue 16): on each checked axis the median ratio within 3 % of 1, and every step within 10 % or its
 boundary value inside the step's 95 % CI; eq. 14 within 5 % at the end.
@@ -216,20 +228,66 @@ def integrated_gradient(x: np.ndarray, v: np.ndarray, s: np.ndarray) -> np.ndarr
     return V @ adj / 2.0
 
 
-def exact_region_means(x: np.ndarray, v: np.ndarray, radii: np.ndarray,
-                       regions: Dict[str, Any]) -> Dict[str, np.ndarray]:
-    """Volume average of D (d x d) over the tetrahedra of the material tiling whose centroid is in each region."""
+def exact_tiling(x: np.ndarray, v: np.ndarray, radii: np.ndarray
+                 ) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The material tiling's tetrahedra: (centroids (K, 3), volumes (K,), int D dV (K, 3, 3)), or None."""
     s = material_tiling_simplices(x, radii)
     if s is None:
-        return {}
+        return None
     cen, vol = tiling_measure(x, s)
     LV = integrated_gradient(x, v, s)
-    DV = 0.5 * (LV + LV.transpose(0, 2, 1))
+    return cen, vol, 0.5 * (LV + LV.transpose(0, 2, 1))
+
+
+def exact_region_means(x: np.ndarray, v: np.ndarray, radii: np.ndarray,
+                       regions: Dict[str, Any], tiling: Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]] = None
+                       ) -> Dict[str, np.ndarray]:
+    """Volume average of D (d x d) over the tetrahedra of the material tiling whose centroid is in each region."""
+    tiling = exact_tiling(x, v, radii) if tiling is None else tiling
+    if tiling is None:
+        return {}
+    cen, vol, DV = tiling
     out = {}
     for name, reg in regions.items():
         inside = np.ones(len(cen), dtype=bool) if reg is None else reg.contains(cen)
         out[name] = DV[inside].sum(axis=0) / vol[inside].sum() if inside.any() else np.full(DV.shape[1:], np.nan)
     return out
+
+
+#: the wall layers of `wall_layer_profile`, in mean particle diameters from the particles' outer surface
+NEAR_WALL = 1.0
+INTERIOR = 2.0
+
+
+def wall_layer_profile(x: np.ndarray, v: np.ndarray, radii: np.ndarray, axis: int,
+                       tiling: Tuple[np.ndarray, np.ndarray, np.ndarray], inside: Optional[np.ndarray] = None,
+                       tol: float = 0.05) -> Dict[str, float]:
+    """Where the exact tiling's D_aa sits across the gap along `axis`, and how the wall-touching particles move.
+
+    The walls are taken at the particles' outer surface (max of x + r, min of x - r). Returns the volume
+    averages of D_aa over the tiling's tetrahedra (of the region: `inside`, a mask of them) whose centroid is
+    within NEAR_WALL mean diameters of either wall (the gap between the wall-touching centres and the next
+    layer) and beyond INTERIOR of both, their volume fractions, and ``layer_dv``: the mean velocity along
+    `axis` of the particles touching the upper wall minus that of those touching the lower one (within `tol`
+    mean radii of the wall, as `centre_layer_gap`), to be compared with the walls' ds/dt.
+    """
+    cen, vol, DV = tiling
+    r = np.asarray(radii, dtype=float)
+    d = 2.0 * float(r.mean())
+    lo, hi = float((x[:, axis] - r).min()), float((x[:, axis] + r).max())
+    dist = np.minimum(cen[:, axis] - lo, hi - cen[:, axis]) / d
+    sel = np.ones(len(cen), dtype=bool) if inside is None else np.asarray(inside, dtype=bool)
+    near, far = sel & (dist < NEAR_WALL), sel & (dist > INTERIOR)
+    V = vol[sel].sum()
+    eps = tol * float(r.mean())
+    top, bot = x[:, axis] + r >= hi - eps, x[:, axis] - r <= lo + eps
+
+    def mean(m: np.ndarray) -> float:
+        return float(DV[m, axis, axis].sum() / vol[m].sum()) if m.any() else float("nan")
+
+    return {"near_wall": mean(near), "interior": mean(far), "near_fraction": float(vol[near].sum() / V),
+            "interior_fraction": float(vol[far].sum() / V),
+            "layer_dv": float(v[top, axis].mean() - v[bot, axis].mean())}
 
 
 def centre_layer_gap(x: np.ndarray, radii: np.ndarray, axis: int, tol: float = 0.05) -> float:
@@ -281,8 +339,40 @@ def _interval(c: Dict[str, np.ndarray], region: str, q: str, est: str, ci: str) 
 
 
 # ------------------------------------------------------------------------------------ validation
+REFERENCES = ("auto", "walls", "tiling")
+
+
+def choose_reference(requested: str, exact: Optional[Dict[str, Any]]) -> Tuple[str, str]:
+    """The reference an axis is judged against, and why: ('walls' | 'tiling', a sentence).
+
+    'walls' and 'tiling' are taken as asked. 'auto' (the default) takes the walls where they are a valid
+    reference for the material the simplices sample: where the exact tiling of the region (the exact answer for
+    that material) itself meets the median target against the wall rate. Where it does not, a perfect estimator
+    would fail the wall check, so the wall rate cannot validate one, and the axis is judged against the exact
+    tiling, which for a region spanning the gap is the divergence theorem on the sampled material's own surface
+    (through the outer particles' centres) instead of on the walls. Only when the offset is the wall layers'
+    (README, "3D runs"): the exact tiling's median ratio to the wall rate between 1 (the wall gap) and s / s_c
+    (the centre layers, as if all the walls' motion were taken up between the wall-touching centres). An
+    offset outside that bracket is not explained by the wall layers (a wrong dt, a sign, a missing wall) and
+    the walls stay the reference, so the check fails. Without an exact tiling: the walls.
+    """
+    if requested in ("walls", "tiling"):
+        return requested, "as asked (--reference)"
+    if not exact:
+        return "walls", "no exact tiling to arbitrate (no VTU step with velocities)"
+    ew, sc = exact["median_ratio"], exact["centre_layer_ratio_median"]
+    if abs(ew - 1.0) <= MEDIAN_TOLERANCE:
+        return "walls", f"the exact tiling reads {ew:.4f} of the wall rate: the walls are a valid reference"
+    if not 1.0 <= ew <= sc:
+        return "walls", (f"the exact tiling reads {ew:.4f} of the wall rate, outside [1, s / s_c = {sc:.4f}]: not "
+                         "the wall layers' offset, so the walls stay the reference")
+    return "tiling", (f"not checkable against the walls at this size: the material the simplices sample (between "
+                      f"the outer centres) deforms at {ew:.4f} of the wall rate (exact tiling; the centre layers "
+                      f"would say {sc:.4f}), more than {100 * MEDIAN_TOLERANCE:.0f} % off")
+
+
 def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", estimator: str = "auto",
-                boundary: Optional[str] = None, exact_every: int = 1, reference: str = "walls", ci: str = "block",
+                boundary: Optional[str] = None, exact_every: int = 1, reference: str = "auto", ci: str = "block",
                 eq14_box: Optional[Sequence[float]] = (0.8, 0.8, 0.8)) -> Dict[str, Any]:
     """The numbers of the 3D validation (module docstring)."""
     run_dir = run_folder(run_dir)
@@ -302,8 +392,8 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         estimator = "area" if schema.stat_column(region, "D22", "mean", "area") in c else "plain"
     if estimator not in schema.ESTIMATORS:
         raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
-    if reference not in ("walls", "tiling"):
-        raise ValueError(f"reference must be 'walls' or 'tiling', got {reference!r}")
+    if reference not in REFERENCES:
+        raise ValueError(f"reference must be one of {', '.join(REFERENCES)}, got {reference!r}")
     if ci not in ("block", "simplices"):
         raise ValueError(f"ci must be 'block' or 'simplices', got {ci!r}")
     if ci == "block" and schema.stat_column(region, "D22", "block_ci_lo", estimator) not in c:
@@ -355,6 +445,8 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
     t = np.asarray(c["time"], dtype=float)
     exact = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
     layer = {axis: np.full(t.size, np.nan) for axis, _, _ in specs}
+    profile_keys = ("near_wall", "interior", "near_fraction", "interior_fraction", "layer_motion")
+    profile = {axis: {key: np.full(t.size, np.nan) for key in profile_keys} for axis, _, _ in specs}
     for k in range(0, len(entries), max(1, int(exact_every))) if specs else ():
         time, path = entries[k]
         i = int(np.argmin(np.abs(t - time)))
@@ -365,12 +457,23 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         if vel is None:
             continue
         xs, rs = snap["points"], snap["point_data"]["radius"]
-        means = exact_region_means(xs, np.asarray(vel, dtype=float)[:, :3], rs, {reg: regions[reg] for _, _, reg in
-                                                                                  specs})
+        vs = np.asarray(vel, dtype=float)[:, :3]
+        tiling = exact_tiling(xs, vs, rs)
+        if tiling is None:
+            continue
+        means = exact_region_means(xs, vs, rs, {reg: regions[reg] for _, _, reg in specs}, tiling=tiling)
         for axis, _, reg in specs:
             if reg in means:
                 exact[(reg, axis)][i] = means[reg][axis, axis]
             layer[axis][i] = rates[axis]["span"][i] / centre_layer_gap(xs, rs, axis)
+            inside = None if regions[reg] is None else regions[reg].contains(tiling[0])
+            prof = wall_layer_profile(xs, vs, rs, axis, tiling, inside)
+            bc = rates[axis]["rate"][i]
+            for key in ("near_wall", "interior"):
+                profile[axis][key][i] = prof[key] / bc
+            profile[axis]["near_fraction"][i] = prof["near_fraction"]
+            profile[axis]["interior_fraction"][i] = prof["interior_fraction"]
+            profile[axis]["layer_motion"][i] = prof["layer_dv"] / (bc * rates[axis]["span"][i])
 
     checks: List[Dict[str, Any]] = []
     for axis, q, reg in specs:
@@ -378,7 +481,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         lo, hi = _interval(c, reg, q, estimator, ci)
         bc = rates[axis]["rate"]
         ex = exact[(reg, axis)]
-        chk: Dict[str, Any] = {"axis": AXES[axis], "quantity": q, "region": reg, "reference": reference,
+        chk: Dict[str, Any] = {"axis": AXES[axis], "quantity": q, "region": reg,
                                "why_region": "spans the gap" if reg == region else f"{region} does not span {AXES[axis]}",
                                "boundary_source": rates[axis]["source"]}
         chk["walls"] = criteria(bc, m, lo, hi, sel)
@@ -392,10 +495,12 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             chk["tiling"] = criteria(ex, m, lo, hi, have)
             chk["exact_tiling"] = {"steps": int(have.sum()), "median_ratio": float(np.median(e_over_w)),
                                    "sd_ratio": float(e_over_w.std(ddof=1)) if e_over_w.size > 1 else float("nan"),
-                                   "centre_layer_ratio_median": float(np.nanmedian(layer[axis][have]))}
+                                   "centre_layer_ratio_median": float(np.nanmedian(layer[axis][have])),
+                                   **{key: float(np.nanmedian(val[have])) for key, val in profile[axis].items()}}
         elif reference == "tiling":
             raise ValueError(f"{run_dir}: no VTU step with velocities for the exact tiling (--reference tiling)")
-        chk.update(chk[reference])
+        chk["reference"], chk["reference_why"] = choose_reference(reference, chk.get("exact_tiling"))
+        chk.update(chk[chk["reference"]])
         checks.append(chk)
     out["checks"] = checks
     out["skipped"] = skipped
@@ -615,11 +720,19 @@ def format_table(v: Dict[str, Any]) -> str:
             lines.append(f"    exact tiling of the region (Delaunay of all centres, {e['steps']} steps): median "
                          f"{e['median_ratio']:.4f} of the wall rate (sd {e['sd_ratio']:.3f} over the steps); centre "
                          f"layers s / s_c: {e['centre_layer_ratio_median']:.4f}")
+            if "layer_motion" in e:
+                lines.append(f"    across the gap (medians, of the wall rate): the wall-touching particles' relative speed "
+                             f"{e['layer_motion']:.4f} of the walls'; exact tiling within {NEAR_WALL:g} d of the walls "
+                             f"({100 * e['near_fraction']:.0f} % of the volume) {e['near_wall']:.3f}, beyond "
+                             f"{INTERIOR:g} d ({100 * e['interior_fraction']:.0f} %) {e['interior']:.3f}")
             lines.append(f"    vs the exact tiling: {figures(ch['tiling'])}")
+        lines.append(f"    reference: {'the walls' if ch['reference'] == 'walls' else 'the exact tiling'} "
+                     f"({ch.get('reference_why', '')})")
         verdict_ok = ch["median_ok"] and ch["each_step_ok"]
         lines.append(f"    -> median {'within' if ch['median_ok'] else 'NOT within'} {100 * MEDIAN_TOLERANCE:.0f} %, "
                      f"every step {'passes' if ch['each_step_ok'] else 'does NOT pass'}"
-                     + ("" if verdict_ok else " (target missed)"))
+                     + ("" if verdict_ok else " (target missed)") + "; against the walls: "
+                     + ("met" if ch["walls"]["median_ok"] and ch["walls"]["each_step_ok"] else "missed"))
     for axis, why in v.get("skipped", {}).items():
         lines.append(f"  axis {axis}: not checked ({why})")
     if "eq14" in v:
@@ -650,9 +763,11 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eq14-box", nargs=3, type=float, default=(0.8, 0.8, 0.8), metavar=("FX", "FY", "FZ"),
                    help="3D: the material box of the eq. 14 check, the central FX x FY x FZ of the first persistent "
                         "frame (default 0.8 0.8 0.8)")
-    p.add_argument("--reference", choices=["walls", "tiling"], default="walls",
-                   help="3D: judge the region means against d ln(span)/dt of the walls (default) or against the exact "
-                        "tiling of the region (the volume average of the particles' piecewise-linear velocity field)")
+    p.add_argument("--reference", choices=list(REFERENCES), default="auto",
+                   help="3D: judge the region means against d ln(span)/dt of the walls, against the exact tiling of "
+                        "the region (the volume average of the particles' piecewise-linear velocity field), or auto "
+                        "(default): the walls on each axis where the exact tiling itself reads within 3 %% of the wall "
+                        "rate, else the exact tiling (the walls are then no reference for the sampled material)")
     p.add_argument("--ci", choices=["auto", "block", "simplices"], default="auto",
                    help="judge the steps with the particle-block 95 %% CIs (when the run recorded them) or with the "
                         "simplices' own (plain or stratified); auto (default): block in 3D, simplices in 2D, the "
@@ -668,7 +783,7 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore", RuntimeWarning)
             v = validate_3d(Path(args.run_dir), after=args.after, region=args.region, estimator=args.estimator,
                             boundary=getattr(args, "boundary", None), exact_every=getattr(args, "exact_every", 1),
-                            reference=getattr(args, "reference", "walls"), ci=getattr(args, "ci", "block"),
+                            reference=getattr(args, "reference", "auto"), ci=getattr(args, "ci", "block"),
                             eq14_box=getattr(args, "eq14_box", (0.8, 0.8, 0.8)))
     except (OSError, ValueError) as exc:
         print(f"reftri validate: {exc}", file=sys.stderr)
