@@ -45,7 +45,11 @@ positive); porosity; unbalanced.
 What was measured (this machine, YADE 2023.02a at -j1): see the README's "The scenes" and
 benchmarks/yade_overhead.py. The shear pattern: with rigid, frictionless walls on all six sides the
 specimen deforms homogeneously (barrelling is impossible) up to about 15 %: the mean D of the middle
-region follows the wall-gap rates; ``--plane-strain`` is the setting in which a single shear plane may
+region follows the wall-gap rates to within the wall layers' offset (`reftri validate`; README, "3D runs": at the
+default size the material between the outer centres deforms at 1.07 of the lateral wall rate and 1.05 of the
+platens', since the spheres touching the walls move with them and the first layer gap deforms faster; the
+offset falls as d/W: an axis is judged against the exact tiling while that is more than 3 % off the walls, below about
+25 d between them); ``--plane-strain`` is the setting in which a single shear plane may
 form (no validated dominant plane yet: see the README).
 """
 from __future__ import annotations

@@ -37,12 +37,13 @@ larger on every side: the default is 0.8 of the specimen in every axis (on the L
 the 2D default 0.7 x 0.8 x 0.7 read -8.2 %, 0.8 -3.6 %, 0.9 -1.5 %).
 
 Why the walls and the tiling differ (`wall_layer_profile`, reported for every checked axis). The particles
-touching the walls move with them (their relative speed 0.98-1.00 of the walls'), so the strip between each
+touching the walls move with them (their relative speed 0.98-1.00 of the walls' on the YADE cuboid and
+across the LIGGGHTS prism's servo walls), so the strip between each
 wall and the touching centres, half a diameter thick, does not deform along the axis, and all of the walls'
 motion is taken up by the material between the centres; that would make it deform at s / s_c of the wall
 rate. It does less: the tiling's surface also runs through outer particles that do not touch the walls and lag,
 and the gap between the touching layer and the next one (tetrahedra centred within 1 d of the walls, 6-14 %
-of the volume) deforms at 1.3-1.5 of the wall rate while the material beyond 2 d deforms at 0.98-1.06 of it.
+of the volume) deforms at 1.28-1.55 of the wall rate while the material beyond 2 d deforms at 0.98-1.06 of it.
 The exact tiling of the specimen reads 1 + (0.7-0.75) d/s of the wall rate (lateral walls of the YADE cuboid
 8.4 and 10.5 diameters apart: 1.08-1.09 and 1.07); the tetrahedra (edges of about 5 d) cannot resolve a
 layer one diameter thick and the area mean reads 1 + (0.5-0.57) d/s, about 2.5 % below the exact tiling.
@@ -767,7 +768,8 @@ def add_options(p: argparse.ArgumentParser) -> None:
                    help="3D: judge the region means against d ln(span)/dt of the walls, against the exact tiling of "
                         "the region (the volume average of the particles' piecewise-linear velocity field), or auto "
                         "(default): the walls on each axis where the exact tiling itself reads within 3 %% of the wall "
-                        "rate, else the exact tiling (the walls are then no reference for the sampled material)")
+                        "rate, else, where the offset is the wall layers' (exact / walls between 1 and s / s_c), the exact "
+                        "tiling (the walls are then no reference for the sampled material)")
     p.add_argument("--ci", choices=["auto", "block", "simplices"], default="auto",
                    help="judge the steps with the particle-block 95 %% CIs (when the run recorded them) or with the "
                         "simplices' own (plain or stratified); auto (default): block in 3D, simplices in 2D, the "
