@@ -44,14 +44,14 @@ motion is taken up by the material between the centres; that would make it defor
 rate. It does less: the tiling's surface also runs through outer particles that do not touch the walls and lag,
 and the gap between the touching layer and the next one (tetrahedra centred within 1 d of the walls, 6-14 %
 of the volume) deforms at 1.28-1.55 of the wall rate while the material beyond 2 d deforms at 0.98-1.06 of it.
-The exact tiling of the specimen reads 1 + (0.7-0.75) d/s of the wall rate (lateral walls of the YADE cuboid
-8.4 and 10.5 diameters apart: 1.08-1.09 and 1.07); the tetrahedra (edges of about 5 d) cannot resolve a
-layer one diameter thick and the area mean reads 1 + (0.5-0.57) d/s, about 2.5 % below the exact tiling.
+The exact tiling of the specimen reads 1 + (0.70-0.80) d/s of the wall rate (lateral walls of the YADE cuboid
+8.4, 10.5 and 13.2 diameters apart: 1.08-1.09, 1.07 and 1.06); the tetrahedra (edges of about 5 d) cannot
+resolve a layer one diameter thick and the area mean reads 1 + (0.49-0.66) d/s, 0-3 % below the exact tiling.
 So at these sizes no span measured on the walls (gap, centre layers, radius or overlap of the touching
 particles) is the reference for the sampled material, and `choose_reference` ('auto', the default) judges an
 axis whose exact tiling is more than 3 % off the wall rate against the exact tiling, which for a region spanning
 the gap is the divergence theorem on the sampled material's own surface; the wall figures are still printed.
-Against the walls the area mean meets the 3 % median from s >= 0.5 d / 0.03, about 17 diameters.
+Against the walls the area mean would meet the 3 % median from about 20-25 diameters between them.
 
 Targets (issue 16): on each checked axis the median ratio within 3 % of 1, and every step within 10 % or its
 boundary value inside the step's 95 % CI; eq. 14 within 5 % at the end.
