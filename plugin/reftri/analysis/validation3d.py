@@ -54,7 +54,8 @@ the gap is the divergence theorem on the sampled material's own surface; the wal
 Against the walls the area mean would meet the 3 % median from about 20-25 diameters between them.
 
 Targets (issue 16): on each checked axis the median ratio within 3 % of 1, and every step within 10 % or its
-boundary value inside the step's 95 % CI; eq. 14 within 5 % at the end.
+boundary value inside the step's 95 % CI, judged for all the steps at once: each CI widened to simultaneous
+95 % bounds over the judged steps (`analysis.step_criteria`, as in 2D); eq. 14 within 5 % at the end.
 """
 from __future__ import annotations
 
@@ -68,6 +69,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 from scipy.spatial import Delaunay
 
+from reftri.analysis.step_criteria import STEP_TOLERANCE, step_criteria
 from reftri.core.tiling import material_tiling, material_tiling_simplices, tiling_measure
 from reftri.core.stats import CellGrid
 from reftri.io import schema
@@ -78,7 +80,6 @@ AXES = ("x", "y", "z")
 #: the boundary column of the wall gap along each axis (`schema.BOUNDARY_ALIASES`: span_x is also W, ...)
 SPAN_COLUMNS = ("span_x", "span_y", "span_z")
 MEDIAN_TOLERANCE = 0.03
-STEP_TOLERANCE = 0.10
 EQ14_TOLERANCE = 0.05
 #: an axis whose median |d ln s/dt| is below this fraction of the largest axis's is trivially zero (fixed walls)
 TRIVIAL_FRACTION = 1e-3
@@ -305,26 +306,9 @@ def centre_layer_gap(x: np.ndarray, radii: np.ndarray, axis: int, tol: float = 0
 
 # ------------------------------------------------------------------------------------ criteria
 def criteria(bc: np.ndarray, m: np.ndarray, lo: np.ndarray, hi: np.ndarray, sel: np.ndarray) -> Dict[str, Any]:
-    """The figures of one check: median ratio, steps within 10 %, boundary value inside the CI, either."""
-    sel = sel & np.isfinite(bc) & np.isfinite(m) & (bc != 0)
-    r = m[sel] / bc[sel]
-    nan = float("nan")
-    within = np.abs(r - 1) <= STEP_TOLERANCE
-    inside = (bc[sel] >= lo[sel]) & (bc[sel] <= hi[sel])
-    out = {
-        "steps": int(sel.sum()),
-        "median_ratio": float(np.median(r)) if r.size else nan,
-        "min_ratio": float(r.min()) if r.size else nan,
-        "max_ratio": float(r.max()) if r.size else nan,
-        "frac_within_10pct": float(within.mean()) if r.size else nan,
-        "frac_bc_inside_ci95": float(inside.mean()) if r.size else nan,
-        "frac_pass_each_step": float((within | inside).mean()) if r.size else nan,
-        "median_rel_halfwidth_ci95": float(np.median(0.5 * (hi[sel] - lo[sel]) / np.abs(bc[sel]))) if r.size
-        else nan,
-    }
-    out["median_ok"] = bool(r.size and abs(out["median_ratio"] - 1) <= MEDIAN_TOLERANCE)
-    out["each_step_ok"] = bool(r.size and out["frac_pass_each_step"] == 1.0)
-    return out
+    """The figures of one check (`step_criteria`): median ratio within 3 %, every step within 10 % or its
+    reference inside the step's 95 % CI widened to simultaneous 95 % bounds over the judged steps."""
+    return step_criteria(bc, m, lo, hi, sel, median_tolerance=MEDIAN_TOLERANCE)
 
 
 def _stat(c: Dict[str, np.ndarray], region: str, q: str, stat: str, est: str) -> Optional[np.ndarray]:
@@ -532,7 +516,7 @@ def verdict(v: Dict[str, Any]) -> List[str]:
                          "of 1")
         if not ch["each_step_ok"]:
             fails.append(f"{tag}: {100 * (1 - ch['frac_pass_each_step']):.1f} % of the steps are neither within "
-                         f"{100 * STEP_TOLERANCE:.0f} % nor inside their 95 % CI")
+                         f"{100 * STEP_TOLERANCE:.0f} % nor inside the simultaneous 95 % bounds")
     e = v.get("eq14")
     if e is not None and not abs(e["relative_difference"]) <= EQ14_TOLERANCE:
         fails.append(f"eq. 14: {100 * e['relative_difference']:+.1f} % at the end (target within "
@@ -702,7 +686,9 @@ def format_table(v: Dict[str, Any]) -> str:
                                     "from the table)"))
     def figures(o: Dict[str, Any]) -> str:
         return (f"median ratio {o['median_ratio']:.4f}, range {o['min_ratio']:.3f}-{o['max_ratio']:.3f}; within 10 %: "
-                f"{100 * o['frac_within_10pct']:.1f} %, reference inside the 95 % CI: {100 * o['frac_bc_inside_ci95']:.1f} %, "
+                f"{100 * o['frac_within_10pct']:.1f} %, reference inside the step's 95 % CI: "
+                f"{100 * o['frac_bc_inside_ci95']:.1f} %, inside the simultaneous bounds (CI x "
+                f"{o['simultaneous_widening']:.2f}): {100 * o['frac_bc_inside_simultaneous']:.1f} %, "
                 f"either: {100 * o['frac_pass_each_step']:.1f} %; median CI half-width "
                 f"{100 * o['median_rel_halfwidth_ci95']:.1f} %")
 
