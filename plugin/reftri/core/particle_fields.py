@@ -212,6 +212,33 @@ def _grid_geometry(x: np.ndarray, n_cells_wanted: int):
 
 
 # ----------------------------------------------------------------------------- numba kernels
+
+
+def _batcher_network(m: int) -> np.ndarray:
+    """Compare-exchange pairs (i < j) of Batcher's odd-even merge sort of m = 2^p inputs."""
+    pairs = []
+    p = 1
+    while p < m:
+        k = p
+        while k >= 1:
+            for j in range(k % p, m - k, 2 * k):
+                for i in range(min(k, m - j - k)):
+                    if (i + j) // (2 * p) == (i + j + k) // (2 * p):
+                        pairs.append((i + j, i + j + k))
+            k //= 2
+        p *= 2
+    return np.array(pairs, dtype=np.int64).reshape(-1, 2)
+
+
+#: sorting networks of the small medians (`_nb_middle`): 19, 63 and 191 compare-exchanges
+NET8, NET16, NET32 = _batcher_network(8), _batcher_network(16), _batcher_network(32)
+#: room every median buffer has (the networks pad up to 32 values)
+MEDIAN_ROOM = 32
+#: statistics of `_nb_neighbour_stat` over a particle's simplex neighbours j
+NB_RESIDUAL = 0  # median of |v_p - v_j - Lmed_j (x_p - x_j)| (p's residual)
+NB_MEDIAN_OF = 1  # median of vals[j]
+NB_BEST = 2  # min of the same misfit over the j not in `skip`, over all p's simplices
+
 if HAVE_NUMBA:
 
     @njit(cache=True)
@@ -501,6 +528,56 @@ if HAVE_NUMBA:
             buf[j + 1] = t
         return buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
 
+    @njit(cache=True)
+    def _nb_network_sort(buf, k, net, m):
+        """Sort buf[:k] in place with the sorting network `net` of m >= k inputs (min/max compare-exchanges: no
+        branch on the data, which a sort's branches mispredict on noisy values, a field's L known to rounding
+        or the residuals of rattlers). buf has room for m values: buf[k:m] are padded with -inf and +inf (the
+        -inf first), so buf[:m] sorted is the padding, then buf[:k] sorted; returns the number of -inf pads."""
+        npad = m - k
+        low = npad // 2
+        for t in range(low):
+            buf[k + t] = -np.inf
+        for t in range(low, npad):
+            buf[k + t] = np.inf
+        for c in range(net.shape[0]):
+            i = net[c, 0]
+            j = net[c, 1]
+            u = buf[i]
+            w = buf[j]
+            buf[i] = min(u, w)
+            buf[j] = max(u, w)
+        return low
+
+    @njit(cache=True)
+    def _nb_middle(buf, k):
+        """The two middle values (sorted[k//2 - 1], sorted[k//2]) of the non-NaN values buf[:k], k >= 1 (both
+        sorted[k//2] for odd k), buf sorted in place unless it is already: by a sorting network up to 32 values
+        (`_nb_network_sort`; buf must have room for 32), by insertion beyond (`_nb_sort_median`). The same
+        values either way."""
+        h = k // 2
+        down = 0
+        for t in range(k - 1):  # already sorted (e.g. all equal: a field known exactly, a rigid region)?
+            down += buf[t + 1] < buf[t]
+        if down == 0:
+            off = 0
+        elif k <= 8:
+            off = _nb_network_sort(buf, k, NET8, 8)
+        elif k <= 16:
+            off = _nb_network_sort(buf, k, NET16, 16)
+        elif k <= 32:
+            off = _nb_network_sort(buf, k, NET32, 32)
+        else:
+            _nb_sort_median(buf, k)
+            off = 0
+        return (buf[off + h - 1] if k % 2 == 0 else buf[off + h]), buf[off + h]
+
+    @njit(cache=True)
+    def _nb_median_of(buf, k):
+        """Median of buf[:k], k >= 1 (`_nb_middle`; the value of `_nb_sort_median`)."""
+        lo_v, hi_v = _nb_middle(buf, k)
+        return hi_v if k % 2 == 1 else 0.5 * (lo_v + hi_v)
+
     @njit(cache=True, parallel=True)
     def _nb_median(L, start, rows, use, active, out):
         """Componentwise median of L over each particle's rows in `use`, into out[p] for the `active` p."""
@@ -511,119 +588,101 @@ if HAVE_NUMBA:
             kmax = max(kmax, start[i + 1] - start[i])
         nchunk = min(n, 256)
         for ch in prange(nchunk):
-            buf = np.empty(max(kmax, 1))
+            buf = np.empty((c, max(kmax, MEDIAN_ROOM)))  # component-major: a component's values contiguous
             for i in range(ch * n // nchunk, (ch + 1) * n // nchunk):
                 if not active[i]:
                     continue
                 k = 0
-                for m in range(start[i], start[i + 1]):
-                    if use[rows[m]]:
+                for m in range(start[i], start[i + 1]):  # one gather of all components
+                    r = rows[m]
+                    if use[r]:
+                        for a in range(c):
+                            buf[a, k] = L[r, a]
                         k += 1
-                if k == 0:
-                    for a in range(c):
-                        out[i, a] = np.nan
-                    continue
                 for a in range(c):
-                    k = 0
-                    for m in range(start[i], start[i + 1]):
-                        r = rows[m]
-                        if use[r]:
-                            buf[k] = L[r, a]
-                            k += 1
-                    out[i, a] = _nb_sort_median(buf, k)
+                    out[i, a] = _nb_median_of(buf[a], k) if k > 0 else np.nan
         return out
 
-    @njit(cache=True, parallel=True)
-    def _nb_residuals(x, v, S, Lmed, start, rows, use, active, res):
-        """For the `active` particles p, over their simplex neighbours j (the other vertices of p's simplices
-        in `use`): res[p] = median_j |v_p - v_j - Lmed_j (x_p - x_j)| (NaN without neighbours)."""
-        n = start.shape[0] - 1
-        d = x.shape[1]
-        kv = S.shape[1]
-        kmax = 0
-        for i in range(n):
-            kmax = max(kmax, start[i + 1] - start[i])
-        nchunk = min(n, 256)
-        for ch in prange(nchunk):
-            rb = np.empty(max(kmax * (kv - 1), 1))
-            for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
-                if not active[p]:
-                    continue
-                k = start[p + 1] - start[p]
-                nr = 0
-                for m in range(k):
-                    r = rows[start[p] + m]
-                    if not use[r]:
-                        continue
-                    for u in range(kv):
-                        j = S[r, u]
-                        if j == p or not np.isfinite(Lmed[j, 0]):
-                            continue
-                        s2 = 0.0
-                        for a in range(d):
-                            pred = v[j, a]
-                            for b in range(d):
-                                pred += Lmed[j, a * d + b] * (x[p, b] - x[j, b])
-                            t = v[p, a] - pred
-                            s2 += t * t
-                        rb[nr] = math.sqrt(s2)
-                        nr += 1
-                res[p] = _nb_sort_median(rb, nr) if nr > 0 else np.nan
-
-    @njit(cache=True, parallel=True)
-    def _nb_neighbour_median(vals, S, start, rows, use, active, out):
-        """For the `active` particles p: out[p] = the median of vals[j] over p's simplex neighbours j (rows in
-        `use`), NaN if none."""
-        n = start.shape[0] - 1
-        kv = S.shape[1]
-        kmax = 0
-        for i in range(n):
-            kmax = max(kmax, start[i + 1] - start[i])
-        nchunk = min(n, 256)
-        for ch in prange(nchunk):
-            buf = np.empty(max(kmax * (kv - 1), 1))
-            for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
-                if not active[p]:
-                    continue
-                k = 0
-                for m in range(start[p], start[p + 1]):
-                    r = rows[m]
-                    if not use[r]:
-                        continue
-                    for u in range(kv):
-                        j = S[r, u]
-                        if j != p and np.isfinite(vals[j]):
-                            buf[k] = vals[j]
-                            k += 1
-                out[p] = _nb_sort_median(buf, k) if k > 0 else np.nan
-
-    @njit(cache=True, parallel=True)
-    def _nb_best_residuals(x, v, S, Lmed, start, rows, outlier, active, res):
-        """For the `active` particles p: res[p] = min over p's simplex neighbours j that are not outliers (all of
-        p's simplices) of |v_p - v_j - Lmed_j (x_p - x_j)|, NaN without such a neighbour."""
-        n = start.shape[0] - 1
-        d = x.shape[1]
-        kv = S.shape[1]
-        for p in prange(n):
-            if not active[p]:
-                continue
-            best = np.inf
-            for m in range(start[p], start[p + 1]):
-                r = rows[m]
-                for u in range(kv):
+    @njit(cache=True)
+    def _nb_simplex_neighbours(p, S, start, rows, use, all_rows, nb):
+        """The other vertices j of p's simplices (rows in `use`, or all of p's rows if `all_rows`), into
+        nb[:k] in row order, a vertex once per shared simplex; returns k."""
+        k = 0
+        for m in range(start[p], start[p + 1]):
+            r = rows[m]
+            if all_rows or use[r]:
+                for u in range(S.shape[1]):
                     j = S[r, u]
-                    if j == p or outlier[j] or not np.isfinite(Lmed[j, 0]):
-                        continue
-                    s2 = 0.0
-                    for a in range(d):
-                        pred = v[j, a]
-                        for b in range(d):
-                            pred += Lmed[j, a * d + b] * (x[p, b] - x[j, b])
-                        t = v[p, a] - pred
-                        s2 += t * t
-                    if s2 < best:
-                        best = s2
-            res[p] = math.sqrt(best) if best < np.inf else np.nan
+                    if j != p:
+                        nb[k] = j
+                        k += 1
+        return k
+
+    @njit(cache=True, inline="always")
+    def _nb_misfit2(x, v, Lmed, p, j, d):
+        """|v_p - v_j - Lmed_j (x_p - x_j)|^2: how far p's motion is from that predicted by j's field."""
+        s2 = 0.0
+        for a in range(d):
+            pred = v[j, a]
+            for b in range(d):
+                pred += Lmed[j, a * d + b] * (x[p, b] - x[j, b])
+            t = v[p, a] - pred
+            s2 += t * t
+        return s2
+
+    @njit(cache=True, parallel=True)
+    def _nb_neighbour_stat(mode, x, v, S, Lmed, vals, start, rows, use, skip, active, out):
+        """One loop over each `active` particle's simplex neighbours j (`_nb_simplex_neighbours`; j whose
+        Lmed_j (modes 0, 2) or vals[j] (mode 1) is NaN left out), three statistics (NaN without a neighbour):
+
+        NB_RESIDUAL: out[p] = median_j |v_p - v_j - Lmed_j (x_p - x_j)|, p's residual (rows in `use`);
+        NB_MEDIAN_OF: out[p] = median_j vals[j] (rows in `use`);
+        NB_BEST: out[p] = min over the j not in `skip` of the misfit above, over all p's rows.
+        The misfits are compared squared; the root is taken of the selected ones only (the same values)."""
+        n = start.shape[0] - 1
+        d = x.shape[1]
+        kv = S.shape[1]
+        kmax = 0
+        for i in range(n):
+            kmax = max(kmax, start[i + 1] - start[i])
+        nchunk = min(n, 256)
+        for ch in prange(nchunk):
+            nb = np.empty(max(kmax * (kv - 1), 1), np.int64)
+            buf = np.empty(max(kmax * (kv - 1), MEDIAN_ROOM))
+            for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+                if not active[p]:
+                    continue
+                k = _nb_simplex_neighbours(p, S, start, rows, use, mode == NB_BEST, nb)
+                nr = 0
+                if mode == NB_MEDIAN_OF:
+                    for t in range(k):
+                        w = vals[nb[t]]
+                        if np.isfinite(w):
+                            buf[nr] = w
+                            nr += 1
+                    out[p] = _nb_median_of(buf, nr) if nr > 0 else np.nan
+                elif mode == NB_RESIDUAL:
+                    for t in range(k):
+                        j = nb[t]
+                        if np.isfinite(Lmed[j, 0]):
+                            buf[nr] = _nb_misfit2(x, v, Lmed, p, j, d)
+                            nr += 1
+                    if nr == 0:
+                        out[p] = np.nan
+                    else:  # the middle squares' roots: the roots are in the squares' order
+                        lo2, hi2 = _nb_middle(buf, nr)
+                        out[p] = math.sqrt(hi2) if nr % 2 == 1 else 0.5 * (math.sqrt(lo2) + math.sqrt(hi2))
+                else:
+                    best = np.inf
+                    for t in range(k):
+                        j = nb[t]
+                        if skip[j] or not np.isfinite(Lmed[j, 0]):
+                            continue
+                        s2 = _nb_misfit2(x, v, Lmed, p, j, d)
+                        if s2 < best:
+                            best = s2
+                    out[p] = math.sqrt(best) if best < np.inf else np.nan
+        return out
 
     @njit(cache=True)
     def _nb_clean_rows(S, outlier):
@@ -822,7 +881,7 @@ def _np_group_median(vals: np.ndarray, p: np.ndarray, start: np.ndarray, n: int)
 
 
 def _np_residuals(x, v, S, Lmed, n):
-    """numpy version of `_nb_residuals` and `_nb_neighbour_median`: (r_p, median of r_j over neighbours j)."""
+    """numpy version of `_nb_neighbour_stat`'s NB_RESIDUAL and NB_MEDIAN_OF: (r_p, median of r_j over neighbours j)."""
     d = x.shape[1]
     k = S.shape[1]
     P = np.concatenate([S[:, u] for u in range(k) for w in range(k) if u != w])
@@ -843,6 +902,16 @@ def _np_residuals(x, v, S, Lmed, n):
     return res, around
 
 
+def _residual_scales(res: np.ndarray, Lmed: np.ndarray, edge: float) -> Tuple[float, float]:
+    """(the median residual over all particles, the rounding level of a linear field's residuals) of the
+    robust combination's first pass."""
+    finite = np.isfinite(res)
+    floor = float(np.median(res[finite])) if finite.any() else 0.0
+    g = np.sum(Lmed * Lmed, axis=1)
+    g = float(np.sqrt(np.mean(g[np.isfinite(g)]))) if np.isfinite(g).any() else 0.0
+    return floor, 1e-6 * edge * g + 1e-300
+
+
 def _clean_rows(S: np.ndarray, outlier: np.ndarray, numba_ok: bool) -> np.ndarray:
     """True for the simplices (rows of S) without an outlier vertex."""
     if numba_ok and S.shape[0]:
@@ -851,7 +920,7 @@ def _clean_rows(S: np.ndarray, outlier: np.ndarray, numba_ok: bool) -> np.ndarra
 
 
 def _np_best_residuals(x, v, S, Lmed, outlier, n):
-    """numpy version of `_nb_best_residuals` for the outliers."""
+    """numpy version of `_nb_neighbour_stat`'s NB_BEST for the outliers."""
     d = x.shape[1]
     k = S.shape[1]
     P = np.concatenate([S[:, u] for u in range(k) for w in range(k) if u != w])
@@ -992,9 +1061,17 @@ def combine_incident(
                 with _threads(1 if it > 0 and a_med.sum() < PARALLEL_MIN else None):
                     _nb_median(Lf, start, rows, use, a_med, Lmed)
                     t1 = time.perf_counter()
-                    _nb_residuals(x, v, S, Lmed, start, rows, use, a_res, res)
+                    _nb_neighbour_stat(NB_RESIDUAL, x, v, S, Lmed, res, start, rows, use, outlier, a_res, res)
                     t2 = time.perf_counter()
-                    _nb_neighbour_median(res, S, start, rows, use, a_res, around)
+                    if it == 0:
+                        floor, tiny = _residual_scales(res, Lmed, edge)
+                    # the neighbours' median residual enters only the limit, and a particle whose residual is
+                    # within candidate_share of the smallest limit (around = 0) is neither an outlier nor a
+                    # candidate whatever it is: only the others need it (a few percent in a clean field)
+                    with np.errstate(invalid="ignore"):
+                        a_nb = a_res & ~(res <= min(candidate_share, 1.0) * (outlier_factor * floor + tiny)) \
+                            if outlier_factor >= 0 and candidate_share >= 0 else a_res
+                    _nb_neighbour_stat(NB_MEDIAN_OF, x, v, S, Lmed, res, start, rows, use, outlier, a_nb, around)
                 t3 = time.perf_counter()
                 timings[f"median{it + 1}"] = t1 - t0
                 timings[f"residuals{it + 1}"] = t2 - t1
@@ -1003,12 +1080,9 @@ def combine_incident(
                 p, r, gstart = _np_groups(S[use], n)
                 Lmed = _np_group_median(Lf[use][r], p, gstart, n)
                 res, around = _np_residuals(x, v, S[use], Lmed, n)
+                if it == 0:
+                    floor, tiny = _residual_scales(res, Lmed, edge)
             finite = np.isfinite(res)
-            if it == 0:
-                floor = float(np.median(res[finite])) if finite.any() else 0.0
-                g = np.sum(Lmed * Lmed, axis=1)
-                g = float(np.sqrt(np.mean(g[np.isfinite(g)]))) if np.isfinite(g).any() else 0.0
-                tiny = 1e-6 * edge * g + 1e-300  # rounding level of a linear field's residuals
             with np.errstate(invalid="ignore"):
                 limit = outlier_factor * (np.where(np.isfinite(around), around, 0.0) + floor) + tiny
                 new = finite & (res > limit) & ~outlier
@@ -1030,7 +1104,7 @@ def combine_incident(
                 a_med = _nb_expand(outlier, S, start, rows) & ~outlier
                 with _threads(1 if a_med.sum() < PARALLEL_MIN else None):
                     _nb_median(Lf, start, rows, use, a_med, Lmed)
-                    _nb_best_residuals(x, v, S, Lmed, start, rows, outlier, outlier, best)
+                    _nb_neighbour_stat(NB_BEST, x, v, S, Lmed, best, start, rows, use, outlier, outlier, best)
             else:
                 p, r, gstart = _np_groups(S[use], n)
                 Lmed = _np_group_median(Lf[use][r], p, gstart, n)
