@@ -215,7 +215,8 @@ def _grid_geometry(x: np.ndarray, n_cells_wanted: int):
 
 
 def _batcher_network(m: int) -> np.ndarray:
-    """Compare-exchange pairs (i < j) of Batcher's odd-even merge sort of m = 2^p inputs."""
+    """Compare-exchange pairs (i < j) of Batcher's odd-even merge sort of m inputs (Knuth, TAOCP 5.2.2, algorithm
+    M; any m)."""
     pairs = []
     p = 1
     while p < m:
@@ -230,10 +231,15 @@ def _batcher_network(m: int) -> np.ndarray:
     return np.array(pairs, dtype=np.int64).reshape(-1, 2)
 
 
-#: sorting networks of the small medians (`_nb_middle`): 19, 63 and 191 compare-exchanges
-NET8, NET16, NET32 = _batcher_network(8), _batcher_network(16), _batcher_network(32)
-#: room every median buffer has (the networks pad up to 32 values)
-MEDIAN_ROOM = 32
+#: sorting networks of the small medians (`_nb_middle`), one for each size k = 2..NET_MAX: the compare-exchanges
+#: NETS[NET_START[k]:NET_START[k + 1]] (19 for 8 values, 63 for 16, 191 for 32)
+NET_MAX = 32
+NET_START = np.zeros(NET_MAX + 2, dtype=np.int64)
+for _k in range(2, NET_MAX + 1):
+    NET_START[_k + 1] = NET_START[_k] + len(_batcher_network(_k))
+NET_START[:3] = 0
+NETS = np.concatenate([_batcher_network(_k) for _k in range(2, NET_MAX + 1)])
+del _k
 #: statistics of `_nb_neighbour_stat` over a particle's simplex neighbours j
 NB_RESIDUAL = 0  # median of |v_p - v_j - Lmed_j (x_p - x_j)| (p's residual)
 NB_MEDIAN_OF = 1  # median of vals[j]
@@ -529,48 +535,33 @@ if HAVE_NUMBA:
         return buf[k // 2] if k % 2 == 1 else 0.5 * (buf[k // 2 - 1] + buf[k // 2])
 
     @njit(cache=True)
-    def _nb_network_sort(buf, k, net, m):
-        """Sort buf[:k] in place with the sorting network `net` of m >= k inputs (min/max compare-exchanges: no
-        branch on the data, which a sort's branches mispredict on noisy values, a field's L known to rounding
-        or the residuals of rattlers). buf has room for m values: buf[k:m] are padded with -inf and +inf (the
-        -inf first), so buf[:m] sorted is the padding, then buf[:k] sorted; returns the number of -inf pads."""
-        npad = m - k
-        low = npad // 2
-        for t in range(low):
-            buf[k + t] = -np.inf
-        for t in range(low, npad):
-            buf[k + t] = np.inf
-        for c in range(net.shape[0]):
-            i = net[c, 0]
-            j = net[c, 1]
+    def _nb_network_sort(buf, k):
+        """Sort buf[:k] in place, 2 <= k <= NET_MAX, with Batcher's network of k inputs (min/max compare-exchanges:
+        no branch on the data, which a sort's branches mispredict on noisy values, a field's L known to rounding
+        or the residuals of rattlers)."""
+        for c in range(NET_START[k], NET_START[k + 1]):
+            i = NETS[c, 0]
+            j = NETS[c, 1]
             u = buf[i]
             w = buf[j]
             buf[i] = min(u, w)
             buf[j] = max(u, w)
-        return low
 
     @njit(cache=True)
     def _nb_middle(buf, k):
         """The two middle values (sorted[k//2 - 1], sorted[k//2]) of the non-NaN values buf[:k], k >= 1 (both
-        sorted[k//2] for odd k), buf sorted in place unless it is already: by a sorting network up to 32 values
-        (`_nb_network_sort`; buf must have room for 32), by insertion beyond (`_nb_sort_median`). The same
-        values either way."""
+        sorted[k//2] for odd k), buf sorted in place unless it is already: by a sorting network up to NET_MAX
+        values (`_nb_network_sort`), by insertion beyond (`_nb_sort_median`). The same values either way."""
         h = k // 2
         down = 0
         for t in range(k - 1):  # already sorted (e.g. all equal: a field known exactly, a rigid region)?
             down += buf[t + 1] < buf[t]
-        if down == 0:
-            off = 0
-        elif k <= 8:
-            off = _nb_network_sort(buf, k, NET8, 8)
-        elif k <= 16:
-            off = _nb_network_sort(buf, k, NET16, 16)
-        elif k <= 32:
-            off = _nb_network_sort(buf, k, NET32, 32)
-        else:
-            _nb_sort_median(buf, k)
-            off = 0
-        return (buf[off + h - 1] if k % 2 == 0 else buf[off + h]), buf[off + h]
+        if down > 0:
+            if k <= NET_MAX:
+                _nb_network_sort(buf, k)
+            else:
+                _nb_sort_median(buf, k)
+        return (buf[h - 1] if k % 2 == 0 else buf[h]), buf[h]
 
     @njit(cache=True)
     def _nb_median_of(buf, k):
@@ -588,7 +579,7 @@ if HAVE_NUMBA:
             kmax = max(kmax, start[i + 1] - start[i])
         nchunk = min(n, 256)
         for ch in prange(nchunk):
-            buf = np.empty((c, max(kmax, MEDIAN_ROOM)))  # component-major: a component's values contiguous
+            buf = np.empty((c, max(kmax, 1)))  # component-major: a component's values contiguous
             for i in range(ch * n // nchunk, (ch + 1) * n // nchunk):
                 if not active[i]:
                     continue
@@ -621,6 +612,12 @@ if HAVE_NUMBA:
     @njit(cache=True, inline="always")
     def _nb_misfit2(x, v, Lmed, p, j, d):
         """|v_p - v_j - Lmed_j (x_p - x_j)|^2: how far p's motion is from that predicted by j's field."""
+        if d == 2:  # written out (the same operations in the same order as below)
+            dx0 = x[p, 0] - x[j, 0]
+            dx1 = x[p, 1] - x[j, 1]
+            t0 = v[p, 0] - ((v[j, 0] + Lmed[j, 0] * dx0) + Lmed[j, 1] * dx1)
+            t1 = v[p, 1] - ((v[j, 1] + Lmed[j, 2] * dx0) + Lmed[j, 3] * dx1)
+            return t0 * t0 + t1 * t1
         s2 = 0.0
         for a in range(d):
             pred = v[j, a]
@@ -648,7 +645,7 @@ if HAVE_NUMBA:
         nchunk = min(n, 256)
         for ch in prange(nchunk):
             nb = np.empty(max(kmax * (kv - 1), 1), np.int64)
-            buf = np.empty(max(kmax * (kv - 1), MEDIAN_ROOM))
+            buf = np.empty(max(kmax * (kv - 1), 1))
             for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
                 if not active[p]:
                     continue
@@ -662,10 +659,15 @@ if HAVE_NUMBA:
                             nr += 1
                     out[p] = _nb_median_of(buf, nr) if nr > 0 else np.nan
                 elif mode == NB_RESIDUAL:
+                    last = -1
+                    s2 = 0.0
                     for t in range(k):
                         j = nb[t]
                         if np.isfinite(Lmed[j, 0]):
-                            buf[nr] = _nb_misfit2(x, v, Lmed, p, j, d)
+                            if j != last:  # a fan's neighbouring triangles share a vertex: listed twice in a row
+                                s2 = _nb_misfit2(x, v, Lmed, p, j, d)
+                                last = j
+                            buf[nr] = s2
                             nr += 1
                     if nr == 0:
                         out[p] = np.nan
@@ -717,20 +719,25 @@ if HAVE_NUMBA:
             out[k] = _nb_snap(x[want[k]], xc, members, start, lo, h, shape, r2max, nring)
         return out
 
-    @njit(cache=True)
-    def _nb_mean(L, S, use, n):
-        """Mean of L over the rows in `use` incident to each particle: (sum (n, c), count (n,))."""
+    @njit(cache=True, parallel=True)
+    def _nb_mean(L, start, rows, use):
+        """Sum and count of L over the rows in `use` incident to each particle ((n, c), (n,)), from the incidence
+        lists (rows in increasing order: the sums of a scatter over the rows, in parallel)."""
+        n = start.shape[0] - 1
         c = L.shape[1]
         tot = np.zeros((n, c))
         cnt = np.zeros(n, np.int64)
-        for r in range(S.shape[0]):
-            if not use[r]:
-                continue
-            for m in range(S.shape[1]):
-                p = S[r, m]
-                cnt[p] += 1
-                for a in range(c):
-                    tot[p, a] += L[r, a]
+        nchunk = min(n, 256)
+        for ch in prange(nchunk):
+            for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+                k = 0
+                for m in range(start[p], start[p + 1]):
+                    r = rows[m]
+                    if use[r]:
+                        k += 1
+                        for a in range(c):
+                            tot[p, a] += L[r, a]
+                cnt[p] = k
         return tot, cnt
 
     @njit(cache=True)
@@ -1119,7 +1126,7 @@ def combine_incident(
     t_mean = time.perf_counter()
     clean = _clean_rows(S, outlier, numba_ok) if S.shape[0] else np.zeros(0, bool)
     if numba_ok and S.shape[0]:
-        tot, cnt = _nb_mean(Lf, S, clean, n)
+        tot, cnt = _nb_mean(Lf, start, rows, clean)
     elif S.shape[0]:
         tot, cnt = _np_mean(Lf, S, clean, n)
     else:
