@@ -60,6 +60,21 @@ def _cell_id(i, j, k, dims, bits):
 
 
 @njit(cache=True)
+def quaternion_rotation(w, qx, qy, qz, R):
+    """The rotation matrix of the unit quaternion (w, qx, qy, qz) into R[:3, :3] (the sampler's and the field
+    fans' random orientations)."""
+    R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
+    R[0, 1] = 2 * (qx * qy - qz * w)
+    R[0, 2] = 2 * (qx * qz + qy * w)
+    R[1, 0] = 2 * (qx * qy + qz * w)
+    R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
+    R[1, 2] = 2 * (qy * qz - qx * w)
+    R[2, 0] = 2 * (qx * qz - qy * w)
+    R[2, 1] = 2 * (qy * qz + qx * w)
+    R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+
+
+@njit(cache=True)
 def bounds(x, cand):
     """(lo, hi) of the rows x[cand] (all rows if cand is empty) in one pass (numpy's x.min(axis=0) reads (N, 3)
     columns strided)."""
@@ -270,19 +285,7 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
             R[1, 0] = s
             R[1, 1] = c
         else:
-            w = turns[b, 0]
-            qx = turns[b, 1]
-            qy = turns[b, 2]
-            qz = turns[b, 3]
-            R[0, 0] = 1 - 2 * (qy * qy + qz * qz)
-            R[0, 1] = 2 * (qx * qy - qz * w)
-            R[0, 2] = 2 * (qx * qz + qy * w)
-            R[1, 0] = 2 * (qx * qy + qz * w)
-            R[1, 1] = 1 - 2 * (qx * qx + qz * qz)
-            R[1, 2] = 2 * (qy * qz - qx * w)
-            R[2, 0] = 2 * (qx * qz - qy * w)
-            R[2, 1] = 2 * (qy * qz + qx * w)
-            R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
+            quaternion_rotation(turns[b, 0], turns[b, 1], turns[b, 2], turns[b, 3], R)
         ok = True
         for k in range(n_v):  # the ideal vertices; none may lie beyond the snap radius of the particles' box
             for a in range(d):

@@ -246,6 +246,7 @@ NB_MEDIAN_OF = 1  # median of vals[j]
 NB_BEST = 2  # min of the same misfit over the j not in `skip`, over all p's simplices
 
 if HAVE_NUMBA:
+    from reftri.core._grid_numba import quaternion_rotation
 
     @njit(cache=True)
     def _hash01(seed, a, b):
@@ -462,15 +463,7 @@ if HAVE_NUMBA:
                         qb = math.sqrt(1 - u1) * math.cos(2 * math.pi * u2)
                         qc = math.sqrt(u1) * math.sin(2 * math.pi * u3)
                         qw = math.sqrt(u1) * math.cos(2 * math.pi * u3)
-                        R[0, 0] = 1 - 2 * (qb * qb + qc * qc)
-                        R[0, 1] = 2 * (qa * qb - qc * qw)
-                        R[0, 2] = 2 * (qa * qc + qb * qw)
-                        R[1, 0] = 2 * (qa * qb + qc * qw)
-                        R[1, 1] = 1 - 2 * (qa * qa + qc * qc)
-                        R[1, 2] = 2 * (qb * qc - qa * qw)
-                        R[2, 0] = 2 * (qa * qc - qb * qw)
-                        R[2, 1] = 2 * (qb * qc + qa * qw)
-                        R[2, 2] = 1 - 2 * (qa * qa + qb * qb)
+                        quaternion_rotation(qw, qa, qb, qc, R)
                     for k in range(K):
                         for a in range(d):
                             s_ = x[i, a]
