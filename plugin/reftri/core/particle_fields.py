@@ -426,16 +426,20 @@ if HAVE_NUMBA:
                  seed):
         """Fans of simplices owned by each particle in `owners` (cell order), see `_fan`: about `per_owner` fans
         each, the fan's ideal points snapped once and shared by its simplices.
-        Returns (S (n*kmax*T, d+1), L (n*kmax*T, d*d)); unused rows -1."""
+        Returns (S (F*T, d+1), L (F*T, d*d)), F the number of fans drawn, T simplices each, in owner order;
+        rows of simplices not kept -1 (S) and unset (L)."""
         d = x.shape[1]
         n = owners.shape[0]
         K = pts.shape[0]
         T = faces.shape[0]
         kbase = int(math.floor(per_owner))
         frac = per_owner - kbase
-        kmax = kbase + (1 if frac > 0 else 0)
-        S = np.full((n * kmax * T, d + 1), -1, np.int64)
-        L = np.full((n * kmax * T, d * d), np.nan)
+        first = np.empty(n + 1, np.int64)  # owner o's fans are fans first[o] ... first[o + 1] - 1
+        first[0] = 0
+        for o in range(n):
+            first[o + 1] = first[o] + kbase + (1 if _hash01(seed, owners[o], 0) < frac else 0)
+        S = np.full((first[n] * T, d + 1), -1, np.int64)
+        L = np.empty((first[n] * T, d * d))
         nchunk = min(n, 256)
         for c in prange(nchunk):
             p = np.empty(d)
@@ -445,8 +449,7 @@ if HAVE_NUMBA:
             R = np.empty((d, d))
             for o in range(c * n // nchunk, (c + 1) * n // nchunk):
                 i = owners[o]
-                want = kbase + (1 if _hash01(seed, i, 0) < frac else 0)
-                for f in range(want):
+                for f in range(first[o + 1] - first[o]):
                     if d == 2:
                         ang = 2.0 * math.pi * _hash01(seed, i, f + 1)
                         ca = math.cos(ang)
@@ -489,7 +492,7 @@ if HAVE_NUMBA:
                         q = _nb_simplex(x, v, vs, d, dt, Ls)
                         if q < min_q:
                             continue
-                        row = (o * kmax + f) * T + t
+                        row = (first[o] + f) * T + t
                         for m in range(d + 1):
                             S[row, m] = vs[m]
                         for m in range(d * d):
