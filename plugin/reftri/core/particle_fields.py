@@ -298,8 +298,9 @@ if HAVE_NUMBA:
     def _nb_snap(p, xc, members, start, lo, h, shape, r2max, nring):
         """The nearest member particle to point p within sqrt(r2max), or -1.
 
-        Rings of cells around p's cell: after ring k every unseen particle is at least k h away, so the
-        search stops as soon as the best is within k h or k h reaches the snap radius."""
+        Rings of cells around p's cell, each cut to the cells that overlap the box of the snap disc (ball):
+        after ring k every unseen particle is at least k h away, so the search stops as soon as the best is
+        within k h or k h reaches the snap radius."""
         d = p.shape[0]
         px = p[0]
         py = p[1]
@@ -310,15 +311,24 @@ if HAVE_NUMBA:
         n0 = shape[0]
         n1 = shape[1]
         n2 = shape[2] if d == 3 else 1
+        # only the cells that overlap the box of the snap disc or ball (most of the 3^d of a ring when the cells
+        # are about the radius): the others hold no particle within it
+        rad = math.sqrt(r2max) * (1.0 + 1e-9)  # (a superset, whatever the rounding of the cell indices)
+        m0 = max(int(math.floor((px - rad - lo[0]) / h)), 0)
+        M0 = min(int(math.floor((px + rad - lo[0]) / h)), n0 - 1)
+        m1 = max(int(math.floor((py - rad - lo[1]) / h)), 0)
+        M1 = min(int(math.floor((py + rad - lo[1]) / h)), n1 - 1)
+        m2 = max(int(math.floor((pz - rad - lo[2]) / h)), 0) if d == 3 else 0
+        M2 = min(int(math.floor((pz + rad - lo[2]) / h)), n2 - 1) if d == 3 else 0
         best = r2max
         bi = -1
         for ring in range(1, nring + 1):
-            a0 = max(c0 - ring, 0)
-            b0 = min(c0 + ring, n0 - 1)
-            a1 = max(c1 - ring, 0)
-            b1 = min(c1 + ring, n1 - 1)
-            a2 = max(c2 - ring, 0) if d == 3 else 0
-            b2 = min(c2 + ring, n2 - 1) if d == 3 else 0
+            a0 = max(c0 - ring, m0)
+            b0 = min(c0 + ring, M0)
+            a1 = max(c1 - ring, m1)
+            b1 = min(c1 + ring, M1)
+            a2 = max(c2 - ring, m2) if d == 3 else 0
+            b2 = min(c2 + ring, M2) if d == 3 else 0
             for i0 in range(a0, b0 + 1):
                 e0 = abs(i0 - c0) == ring
                 for i1 in range(a1, b1 + 1):
