@@ -312,6 +312,18 @@ if HAVE_NUMBA:
                 xc[k, a] = x[members[k], a]
         return start, members, xc
 
+    @njit(cache=True, fastmath=True, inline="always")
+    def _nb_scan2(xc, members, k0, k1, px, py, best, bi):
+        """The nearest of the members k0..k1-1 (2D) to (px, py) if nearer than sqrt(best): (best, bi)."""
+        for k in range(k0, k1):
+            t0 = xc[k, 0] - px
+            t1 = xc[k, 1] - py
+            r2 = t0 * t0 + t1 * t1
+            if r2 < best:
+                best = r2
+                bi = members[k]
+        return best, bi
+
     @njit(cache=True, fastmath=True)
     def _nb_snap(p, xc, members, start, lo, h, shape, r2max, nring):
         """The nearest member particle to point p within sqrt(r2max), or -1.
@@ -349,29 +361,34 @@ if HAVE_NUMBA:
             b2 = min(c2 + ring, M2) if d == 3 else 0
             for i0 in range(a0, b0 + 1):
                 e0 = abs(i0 - c0) == ring
+                if d == 2:  # the cells (i0, a1..b1) hold consecutive members: one range (same order)
+                    if a1 > b1:
+                        continue
+                    if ring == 1 or e0:
+                        best, bi = _nb_scan2(xc, members, start[i0 * n1 + a1], start[i0 * n1 + b1 + 1], px, py,
+                                             best, bi)
+                    else:  # the ring's two cells in this row, if not cut
+                        if a1 == c1 - ring:
+                            c = i0 * n1 + a1
+                            best, bi = _nb_scan2(xc, members, start[c], start[c + 1], px, py, best, bi)
+                        if b1 == c1 + ring:
+                            c = i0 * n1 + b1
+                            best, bi = _nb_scan2(xc, members, start[c], start[c + 1], px, py, best, bi)
+                    continue
                 for i1 in range(a1, b1 + 1):
                     e1 = e0 or abs(i1 - c1) == ring
                     for i2 in range(a2, b2 + 1):
-                        if ring > 1 and not (e1 or (d == 3 and abs(i2 - c2) == ring)):
+                        if ring > 1 and not (e1 or abs(i2 - c2) == ring):
                             continue  # searched in an inner ring
                         c = (i0 * n1 + i1) * n2 + i2
-                        if d == 2:
-                            for k in range(start[c], start[c + 1]):
-                                t0 = xc[k, 0] - px
-                                t1 = xc[k, 1] - py
-                                r2 = t0 * t0 + t1 * t1
-                                if r2 < best:
-                                    best = r2
-                                    bi = members[k]
-                        else:
-                            for k in range(start[c], start[c + 1]):
-                                t0 = xc[k, 0] - px
-                                t1 = xc[k, 1] - py
-                                t2 = xc[k, 2] - pz
-                                r2 = t0 * t0 + t1 * t1 + t2 * t2
-                                if r2 < best:
-                                    best = r2
-                                    bi = members[k]
+                        for k in range(start[c], start[c + 1]):
+                            t0 = xc[k, 0] - px
+                            t1 = xc[k, 1] - py
+                            t2 = xc[k, 2] - pz
+                            r2 = t0 * t0 + t1 * t1 + t2 * t2
+                            if r2 < best:
+                                best = r2
+                                bi = members[k]
             reach = ring * h
             if (bi >= 0 and best <= reach * reach) or reach * reach >= r2max:
                 break
