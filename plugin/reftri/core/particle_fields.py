@@ -620,7 +620,8 @@ if HAVE_NUMBA:
             kmax = max(kmax, start[i + 1] - start[i])
         nchunk = min(n, 256)
         for ch in prange(nchunk):
-            buf = np.empty((c, max(kmax, 1)))  # component-major: a component's values contiguous
+            buf = np.empty((max(kmax, 1), c))
+            col = np.empty(max(kmax, 1))
             for i in range(ch * n // nchunk, (ch + 1) * n // nchunk):
                 if not active[i]:
                     continue
@@ -629,10 +630,34 @@ if HAVE_NUMBA:
                     r = rows[m]
                     if use[r]:
                         for a in range(c):
-                            buf[a, k] = L[r, a]
+                            buf[k, a] = L[r, a]
                         k += 1
+                if k == 0:
+                    for a in range(c):
+                        out[i, a] = np.nan
+                    continue
+                if k > NET_MAX:  # (rare) one component at a time
+                    for a in range(c):
+                        for t in range(k):
+                            col[t] = buf[t, a]
+                        out[i, a] = _nb_median_of(col, k)
+                    continue
+                down = 0
+                for t in range(k - 1):  # all components already sorted (e.g. a field known exactly)?
+                    for a in range(c):
+                        down += buf[t + 1, a] < buf[t, a]
+                if down > 0:  # `_nb_network_sort` of the c columns side by side
+                    for q in range(NET_START[k], NET_START[k + 1]):
+                        u = NETS[q, 0]
+                        w = NETS[q, 1]
+                        for a in range(c):
+                            y0 = buf[u, a]
+                            y1 = buf[w, a]
+                            buf[u, a] = min(y0, y1)
+                            buf[w, a] = max(y0, y1)
+                h = k // 2
                 for a in range(c):
-                    out[i, a] = _nb_median_of(buf[a], k) if k > 0 else np.nan
+                    out[i, a] = buf[h, a] if k % 2 == 1 else 0.5 * (buf[h - 1, a] + buf[h, a])
         return out
 
     @njit(cache=True)
@@ -762,24 +787,29 @@ if HAVE_NUMBA:
 
     @njit(cache=True, parallel=True)
     def _nb_mean(L, start, rows, use):
-        """Sum and count of L over the rows in `use` incident to each particle ((n, c), (n,)), from the incidence
-        lists (rows in increasing order: the sums of a scatter over the rows, in parallel)."""
+        """Mean of L over the rows in `use` incident to each particle (NaN for none) and their count ((n, c),
+        (n,)), from the incidence lists (rows in increasing order: the sums of a scatter over the rows)."""
         n = start.shape[0] - 1
         c = L.shape[1]
-        tot = np.zeros((n, c))
-        cnt = np.zeros(n, np.int64)
+        out = np.empty((n, c))
+        cnt = np.empty(n, np.int64)
         nchunk = min(n, 256)
         for ch in prange(nchunk):
+            tot = np.empty(c)
             for p in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+                for a in range(c):
+                    tot[a] = 0.0
                 k = 0
                 for m in range(start[p], start[p + 1]):
                     r = rows[m]
                     if use[r]:
                         k += 1
                         for a in range(c):
-                            tot[p, a] += L[r, a]
+                            tot[a] += L[r, a]
                 cnt[p] = k
-        return tot, cnt
+                for a in range(c):
+                    out[p, a] = tot[a] / k if k > 0 else np.nan
+        return out, cnt
 
     @njit(cache=True)
     def _nb_grid(x, S, L, use, lo, h, shape):
@@ -1167,14 +1197,16 @@ def combine_incident(
     t_mean = time.perf_counter()
     clean = _clean_rows(S, outlier, numba_ok) if S.shape[0] else np.zeros(0, bool)
     if numba_ok and S.shape[0]:
-        tot, cnt = _nb_mean(Lf, start, rows, clean)
-    elif S.shape[0]:
-        tot, cnt = _np_mean(Lf, S, clean, n)
+        Lp, cnt = _nb_mean(Lf, start, rows, clean)
+        has = cnt > 0
     else:
-        tot, cnt = np.zeros((n, d * d)), np.zeros(n, np.int64)
-    Lp = np.full((n, d * d), np.nan)
-    has = cnt > 0
-    Lp[has] = tot[has] / cnt[has, None]
+        if S.shape[0]:
+            tot, cnt = _np_mean(Lf, S, clean, n)
+        else:
+            tot, cnt = np.zeros((n, d * d)), np.zeros(n, np.int64)
+        Lp = np.full((n, d * d), np.nan)
+        has = cnt > 0
+        Lp[has] = tot[has] / cnt[has, None]
     timings["mean"] = time.perf_counter() - t_mean
     t_fb = time.perf_counter()
     fb = np.zeros(n, bool)
