@@ -71,6 +71,15 @@ import numpy as np
 
 from reftri.core.kinematics import rate_of_deformation, spin
 
+#: how long numba's OpenMP workers spin after a parallel kernel before they sleep (GNU libgomp's GOMP_SPINCOUNT):
+#: its default, 300,000 spins (milliseconds), has the second core burn CPU through every serial step between
+#: the kernels of a field and take it from a simulation running beside it. Set, as GOMP_SPINCOUNT, only if neither
+#: it nor OMP_WAIT_POLICY is set, and only where libgomp is not yet loaded (it reads them once, at load): a YADE
+#: process has its own.
+OMP_SPIN = "10000"
+if "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ:
+    os.environ["GOMP_SPINCOUNT"] = OMP_SPIN
+
 try:  # optional compiled kernels
     import numba as _numba
     from numba import njit, prange
