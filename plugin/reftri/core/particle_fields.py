@@ -57,7 +57,12 @@ node of a regular grid (barycentric test), NaN where none does.
 Kernels: numba (Debian's python3-numba; parallel over particles in cell order,
 both cores) when importable, else the same algorithm vectorized in numpy and
 scipy (several times slower; the results differ only in the random sample).
-`benchmarks/fields_vs_ovito.py` measures both.
+The three loops over a particle's simplex neighbours (its residual, the median
+of its neighbours' residuals, the rescue's best misfit) are one kernel
+(`_nb_neighbour_stat`); the small medians sort with Batcher networks, whose
+branches do not depend on the data (a sort's mispredict on values known to
+rounding), and the neighbours' median residual is taken only where it can
+decide anything. `benchmarks/fields_vs_ovito.py` measures both.
 """
 from __future__ import annotations
 
@@ -246,12 +251,10 @@ def _batcher_network(m: int) -> np.ndarray:
 #: sorting networks of the small medians (`_nb_middle`), one for each size k = 2..NET_MAX: the compare-exchanges
 #: NETS[NET_START[k]:NET_START[k + 1]] (19 for 8 values, 63 for 16, 191 for 32)
 NET_MAX = 32
-NET_START = np.zeros(NET_MAX + 2, dtype=np.int64)
-for _k in range(2, NET_MAX + 1):
-    NET_START[_k + 1] = NET_START[_k] + len(_batcher_network(_k))
-NET_START[:3] = 0
-NETS = np.concatenate([_batcher_network(_k) for _k in range(2, NET_MAX + 1)])
-del _k
+_nets = [_batcher_network(k) for k in range(NET_MAX + 1)]  # (sizes 0 and 1: none)
+NET_START = np.cumsum([0, 0] + [len(a) for a in _nets[1:]]).astype(np.int64)
+NETS = np.concatenate(_nets)
+del _nets
 #: statistics of `_nb_neighbour_stat` over a particle's simplex neighbours j
 NB_RESIDUAL = 0  # median of |v_p - v_j - Lmed_j (x_p - x_j)| (p's residual)
 NB_MEDIAN_OF = 1  # median of vals[j]
