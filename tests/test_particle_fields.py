@@ -241,3 +241,31 @@ def test_reftri_incident_estimator_and_ovito():
     ov = estimate("ovito", c.frame, c.frame1, dt=c.dt, cutoff=3)
     assert ov.valid.all()
     np.testing.assert_allclose(ov.L, c.L_exact, atol=1e-5 * np.linalg.norm(cases.L0_2D))
+
+
+@pytest.mark.skipif(not PF.HAVE_NUMBA, reason="numba kernels")
+def test_network_medians_are_the_sorted_medians():
+    """The medians of the robust combination (sorting networks up to NET_MAX values, insertion beyond): the two
+    middle values of the sorted values, with ties, signed zeros and already sorted input, for every size."""
+    rng = np.random.default_rng(5)
+    for k in range(1, PF.NET_MAX + 9):
+        for trial in range(40):
+            a = rng.integers(-2, 3, k).astype(float) * (1.0 if trial % 2 else 1e-3 * rng.random(k) + 1.0)
+            if trial % 5 == 0:
+                a.sort()
+            if trial % 7 == 0:
+                a[a == 0] = -0.0
+            lo, hi = PF._nb_middle(a.copy(), k)
+            s = np.sort(a)
+            assert hi == s[k // 2] and lo == (s[k // 2 - 1] if k % 2 == 0 else s[k // 2])
+            assert PF._nb_median_of(a.copy(), k) == np.median(a)
+    L = rng.normal(size=(50, 4))
+    start = np.array([0, 0, 7, 20, 50])
+    rows = rng.permutation(50)
+    use = rng.random(50) < 0.8
+    out = np.zeros((4, 4))
+    PF._nb_median(L, start, rows, use, np.ones(4, bool), out)
+    for p in range(4):
+        mine = rows[start[p]:start[p + 1]]
+        mine = mine[use[mine]]
+        assert np.array_equal(out[p], np.median(L[mine], axis=0) if mine.size else np.full(4, np.nan), equal_nan=True)

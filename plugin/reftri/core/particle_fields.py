@@ -60,8 +60,8 @@ scipy (several times slower; the results differ only in the random sample).
 The three loops over a particle's simplex neighbours (its residual, the median
 of its neighbours' residuals, the rescue's best misfit) are one kernel
 (`_nb_neighbour_stat`); the small medians sort with Batcher networks, whose
-branches do not depend on the data (a sort's mispredict on values known to
-rounding), and the neighbours' median residual is taken only where it can
+branches do not depend on the data (a sort's branches mispredict on values
+known only to rounding), and the neighbours' median residual is taken only where it can
 decide anything. `benchmarks/fields_vs_ovito.py` measures both.
 """
 from __future__ import annotations
