@@ -235,6 +235,93 @@ def _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, in
     return bi[pick]
 
 
+@njit(cache=True, inline="always")
+def _axis_cell(v, lo, inv_g, g):
+    """(cell, gap below, gap above) of coordinate v on a grid of side g (1/inv_g) from lo, as `_snap` has them."""
+    t = (v - lo) * inv_g
+    t = min(max(t, -_COORD_LIMIT), _COORD_LIMIT)
+    c = np.int64(np.floor(t))
+    return c, (t - c) * g, (c + 1 - t) * g
+
+
+@njit(cache=True, inline="always")
+def _scan_nearest(s0, s1, xs, pid, px, py, pz, d3, best, bi):
+    """The nearest of the sorted particles s0..s1-1 (coordinates xs[s], indices pid[s]) against (best, bi):
+    squared distance at most best, ties to the lowest index."""
+    for s in range(s0, s1):
+        t = xs[s, 0] - px
+        dd = t * t
+        t = xs[s, 1] - py
+        dd += t * t
+        if d3:
+            t = xs[s, 2] - pz
+            dd += t * t
+        if dd <= best:
+            if dd < best or bi < 0 or pid[s] < bi:
+                best = dd
+                bi = pid[s]
+    return best, bi
+
+
+@njit(cache=True)
+def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
+    """`_snap` for k_near = 1 on a dense grid (bits = 0): the same answer (the nearest particle within sqrt(r2),
+    ties to the lowest index; -1 if none), and its squared distance, 2-3x faster. The 3^d block is read as 3^(d-1)
+    runs of 3 cells along the last axis, which lie next to each other in the cell list (so, as in memory, the
+    particles' coordinates `xs` sorted by cell; in 2D, 3 runs along y): the point's own run first, then the
+    others unless their gap (squared distance from the point to the run's cells) exceeds the best so far."""
+    ci, gl0, gh0 = _axis_cell(px, lo[0], inv_g, g)
+    cj, gl1, gh1 = _axis_cell(py, lo[1], inv_g, g)
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2]
+    best = r2
+    bi = np.int64(-1)
+    if not d3:  # runs of 3 cells along y, one for each x
+        j0 = max(cj - 1, 0)
+        j1 = min(cj + 1, n1 - 1)
+        if j0 > j1:
+            return bi, best
+        gl0 *= gl0
+        gh0 *= gh0
+        if 0 <= ci < n0:
+            best, bi = _scan_nearest(starts[ci * n1 + j0], starts[ci * n1 + j1 + 1], xs, pid, px, py, pz, d3,
+                                     best, bi)
+        for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
+            if i == ci:
+                continue
+            if (gl0 if i < ci else gh0) > best:
+                continue
+            best, bi = _scan_nearest(starts[i * n1 + j0], starts[i * n1 + j1 + 1], xs, pid, px, py, pz, d3,
+                                     best, bi)
+        return bi, best
+    ck = _axis_cell(pz, lo[2], inv_g, g)[0]
+    k0 = max(ck - 1, 0)
+    k1 = min(ck + 1, n2 - 1)
+    if k0 > k1:
+        return bi, best
+    gl0 *= gl0
+    gh0 *= gh0
+    gl1 *= gl1
+    gh1 *= gh1
+    if 0 <= ci < n0 and 0 <= cj < n1:
+        base = (ci * n1 + cj) * n2
+        best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
+    for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
+        a = 0.0 if i == ci else (gl0 if i < ci else gh0)
+        if a > best:
+            continue
+        for j in range(max(cj - 1, 0), min(cj + 1, n1 - 1) + 1):
+            if i == ci and j == cj:
+                continue
+            b = a + (0.0 if j == cj else (gl1 if j < cj else gh1))
+            if b > best:
+                continue
+            base = (i * n1 + j) * n2
+            best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
+    return bi, best
+
+
 @njit(cache=True)
 def nearest(q, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer):
     """For each query point, the particle it snaps to (`_snap`): (index into x or -1, distance)."""
@@ -256,52 +343,84 @@ def nearest(q, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, 
 
 @njit(cache=True)
 def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
-            inv_edge, prefer, min_quality, reach_lo, reach_hi):
+            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs):
     """The whole proposal of `sample_simplices` for each centre, compiled: rotate the regular simplex
     (2D: turns = angles; 3D: unit quaternions (w, x, y, z)), snap each vertex, and keep the simplex if its
     vertices are distinct particles and |quality| >= min_quality (`kinematics.simplex_quality`), reoriented
     positively (vertices 1 and 2 swapped). An ideal vertex outside [reach_lo, reach_hi] (the candidates' box
     widened by the snap radius) cannot snap: the proposal is dropped before any search. Returns (B, d+1)
-    particle indices, rows of -1 where rejected.
+    particle indices, rows of -1 where rejected. `xs`: x[pid] (the particles' coordinates in cell order), read by
+    `_snap_dense` where it applies (k_near = 1 on a dense grid; the same answers as `_snap`). The 2D and 3D
+    arithmetic is written out (the same operations in the same order as the loops over axes it replaced).
     """
     B, d = centres.shape
+    fast = k_near <= 1 and bits == 0
+    d3 = d == 3
+    g = 1.0 / inv_g
     n_v = d + 1
     out = np.full((B, n_v), -1, np.int64)
     kb = max(k_near, 1)
     bd = np.empty(kb)
     bi = np.empty(kb, np.int64)
     gap = np.zeros(6)
-    R = np.zeros((3, 3))
     p = np.zeros(3)
     vid = np.empty(n_v, np.int64)
-    e = np.zeros((3, 3))
     ideal = np.zeros((n_v, 3))
+    R = np.zeros((3, 3))
+    rlo0, rlo1, rhi0, rhi1 = reach_lo[0], reach_lo[1], reach_hi[0], reach_hi[1]
+    rlo2 = reach_lo[2] if d3 else 0.0
+    rhi2 = reach_hi[2] if d3 else 0.0
     for b in range(B):
-        if d == 2:
-            c = np.cos(turns[b, 0])
-            s = np.sin(turns[b, 0])
-            R[0, 0] = c
-            R[0, 1] = -s
-            R[1, 0] = s
-            R[1, 1] = c
-        else:
-            quaternion_rotation(turns[b, 0], turns[b, 1], turns[b, 2], turns[b, 3], R)
         ok = True
-        for k in range(n_v):  # the ideal vertices; none may lie beyond the snap radius of the particles' box
-            for a in range(d):
-                t = centres[b, a]
-                for u in range(d):
-                    t += R[a, u] * template[k, u]
-                ideal[k, a] = t
-                if t < reach_lo[a] or t > reach_hi[a]:
+        c0 = centres[b, 0]
+        c1 = centres[b, 1]
+        if d3:
+            quaternion_rotation(turns[b, 0], turns[b, 1], turns[b, 2], turns[b, 3], R)
+            r00 = R[0, 0]
+            r01 = R[0, 1]
+            r02 = R[0, 2]
+            r10 = R[1, 0]
+            r11 = R[1, 1]
+            r12 = R[1, 2]
+            r20 = R[2, 0]
+            r21 = R[2, 1]
+            r22 = R[2, 2]
+            c2 = centres[b, 2]
+            for k in range(4):  # the ideal vertices; none may lie beyond the snap radius of the particles' box
+                u0 = template[k, 0]
+                u1 = template[k, 1]
+                u2 = template[k, 2]
+                t0 = c0 + r00 * u0 + r01 * u1 + r02 * u2
+                t1 = c1 + r10 * u0 + r11 * u1 + r12 * u2
+                t2 = c2 + r20 * u0 + r21 * u1 + r22 * u2
+                ideal[k, 0] = t0
+                ideal[k, 1] = t1
+                ideal[k, 2] = t2
+                if t0 < rlo0 or t0 > rhi0 or t1 < rlo1 or t1 > rhi1 or t2 < rlo2 or t2 > rhi2:
+                    ok = False
+        else:
+            cs = np.cos(turns[b, 0])
+            sn = np.sin(turns[b, 0])
+            ms = -sn
+            for k in range(3):
+                u0 = template[k, 0]
+                u1 = template[k, 1]
+                t0 = c0 + cs * u0 + ms * u1
+                t1 = c1 + sn * u0 + cs * u1
+                ideal[k, 0] = t0
+                ideal[k, 1] = t1
+                if t0 < rlo0 or t0 > rhi0 or t1 < rlo1 or t1 > rhi1:
                     ok = False
         if not ok:
             continue
         for k in range(n_v):
-            for a in range(d):
-                p[a] = ideal[k, a]
-            i = _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
-                      bd, bi, gap)
+            if fast:
+                i = _snap_dense(ideal[k, 0], ideal[k, 1], ideal[k, 2], d3, starts, xs, pid, lo, inv_g, g, dims, r2)[0]
+            else:
+                for a in range(d):
+                    p[a] = ideal[k, a]
+                i = _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+                          bd, bi, gap)
             if i < 0:
                 ok = False
                 break
@@ -313,26 +432,65 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
                 break
         if not ok:
             continue
-        for k in range(d):
-            for a in range(d):
-                e[k, a] = x[vid[k + 1], a] - x[vid[0], a]
-        sq = 0.0
-        for k in range(d):
-            for a in range(d):
-                sq += e[k, a] * e[k, a]
-        for k1 in range(d):
-            for k2 in range(k1 + 1, d):
-                for a in range(d):
-                    t = e[k2, a] - e[k1, a]
-                    sq += t * t
-        if d == 2:
-            det = e[0, 0] * e[1, 1] - e[1, 0] * e[0, 1]
-            q = 2.0 * np.sqrt(3.0) * det / sq
-        else:
-            det = (e[0, 0] * (e[1, 1] * e[2, 2] - e[1, 2] * e[2, 1])
-                   - e[0, 1] * (e[1, 0] * e[2, 2] - e[1, 2] * e[2, 0])
-                   + e[0, 2] * (e[1, 0] * e[2, 1] - e[1, 1] * e[2, 0]))
+        v0 = vid[0]
+        if d3:
+            a00 = x[vid[1], 0] - x[v0, 0]
+            a01 = x[vid[1], 1] - x[v0, 1]
+            a02 = x[vid[1], 2] - x[v0, 2]
+            a10 = x[vid[2], 0] - x[v0, 0]
+            a11 = x[vid[2], 1] - x[v0, 1]
+            a12 = x[vid[2], 2] - x[v0, 2]
+            a20 = x[vid[3], 0] - x[v0, 0]
+            a21 = x[vid[3], 1] - x[v0, 1]
+            a22 = x[vid[3], 2] - x[v0, 2]
+            sq = 0.0  # the squared edge lengths, in the order of the loops this replaced
+            sq += a00 * a00
+            sq += a01 * a01
+            sq += a02 * a02
+            sq += a10 * a10
+            sq += a11 * a11
+            sq += a12 * a12
+            sq += a20 * a20
+            sq += a21 * a21
+            sq += a22 * a22
+            t = a10 - a00
+            sq += t * t
+            t = a11 - a01
+            sq += t * t
+            t = a12 - a02
+            sq += t * t
+            t = a20 - a00
+            sq += t * t
+            t = a21 - a01
+            sq += t * t
+            t = a22 - a02
+            sq += t * t
+            t = a20 - a10
+            sq += t * t
+            t = a21 - a11
+            sq += t * t
+            t = a22 - a12
+            sq += t * t
+            det = (a00 * (a11 * a22 - a12 * a21)
+                   - a01 * (a10 * a22 - a12 * a20)
+                   + a02 * (a10 * a21 - a11 * a20))
             q = np.sqrt(2.0) * det / (sq / 6.0) ** 1.5
+        else:
+            a00 = x[vid[1], 0] - x[v0, 0]
+            a01 = x[vid[1], 1] - x[v0, 1]
+            a10 = x[vid[2], 0] - x[v0, 0]
+            a11 = x[vid[2], 1] - x[v0, 1]
+            sq = 0.0
+            sq += a00 * a00
+            sq += a01 * a01
+            sq += a10 * a10
+            sq += a11 * a11
+            t = a10 - a00
+            sq += t * t
+            t = a11 - a01
+            sq += t * t
+            det = a00 * a11 - a10 * a01
+            q = 2.0 * np.sqrt(3.0) * det / sq
         if not abs(q) >= min_quality:
             continue
         if q < 0:

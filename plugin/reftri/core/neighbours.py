@@ -138,6 +138,8 @@ class SnapIndex:
         occ = self.marked if self.marked is not None else np.zeros(1, dtype=bool)
         self._starts, self._pid = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits, inv_c,
                                              cdims, occ)
+        # the candidates' coordinates in cell order, for the dense grid's snaps (`_grid_numba._snap_dense`)
+        self._xs = x[self._pid] if self._bits == 0 else x
 
     @property
     def compiled(self) -> bool:
@@ -153,7 +155,7 @@ class SnapIndex:
                                np.ascontiguousarray(template, dtype=float), self._starts, self._pid, self.x,
                                self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
                                1.0 / edge, float(prefer), float(min_quality),
-                               self._box_lo - self.radius, self._box_hi + self.radius)
+                               self._box_lo - self.radius, self._box_hi + self.radius, self._xs)
 
     def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
               prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
