@@ -512,3 +512,129 @@ def occupancy(x, lo, inv_f, offset, dims, grid):
         k = (np.int64(np.floor((x[p, 2] - lo[2]) * inv_f[2])) + offset[2]) if d == 3 else np.int64(0)
         if 0 <= i < dims[0] and 0 <= j < dims[1] and 0 <= k < dims[2]:
             grid[(i * dims[1] + j) * dims[2] + k] = 1
+
+
+@njit(cache=True)
+def jittered_grid(n_axis, start, step, u, lo, hi, anchor, side, dense, ddims):
+    """`sampling._Support.stratified` over a whole grid, compiled: the point start + (i + u) * step in each cell
+    i of the grid with n_axis cells per axis (row-major, the last axis fastest; u (cells, d) uniform in [0, 1)),
+    kept where `_Support.contains` holds (inside [lo, hi] and in a supported cell of the dense grid `dense`,
+    flat, `ddims` cells per axis from `anchor`, side `side`). The same operations as the array code it replaced.
+    """
+    m, d = u.shape
+    out = np.empty((m, d))
+    kept = 0
+    idx = np.zeros(d, np.int64)
+    for g in range(m):
+        inside = True
+        flat = np.int64(0)
+        for a in range(d):
+            v = start[a] + (idx[a] + u[g, a]) * step[a]
+            out[kept, a] = v
+            if not (v >= lo[a] and v <= hi[a]):
+                inside = False
+            c = np.floor((v - anchor[a]) / side)
+            if not (c >= 0 and c < ddims[a]):
+                inside = False
+            else:
+                flat = flat * ddims[a] + np.int64(c)
+        if inside and dense[flat]:
+            kept += 1
+        a = d - 1  # the next cell, row-major
+        while a >= 0:
+            idx[a] += 1
+            if idx[a] < n_axis[a]:
+                break
+            idx[a] = 0
+            a -= 1
+    return out[:kept]
+
+
+@njit(cache=True)
+def dense_contains(p, lo, hi, anchor, side, dense, ddims):
+    """`sampling._Support.contains` on its dense grid, compiled."""
+    m, d = p.shape
+    ok = np.zeros(m, np.bool_)
+    for g in range(m):
+        inside = True
+        flat = np.int64(0)
+        for a in range(d):
+            v = p[g, a]
+            if not (v >= lo[a] and v <= hi[a]):
+                inside = False
+                break
+            c = np.floor((v - anchor[a]) / side)
+            if not (c >= 0 and c < ddims[a]):
+                inside = False
+                break
+            flat = flat * ddims[a] + np.int64(c)
+        if inside and dense[flat]:
+            ok[g] = True
+    return ok
+
+
+@njit(cache=True)
+def simplex_keys(s, n):
+    """One int64 per simplex (row of vertex indices < n): the sorted indices packed in base n
+    (`sampling._canonical`'s key; n^(d+1) < 2^62)."""
+    m, k = s.shape
+    out = np.empty(m, np.int64)
+    v = np.empty(k, np.int64)
+    for r in range(m):
+        for a in range(k):
+            t = s[r, a]
+            b = a
+            while b > 0 and v[b - 1] > t:  # insertion sort of 3-4 indices
+                v[b] = v[b - 1]
+                b -= 1
+            v[b] = t
+        key = v[0]
+        for a in range(1, k):
+            key = key * n + v[a]
+        out[r] = key
+    return out
+
+
+@njit(cache=True, inline="always")
+def _slot(key, mask):
+    h = np.uint64(key) * _M1
+    h ^= h >> np.uint64(31)
+    return np.int64(h & np.uint64(mask))
+
+
+@njit(cache=True)
+def keyset_insert(table, keys):
+    """Insert non-negative int64 keys into an open-addressing set (`table`, a power-of-two length, -1 = empty,
+    at most half full after the call); True where a key was not there before (in the set or earlier in `keys`):
+    np.unique's first occurrences. Returns (fresh, number inserted)."""
+    mask = table.shape[0] - 1
+    fresh = np.zeros(keys.shape[0], np.bool_)
+    added = 0
+    for r in range(keys.shape[0]):
+        key = keys[r]
+        j = _slot(key, mask)
+        while True:
+            t = table[j]
+            if t == key:
+                break
+            if t < 0:
+                table[j] = key
+                fresh[r] = True
+                added += 1
+                break
+            j = (j + 1) & mask
+    return fresh, added
+
+
+@njit(cache=True)
+def keyset_grow(table, size):
+    """The keys of `table` in a new empty set of `size` slots (a power of two)."""
+    new = np.full(size, -1, np.int64)
+    mask = size - 1
+    for t in table:
+        if t >= 0:
+            j = _slot(t, mask)
+            while new[j] >= 0:
+                j = (j + 1) & mask
+            new[j] = t
+    return new

@@ -145,6 +145,11 @@ class SnapIndex:
     def compiled(self) -> bool:
         return self._k is not None
 
+    @property
+    def kernels(self):
+        """The compiled kernels module this index uses (`numba_kernels`), None for the cKDTree form."""
+        return self._k
+
     def propose(self, centres: np.ndarray, turns: np.ndarray, template: np.ndarray, min_quality: float, *,
                 k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
                 prefer: float = 0.0) -> np.ndarray:

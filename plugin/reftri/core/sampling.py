@@ -162,12 +162,15 @@ class _Support:
     """
 
     def __init__(self, x: np.ndarray, cand: np.ndarray, blo: np.ndarray, bhi: np.ndarray, side: float,
-                 lo: np.ndarray, hi: np.ndarray, dims: Optional[np.ndarray], occ: Optional[np.ndarray] = None):
+                 lo: np.ndarray, hi: np.ndarray, dims: Optional[np.ndarray], occ: Optional[np.ndarray] = None,
+                 kernels=None):
         """dims: the dense grid's cells per axis (`grid_dims`), None for the sparse form; occ: its occupied
-        cells, when already marked (`SnapIndex(mark=...)`)."""
+        cells, when already marked (`SnapIndex(mark=...)`); kernels: the compiled module (`SnapIndex.kernels`),
+        which then places the grid's centres and tests them (the same points as the array code)."""
         d = x.shape[1]
         self.d, self.side, self.lo, self.hi = d, float(side), lo, hi
         self._dense = None
+        self._k = kernels
         if dims is not None:
             self.anchor = np.asarray(blo, dtype=float)
             if occ is None:
@@ -185,6 +188,8 @@ class _Support:
                 g[tuple(trail)] |= grid[tuple(lead)]
                 grid = g
             self._dense = grid
+            self._dense_flat = np.ascontiguousarray(grid).ravel()
+            self._dense_dims = np.asarray(grid.shape, dtype=np.int64)
             coords = np.argwhere(grid).astype(np.int64)
         else:
             self.anchor = typical_point(x[cand])
@@ -207,6 +212,9 @@ class _Support:
 
     def contains(self, p: np.ndarray) -> np.ndarray:
         """Whether points lie in a supported cell and in the box."""
+        if self._dense is not None and self._k is not None:
+            return self._k.dense_contains(np.ascontiguousarray(p, dtype=float), self.lo, self.hi, self.anchor,
+                                          self.side, self._dense_flat, self._dense_dims)
         inbox = np.all((p >= self.lo) & (p <= self.hi), axis=1)
         if self._dense is not None:
             with np.errstate(over="ignore", invalid="ignore"):
@@ -259,6 +267,10 @@ class _Support:
         step = np.where(flat, 0.0, step)
         if not far.any() and float(np.prod(n_axis)) <= 4.0 * batch:
             # the support fills most of the box (a compact specimen): every cell of the grid, then the test
+            if self._dense is not None and self._k is not None:
+                u = rng.random((int(np.prod(n_axis)), d))
+                return self._k.jittered_grid(n_axis.astype(np.int64), start, step, u, self.lo, self.hi, self.anchor,
+                                             self.side, self._dense_flat, self._dense_dims)
             grid = np.stack(np.meshgrid(*[np.arange(int(k)) for k in n_axis], indexing="ij"), -1).reshape(-1, d)
             pts = start + (grid + rng.random(grid.shape)) * step
             return pts[self.contains(pts)]
@@ -299,6 +311,25 @@ def _unique_rows(a: np.ndarray) -> np.ndarray:
         _, first = np.unique(key, return_index=True)
         return a[first]
     return np.unique(a, axis=0)
+
+
+class _KeySet:
+    """The vertex sets of simplices seen so far (`_canonical`'s int64 keys, n^(d+1) < 2^62) in a compiled hash set:
+    `insert` says which simplices of a batch are new (not seen, nor earlier in the batch: np.unique's first
+    occurrences) in one pass, instead of sorting everything taken so far again each round."""
+
+    def __init__(self, kernels, n: int, expected: int):
+        self._k, self.n = kernels, int(n)
+        self.table = np.full(1 << max(6, int(math.ceil(math.log2(2 * max(expected, 1))))), -1, dtype=np.int64)
+        self.size = 0
+
+    def insert(self, s: np.ndarray) -> np.ndarray:
+        keys = self._k.simplex_keys(np.ascontiguousarray(s, dtype=np.int64), self.n)
+        while 2 * (self.size + keys.shape[0]) > self.table.shape[0]:
+            self.table = self._k.keyset_grow(self.table, 2 * self.table.shape[0])
+        fresh, added = self._k.keyset_insert(self.table, keys)
+        self.size += int(added)
+        return fresh
 
 
 def _canonical(s: np.ndarray, n: int) -> np.ndarray:
@@ -413,12 +444,19 @@ def sample_simplices(
     coarse = grid_dims(blo, bhi, reach, limit=max(4 * cand.size, 1 << 16))
     index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse),
                       work=cand.size + (d + 1) * 1.25 * count)
-    support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked)
+    support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked, kernels=index.kernels)
     k_near = 1 if prefer_large <= 0 else min(4, cand.size)
     score_radius = radii / radii[cand].max() if k_near > 1 else None
 
-    taken = _canonical(np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64), n)
-    n_avoid = taken.shape[0]
+    avoid = np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64)
+    n_avoid = avoid.shape[0]
+    # the vertex sets drawn so far (and avoided): a compiled hash set of packed keys, else sorted keys
+    seen = _KeySet(index.kernels, n, n_avoid + 2 * count + 64) if index.compiled and float(n) ** (d + 1) < 2.0 ** 62 \
+        else None
+    if seen is not None:
+        seen.insert(avoid)
+    else:
+        taken = _canonical(avoid, n)
     cap = max(4096, 32 * cand.size)
     chosen = []
     have = 0
@@ -458,7 +496,15 @@ def sample_simplices(
                 s[flip, 1], s[flip, 2] = s[flip, 2].copy(), s[flip, 1].copy()
                 s = s[np.abs(q) >= min_quality]
         accepted = s.shape[0]
-        if accepted:
+        if accepted and seen is not None:
+            # drop duplicates, within the batch and against what is taken (first occurrence wins); the fresh
+            # ones beyond `need` enter the set too, but then the sampling ends
+            fresh = seen.insert(s)
+            n_fresh = int(fresh.sum())
+            s = s[fresh][:need]
+            chosen.append(s)
+            have += s.shape[0]
+        elif accepted:
             # drop duplicates, within the batch and against what is taken (first occurrence wins)
             allc = np.concatenate([taken, _canonical(s, n)])
             _, first = np.unique(allc, return_index=True)
