@@ -24,7 +24,6 @@ from dataclasses import dataclass
 from typing import Optional, Tuple
 
 import numpy as np
-from scipy.spatial import Delaunay
 
 from reftri.core.cell import PeriodicCell, cell_from_lammps, minimum_image_increment  # noqa: F401
 from reftri.core.kinematics import velocity_gradient
@@ -199,6 +198,8 @@ def periodic_tiling(x: np.ndarray, cell: PeriodicCell) -> Tuple[np.ndarray, np.n
     centroid is in the primary cell tile it once (their volumes sum to the cell's, to rounding), each
     vertex given by its particle row and shift relative to `x` (as `sample_periodic_simplices`).
     """
+    from scipy.spatial import Delaunay  # here: importing scipy.spatial costs every worker (and YADE) ~0.1 s
+
     x = np.asarray(x, dtype=float)
     n, d = x.shape
     cell, U = cell.reduced()

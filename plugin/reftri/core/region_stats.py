@@ -140,6 +140,9 @@ def region_statistics(
     gp = points if grid_points is None else grid_points
     if velocities is not None and simplices is not None and block_size and linear and len(centroids):
         blocks = ParticleBlocks(points, velocities, simplices, cell=block_size, same_block=same_block)
+    # every quantity as a row of VT, once (a region takes its columns); V = VT.T is the (n, Q) table, laid out as
+    # summarize_columns reads it (quantity by quantity, contiguous)
+    VT_all = np.stack([np.asarray(values[q], dtype=float) for q in names]) if names else np.empty((0, len(centroids)))
     for rname, reg in regions.items():
         inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
         grid = cells = None
@@ -155,7 +158,7 @@ def region_statistics(
                 tc, ta = tc[keep], ta[keep]
             grid = CellGrid.over(gp if reg is None else gp[reg.contains(gp)], cell_size, tc, ta)
             cells = grid.index(centroids[inside])
-        V = np.stack([values[q][inside] for q in names], axis=1) if names else np.empty((int(inside.sum()), 0))
+        V = (VT_all if reg is None else VT_all[:, inside]).T
         if ci_method == "t":  # all quantities at once
             plain, area = summarize_columns(V, ci=ci, cells=cells, cell_weight=None if grid is None else grid.weight)
         else:

@@ -34,6 +34,11 @@ class Box:
     def contains(self, points: np.ndarray) -> np.ndarray:
         p = np.asarray(points, dtype=float)
         k = len(self.lo)
+        if p.ndim == 2 and p.shape[1] >= k:  # axis by axis: (N, d) broadcasts cost several times more
+            inside = (p[:, 0] >= self.lo[0]) & (p[:, 0] <= self.hi[0])
+            for a in range(1, k):
+                inside &= (p[:, a] >= self.lo[a]) & (p[:, a] <= self.hi[a])
+            return inside
         lo = np.asarray(self.lo, dtype=float)
         hi = np.asarray(self.hi, dtype=float)
         return np.all((p[..., :k] >= lo) & (p[..., :k] <= hi), axis=-1)

@@ -79,6 +79,21 @@ class StepResult:
     #: simplices use (`image_of`: the particle row of each copy); None for an open specimen
     n_primary: Optional[int] = None
     image_of: Optional[np.ndarray] = None
+    #: the stats.csv row, once made (`reftri.io.schema.stats_row` keeps it here: the stats sink and the worker's
+    #: reply both need it)
+    row: Optional[Dict[str, Any]] = None
+
+
+def _centroids(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """points[idx].mean(axis=1), the same numbers (vertex by vertex in order, then / (d+1)), without the (M, d+1, d)
+    intermediate and the strided reduction (3x faster)."""
+    if idx.shape[0] == 0:
+        return points[idx].mean(axis=1)
+    c = points[idx[:, 0]]
+    for k in range(1, idx.shape[1]):
+        c += points[idx[:, k]]
+    c /= idx.shape[1]
+    return c
 
 
 class Sink(Protocol):
@@ -248,7 +263,7 @@ class Tracker:
         P = self.simplices
         if c.mode == "persistent":
             P.integrate(fields, c.rate, dt, t)
-        centroids = points[idx].mean(axis=1)
+        centroids = _centroids(points, idx)
         statistics = self._statistics(fields, centroids, points, ref, vel, idx, grid_points, same_block)
         counts = {
             "n_simplices": int(idx.shape[0]), "n_invalid": int((~fields.valid).sum()),

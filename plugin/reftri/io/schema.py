@@ -344,8 +344,11 @@ def stats_row(result: Any) -> Dict[str, Any]:
     """The stats.csv row of a `reftri.core.tracker.StepResult`: step columns, statistics, boundary scalars.
 
     Per region, in this order: ``<region>_n``; per quantity the plain statistics then the area ones; the
-    direction means. Boundary scalars follow and never replace a statistics column.
+    direction means. Boundary scalars follow and never replace a statistics column. Made once per result (kept
+    in ``result.row``); callers do not change it.
     """
+    if getattr(result, "row", None) is not None:
+        return result.row
     row: Dict[str, Any] = {"step": int(result.step), "time": float(result.time)}
     if result.dt is not None:
         row["dt"] = float(result.dt)
@@ -372,4 +375,6 @@ def stats_row(result: Any) -> Dict[str, Any]:
                 row[direction_column(rname, k)] = s.directions[k]
     for k, v in (result.scalars or {}).items():
         row.setdefault(k, v)
+    if hasattr(result, "row"):
+        result.row = row
     return row

@@ -278,23 +278,26 @@ class CsvTable:
         self.path = Path(path)
         self.rows: List[Dict[str, object]] = []
         self.columns: List[str] = []
-        self._lines: List[str] = []
+        self._known: set = set()
+        self._lines: List[bytes] = []  # the rows, formatted and encoded once
+        self._header = b""
 
-    def _line(self, row: Mapping[str, object]) -> str:
+    def _line(self, row: Mapping[str, object]) -> bytes:
         buf = io.StringIO()
         csv.writer(buf, lineterminator="\n").writerow([_fmt(row.get(k, "")) for k in self.columns])
-        return buf.getvalue()
+        return buf.getvalue().encode("utf-8")
 
     def append(self, row: Mapping[str, object]) -> None:
         self.rows.append(dict(row))
-        new = [k for k in row if k not in self.columns]
-        if new:
+        new = [k for k in row if k not in self._known]
+        if new or not self._header:
             self.columns.extend(new)
+            self._known.update(new)
             self._lines = [self._line(r) for r in self.rows]
+            self._header = self._line({k: k for k in self.columns})
         else:
             self._lines.append(self._line(row))
-        header = self._line({k: k for k in self.columns})
-        atomic_write_text(self.path, header + "".join(self._lines))
+        atomic_write_bytes(self.path, [self._header, *self._lines])
 
 
 def _fmt(v):
