@@ -4,8 +4,8 @@ Issue 16 (item 3): "the worker's cost per step for 3000 tetrahedra at 1000 parti
 TesselationWrapper on the same state (7.5 ms)". The frames are those the YADE engine hands its worker: this
 script runs the scene in YADE for a few output steps with the hand-over recorded (pickled Frames, `--capture`),
 then runs the worker's Tracker (with the run folder's sinks: VTU, stats.csv) on them in this process and prints
-the CPU (time.process_time) of each part, median over the steps of `--repeat` passes (the first pass, which loads
-numba's kernels, is not counted):
+the CPU (time.process_time) of each part, median (and mean) over the steps of `--repeat` passes (the first pass,
+which loads numba's kernels, is not counted):
 
 - sampling (`sample_simplices`), kernel (`simplex_fields`: L, D, W, gdot_max, normals),
 - statistics in all (`region_statistics`), of which the particle-block errors (`ParticleBlocks`: the smooth
@@ -164,9 +164,10 @@ def main(argv=None) -> int:
         frame = pickle.load(open(sorted(glob.glob(str(root / name / "frame_*.pkl")))[0], "rb"))
         cfg = pickle.load(open(root / name / "persistent_config.pkl", "rb")) if persistent else frame[2]
         print(f"{name}{' persistent' if persistent else ''}: {frame[0].n} particles, {cfg.count} simplices per step, "
-              f"{len(rows['total'])} steps{' ' + str(changes) if changes else ''}; CPU per step (median):")
+              f"{len(rows['total'])} steps{' ' + str(changes) if changes else ''}; CPU per step, median (mean: "
+              "what a run pays, with the parts done every few steps):")
         for k, v in rows.items():
-            print(f"  {k:34s} {1e3 * statistics.median(v):7.2f} ms")
+            print(f"  {k:34s} {1e3 * statistics.median(v):7.2f} ms ({1e3 * statistics.fmean(v):6.2f})")
     return 0
 
 

@@ -244,7 +244,10 @@ def central_difference(prev: "Frame", frame: "Frame") -> Increment:
     if not dt > 0:
         raise ValueError(f"frames must advance in time: {prev.time} then {frame.time}"
                          f"{' in ' + frame.source if frame.source else ''}")
-    j = prev.index_of(frame.ids)
+    if prev.ids.shape == frame.ids.shape and np.array_equal(prev.ids, frame.ids):  # the same particles, in order
+        j = np.arange(frame.n, dtype=np.int64)
+    else:
+        j = prev.index_of(frame.ids)
     both = j >= 0
     ref = frame if bool(both.all()) else frame.subset(both)
     x0 = prev.x[j[both]]

@@ -76,7 +76,7 @@ def tensor9(T: np.ndarray) -> np.ndarray:
     T = np.asarray(T, dtype=float)
     M, d = T.shape[0], T.shape[-1]
     if d == 3:
-        return T.reshape(M, 9).copy()
+        return T.reshape(M, 9)  # a view of a contiguous T (the writers only read it)
     out = np.zeros((M, 3, 3))
     out[:, :2, :2] = T
     return out.reshape(M, 9)
