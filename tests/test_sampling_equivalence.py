@@ -211,3 +211,61 @@ def test_shipped_dumps_lie_within_the_old_confidence_intervals(tmp_path):
             z.append((mn - mb) / math.hypot(sb, sn))
         assert abs(np.mean(z)) < 1.0, (c, z)
     assert np.mean(inside) >= 0.85
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_dense_snap_is_the_nearest_within_the_radius_ties_to_the_lowest_index(d):
+    """The proposal's snap on a dense grid (`_grid_numba._snap_dense`, runs of cells over sorted coordinates)
+    against a brute force: the nearest candidate within the radius, on a lattice (many exact ties: the lowest
+    index wins), for query points inside the grid, beyond its edges and far away."""
+    pytest.importorskip("numba")
+    from reftri.core import _grid_numba as G
+    from reftri.core.neighbours import SnapIndex
+
+    rng = np.random.default_rng(10 + d)
+    x = np.round(rng.random((3000, d)) * 12 * 2) / 2  # half-integer lattice points, some repeated
+    cand = np.flatnonzero(rng.random(3000) < 0.7)
+    q = np.concatenate([np.round(rng.random((4000, d)) * 28 - 2) / 2, rng.random((4000, d)) * 16 - 2,
+                        np.full((5, d), 1e6)])
+    r = 0.75
+    idx = SnapIndex(x, cand, r, use_numba=True)
+    assert idx._bits == 0  # the dense grid
+    got = np.array([G._snap_dense(p[0], p[1], p[2] if d == 3 else 0.0, d == 3, idx._starts, idx._xs, idx._pid,
+                                  idx._lo, idx._inv, 1.0 / idx._inv, idx._dims, r * r)[0] for p in q])
+    diff = q[:, None, :] - x[cand][None]
+    dd = diff[..., 0] ** 2 + diff[..., 1] ** 2  # summed in the kernel's order
+    if d == 3:
+        dd = dd + diff[..., 2] ** 2
+    dd[dd > r * r] = np.inf
+    best = dd.min(axis=1)
+    # lowest index among the nearest: cand is sorted, so the first column reaching the minimum
+    want = np.where(np.isfinite(best), cand[np.argmax(dd == best[:, None], axis=1)], -1)
+    assert np.array_equal(got, want)
+    assert (got >= 0).mean() > 0.3 and (got < 0).any()
+    ties = (np.isfinite(dd) & (dd == best[:, None])).sum(axis=1) > 1
+    assert ties.sum() > 100  # the tie rule was exercised
+
+
+def test_key_set_marks_first_occurrences_as_np_unique_does():
+    """`sampling._KeySet`: a simplex is new unless its vertex set was inserted before or appears earlier in the
+    same batch (any vertex order); the set grows past its first size."""
+    pytest.importorskip("numba")
+    from reftri.core.neighbours import numba_kernels
+    from reftri.core.sampling import _canonical, _KeySet
+
+    rng = np.random.default_rng(3)
+    seen = _KeySet(numba_kernels(), 40, 8)
+    taken = np.empty(0, dtype=np.int64)
+    for _ in range(6):
+        s = rng.integers(0, 40, (500, 4))
+        s = s[np.apply_along_axis(lambda r: len(set(r)) == 4, 1, s)]
+        s[::7] = s[::7, ::-1]  # the same vertex sets in another order
+        keys = _canonical(s, 40)
+        allc = np.concatenate([taken, keys])
+        _, first = np.unique(allc, return_index=True)
+        want = np.zeros(allc.size, dtype=bool)
+        want[first] = True
+        want = want[taken.size:]
+        assert np.array_equal(seen.insert(s), want)
+        taken = np.concatenate([taken, keys[want]])
+    assert seen.size == taken.size and seen.table.size >= 2 * seen.size

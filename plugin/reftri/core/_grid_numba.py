@@ -263,13 +263,20 @@ def _scan_nearest(s0, s1, xs, pid, px, py, pz, d3, best, bi):
     return best, bi
 
 
+#: a run of cells is skipped when its gap exceeds the best squared distance by more than this factor: the gap is
+#: computed from the point's cell coordinate with rounding, and a particle at exactly the best distance (a tie,
+#: decided by the lower index) must not be skipped because its cell's gap came out an ulp too long
+_PRUNE = 1.0 + 1e-12
+
+
 @njit(cache=True)
 def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     """`_snap` for k_near = 1 on a dense grid (bits = 0): the same answer (the nearest particle within sqrt(r2),
     ties to the lowest index; -1 if none), and its squared distance, 2-3x faster. The 3^d block is read as 3^(d-1)
     runs of 3 cells along the last axis, which lie next to each other in the cell list (so, as in memory, the
     particles' coordinates `xs` sorted by cell; in 2D, 3 runs along y): the point's own run first, then the
-    others unless their gap (squared distance from the point to the run's cells) exceeds the best so far."""
+    others unless their gap (squared distance from the point to the run's cells) exceeds the best so far
+    (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding)."""
     ci, gl0, gh0 = _axis_cell(px, lo[0], inv_g, g)
     cj, gl1, gh1 = _axis_cell(py, lo[1], inv_g, g)
     n0 = dims[0]
@@ -290,7 +297,7 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
         for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
             if i == ci:
                 continue
-            if (gl0 if i < ci else gh0) > best:
+            if (gl0 if i < ci else gh0) > best * _PRUNE:
                 continue
             best, bi = _scan_nearest(starts[i * n1 + j0], starts[i * n1 + j1 + 1], xs, pid, px, py, pz, d3,
                                      best, bi)
@@ -309,13 +316,13 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
         best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
     for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
         a = 0.0 if i == ci else (gl0 if i < ci else gh0)
-        if a > best:
+        if a > best * _PRUNE:
             continue
         for j in range(max(cj - 1, 0), min(cj + 1, n1 - 1) + 1):
             if i == ci and j == cj:
                 continue
             b = a + (0.0 if j == cj else (gl1 if j < cj else gh1))
-            if b > best:
+            if b > best * _PRUNE:
                 continue
             base = (i * n1 + j) * n2
             best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
