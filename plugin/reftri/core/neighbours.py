@@ -9,7 +9,9 @@ asks. Two implementations give the same answers:
   farther than the best so far skipped. 10^6 particles, 3D, on the 2-core machine this was written on: about
   0.035 s to build, against 0.8 s for a cKDTree (0.35 s unbalanced), and 0.05 s for the 60,000 snaps of a step
   of 12,000 tetrahedra, against 0.3 s of cKDTree queries. `_grid_numba.propose` does a whole proposal
-  (rotation, snaps, distinct vertices, quality, orientation) in the same pass.
+  (rotation, snaps, distinct vertices, quality, orientation) in the same pass; on a dense grid with k = 1 (the
+  default sampler) its snaps read the 3^d block as runs of cells along the last axis over the candidates'
+  coordinates sorted by cell (`_grid_numba._snap_dense`, 2-3x faster; ties to the lowest index as well).
 - scipy's cKDTree over the candidates, where numba is not importable (the same answers, several times slower).
 
 The grid is dense over the candidates' bounding box when that takes at most a few cells per particle, else
