@@ -228,7 +228,8 @@ def test_engine_signature_docstring_and_checks_come_from_the_registry():
     for bad, what in ((dict(iterPeriod=0), "iterPeriod"), (dict(iterPeriod=2.5), "iterPeriod"),
                       (dict(worker="thread"), "worker"), (dict(on_error="ignore"), "on_error"),
                       (dict(label="not a name"), "label"), (dict(dim=4), "dim"), (dict(max_pending=0), "max_pending"),
-                      (dict(persistent_count=-1), "persistent_count")):
+                      (dict(persistent_count=-1), "persistent_count"),
+                      (dict(persistent_edge_diameters=0.0), "persistent_edge_diameters")):
         with pytest.raises(ValueError, match=what):
             EngineOptions(**bad)
     assert EngineOptions(iterPeriod=20.0).iterPeriod == 20 and EngineOptions(persistent_vtu_every=0).persistent_vtu_every == 0

@@ -133,6 +133,42 @@ def test_criteria_count_steps_within_ten_percent_or_inside_the_ci():
     assert not v3.criteria(bc, m, lo, hi, np.ones(6, bool))["each_step_ok"]
 
 
+def test_eq14_box_reads_the_region_its_tetrahedra_stand_for_so_smaller_ones_read_nearer(tmp_path):
+    """Eq. 14 on a material box of a motion that dilates most in the middle (u_i = a s sin((x_i - c)/s): tr L
+    falls from the centre outwards, as on the LIGGGHTS prism). The persistent tetrahedra centred in the box
+    reach beyond it and average in the less dilating material outside: the box's int tr(L) dt reads low, by
+    about the edge (here -2.7 to -3.0 % at 6 spacings, -1.5 % at 3 over seeds 1-3, the 95 % CIs 0.5 % wide),
+    and the tetrahedra's own volumes say the same, so it is where they sit, not the time integration."""
+    import reftri
+    from reftri.io.sinks import run_folder_tracker
+    from conftest import packing as jittered
+
+    x0, r = jittered(4096, 3, seed=0)
+    c, s, a = 7.5, 5.0, 0.05
+
+    def frames():
+        for k in range(3):
+            u = np.sin((x0 - c) / s) * s
+            yield reftri.Frame(np.arange(len(x0)), x0 + a * k / 2 * u, a / 2 * u, r, time=float(k), step=k)
+
+    err = {}
+    for edge in (6.0, 3.0):
+        out = tmp_path / f"e{edge:g}"
+        tr = run_folder_tracker(edge_length=edge, count=3000, rate="increment", mode="persistent", seed=1, out=out,
+                                block_sem="off")
+        for f in frames():
+            tr.step(f)
+        tr.close()
+        e = v3.eq14_material_box_3d(out, n_boot=200)
+        # the box (half-width h = 6): 3 ln((1 + a q) / (1 + a q / 2)), q = sin(h/s) s/h, = 0.0565 (jittered ends)
+        assert 0.052 < e["reference_ln_volume_ratio"] < 0.059
+        assert e["tetrahedra_volumes_ln_ratio"] == pytest.approx(e["volume_weighted_int_tr_L"], rel=1e-3)
+        assert e["edge_diameters"] == pytest.approx(edge / (2 * r.mean()), rel=0.15)
+        err[edge] = e["relative_difference"]
+    assert -0.04 < err[6.0] < -0.02 and -0.025 < err[3.0] < -0.005
+    assert abs(err[3.0]) < 0.7 * abs(err[6.0])
+
+
 @pytest.fixture(scope="module")
 def yade_run(tmp_path_factory):
     if not Path("/usr/bin/yade").exists():
@@ -141,7 +177,7 @@ def yade_run(tmp_path_factory):
     env_py = str(ROOT / "plugin")
     p = subprocess.run([PY, "/usr/bin/yade", "-n", "-j1", "-x", str(ROOT / "tests" / "yade_scenes" / "triaxial_box3d.py"),
                         str(out), "--n", "300", "--strain", "0.03", "--outputs", "7", "--count", "600",
-                        "--persistent", "600"], capture_output=True, text=True, timeout=600,
+                        "--persistent", "600", "--persistent-edge-diameters", "3"], capture_output=True, text=True, timeout=600,
                        env={"PYTHONPATH": env_py, "PATH": "/usr/bin:/bin", "HOME": str(out.parent)})
     assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
     assert "TRIAXIAL_BOX3D_DONE" in p.stdout
@@ -172,6 +208,20 @@ def test_yade_cuboid_every_axis_is_checked_against_its_walls(yade_run):
     assert np.median(rates[0]["rate"]) > 0 and np.median(rates[2]["rate"]) > 0
     e = v["eq14"]
     assert e["tetrahedra_in_box"] > 100
+    # the persistent tetrahedra have their own edge (persistent_edge_diameters=3 against the statistics' 5)
+    from reftri.io.vtu import read_pvd
+
+    def median_edge(pvd):
+        m = v3._read_vtu(read_pvd(pvd)[0][1])
+        return np.median(np.linalg.norm(m["points"][m["tetra"][:, 1]] - m["points"][m["tetra"][:, 0]], axis=1))
+
+    ratio = median_edge(yade_run / "persistent" / "reftri.pvd") / median_edge(yade_run / "reftri.pvd")
+    assert ratio == pytest.approx(3.0 / 5.0, rel=0.1)
+    # the eq. 14 series may be another run's (--eq14-series): here the same one, named
+    w = v3.validate_3d(yade_run, after=0.005, exact_every=1000, eq14_series=yade_run / "persistent")
+    assert w["eq14"]["volume_weighted_int_tr_L"] == e["volume_weighted_int_tr_L"]
+    with pytest.raises(FileNotFoundError, match="eq14-series"):
+        v3.validate_3d(yade_run, after=0.005, exact_every=1000, eq14_series=yade_run / "nowhere")
     assert e["reference_ln_volume_ratio"] < 0.01 and np.isfinite(e["volume_weighted_int_tr_L"])
 
 

@@ -98,6 +98,8 @@ OPTIONS = [
     ("count", int, 3000, "reftri: tetrahedra per output step for the statistics"),
     ("vtu_count", int, 0, "reftri: of which this many are written to each VTU; 0: all"),
     ("persistent_count", int, 0, "reftri: also follow this many persistent tetrahedra (OUT/persistent/)"),
+    ("persistent_edge_diameters", float, -1.0, "reftri: edge of the persistent tetrahedra in mean particle "
+     "diameters; <0: the statistics' edge (eq. 14 on a material box: README, 'Eq. 14 in 3D')"),
     ("rate_mode", str, "increment", "reftri: L from position increments (increment) or velocities (velocity)"),
     ("middle", float, 0.5, "reftri: width and depth fraction of the 'middle' region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
@@ -336,6 +338,8 @@ def add_reftri(scene):
                                      regions={"middle": middle}, seed=a.seed, worker=a.worker, overwrite=a.overwrite,
                                      quantities=("D11", "D22", "D33", "D12", "tr_L", "gdot_max"),
                                      persistent_count=a.persistent_count,
+                                     persistent_edge_diameters=(a.persistent_edge_diameters
+                                                                if a.persistent_edge_diameters > 0 else None),
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None, rattler_every=5)]
     scene.log(f"reftri engine added: {a.count} tetrahedra of edge {edge_text} per output step, "
               f"rate {a.rate_mode}, middle = central {a.middle:.0%} of width and depth")

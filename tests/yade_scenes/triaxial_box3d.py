@@ -44,6 +44,8 @@ ap.add_argument("--friction", type=float, default=30.0, help="friction angle dur
 ap.add_argument("--count", type=int, default=1500, help="tetrahedra per output step")
 ap.add_argument("--persistent", type=int, default=1500, help="persistent tetrahedra")
 ap.add_argument("--edge-diameters", type=float, default=5.0)
+ap.add_argument("--persistent-edge-diameters", type=float, default=None,
+                help="edge of the persistent tetrahedra (default: --edge-diameters)")
 ap.add_argument("--seed", type=int, default=1)
 ap.add_argument("--aspect", type=float, default=2.0, help="height / width of the initial cloud")
 a = ap.parse_args(sys.argv[1:])
@@ -142,7 +144,7 @@ O.engines = O.engines + [  # both fire at once (the engine's priming frame) and 
     reftri.yade.engine(iterPeriod=every, edge_diameters=a.edge_diameters, count=a.count, out=a.out, rate="increment",
                        regions={"middle": middle}, scalars=scalars, seed=a.seed,
                        quantities=("D11", "D22", "D33", "D12", "D13", "D23", "tr_L", "gdot_max"),
-                       persistent_count=a.persistent),
+                       persistent_count=a.persistent, persistent_edge_diameters=a.persistent_edge_diameters),
 ]
 O.run(every * a.outputs, True)
 reftri.yade.close()

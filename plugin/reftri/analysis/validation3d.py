@@ -358,8 +358,11 @@ def choose_reference(requested: str, exact: Optional[Dict[str, Any]]) -> Tuple[s
 
 def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", estimator: str = "auto",
                 boundary: Optional[str] = None, exact_every: int = 1, reference: str = "auto", ci: str = "block",
-                eq14_box: Optional[Sequence[float]] = (0.8, 0.8, 0.8)) -> Dict[str, Any]:
-    """The numbers of the 3D validation (module docstring)."""
+                eq14_box: Optional[Sequence[float]] = (0.8, 0.8, 0.8),
+                eq14_series: Optional[Path] = None) -> Dict[str, Any]:
+    """The numbers of the 3D validation (module docstring). eq14_series: the persistent series (a PVD or a run
+    folder) of the eq. 14 check when it is not this run's (e.g. a second run of the same scene with smaller
+    persistent tetrahedra); default the run's persistent/ series, else its own when it is persistent."""
     run_dir = run_folder(run_dir)
     stats_csv = run_dir / schema.STATS_NAME
     if not stats_csv.exists():
@@ -493,6 +496,13 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
     if eq14_box is not None:
         pers = run_dir / schema.PERSISTENT_DIR / schema.PVD_NAME
         series = pers if pers.exists() else (pvd if pvd.exists() else None)
+        if eq14_series is not None:
+            given = Path(eq14_series)
+            series = given if given.suffix == ".pvd" else next(
+                (c for c in (given / schema.PERSISTENT_DIR / schema.PVD_NAME, given / schema.PVD_NAME,
+                             given / "reftri" / schema.PVD_NAME) if c.exists()), given / schema.PVD_NAME)
+            if not series.exists():
+                raise FileNotFoundError(f"--eq14-series: no {series}")
         if series is not None:
             try:
                 out["eq14"] = eq14_material_box_3d(series, fractions=tuple(eq14_box))
@@ -664,6 +674,8 @@ def eq14_material_box_3d(series: Path, *, fractions: Tuple[float, float, float] 
     return {
         "series": str(pvd), "time_first": t0, "time_last": t1, "box_fraction": [float(f) for f in fractions],
         "particles_in_box": int(inside0.sum()), "tetrahedra_in_box": int(dI.size),
+        "edge_diameters": edge / float(2.0 * np.mean(radius)) if radius.max() > 0 else float("nan"),
+        "box_size_edges": [float(v) for v in 2.0 * half / edge],
         "reference_ln_volume_ratio": reference, "volume_weighted_int_tr_L": estimate, "ci": [lo_ci, hi_ci],
         "relative_difference": (estimate - reference) / abs(reference) if reference != 0 else float("nan"),
         "plain_mean_int_tr_L": float(dI.mean()),
@@ -725,9 +737,11 @@ def format_table(v: Dict[str, Any]) -> str:
     if "eq14" in v:
         e = v["eq14"]
         fx, fy, fz = e["box_fraction"]
+        size = (f", edge {e['edge_diameters']:.2f} d, the box {' x '.join(f'{b:.1f}' for b in e['box_size_edges'])} "
+                "edges" if "box_size_edges" in e else "")
         lines.append(f"  eq. 14 on the central {fx:g} x {fy:g} x {fz:g} material box ({e['particles_in_box']} particles, "
-                     f"{e['tetrahedra_in_box']} persistent tetrahedra), time {e['time_first']:.4g} to "
-                     f"{e['time_last']:.4g}:")
+                     f"{e['tetrahedra_in_box']} persistent tetrahedra{size}; {e['series']}), time "
+                     f"{e['time_first']:.4g} to {e['time_last']:.4g}:")
         lines.append(f"    ln(V/V0) of the box surface carried by the particles = {e['reference_ln_volume_ratio']:.5f}; "
                      f"volume-weighted int tr(L) dt = {e['volume_weighted_int_tr_L']:.5f} [{e['ci'][0]:.5f}, "
                      f"{e['ci'][1]:.5f}] ({100 * e['relative_difference']:+.1f} %)")
@@ -750,6 +764,10 @@ def add_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eq14-box", nargs=3, type=float, default=(0.8, 0.8, 0.8), metavar=("FX", "FY", "FZ"),
                    help="3D: the material box of the eq. 14 check, the central FX x FY x FZ of the first persistent "
                         "frame (default 0.8 0.8 0.8)")
+    p.add_argument("--eq14-series", default=None, metavar="PATH",
+                   help="3D: the persistent series of the eq. 14 check (a PVD, or a run folder: its persistent/ "
+                        "series, else its own), e.g. a second run with smaller persistent tetrahedra (README, eq. 14 "
+                        "in 3D); default: this run's persistent/ series, else its own if persistent")
     p.add_argument("--reference", choices=list(REFERENCES), default="auto",
                    help="3D: judge the region means against d ln(span)/dt of the walls, against the exact tiling of "
                         "the region (the volume average of the particles' piecewise-linear velocity field), or auto "
@@ -772,7 +790,8 @@ def run(args: argparse.Namespace) -> int:
             v = validate_3d(Path(args.run_dir), after=args.after, region=args.region, estimator=args.estimator,
                             boundary=getattr(args, "boundary", None), exact_every=getattr(args, "exact_every", 1),
                             reference=getattr(args, "reference", "auto"), ci=getattr(args, "ci", "block"),
-                            eq14_box=getattr(args, "eq14_box", (0.8, 0.8, 0.8)))
+                            eq14_box=getattr(args, "eq14_box", (0.8, 0.8, 0.8)),
+                            eq14_series=getattr(args, "eq14_series", None))
     except (OSError, ValueError) as exc:
         print(f"reftri validate: {exc}", file=sys.stderr)
         return 2

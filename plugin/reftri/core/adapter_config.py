@@ -91,6 +91,12 @@ class EngineOptions:
     persistent_vtu_every: int = option(1, group="engine", unit="firings",
                                        help="write the persistent simplices' VTU every this many firings and the last "
                                             "(0: never)")
+    persistent_edge_diameters: Optional[float] = option(
+        None, group="engine", unit="mean particle diameters",
+        help="edge of the persistent simplices in mean particle diameters (None: the statistics' edge). Their "
+             "eq. 14 check on a material box reads the region they stand for, about half an edge beyond the box "
+             "on every side, so a box a few edges across needs them smaller than the statistics' (README, eq. 14 "
+             "in 3D: 3 on the LIGGGHTS prism)")
 
     def __post_init__(self) -> None:
         check_choices(self)
@@ -101,6 +107,8 @@ class EngineOptions:
             setattr(self, name, whole_number(name, getattr(self, name), 1))
         for name in ("persistent_count", "persistent_vtu_every"):
             setattr(self, name, whole_number(name, getattr(self, name), 0))
+        if self.persistent_edge_diameters is not None and not (self.persistent_edge_diameters > 0):
+            raise ValueError(f"persistent_edge_diameters must be positive, got {self.persistent_edge_diameters!r}")
 
 
 @dataclass

@@ -506,7 +506,9 @@ def engine(
         pconf = TrackerConfig(**{**config.__dict__, "mode": "persistent", "count": eo.persistent_count,
                                  "out": None if out is None else str(Path(out) / "persistent"),
                                  "vtu_every": eo.persistent_vtu_every, "vtu_count": None,
-                                 "area_cell": 0.0})  # region means come from the resampled set
+                                 "area_cell": 0.0,  # region means come from the resampled set
+                                 **({} if eo.persistent_edge_diameters is None else
+                                    {"edge_length": None, "edge_diameters": eo.persistent_edge_diameters})})
         h.sinks.append(TrackerWorker(pconf, **worker_options))
     _HOOKS[label] = h
     yade_stop.install(_close_all)
