@@ -32,9 +32,12 @@ frame), its surface carried by the particle motion (linear over the Delaunay tet
 first frame); ln(V1/V0) of the volume it encloses against the volume-weighted combination
 ln(sum V_i(t) / sum V_i(t) exp(-int tr(L)_i dt)) of the persistent tetrahedra whose centroid is in the box at
 the first frame, post-stratified over cells of one edge length as `volumetric.eq14_material_region` does in 2D.
-The box must be several edges wide, since the tetrahedra centred in it stand for a region about half an edge
-larger on every side: the default is 0.8 of the specimen in every axis (on the LIGGGHTS prism, 1.6 edges deep,
-the 2D default 0.7 x 0.8 x 0.7 read -8.2 %, 0.8 -3.6 %, 0.9 -1.5 %).
+The tetrahedra centred in the box stand for a region that reaches up to 0.61 edge beyond it (a vertex's distance
+from the centroid), so where the material's dilation varies within that margin the check reads the larger region:
+on the LIGGGHTS prism (1.6 edges of 4.85 d deep; the dilation falls from 0.053 in the central half to 0.037 at
+0.9 of the specimen, least at the platens) the default 0.8 box reads -7 % with the statistics' edge and -3.1 to
++1.8 % with 12,000 persistent tetrahedra of 3 d (README, eq. 14 in 3D). Hence the engine's
+persistent_edge_diameters and `--eq14-series` (the check on another run's persistent series).
 
 Why the walls and the tiling differ (`wall_layer_profile`, reported for every checked axis). The particles
 touching the walls move with them (their relative speed 0.98-1.00 of the walls' on the YADE cuboid and

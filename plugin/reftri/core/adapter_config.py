@@ -94,9 +94,9 @@ class EngineOptions:
     persistent_edge_diameters: Optional[float] = option(
         None, group="engine", unit="mean particle diameters",
         help="edge of the persistent simplices in mean particle diameters (None: the statistics' edge). Their "
-             "eq. 14 check on a material box reads the region they stand for, about half an edge beyond the box "
-             "on every side, so a box a few edges across needs them smaller than the statistics' (README, eq. 14 "
-             "in 3D: 3 on the LIGGGHTS prism)")
+             "eq. 14 check on a material box reads the region they stand for, up to 0.6 edge beyond the box, so "
+             "where the dilation varies near the box's faces they must be smaller than the statistics' (README, "
+             "eq. 14 in 3D: 12,000 of 3 on the LIGGGHTS prism)")
 
     def __post_init__(self) -> None:
         check_choices(self)
