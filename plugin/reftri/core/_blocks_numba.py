@@ -12,6 +12,33 @@ from numba import njit
 
 
 @njit(cache=True)
+def vertex_numbers(simplices, n):
+    """The particles that are vertices of `simplices` (sorted) and the simplices numbered among them: the
+    np.unique(simplices, return_inverse=True) of indices below n, by marking (no sort)."""
+    mark = np.zeros(n, np.bool_)
+    m = 0
+    for s in range(simplices.shape[0]):
+        for k in range(simplices.shape[1]):
+            q = simplices[s, k]
+            if not mark[q]:
+                mark[q] = True
+                m += 1
+    at = np.empty(m, np.int64)
+    number = np.empty(n, np.int64)  # read only at vertices
+    m = 0
+    for p in range(n):
+        if mark[p]:
+            at[m] = p
+            number[p] = m
+            m += 1
+    local = np.empty_like(simplices)
+    for s in range(simplices.shape[0]):
+        for k in range(simplices.shape[1]):
+            local[s, k] = number[simplices[s, k]]
+    return at, local
+
+
+@njit(cache=True)
 def field_gradient(field, simplices, G):
     """(M, d*d): sum_k field[s_k] (outer) G[s, k] per simplex (the smooth field's L)."""
     M, n_v = simplices.shape
@@ -182,66 +209,122 @@ def trend_variance(rows, a, strata, n_strata, field_gradient, vec):
 
 @njit(cache=True)
 def affine_field(x, v, lo, span, shape, h, centre, cell, reach, at):
-    """`stats.local_affine_field` after its grid is chosen (lo, span, shape (d,), h, centre): the cells' moments,
-    their (2 reach + 1)^d block sums, the regularized fits (Gaussian elimination without pivoting, as
-    `stats._solve_spd`) and the multilinear blend of the fits at the particles `at` (empty: all). Returns
-    (len(at) or n, d)."""
+    """`stats.local_affine_field` after its grid is chosen (lo, span, shape (d,), h, centre), evaluated at the
+    particles `at` (empty: all). Returns (len(at) or n, d).
+
+    Only what those particles' values read is computed: their blend reads the fits of the 2^d cells around each,
+    and a fit sums the moments of the (2 reach + 1)^d cells around its cell. So one pass over all particles adds
+    the global moments (the fits' regularization) and, for the particles in those cells only, the cells' moments;
+    then the regularized fits of the cells read (Gaussian elimination without pivoting, as `stats._solve_spd`)
+    and the multilinear blend at `at`. Each value is the same sum in the same order as when every cell is fitted:
+    the same numbers to the last bit, at a cost of one read of the particles plus work per wanted particle.
+    (Small helpers with array arguments, not one function: numba compiled the corner loops several times slower
+    inside the big one.)"""
     n, d = x.shape
-    p = d + 1
     s3 = np.ones(3, np.int64)
     for a in range(d):
         s3[a] = shape[a]
-    C = s3[0] * s3[1] * s3[2]
-    z1 = np.empty((n, p))
-    u = np.empty((n, d))
-    XX = np.zeros((C, p, p))
-    XV = np.zeros((C, p, d))
-    XXg = np.zeros((p, p))
-    XVg = np.zeros((p, d))
+    every = at.shape[0] == 0
     inv_cell = 1.0 / cell
-    kk = np.zeros(3, np.int64)  # (no allocation inside the loops: numba's allocations cost ~0.1 us each)
-    for i in range(n):
-        z1[i, 0] = 1.0
+    base, frac, fit = _blend_nodes(x, lo, h, shape, s3, at, every)
+    slot, K = _moment_cells(fit, s3, reach, d)
+    flat, glob = _moments(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K)
+    coef = _fits(flat, glob, fit, slot, s3, reach, d, (d + 1) / float(n))
+    return _blend(x, centre, span, inv_cell, base, frac, coef, slot, shape, at, every)
+
+
+@njit(cache=True)
+def _blend_nodes(x, lo, h, shape, s3, at, every):
+    """Per wanted particle its lower blend node (the cell centre (k + 1/2) h below it, clipped into the grid) and
+    its fractions between the nodes; and which cells' fits the blend reads (the 2^d nodes around each)."""
+    d = x.shape[1]
+    m = x.shape[0] if every else at.shape[0]
+    base = np.zeros((m, 3), np.int64)
+    frac = np.zeros((m, 3))
+    fit = np.zeros(s3[0] * s3[1] * s3[2], np.bool_)
+    for row in range(m):
+        i = row if every else at[row]
         for a in range(d):
-            t = x[i, a] - centre[a]
-            if t < -span[a]:
-                t = -span[a]
-            elif t > span[a]:
-                t = span[a]
-            z1[i, a + 1] = t * inv_cell
             w = (x[i, a] - lo[a]) / h[a]
             if w < -1.0:
                 w = -1.0
             elif w > shape[a] + 1.0:
                 w = shape[a] + 1.0
-            u[i, a] = w
-            c = np.int64(np.floor(w))
-            if c < 0:
-                c = 0
-            elif c > shape[a] - 1:
-                c = shape[a] - 1
-            kk[a] = c
-        f = (kk[0] * s3[1] + kk[1]) * s3[2] + kk[2]
-        for a in range(p):
-            for b in range(p):
-                XX[f, a, b] += z1[i, a] * z1[i, b]
-            for b in range(d):
-                XV[f, a, b] += z1[i, a] * v[i, b]
-    for i in range(n):
-        for a in range(p):
-            for b in range(p):
-                XXg[a, b] += z1[i, a] * z1[i, b]
-            for b in range(d):
-                XVg[a, b] += z1[i, a] * v[i, b]
-    prior = (d + 1) / float(n)
-    r0 = reach if d >= 1 else 0
+            t = w - 0.5
+            b0 = np.int64(np.floor(t))
+            if b0 < 0:
+                b0 = 0
+            elif b0 > shape[a] - 1:
+                b0 = shape[a] - 1
+            base[row, a] = b0
+            fr = t - b0
+            if fr < 0.0:
+                fr = 0.0
+            elif fr > 1.0:
+                fr = 1.0
+            frac[row, a] = fr
+    _mark_nodes(base, shape, d, fit)
+    return base, frac, fit
+
+
+@njit(cache=True)
+def _mark_nodes(base, shape, d, fit):
+    for row in range(base.shape[0]):
+        for corner in range(1 << d):
+            f = 0
+            for a in range(d):
+                k = base[row, a] + ((corner >> (d - 1 - a)) & 1)
+                if k > shape[a] - 1:
+                    k = shape[a] - 1
+                f = f * shape[a] + k
+            fit[f] = True
+
+
+@njit(cache=True)
+def _moment_cells(fit, s3, reach, d):
+    """Number the cells whose moments the fits of the cells in `fit` read (the (2 reach + 1)^d around each):
+    slot (C,) their numbers, -1 elsewhere; and how many."""
+    r0 = reach
     r2 = reach if d >= 3 else 0
-    coef = np.zeros((C, p, d))
-    M = np.empty((p, p + d))
+    slot = np.full(fit.size, -1, np.int64)
+    K = 0
     for ci in range(s3[0]):
         for cj in range(s3[1]):
             for ck in range(s3[2]):
-                M[:, :] = 0.0
+                if not fit[(ci * s3[1] + cj) * s3[2] + ck]:
+                    continue
+                for i in range(max(ci - r0, 0), min(ci + r0, s3[0] - 1) + 1):
+                    for j in range(max(cj - reach, 0), min(cj + reach, s3[1] - 1) + 1):
+                        for k in range(max(ck - r2, 0), min(ck + r2, s3[2] - 1) + 1):
+                            g = (i * s3[1] + j) * s3[2] + k
+                            if slot[g] < 0:
+                                slot[g] = K
+                                K += 1
+    return slot, K
+
+
+@njit(cache=True)
+def _fits(flat, glob, fit, slot, s3, reach, d, prior):
+    """(K, p * d): the regularized affine fit of each cell in `fit` (by its moment cell number): the moments of the
+    cells around it plus prior times the global ones, solved by Gaussian elimination without pivoting."""
+    p = d + 1
+    r0 = reach
+    r2 = reach if d >= 3 else 0
+    width = flat.shape[1]
+    pos = _layout(d)  # where each entry of [XX | XV] sits in a moments row
+    pg = np.empty(width)
+    for u in range(width):
+        pg[u] = prior * glob[u]
+    coef = np.zeros((flat.shape[0], p * d))
+    M = np.empty((p, p + d))
+    acc = np.empty(width)
+    for ci in range(s3[0]):
+        for cj in range(s3[1]):
+            for ck in range(s3[2]):
+                c = (ci * s3[1] + cj) * s3[2] + ck
+                if not fit[c]:
+                    continue
+                acc[:] = 0.0
                 for oi in range(-r0, r0 + 1):
                     i = ci + oi
                     if i < 0 or i >= s3[0]:
@@ -254,72 +337,249 @@ def affine_field(x, v, lo, span, shape, h, centre, cell, reach, at):
                             k = ck + ok
                             if k < 0 or k >= s3[2]:
                                 continue
-                            g = (i * s3[1] + j) * s3[2] + k
-                            for a in range(p):
-                                for b in range(p):
-                                    M[a, b] += XX[g, a, b]
-                                for b in range(d):
-                                    M[a, p + b] += XV[g, a, b]
+                            g = slot[(i * s3[1] + j) * s3[2] + k]
+                            for u in range(width):
+                                acc[u] += flat[g, u]
                 for a in range(p):
-                    for b in range(p):
-                        M[a, b] += prior * XXg[a, b]
-                    for b in range(d):
-                        M[a, p + b] += prior * XVg[a, b]
-                for kq in range(p):
-                    piv = M[kq, kq]
                     for b in range(p + d):
-                        M[kq, b] /= piv
-                    for i2 in range(kq + 1, p):
-                        fct = M[i2, kq]
-                        for b in range(p + d):
-                            M[i2, b] -= fct * M[kq, b]
-                for kq in range(p - 1, -1, -1):
-                    for i2 in range(kq):
-                        fct = M[i2, kq]
-                        for b in range(p + d):
-                            M[i2, b] -= fct * M[kq, b]
-                c = (ci * s3[1] + cj) * s3[2] + ck
+                        u = pos[a, b]
+                        M[a, b] = acc[u] + pg[u]
+                _eliminate(M, p, d)
+                g = slot[c]
                 for a in range(p):
                     for b in range(d):
-                        coef[c, a, b] = M[a, p + b]
-    every = at.shape[0] == 0
-    m = n if every else at.shape[0]
+                        coef[g, a * d + b] = M[a, p + b]
+    return coef
+
+
+@njit(cache=True)
+def _eliminate(M, p, d):
+    """Gauss-Jordan on [A | B] (p, p + d) in place, no pivoting (A symmetric positive definite): B becomes A^-1 B."""
+    for kq in range(p):
+        piv = M[kq, kq]
+        for b in range(p + d):
+            M[kq, b] /= piv
+        for i2 in range(kq + 1, p):
+            fct = M[i2, kq]
+            for b in range(p + d):
+                M[i2, b] -= fct * M[kq, b]
+    for kq in range(p - 1, -1, -1):
+        for i2 in range(kq):
+            fct = M[i2, kq]
+            for b in range(p + d):
+                M[i2, b] -= fct * M[kq, b]
+
+
+@njit(cache=True)
+def _blend(x, centre, span, inv_cell, base, frac, coef, slot, shape, at, every):
+    """The multilinear blend of the fits (K, p * d) of the 2^d nodes around each wanted particle, evaluated there."""
+    m = base.shape[0]
+    d = x.shape[1]
+    p = d + 1
+    pd = p * d
     out = np.zeros((m, d))
-    base = np.zeros(3, np.int64)
-    frac = np.zeros(3)
-    bl = np.zeros((p, d))
-    n_corner = 1 << d
-    node = np.zeros(3, np.int64)
+    bl = np.zeros(pd)
+    z = np.zeros(p)
+    z[0] = 1.0
     for row in range(m):
         i = row if every else at[row]
         for a in range(d):
-            t = u[i, a] - 0.5
-            b0 = np.int64(np.floor(t))
-            if b0 < 0:
-                b0 = 0
-            elif b0 > shape[a] - 1:
-                b0 = shape[a] - 1
-            base[a] = b0
-            fr = t - b0
-            if fr < 0.0:
-                fr = 0.0
-            elif fr > 1.0:
-                fr = 1.0
-            frac[a] = fr
-        bl[:, :] = 0.0
-        for corner in range(n_corner):
+            z[a + 1] = _scaled(x[i, a], centre[a], span[a], inv_cell)
+        bl[:] = 0.0
+        for corner in range(1 << d):
             wgt = 1.0
+            f = 0
             for a in range(d):
                 bit = (corner >> (d - 1 - a)) & 1  # np.ndindex order: the last axis fastest
-                node[a] = min(base[a] + bit, shape[a] - 1)
-                wgt *= frac[a] if bit == 1 else 1.0 - frac[a]
-            c = (node[0] * s3[1] + node[1]) * s3[2] + node[2]
-            for a in range(p):
-                for b in range(d):
-                    bl[a, b] += wgt * coef[c, a, b]
+                k = base[row, a] + bit
+                if k > shape[a] - 1:
+                    k = shape[a] - 1
+                f = f * shape[a] + k
+                wgt *= frac[row, a] if bit == 1 else 1.0 - frac[row, a]
+            _add_scaled(bl, wgt, coef[slot[f]])
         for b in range(d):
             t = 0.0
             for a in range(p):
-                t += z1[i, a] * bl[a, b]
+                t += z[a] * bl[a * d + b]
             out[row, b] = t
     return out
+
+
+@njit(cache=True)
+def _add_scaled(acc, w, row):
+    for u in range(acc.shape[0]):
+        acc[u] += w * row[u]
+
+
+@njit(cache=True)
+def _cell_axis(xa, lo, h, shape):
+    """The cell coordinate along one axis (the grid's clips: far particles join its edge cells)."""
+    w = (xa - lo) / h
+    if w < -1.0:
+        w = -1.0
+    elif w > shape + 1.0:
+        w = shape + 1.0
+    c = np.int64(np.floor(w))
+    if c < 0:
+        c = 0
+    elif c > shape - 1:
+        c = shape - 1
+    return c
+
+
+@njit(cache=True)
+def _scaled(xa, centre, span, inv_cell):
+    """A coordinate of z1 = (1, (x - centre) / cell), clipped to the grid's span."""
+    t = xa - centre
+    if t < -span:
+        t = -span
+    elif t > span:
+        t = span
+    return t * inv_cell
+
+
+@njit(cache=True)
+def _layout(d):
+    """(p, p + d): the column of a moments row (count, sum z, sum z_a z_b for a <= b, sum v, sum z_a v_b) holding
+    each entry of [sum z1 z1^T | sum z1 v^T], z1 = (1, z) (z1 z1^T is symmetric: one sum serves both triangles)."""
+    p = d + 1
+    pos = np.zeros((p, p + d), np.int64)
+    u = 1
+    for a in range(1, p):
+        pos[0, a] = pos[a, 0] = u
+        u += 1
+    for a in range(1, p):
+        for b in range(a, p):
+            pos[a, b] = pos[b, a] = u
+            u += 1
+    for b in range(d):
+        pos[0, p + b] = u
+        u += 1
+    for a in range(1, p):
+        for b in range(d):
+            pos[a, p + b] = u
+            u += 1
+    return pos
+
+
+@njit(cache=True)
+def _moments(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K):
+    """One pass over the particles: the moments of the cells numbered in `slot` (-1: not wanted) and of all
+    particles, as rows of (count, sum z, sum z_a z_b for a <= b, sum v, sum z_a v_b), z = (x - centre) / cell.
+    Each sum is added particle by particle in their order (the array code's order); the global sums stay in
+    registers (several times faster than in an array). 2D and 3D (the particles' dimensions)."""
+    if x.shape[1] == 3:
+        return _moments3(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K)
+    return _moments2(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K)
+
+
+@njit(cache=True)
+def _moments3(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K):
+    n = x.shape[0]
+    flat = np.zeros((K, 22))
+    g1 = g2 = g3 = g11 = g12 = g13 = g22 = g23 = g33 = 0.0
+    gv0 = gv1 = gv2 = g10 = g11v = g12v = g20 = g21 = g22v = g30 = g31 = g32 = 0.0
+    for i in range(n):
+        x0, x1, x2 = x[i, 0], x[i, 1], x[i, 2]
+        v0, v1, v2 = v[i, 0], v[i, 1], v[i, 2]
+        z1 = _scaled(x0, centre[0], span[0], inv_cell)
+        z2 = _scaled(x1, centre[1], span[1], inv_cell)
+        z3 = _scaled(x2, centre[2], span[2], inv_cell)
+        z11, z12, z13, z22, z23, z33 = z1 * z1, z1 * z2, z1 * z3, z2 * z2, z2 * z3, z3 * z3
+        a10, a11, a12 = z1 * v0, z1 * v1, z1 * v2
+        a20, a21, a22 = z2 * v0, z2 * v1, z2 * v2
+        a30, a31, a32 = z3 * v0, z3 * v1, z3 * v2
+        g1 += z1
+        g2 += z2
+        g3 += z3
+        g11 += z11
+        g12 += z12
+        g13 += z13
+        g22 += z22
+        g23 += z23
+        g33 += z33
+        gv0 += v0
+        gv1 += v1
+        gv2 += v2
+        g10 += a10
+        g11v += a11
+        g12v += a12
+        g20 += a20
+        g21 += a21
+        g22v += a22
+        g30 += a30
+        g31 += a31
+        g32 += a32
+        f = slot[(_cell_axis(x0, lo[0], h[0], shape[0]) * s3[1] + _cell_axis(x1, lo[1], h[1], shape[1])) * s3[2]
+                 + _cell_axis(x2, lo[2], h[2], shape[2])]
+        if f < 0:
+            continue
+        r = flat[f]
+        r[0] += 1.0
+        r[1] += z1
+        r[2] += z2
+        r[3] += z3
+        r[4] += z11
+        r[5] += z12
+        r[6] += z13
+        r[7] += z22
+        r[8] += z23
+        r[9] += z33
+        r[10] += v0
+        r[11] += v1
+        r[12] += v2
+        r[13] += a10
+        r[14] += a11
+        r[15] += a12
+        r[16] += a20
+        r[17] += a21
+        r[18] += a22
+        r[19] += a30
+        r[20] += a31
+        r[21] += a32
+    glob = np.array([float(n), g1, g2, g3, g11, g12, g13, g22, g23, g33, gv0, gv1, gv2,
+                     g10, g11v, g12v, g20, g21, g22v, g30, g31, g32])
+    return flat, glob
+
+
+@njit(cache=True)
+def _moments2(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K):
+    n = x.shape[0]
+    flat = np.zeros((K, 12))
+    g1 = g2 = g11 = g12 = g22 = gv0 = gv1 = g10 = g11v = g20 = g21 = 0.0
+    for i in range(n):
+        x0, x1 = x[i, 0], x[i, 1]
+        v0, v1 = v[i, 0], v[i, 1]
+        z1 = _scaled(x0, centre[0], span[0], inv_cell)
+        z2 = _scaled(x1, centre[1], span[1], inv_cell)
+        z11, z12, z22 = z1 * z1, z1 * z2, z2 * z2
+        a10, a11, a20, a21 = z1 * v0, z1 * v1, z2 * v0, z2 * v1
+        g1 += z1
+        g2 += z2
+        g11 += z11
+        g12 += z12
+        g22 += z22
+        gv0 += v0
+        gv1 += v1
+        g10 += a10
+        g11v += a11
+        g20 += a20
+        g21 += a21
+        f = slot[_cell_axis(x0, lo[0], h[0], shape[0]) * s3[1] + _cell_axis(x1, lo[1], h[1], shape[1])]
+        if f < 0:
+            continue
+        r = flat[f]
+        r[0] += 1.0
+        r[1] += z1
+        r[2] += z2
+        r[3] += z11
+        r[4] += z12
+        r[5] += z22
+        r[6] += v0
+        r[7] += v1
+        r[8] += a10
+        r[9] += a11
+        r[10] += a20
+        r[11] += a21
+    glob = np.array([float(n), g1, g2, g11, g12, g22, gv0, gv1, g10, g11v, g20, g21])
+    return flat, glob

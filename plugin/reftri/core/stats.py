@@ -503,7 +503,8 @@ _FIT_REACH = 1
 
 
 def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[np.ndarray] = None, *,
-                       use_numba: Optional[bool] = None) -> np.ndarray:
+                       use_numba: Optional[bool] = None,
+                       bounds: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> np.ndarray:
     """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
 
     The particles' bounding box is cut into cells of about `cell` (round(span / cell) per axis); each cell gets
@@ -512,16 +513,18 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     value is the multilinear blend of the fits of the 2^d cell centres around it: continuous, and exact for an
     affine field. What the fits leave, v - field, is the non-affine motion below the scale `cell`.
 
-    `at`: indices of the particles where the field is wanted (default: all). The fits still use every
-    particle; only the blend is restricted, so the values at those particles are the same to the last bit
-    (the Tracker needs the field at the simplices' vertices only: 10^6 particles, 12,000 triangles).
-    use_numba: None (compiled when numba is there and the work is worth it), True, False; the same numbers to
-    rounding.
+    `at`: indices of the particles where the field is wanted (default: all); the values there are the same to
+    the last bit. The compiled kernel then fits only the cells the blend at those particles reads, from the
+    particles of the cells around them (with every particle in the regularization): one read of the particles
+    plus work that grows with `at` (the Tracker needs the field at the simplices' vertices only: 10^6
+    particles, 12,000 triangles); the array code fits every cell. use_numba: None (compiled when numba is there
+    and the work is worth it), True, False; the same numbers to rounding. `bounds`: (lo, hi) of x per axis, if
+    known (`neighbours.column_bounds`).
     """
     x = np.asarray(x, dtype=float)
     v = np.asarray(v, dtype=float)
     n, d = x.shape
-    lo, hi = x.min(axis=0), x.max(axis=0)
+    lo, hi = column_bounds(x) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
     # a particle far from the rest must not size the grid (issue #13: one at 1e9 asked for 1e16 cells): the grid
     # spans where the particles are, and the few outside it join its edge cells
     outside = bool(np.sum(np.log(np.maximum(1.0, (hi - lo) / cell))) > np.log(1000.0 * n + 1e6))
@@ -619,19 +622,23 @@ class BlockError:
 class ParticleBlocks:
     """One step's particles and simplices, prepared once for `particle_block_sem` of many regions and quantities.
 
-    `field` is the smooth velocity field (`local_affine_field` at the scale `cell`), `noise` = v - field the
-    non-affine rest, `label` each particle's block (cubes of side `block`, default `cell`, over the particles'
-    bounding box). Per simplex and vertex k it keeps noise_k (outer) b_k, the vertex's share of the simplex's
-    noise gradient, and per simplex the gradient of the smooth field, sum_k field_k (outer) b_k: a quantity
-    Q = sum_ij A_ij L_ij then only needs a product with A for every region and estimator.
+    A linear quantity's mean is sum_p w_p . v_p with w_p nonzero only at the simplices' vertices, so everything
+    is kept at the vertices only (`vertices`, sorted, and `simplices` numbered among them): `field` the smooth
+    velocity field there (`local_affine_field` at the scale `cell`, whose fits still read every particle of the
+    cells the vertices' blend reaches), `noise` = v - field the non-affine rest, `label` each vertex's block
+    (cubes of side `block`, default `cell`, over all particles' bounding box; numbered among the blocks holding
+    a vertex, in the blocks' order), and per simplex the gradient of the smooth field, sum_k field_k (outer) b_k.
+    Beyond one read of the particles (their bounds and the fits' moments) the cost grows with the simplices.
     """
 
     def __init__(self, x: np.ndarray, v: np.ndarray, simplices: np.ndarray, *, cell: float,
                  block: Optional[float] = None, field: Optional[np.ndarray] = None,
                  gradients: Optional[np.ndarray] = None, same_block: Optional[np.ndarray] = None,
                  use_numba: Optional[bool] = None):
-        """use_numba: None (the compiled kernels when numba is there and the step is worth it), True, False;
-        the same numbers either way (to rounding)."""
+        """field: the smooth field at every particle, if already computed (else `local_affine_field` at the
+        vertices); same_block: each point's particle, whose block it shares (periodic images); use_numba: None
+        (the compiled kernels when numba is there and the step is worth it), True, False; the same numbers either
+        way (to rounding)."""
         x = np.asarray(x, dtype=float)
         v = np.asarray(v, dtype=float)
         s = np.asarray(simplices, dtype=np.int64)
@@ -640,16 +647,24 @@ class ParticleBlocks:
             raise ValueError(f"velocities have shape {v.shape}, positions {x.shape}")
         self.d = d
         self._k = _block_kernels(s.size if use_numba is None else None, use_numba)
-        # the field at the vertices only (`local_affine_field` with `at`: the same values); particles that are
-        # no vertex keep field and noise 0 (nothing reads them)
-        # np.unique(s), by counting (no sort)
-        at = np.flatnonzero(np.bincount(s.ravel(), minlength=n)) if s.size else np.empty(0, dtype=np.int64)
-        full = np.zeros_like(v)
-        full[at] = (local_affine_field(x, v, cell, at=at, use_numba=self._k is not None) if field is None
-                    else np.asarray(field, dtype=float)[at])
-        self.field = full
-        self.noise = np.zeros_like(v)
-        self.noise[at] = v[at] - full[at]
+        # the vertices (sorted) and the simplices numbered among them
+        if self._k is not None and s.size:
+            at, local = self._k.vertex_numbers(np.ascontiguousarray(s), n)
+        elif s.size:
+            at, local = np.unique(s, return_inverse=True)
+            local = local.reshape(s.shape).astype(np.int64)
+        else:
+            at, local = np.empty(0, dtype=np.int64), s.reshape(-1, d + 1)
+        self.vertices = at
+        bounds = column_bounds(x) if n else (np.zeros(d), np.zeros(d))
+        if field is not None:
+            f = np.asarray(field, dtype=float)[at]
+        elif at.size:
+            f = local_affine_field(x, v, cell, at=at, use_numba=self._k is not None, bounds=bounds)
+        else:
+            f = np.zeros((0, d))
+        self.field = np.ascontiguousarray(f)  # (m, d) at the vertices
+        self.noise = np.ascontiguousarray(v[at] - f)
         if gradients is not None:
             G = np.asarray(gradients, dtype=float)
         elif self._k is not None and s.shape[0]:
@@ -659,35 +674,41 @@ class ParticleBlocks:
         self.valid = np.isfinite(G).all(axis=(1, 2))
         if not self.valid.all():
             G = np.where(self.valid[:, None, None], G, 0.0)
-        side = float(cell if block is None else block)
-        lo = x.min(axis=0) if n else np.zeros(d)
-        with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
-            kf = np.floor(np.clip((x - lo) / side, 0.0, 2.0 ** 52))
-        k = kf.astype(np.int64)
-        shape = (k.max(axis=0) + 1) if n else np.ones(d, dtype=np.int64)
-        if n and np.sum(np.log(shape.astype(float))) <= np.log(8.0 * n + 64):
-            label = np.ravel_multi_index(tuple(k.T), tuple(shape))
-            self.n_labels = int(np.prod(shape))
-        elif n:
-            # a particle far from the rest (issue #13): number only the occupied blocks, not the empty space
-            _, label = np.unique(k, axis=0, return_inverse=True)
-            label = label.reshape(-1).astype(np.int64)
-            self.n_labels = int(label.max()) + 1
-        else:
-            label = np.empty(0, dtype=np.int64)
-            self.n_labels = 1
-        if same_block is not None:  # periodic images share their particle's block (its own non-affine motion)
-            label = label[np.asarray(same_block, dtype=np.int64)]
-        self.label = np.ascontiguousarray(label, dtype=np.int64)  # (N,) each particle's block
-        self.simplices = np.ascontiguousarray(s)
+        self.label, self.n_labels = self._labels(x, at if same_block is None else
+                                                 np.asarray(same_block, dtype=np.int64)[at],
+                                                 float(cell if block is None else block), bounds)
+        self.simplices = np.ascontiguousarray(local, dtype=np.int64)  # (M, d+1) numbered among the vertices
         self.gradients = np.ascontiguousarray(G)  # (M, d+1, d), zero for invalid simplices
-        self.noise = np.ascontiguousarray(self.noise)
         # the smooth field's gradient per simplex, sum_k field_k (outer) b_k
-        if self._k is not None:
-            self.field_gradient = self._k.field_gradient(np.ascontiguousarray(self.field), self.simplices,
-                                                         self.gradients)
+        if self._k is not None and s.shape[0]:
+            self.field_gradient = self._k.field_gradient(self.field, self.simplices, self.gradients)
         else:
-            self.field_gradient = np.einsum("mki,mkj->mij", self.field[s], G).reshape(s.shape[0], d * d)
+            self.field_gradient = np.einsum("mki,mkj->mij", self.field[self.simplices], G).reshape(s.shape[0], d * d)
+
+    @staticmethod
+    def _labels(x: np.ndarray, points: np.ndarray, side: float, bounds) -> Tuple[np.ndarray, int]:
+        """The blocks (cubes of `side` from the corner of all particles' bounding box) of x[points], numbered
+        among those holding one of them in the order of the blocks' coordinates (lexicographic, the last axis
+        fastest, as np.ravel_multi_index): (labels, number of blocks)."""
+        d = x.shape[1]
+        if points.size == 0:
+            return np.empty(0, dtype=np.int64), 1
+        lo, hi = bounds
+        with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
+            kf = np.floor(np.clip((x[points] - lo) / side, 0.0, 2.0 ** 52))
+            top = np.floor(np.clip((hi - lo) / side, 0.0, 2.0 ** 52))  # the largest block coordinate of all
+        k = kf.astype(np.int64)
+        shape = top.astype(np.int64) + 1
+        if np.sum(np.log(shape.astype(float))) <= np.log(8.0 * x.shape[0] + 64):
+            flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
+            used = np.zeros(int(np.prod(shape)), dtype=bool)
+            used[flat] = True
+            number = np.cumsum(used) - 1
+            return np.ascontiguousarray(number[flat], dtype=np.int64), int(number[-1]) + 1
+        # a particle far from the rest (issue #13): the occupied blocks only, not the empty space
+        _, label = np.unique(k, axis=0, return_inverse=True)
+        label = label.reshape(-1).astype(np.int64)
+        return np.ascontiguousarray(label), int(label.max()) + 1
 
     def sem(self, rows: np.ndarray, weights: np.ndarray, component: np.ndarray,
             strata: Optional[np.ndarray] = None) -> "BlockError":
