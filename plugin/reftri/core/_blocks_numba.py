@@ -12,30 +12,86 @@ from numba import njit
 
 
 @njit(cache=True)
-def vertex_numbers(simplices, n):
-    """The particles that are vertices of `simplices` (sorted) and the simplices numbered among them: the
-    np.unique(simplices, return_inverse=True) of indices below n, by marking (no sort)."""
-    mark = np.zeros(n, np.bool_)
+def vertex_rows(simplices, x, v):
+    """The particles that are vertices of `simplices` (sorted), the simplices numbered among them (the
+    np.unique(simplices, return_inverse=True), by marking: no sort), the vertices' rows of x and v (what follows
+    works on these compact rows), and the bounds (lo, hi) of all rows of x (`neighbours.column_bounds`)."""
+    n, d = x.shape
+    number = np.zeros(n, np.int32)  # 1 + the vertex number, 0: no vertex (one array: fewer cache lines to miss)
     m = 0
     for s in range(simplices.shape[0]):
         for k in range(simplices.shape[1]):
             q = simplices[s, k]
-            if not mark[q]:
-                mark[q] = True
+            if number[q] == 0:
+                number[q] = 1
                 m += 1
     at = np.empty(m, np.int64)
-    number = np.empty(n, np.int64)  # read only at vertices
+    xa = np.empty((m, d))
+    va = np.empty((m, d))
+    lo, hi = _bounds(x)
     m = 0
     for p in range(n):
-        if mark[p]:
+        if number[p] != 0:
             at[m] = p
-            number[p] = m
             m += 1
+            number[p] = m
+    for r in range(m):
+        p = at[r]
+        for a in range(d):
+            xa[r, a] = x[p, a]
+            va[r, a] = v[p, a]
     local = np.empty_like(simplices)
     for s in range(simplices.shape[0]):
         for k in range(simplices.shape[1]):
-            local[s, k] = number[simplices[s, k]]
-    return at, local
+            local[s, k] = number[simplices[s, k]] - 1
+    return at, local, xa, va, lo, hi
+
+
+@njit(cache=True)
+def _bounds(x):
+    """(lo, hi) per axis of the rows of x (NaN never counts), the 2D and 3D sums in registers."""
+    n, d = x.shape
+    lo = np.full(d, np.inf)
+    hi = np.full(d, -np.inf)
+    if d == 2:
+        l0, l1, h0, h1 = np.inf, np.inf, -np.inf, -np.inf
+        for p in range(n):
+            a, b = x[p, 0], x[p, 1]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+        lo[0], lo[1], hi[0], hi[1] = l0, l1, h0, h1
+    elif d == 3:
+        l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
+        for p in range(n):
+            a, b, c = x[p, 0], x[p, 1], x[p, 2]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+            if c < l2:
+                l2 = c
+            if c > h2:
+                h2 = c
+        lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
+    else:
+        for p in range(n):
+            for a in range(d):
+                t = x[p, a]
+                if t < lo[a]:
+                    lo[a] = t
+                if t > hi[a]:
+                    hi[a] = t
+    return lo, hi
 
 
 @njit(cache=True)
@@ -208,11 +264,11 @@ def trend_variance(rows, a, strata, n_strata, field_gradient, vec):
 
 
 @njit(cache=True)
-def affine_field(x, v, lo, span, shape, h, centre, cell, reach, at):
+def affine_field(x, v, lo, span, shape, h, centre, cell, reach, xw):
     """`stats.local_affine_field` after its grid is chosen (lo, span, shape (d,), h, centre), evaluated at the
-    particles `at` (empty: all). Returns (len(at) or n, d).
+    positions xw (m, d) of some of the particles (x itself: all). Returns (m, d).
 
-    Only what those particles' values read is computed: their blend reads the fits of the 2^d cells around each,
+    Only what the values there read is computed: their blend reads the fits of the 2^d cells around each,
     and a fit sums the moments of the (2 reach + 1)^d cells around its cell. So one pass over all particles adds
     the global moments (the fits' regularization) and, for the particles in those cells only, the cells' moments;
     then the regularized fits of the cells read (Gaussian elimination without pivoting, as `stats._solve_spd`)
@@ -224,28 +280,25 @@ def affine_field(x, v, lo, span, shape, h, centre, cell, reach, at):
     s3 = np.ones(3, np.int64)
     for a in range(d):
         s3[a] = shape[a]
-    every = at.shape[0] == 0
     inv_cell = 1.0 / cell
-    base, frac, fit = _blend_nodes(x, lo, h, shape, s3, at, every)
+    base, frac, fit = _blend_nodes(xw, lo, h, shape, s3)
     slot, K = _moment_cells(fit, s3, reach, d)
     flat, glob = _moments(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K)
     coef = _fits(flat, glob, fit, slot, s3, reach, d, (d + 1) / float(n))
-    return _blend(x, centre, span, inv_cell, base, frac, coef, slot, shape, at, every)
+    return _blend(xw, centre, span, inv_cell, base, frac, coef, slot, shape)
 
 
 @njit(cache=True)
-def _blend_nodes(x, lo, h, shape, s3, at, every):
-    """Per wanted particle its lower blend node (the cell centre (k + 1/2) h below it, clipped into the grid) and
+def _blend_nodes(xw, lo, h, shape, s3):
+    """Per wanted position its lower blend node (the cell centre (k + 1/2) h below it, clipped into the grid) and
     its fractions between the nodes; and which cells' fits the blend reads (the 2^d nodes around each)."""
-    d = x.shape[1]
-    m = x.shape[0] if every else at.shape[0]
+    m, d = xw.shape
     base = np.zeros((m, 3), np.int64)
     frac = np.zeros((m, 3))
     fit = np.zeros(s3[0] * s3[1] * s3[2], np.bool_)
     for row in range(m):
-        i = row if every else at[row]
         for a in range(d):
-            w = (x[i, a] - lo[a]) / h[a]
+            w = (xw[row, a] - lo[a]) / h[a]
             if w < -1.0:
                 w = -1.0
             elif w > shape[a] + 1.0:
@@ -354,27 +407,28 @@ def _fits(flat, glob, fit, slot, s3, reach, d, prior):
 
 @njit(cache=True)
 def _eliminate(M, p, d):
-    """Gauss-Jordan on [A | B] (p, p + d) in place, no pivoting (A symmetric positive definite): B becomes A^-1 B."""
+    """Gauss-Jordan on [A | B] (p, p + d) in place, no pivoting (A symmetric positive definite): B becomes A^-1 B.
+    Only the entries still read are updated: those left of the pivot are zeros (a - a * 1 is 0 exactly), so the
+    result is that of the full row operations (`stats._solve_spd`) to the last bit."""
     for kq in range(p):
         piv = M[kq, kq]
-        for b in range(p + d):
+        for b in range(kq + 1, p + d):
             M[kq, b] /= piv
         for i2 in range(kq + 1, p):
             fct = M[i2, kq]
-            for b in range(p + d):
+            for b in range(kq + 1, p + d):
                 M[i2, b] -= fct * M[kq, b]
-    for kq in range(p - 1, -1, -1):
+    for kq in range(p - 1, 0, -1):
         for i2 in range(kq):
             fct = M[i2, kq]
-            for b in range(p + d):
+            for b in range(p, p + d):
                 M[i2, b] -= fct * M[kq, b]
 
 
 @njit(cache=True)
-def _blend(x, centre, span, inv_cell, base, frac, coef, slot, shape, at, every):
-    """The multilinear blend of the fits (K, p * d) of the 2^d nodes around each wanted particle, evaluated there."""
-    m = base.shape[0]
-    d = x.shape[1]
+def _blend(xw, centre, span, inv_cell, base, frac, coef, slot, shape):
+    """The multilinear blend of the fits (K, p * d) of the 2^d nodes around each wanted position, evaluated there."""
+    m, d = xw.shape
     p = d + 1
     pd = p * d
     out = np.zeros((m, d))
@@ -382,9 +436,8 @@ def _blend(x, centre, span, inv_cell, base, frac, coef, slot, shape, at, every):
     z = np.zeros(p)
     z[0] = 1.0
     for row in range(m):
-        i = row if every else at[row]
         for a in range(d):
-            z[a + 1] = _scaled(x[i, a], centre[a], span[a], inv_cell)
+            z[a + 1] = _scaled(xw[row, a], centre[a], span[a], inv_cell)
         bl[:] = 0.0
         for corner in range(1 << d):
             wgt = 1.0
@@ -413,18 +466,14 @@ def _add_scaled(acc, w, row):
 
 @njit(cache=True)
 def _cell_axis(xa, lo, h, shape):
-    """The cell coordinate along one axis (the grid's clips: far particles join its edge cells)."""
+    """The cell coordinate along one axis, clipped into the grid (far particles join its edge cells; NaN the
+    first): clip(floor((xa - lo) / h), 0, shape - 1), with one truncation inside the grid."""
     w = (xa - lo) / h
-    if w < -1.0:
-        w = -1.0
-    elif w > shape + 1.0:
-        w = shape + 1.0
-    c = np.int64(np.floor(w))
-    if c < 0:
-        c = 0
-    elif c > shape - 1:
-        c = shape - 1
-    return c
+    if not w >= 0.0:
+        return 0
+    if w >= shape:
+        return shape - 1
+    return np.int64(w)
 
 
 @njit(cache=True)

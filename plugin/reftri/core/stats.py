@@ -504,7 +504,8 @@ _FIT_REACH = 1
 
 def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[np.ndarray] = None, *,
                        use_numba: Optional[bool] = None,
-                       bounds: Optional[Tuple[np.ndarray, np.ndarray]] = None) -> np.ndarray:
+                       bounds: Optional[Tuple[np.ndarray, np.ndarray]] = None,
+                       at_x: Optional[np.ndarray] = None) -> np.ndarray:
     """A smooth velocity field at the particles: affine least-squares fits, blended between cells.
 
     The particles' bounding box is cut into cells of about `cell` (round(span / cell) per axis); each cell gets
@@ -518,8 +519,8 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     particles of the cells around them (with every particle in the regularization): one read of the particles
     plus work that grows with `at` (the Tracker needs the field at the simplices' vertices only: 10^6
     particles, 12,000 triangles); the array code fits every cell. use_numba: None (compiled when numba is there
-    and the work is worth it), True, False; the same numbers to rounding. `bounds`: (lo, hi) of x per axis, if
-    known (`neighbours.column_bounds`).
+    and the work is worth it), True, False; the same numbers to rounding. `bounds`: (lo, hi) of x per axis, and
+    `at_x`: x[at], if known (`neighbours.column_bounds`, `ParticleBlocks`).
     """
     x = np.asarray(x, dtype=float)
     v = np.asarray(v, dtype=float)
@@ -550,9 +551,10 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     centre = lo + 0.5 * span
     kern = _block_kernels(4 * n if use_numba is None else None, use_numba) if n else None
     if kern is not None:  # (the clips below change nothing for particles inside the grid)
-        idx = np.empty(0, dtype=np.int64) if at is None else np.ascontiguousarray(at, dtype=np.int64)
-        return kern.affine_field(np.ascontiguousarray(x), np.ascontiguousarray(v), lo, span, shape, h, centre,
-                                 float(cell), _FIT_REACH, idx)
+        x = np.ascontiguousarray(x)
+        xw = x if at is None else np.ascontiguousarray(x[np.asarray(at, dtype=np.int64)] if at_x is None else at_x,
+                                                      dtype=float)
+        return kern.affine_field(x, np.ascontiguousarray(v), lo, span, shape, h, centre, float(cell), _FIT_REACH, xw)
     # scaled: well-conditioned equations; the clips only matter for particles outside the grid (issue #13)
     z1 = np.c_[np.ones(n), (np.clip(x - centre, -span, span) if outside else x - centre) / float(cell)]
     u = (x - lo) / h
@@ -647,36 +649,38 @@ class ParticleBlocks:
             raise ValueError(f"velocities have shape {v.shape}, positions {x.shape}")
         self.d = d
         self._k = _block_kernels(s.size if use_numba is None else None, use_numba)
-        # the vertices (sorted) and the simplices numbered among them
+        # the vertices (sorted), the simplices numbered among them, and the vertices' positions and velocities
         if self._k is not None and s.size:
-            at, local = self._k.vertex_numbers(np.ascontiguousarray(s), n)
-        elif s.size:
-            at, local = np.unique(s, return_inverse=True)
-            local = local.reshape(s.shape).astype(np.int64)
+            x, v = np.ascontiguousarray(x), np.ascontiguousarray(v)
+            at, local, xa, va, *bounds = self._k.vertex_rows(np.ascontiguousarray(s), x, v)
         else:
-            at, local = np.empty(0, dtype=np.int64), s.reshape(-1, d + 1)
+            if s.size:
+                at, local = np.unique(s, return_inverse=True)
+                local = local.reshape(s.shape).astype(np.int64)
+            else:
+                at, local = np.empty(0, dtype=np.int64), s.reshape(-1, d + 1)
+            xa, va = x[at], v[at]
+            bounds = column_bounds(x) if n else (np.zeros(d), np.zeros(d))
         self.vertices = at
-        bounds = column_bounds(x) if n else (np.zeros(d), np.zeros(d))
         if field is not None:
             f = np.asarray(field, dtype=float)[at]
         elif at.size:
-            f = local_affine_field(x, v, cell, at=at, use_numba=self._k is not None, bounds=bounds)
+            f = local_affine_field(x, v, cell, at=at, use_numba=self._k is not None, bounds=bounds, at_x=xa)
         else:
             f = np.zeros((0, d))
         self.field = np.ascontiguousarray(f)  # (m, d) at the vertices
-        self.noise = np.ascontiguousarray(v[at] - f)
+        self.noise = np.ascontiguousarray(va - f)
         if gradients is not None:
             G = np.asarray(gradients, dtype=float)
         elif self._k is not None and s.shape[0]:
-            G = self._k.shape_gradients(np.ascontiguousarray(x), np.ascontiguousarray(s))
+            G = self._k.shape_gradients(xa, local)  # the same coordinates: the same numbers
         else:
             G = shape_gradients(x, s)
         self.valid = np.isfinite(G).all(axis=(1, 2))
         if not self.valid.all():
             G = np.where(self.valid[:, None, None], G, 0.0)
-        self.label, self.n_labels = self._labels(x, at if same_block is None else
-                                                 np.asarray(same_block, dtype=np.int64)[at],
-                                                 float(cell if block is None else block), bounds)
+        own = xa if same_block is None else x[np.asarray(same_block, dtype=np.int64)[at]]
+        self.label, self.n_labels = self._labels(own, x.shape[0], float(cell if block is None else block), bounds)
         self.simplices = np.ascontiguousarray(local, dtype=np.int64)  # (M, d+1) numbered among the vertices
         self.gradients = np.ascontiguousarray(G)  # (M, d+1, d), zero for invalid simplices
         # the smooth field's gradient per simplex, sum_k field_k (outer) b_k
@@ -686,20 +690,19 @@ class ParticleBlocks:
             self.field_gradient = np.einsum("mki,mkj->mij", self.field[self.simplices], G).reshape(s.shape[0], d * d)
 
     @staticmethod
-    def _labels(x: np.ndarray, points: np.ndarray, side: float, bounds) -> Tuple[np.ndarray, int]:
-        """The blocks (cubes of `side` from the corner of all particles' bounding box) of x[points], numbered
-        among those holding one of them in the order of the blocks' coordinates (lexicographic, the last axis
-        fastest, as np.ravel_multi_index): (labels, number of blocks)."""
-        d = x.shape[1]
-        if points.size == 0:
+    def _labels(points: np.ndarray, n: int, side: float, bounds) -> Tuple[np.ndarray, int]:
+        """The blocks (cubes of `side` from the corner of the bounding box `bounds` of all n particles) of
+        `points`, numbered among those holding one of them in the order of the blocks' coordinates
+        (lexicographic, the last axis fastest, as np.ravel_multi_index): (labels, number of blocks)."""
+        if points.shape[0] == 0:
             return np.empty(0, dtype=np.int64), 1
         lo, hi = bounds
         with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
-            kf = np.floor(np.clip((x[points] - lo) / side, 0.0, 2.0 ** 52))
+            kf = np.floor(np.clip((points - lo) / side, 0.0, 2.0 ** 52))
             top = np.floor(np.clip((hi - lo) / side, 0.0, 2.0 ** 52))  # the largest block coordinate of all
         k = kf.astype(np.int64)
         shape = top.astype(np.int64) + 1
-        if np.sum(np.log(shape.astype(float))) <= np.log(8.0 * x.shape[0] + 64):
+        if np.sum(np.log(shape.astype(float))) <= np.log(8.0 * n + 64):
             flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
             used = np.zeros(int(np.prod(shape)), dtype=bool)
             used[flat] = True
