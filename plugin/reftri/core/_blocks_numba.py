@@ -130,6 +130,11 @@ def noise_block_sums(rows, a, simplices, G, noise, label, n_labels, vec):
             for j in range(d):
                 w[p, j] += ai * G[s, k, j]
     nz_j, nz_q, nz_v, n_nz = _nonzeros(vec)
+    nz_r = np.empty(n_nz, np.int64)  # row and column of each nonzero of the (d, d) components (no division below)
+    nz_c = np.empty(n_nz, np.int64)
+    for u in range(n_nz):
+        nz_r[u] = nz_j[u] // d
+        nz_c[u] = nz_j[u] % d
     sums = np.zeros((n_labels, Q))
     used = np.zeros(n_labels, np.bool_)
     n_used = 0
@@ -141,8 +146,7 @@ def noise_block_sums(rows, a, simplices, G, noise, label, n_labels, vec):
             used[b] = True
             n_used += 1
         for u in range(n_nz):
-            j = nz_j[u]
-            sums[b, nz_q[u]] += noise[p, j // d] * w[p, j % d] * nz_v[u]
+            sums[b, nz_q[u]] += noise[p, nz_r[u]] * w[p, nz_c[u]] * nz_v[u]
     return sums, n_used
 
 
