@@ -238,3 +238,33 @@ def test_compiled_and_array_smooth_fields_agree(d):
         a = local_affine_field(y, v, cell, use_numba=True)
         b = local_affine_field(y, v, cell, use_numba=False)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max())
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_field_at_a_few_particles_is_the_field_there(d):
+    """The compiled field at some particles fits only the cells their blend reads, from the particles of the cells
+    around those: the values are the full field's, to the last bit, however few the particles (a few simplices
+    in a large scene: most cells are skipped) and wherever they sit (edges of the grid, a stray particle)."""
+    from reftri.core.neighbours import numba_kernels
+
+    if numba_kernels() is None:
+        pytest.skip("numba not importable (or REFTRI_NO_NUMBA set): only the array code runs")
+    rng = np.random.default_rng(13)
+    x = jittered(rng, d, 14 if d == 3 else 60)
+    v = np.sin(x) + 0.05 * rng.normal(size=x.shape)
+    corner = np.argmin(x.sum(axis=1))
+    for far in (False, True):
+        y = x.copy()
+        if far:
+            y[1] = 1e9
+        full = local_affine_field(y, v, 2.5, use_numba=True)
+        for at in (np.array([corner]), np.unique(rng.integers(0, len(y), 7)), np.array([1, 2, corner]),
+                   np.arange(0, len(y), 3)):
+            np.testing.assert_array_equal(local_affine_field(y, v, 2.5, at=at, use_numba=True), full[at])
+    # and the particle-block errors of a few simplices in a large scene agree with the array code
+    s = sample_simplices(x, np.full(len(x), 0.4), 3.0, 12, seed=4)
+    A = np.stack([linear_component(q, d) for q in ("D11", "L12")])
+    rows, a = np.arange(len(s)), np.full(len(s), 1.0 / len(s))
+    got = [[(e.sem, e.n_blocks) for e in ParticleBlocks(x, v, s, cell=3.0, use_numba=c).sem_columns(rows, a, A)]
+           for c in (True, False)]
+    np.testing.assert_allclose(np.array(got[0]), np.array(got[1]), rtol=1e-12)
