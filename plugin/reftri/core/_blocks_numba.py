@@ -28,7 +28,7 @@ def vertex_rows(simplices, x, v):
     at = np.empty(m, np.int64)
     xa = np.empty((m, d))
     va = np.empty((m, d))
-    lo, hi = _bounds(x)
+    lo, hi = bounds(x)
     m = 0
     for p in range(n):
         if number[p] != 0:
@@ -48,7 +48,7 @@ def vertex_rows(simplices, x, v):
 
 
 @njit(cache=True)
-def _bounds(x):
+def bounds(x):
     """(lo, hi) per axis of the rows of x (NaN never counts), the 2D and 3D sums in registers."""
     n, d = x.shape
     lo = np.full(d, np.inf)
