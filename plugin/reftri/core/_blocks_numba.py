@@ -3,6 +3,8 @@
 The same sums as the array code of `stats.ParticleBlocks` (which runs where numba is not importable), in single
 passes without the temporaries: per step the smooth field's gradient per simplex, and per region and estimator
 the particles' weight vectors w_p, the blocks' sums of w_p . dv_p, and each simplex's value on the smooth field.
+Everything after one read of the particles (their bounds, the vertices' rows, the fits' moments) works on the
+simplices' vertices and the cells their smooth field reads, so that its cost grows with the simplices.
 Single-threaded on purpose: the worker shares the machine with the simulation.
 """
 from __future__ import annotations
