@@ -364,6 +364,14 @@ def _moment_cells(fit, s3, reach, d):
 
 @njit(cache=True)
 def _fits(flat, glob, fit, slot, s3, reach, d, prior):
+    """`_fits_of` with the dimension a constant of the compiled code (its small loops unrolled)."""
+    if d == 2:
+        return _fits_of(flat, glob, fit, slot, s3, reach, 2, prior)
+    return _fits_of(flat, glob, fit, slot, s3, reach, 3, prior)
+
+
+@njit(cache=True, inline="always")
+def _fits_of(flat, glob, fit, slot, s3, reach, d, prior):
     """(K, p * d): the regularized affine fit of each cell in `fit` (by its moment cell number): the moments of the
     cells around it plus prior times the global ones, solved by Gaussian elimination without pivoting."""
     p = d + 1
@@ -411,7 +419,7 @@ def _fits(flat, glob, fit, slot, s3, reach, d, prior):
     return coef
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _eliminate(M, p, d):
     """Gauss-Jordan on [A | B] (p, p + d) in place, no pivoting (A symmetric positive definite): B becomes A^-1 B.
     Only the entries still read are updated: those left of the pivot are zeros (a - a * 1 is 0 exactly), so the
@@ -433,8 +441,16 @@ def _eliminate(M, p, d):
 
 @njit(cache=True)
 def _blend(xw, centre, span, inv_cell, base, frac, coef, slot, shape):
-    """The multilinear blend of the fits (K, p * d) of the 2^d nodes around each wanted position, evaluated there."""
-    m, d = xw.shape
+    """The multilinear blend of the fits (K, p * d) of the 2^d nodes around each wanted position, evaluated there
+    (`_blend_of` with the dimension a constant of the compiled code)."""
+    if xw.shape[1] == 2:
+        return _blend_of(xw, centre, span, inv_cell, base, frac, coef, slot, shape, 2)
+    return _blend_of(xw, centre, span, inv_cell, base, frac, coef, slot, shape, 3)
+
+
+@njit(cache=True, inline="always")
+def _blend_of(xw, centre, span, inv_cell, base, frac, coef, slot, shape, d):
+    m = xw.shape[0]
     p = d + 1
     pd = p * d
     out = np.zeros((m, d))
@@ -464,7 +480,7 @@ def _blend(xw, centre, span, inv_cell, base, frac, coef, slot, shape):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _add_scaled(acc, w, row):
     for u in range(acc.shape[0]):
         acc[u] += w * row[u]
