@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from reftri.core._grid_numba import bounds
+
 
 @njit(cache=True)
 def vertex_rows(simplices, x, v):
@@ -30,7 +32,7 @@ def vertex_rows(simplices, x, v):
     at = np.empty(m, np.int64)
     xa = np.empty((m, d))
     va = np.empty((m, d))
-    lo, hi = bounds(x)
+    lo, hi = bounds(x, np.empty(0, np.int64))
     m = 0
     for p in range(n):
         if number[p] != 0:
@@ -47,53 +49,6 @@ def vertex_rows(simplices, x, v):
         for k in range(simplices.shape[1]):
             local[s, k] = number[simplices[s, k]] - 1
     return at, local, xa, va, lo, hi
-
-
-@njit(cache=True)
-def bounds(x):
-    """(lo, hi) per axis of the rows of x (NaN never counts), the 2D and 3D sums in registers."""
-    n, d = x.shape
-    lo = np.full(d, np.inf)
-    hi = np.full(d, -np.inf)
-    if d == 2:
-        l0, l1, h0, h1 = np.inf, np.inf, -np.inf, -np.inf
-        for p in range(n):
-            a, b = x[p, 0], x[p, 1]
-            if a < l0:
-                l0 = a
-            if a > h0:
-                h0 = a
-            if b < l1:
-                l1 = b
-            if b > h1:
-                h1 = b
-        lo[0], lo[1], hi[0], hi[1] = l0, l1, h0, h1
-    elif d == 3:
-        l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
-        for p in range(n):
-            a, b, c = x[p, 0], x[p, 1], x[p, 2]
-            if a < l0:
-                l0 = a
-            if a > h0:
-                h0 = a
-            if b < l1:
-                l1 = b
-            if b > h1:
-                h1 = b
-            if c < l2:
-                l2 = c
-            if c > h2:
-                h2 = c
-        lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
-    else:
-        for p in range(n):
-            for a in range(d):
-                t = x[p, a]
-                if t < lo[a]:
-                    lo[a] = t
-                if t > hi[a]:
-                    hi[a] = t
-    return lo, hi
 
 
 @njit(cache=True)

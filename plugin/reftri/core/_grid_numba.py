@@ -76,20 +76,55 @@ def quaternion_rotation(w, qx, qy, qz, R):
 
 @njit(cache=True)
 def bounds(x, cand):
-    """(lo, hi) of the rows x[cand] (all rows if cand is empty) in one pass (numpy's x.min(axis=0) reads (N, 3)
-    columns strided)."""
+    """(lo, hi) per axis of the rows x[cand] (all rows if cand is empty; NaN never counts) in one pass, the
+    2D and 3D extremes kept in registers (numpy's x.min(axis=0) reads (N, 3) columns strided; a loop over
+    the axes that updates lo[a], hi[a] in memory is 4-5 times slower at 10^6 rows)."""
     d = x.shape[1]
     lo = np.full(d, np.inf)
     hi = np.full(d, -np.inf)
     every = cand.shape[0] == 0
-    for p in range(x.shape[0] if every else cand.shape[0]):
-        q = p if every else cand[p]
-        for a in range(d):
-            v = x[q, a]
-            if v < lo[a]:
-                lo[a] = v
-            if v > hi[a]:
-                hi[a] = v
+    n = x.shape[0] if every else cand.shape[0]
+    if d == 2:
+        l0, l1, h0, h1 = np.inf, np.inf, -np.inf, -np.inf
+        for p in range(n):
+            q = p if every else cand[p]
+            a, b = x[q, 0], x[q, 1]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+        lo[0], lo[1], hi[0], hi[1] = l0, l1, h0, h1
+    elif d == 3:
+        l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
+        for p in range(n):
+            q = p if every else cand[p]
+            a, b, c = x[q, 0], x[q, 1], x[q, 2]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+            if c < l2:
+                l2 = c
+            if c > h2:
+                h2 = c
+        lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
+    else:
+        for p in range(n):
+            q = p if every else cand[p]
+            for a in range(d):
+                t = x[q, a]
+                if t < lo[a]:
+                    lo[a] = t
+                if t > hi[a]:
+                    hi[a] = t
     return lo, hi
 
 

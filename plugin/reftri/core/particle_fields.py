@@ -75,6 +75,7 @@ from typing import Any, Dict, Optional, Tuple
 import numpy as np
 
 from reftri.core.kinematics import rate_of_deformation, spin
+from reftri.core.neighbours import column_bounds
 
 #: how long numba's OpenMP workers spin after a parallel kernel before they sleep (GNU libgomp's GOMP_SPINCOUNT):
 #: its default, 300,000 spins (milliseconds), has the second core burn CPU through every serial step between
@@ -214,10 +215,7 @@ def _fan(d: int, edge: float) -> Tuple[np.ndarray, np.ndarray]:
 def _grid_geometry(x: np.ndarray, n_cells_wanted: int):
     """Origin, cell size and shape of a cell list over `x` with about `n_cells_wanted` cells (a flat axis,
     e.g. the plane of a coplanar 3D set, gets one cell)."""
-    if HAVE_NUMBA and x.shape[0]:
-        lo, hi = _nb_bounds(x)  # (numpy's min/max over axis 0 of an (N, 2) array: 1 ms each for 45,000)
-    else:
-        lo, hi = x.min(axis=0), x.max(axis=0)
+    lo, hi = column_bounds(x)  # (numpy's min/max over axis 0 of an (N, 2) array: 1 ms each for 45,000)
     span = hi - lo
     top = float(span.max()) if span.size else 0.0
     if not top > 0:
@@ -272,21 +270,6 @@ if HAVE_NUMBA:
         z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
         z = z ^ (z >> np.uint64(31))
         return float(z >> np.uint64(11)) * (1.0 / 9007199254740992.0)
-
-    @njit(cache=True)
-    def _nb_bounds(x):
-        """Componentwise min and max of the rows of x (N >= 1, d)."""
-        d = x.shape[1]
-        lo = x[0].copy()
-        hi = x[0].copy()
-        for k in range(1, x.shape[0]):
-            for a in range(d):
-                t = x[k, a]
-                if t < lo[a]:
-                    lo[a] = t
-                if t > hi[a]:
-                    hi[a] = t
-        return lo, hi
 
     @njit(cache=True)
     def _nb_cell_list(x, members_in, lo, h, shape):

@@ -160,7 +160,7 @@ class CellGrid:
         d = p.shape[1]
         if p.shape[0] == 0:
             return cls(np.zeros(d), np.ones(d), (1,) * d, np.zeros(1))
-        lo, hi = _bounds(p)
+        lo, hi = column_bounds(p)
         with np.errstate(over="ignore", invalid="ignore"):
             n = np.maximum(1.0, np.round(np.maximum(hi - lo, 0.0) / cell))
             total = float(np.prod(n))
@@ -452,15 +452,6 @@ def _block_kernels(work: Optional[float], use_numba: Optional[bool] = None):
     return _blocks_numba
 
 
-def _bounds(x: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
-    """`neighbours.column_bounds` of all rows (the same values), by the block kernels' pass that keeps the
-    bounds in registers where they are compiled (at 10^6 particles a few times faster)."""
-    kern = _block_kernels(x.shape[0])
-    if kern is not None and x.flags.c_contiguous and x.dtype == np.float64 and x.shape[0]:
-        return kern.bounds(x)
-    return column_bounds(x)
-
-
 def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:
     """Gradients of the barycentric coordinates of each simplex: (M, d+1, d), NaN for a degenerate one.
 
@@ -534,7 +525,7 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     x = np.asarray(x, dtype=float)
     v = np.asarray(v, dtype=float)
     n, d = x.shape
-    lo, hi = _bounds(x) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
+    lo, hi = column_bounds(x) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
     # a particle far from the rest must not size the grid (issue #13: one at 1e9 asked for 1e16 cells): the grid
     # spans where the particles are, and the few outside it join its edge cells
     outside = bool(np.sum(np.log(np.maximum(1.0, (hi - lo) / cell))) > np.log(1000.0 * n + 1e6))
@@ -669,7 +660,7 @@ class ParticleBlocks:
             else:
                 at, local = np.empty(0, dtype=np.int64), s.reshape(-1, d + 1)
             xa, va = x[at], v[at]
-            bounds = _bounds(x) if n else (np.zeros(d), np.zeros(d))
+            bounds = column_bounds(x) if n else (np.zeros(d), np.zeros(d))
         self.vertices = at
         if field is not None:
             f = np.asarray(field, dtype=float)[at]
