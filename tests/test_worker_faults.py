@@ -245,3 +245,68 @@ def test_waiting_while_the_worker_starts_is_not_reported_as_falling_behind(tmp_p
     assert s["engine_startup_wait_seconds"] > 0.05, s
     assert "worker_behind" not in s and "cannot keep up" not in capsys.readouterr().err
     assert s["n_steps"] == 16
+
+
+def _two_trackers(out):
+    return (TrackerConfig(edge_length=2.4, count=50, out=str(out / "a"), seed=1),
+            TrackerConfig(edge_length=2.4, count=30, out=str(out / "a" / "persistent"), seed=1, mode="persistent"))
+
+
+def test_two_trackers_in_one_worker_process_write_what_two_processes_write(tmp_path):
+    """The engine's resampled and persistent trackers share one process (`share=`): the same stats.csv and VTU
+    files as with a process each; a failed step of one is reported by it alone, the other goes on; the process's
+    CPU is counted once (in the summary of the one closed last)."""
+    outs = {}
+    for how in ("separate", "shared"):
+        out = tmp_path / how
+        ca, cb = _two_trackers(out)
+        a = TrackerWorker(ca)
+        b = TrackerWorker(cb, share=a if how == "shared" else None)
+        assert (a._proc.pid == b._proc.pid) == (how == "shared")
+        (out / "a" / "persistent" / "reftri_000000030.vtu").mkdir(parents=True)  # that one write fails in b
+        errors = {"a": [], "b": []}
+        for f in frames():
+            for name, w in (("a", a), ("b", b)):
+                try:
+                    w.submit(f)
+                except WorkerError as exc:
+                    errors[name] += [e.step for e in exc.failures]
+        try:
+            b.close()
+        except WorkerError as exc:
+            errors["b"] += [e.step for e in exc.failures]
+        a.close()
+        assert errors == {"a": [], "b": [30]}
+        assert a._proc.poll() is not None and b._proc.poll() is not None  # the process(es) ended
+        outs[how] = out
+    for sub in ("a", "a/persistent"):
+        sep, sha = outs["separate"] / sub, outs["shared"] / sub
+        assert (sep / "stats.csv").read_bytes() == (sha / "stats.csv").read_bytes()
+        files = sorted(p.name for p in sep.glob("*.vtu") if p.is_file())
+        assert files and files == sorted(p.name for p in sha.glob("*.vtu") if p.is_file())
+        for p in map(sep.joinpath, files):
+            assert p.read_bytes() == (sha / p.name).read_bytes()
+    sa = json.loads((outs["shared"] / "a" / "summary.json").read_text())
+    sb = json.loads((outs["shared"] / "a" / "persistent" / "summary.json").read_text())
+    assert sa["worker_cpu_seconds"] > 0 and sb["worker_cpu_seconds"] is None and "worker_process_shared" in sb
+    assert sb["n_step_errors"] == 1 and sb["step_errors"][0]["step"] == 30 and sa["n_step_errors"] == 0
+
+
+def test_a_stop_reaches_every_tracker_of_a_shared_worker(tmp_path):
+    """A stop (a signal) asked through one TrackerWorker stops the process: the queued frames of both are not
+    processed and are listed in both summaries."""
+    ca, cb = _two_trackers(tmp_path)
+    ca.count = cb.count = 4000
+    ca.edge_length = cb.edge_length = 6.0
+    a = TrackerWorker(ca, max_pending=8)
+    b = TrackerWorker(cb, share=a, max_pending=8)
+    for f in frames(n=8):
+        a.submit(f)
+        b.submit(f)
+    a.request_stop()
+    sb = b.close({"interrupted": "SIGTERM"})
+    sa = a.close({"interrupted": "SIGTERM"})
+    for s in (sa, sb):
+        done = s["n_steps"] + s.get("steps_not_processed_at_stop", {}).get("count", 0)
+        assert done == 8 and s["interrupted"] == "SIGTERM"
+    assert sa["n_steps"] < 8 or sb["n_steps"] < 8

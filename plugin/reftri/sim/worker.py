@@ -10,6 +10,10 @@ the same, and its CPU time adds to the wall time (benchmarks/yade_overhead.py).
 `inline=True` runs the same Tracker in the calling process (for debugging and for
 the tests that compare both).
 
+Several Trackers fed the same frames (the YADE engine's resampled and persistent sets) share one worker
+process (`TrackerWorker(config, share=first)`): one start-up (imports, numba's kernels), and a frame handed
+to both is pickled and sent once. Each keeps its own files, back-pressure, errors and summary.json.
+
 At most `max_pending` frames are in flight; when the worker is that far behind,
 `submit` waits for it (the wait is timed, bounded by `stall_timeout`, reported
 once with numbers, and recorded in summary.json; no frame is ever dropped).
@@ -185,69 +189,234 @@ class _StopPipe:
 
 
 def serve(inp: BinaryIO, out: BinaryIO, stop_fd: Optional[int] = None) -> None:
-    """The worker loop: (config, options) first, then ('frame', (frame, scalars)) items, then ('close', summary).
+    """The worker loop: one process for one or more Trackers fed the same frames.
 
-    Replies, in order: ('row', step, row, cpu_seconds, wall_seconds) or ('error', failure) or
-    ('skipped', step) for each frame; ('closed', summary) for the close; ('fatal', failure, what) if the
-    Tracker cannot start or summary.json cannot be written (the worker ends after it). A failure is a
-    StepFailure's fields as a dict: only builtin types cross the pipe (the worker runs as __main__).
-    A byte on `stop_fd` (the stop pipe): the frames not yet started are answered ('skipped', step) and
-    listed in summary.json (``steps_not_processed_at_stop``).
+    Messages: the process's options first (a dict, empty so far), then ('add', (k, config_pickle, options)) to
+    start Tracker k (options: ``stop_on_error``),
+    ('frame', (k, frame_pickle, scalars)) for a step of Tracker k, ('again', (k, scalars)) for Tracker k on the
+    last frame sent (the simulation hands a frame over once however many Trackers it feeds; each Tracker gets its
+    own copy of it, unpickled again), and ('close', (k, summary)). The worker ends when every Tracker it started
+    is closed (or at the end of its input).
+
+    Replies, in order, each with the Tracker's k: ('row', k, step, row, cpu_seconds, wall_seconds) or
+    ('error', k, failure) or ('skipped', k, step) for each frame; ('closed', k, summary) for a close;
+    ('fatal', k, failure, what) if Tracker k cannot start (the worker ends after it) or its summary.json cannot
+    be written. A failure is a StepFailure's fields as a dict: only builtin types cross the pipe (the worker
+    runs as __main__). A byte on `stop_fd` (the stop pipe): the frames not yet started, of every Tracker, are
+    answered ('skipped', k, step) and listed in summary.json (``steps_not_processed_at_stop``).
+
+    ``worker_cpu_seconds`` (this process's CPU, imports included) goes into the summary of the last Tracker
+    closed; the others record None and ``worker_process_shared``: the process is counted once.
     """
     stop = _StopPipe(stop_fd)
     try:
-        hello = _recv(inp)
+        _recv(inp)  # the process's options (none so far)
     except EOFError:
         return
-    except Exception as exc:  # e.g. a region class defined in the simulation's script (its __main__)
-        _send(out, ("fatal", StepFailure(None, f"{type(exc).__name__}: {exc} (the options could not be read in the "
-                                               "worker process: define regions and callables in an importable "
-                                               "module, or run the tracker inline)", traceback.format_exc()).__dict__,
-                    "start"))
-        return
-    config, options = hello if isinstance(hello, tuple) else (hello, {})
-    steps = _StepLog(bool(options.get("stop_on_error", False)))
-    try:
-        tracker = _new_tracker(config)
-    except Exception as exc:  # e.g. the run folder cannot be created
-        _send(out, ("fatal", _failure(None, exc).__dict__, "start"))
-        return
+    trackers: Dict[int, Tracker] = {}
+    logs: Dict[int, _StepLog] = {}
+    outs: Dict[int, Any] = {}
+    last_frame = b""
     while True:
         try:
             kind, payload = _recv(inp)
         except EOFError:
             break
-        if kind == "frame":
-            frame, scalars = payload
+        if kind in ("frame", "again"):
+            if kind == "frame":
+                k, last_frame, scalars = payload
+            else:
+                k, scalars = payload
+            frame = pickle.loads(last_frame)  # a fresh copy for each Tracker, as from a process of its own
+            steps = logs[k]
             if stop.check():
                 steps.skipped_at_stop.append(frame.step)
-                _send(out, ("skipped", frame.step))
+                _send(out, ("skipped", k, frame.step))
                 continue
             if steps.stopped:
                 steps.skipped.append(frame.step)
-                _send(out, ("skipped", frame.step))
+                _send(out, ("skipped", k, frame.step))
                 continue
             c0, w0 = time.process_time(), time.perf_counter()
             try:
-                res = tracker.step(frame, scalars=scalars)
+                res = trackers[k].step(frame, scalars=scalars)
             except Exception as exc:  # noqa: BLE001 - everything goes back to the simulation
                 failure = _failure(frame.step, exc)
                 steps.failures.append(failure)
-                _send(out, ("error", failure.__dict__))
+                _send(out, ("error", k, failure.__dict__))
                 continue
-            _send(out, ("row", frame.step, _row(res), time.process_time() - c0, time.perf_counter() - w0))
+            _send(out, ("row", k, frame.step, _row(res), time.process_time() - c0, time.perf_counter() - w0))
+        elif kind == "add":
+            k, blob, options = payload
+            try:
+                config = pickle.loads(blob)
+            except Exception as exc:  # e.g. a region class defined in the simulation's script (its __main__)
+                _send(out, ("fatal", k, StepFailure(
+                    None, f"{type(exc).__name__}: {exc} (the options could not be read in the worker process: "
+                          "define regions and callables in an importable module, or run the tracker inline)",
+                    traceback.format_exc()).__dict__, "start"))
+                return
+            try:
+                trackers[k] = _new_tracker(config)
+            except Exception as exc:  # e.g. the run folder cannot be created
+                _send(out, ("fatal", k, _failure(None, exc).__dict__, "start"))
+                return
+            logs[k] = _StepLog(bool(options.get("stop_on_error", False)))
+            outs[k] = config.out
         elif kind == "close":
-            summary = dict(payload or {})
-            summary.update(steps.summary())
-            # this process's CPU time (imports included): what it took from the other core
-            summary["worker_cpu_seconds"] = time.process_time()
+            k, summary = payload
+            summary = dict(summary or {})
+            summary.update(logs[k].summary())
+            tracker = trackers.pop(k)
+            if trackers:  # another Tracker still runs here: its summary counts this process's CPU
+                summary["worker_cpu_seconds"] = None
+                summary["worker_process_shared"] = (f"one worker process with {sorted(str(outs[j]) for j in trackers)}"
+                                                     ": its CPU is in the summary of the Tracker closed last")
+            else:
+                # this process's CPU time (imports included): what it took from the other core
+                summary["worker_cpu_seconds"] = time.process_time()
+                if len(outs) > 1:
+                    summary["worker_process_shared"] = f"one worker process for {sorted(map(str, outs.values()))}"
             try:
                 closed = tracker.close(summary)
             except Exception as exc:  # noqa: BLE001 - e.g. no room left for summary.json
-                _send(out, ("fatal", _failure(None, exc).__dict__, "write summary.json"))
+                _send(out, ("fatal", k, _failure(None, exc).__dict__, "write summary.json"))
             else:
-                _send(out, ("closed", closed))
-            break
+                _send(out, ("closed", k, closed))
+            if not trackers:
+                break
+
+
+class _WorkerProcess:
+    """One worker process (`serve`) and the two threads of the simulation's process that talk to it.
+
+    Shared by the TrackerWorkers of one engine (`TrackerWorker(..., share=first)`): one start-up, and a frame
+    handed to several of them is pickled and sent once (then 'again'). Replies are routed to each
+    TrackerWorker's queue by its index, without it (the items `TrackerWorker._handle` reads).
+    """
+
+    def __init__(self, nice: int):
+        env = dict(os.environ)
+        pkg_parent = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        env["PYTHONPATH"] = pkg_parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        # start_new_session: a Ctrl-C at the terminal goes to the foreground process group, i.e. to the
+        # simulation only, also while the worker is still starting (before it can ignore signals itself)
+        stop_r, self.stop_w = os.pipe()  # a stop request is not queued behind the frames (see `request_stop`)
+        self.stop_w: Optional[int]
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "reftri.sim.worker", str(int(nice)), str(stop_r)], stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE, env=env, start_new_session=True, pass_fds=(stop_r,),
+            )
+        except BaseException:
+            os.close(self.stop_w)
+            self.stop_w = None
+            raise
+        finally:
+            os.close(stop_r)
+        self.stop_sent = False
+        self.queues: List["queue.Queue"] = []  # the replies of TrackerWorker k
+        self.n_open = 0  # TrackerWorkers not closed yet
+        self._n_close_sent = 0
+        self._last_frame: Optional[Frame] = None  # the frame sent last (kept: `is` compares with a live object)
+        self.threads_cpu = {"sender": 0.0, "reader": 0.0}  # CPU of the two threads in the simulation's process
+        # a sender thread writes to the pipe, so that submit() returns at once even while the worker is
+        # busy with the previous step and the pipe is full (the write releases the GIL)
+        self.outgoing: "queue.Queue" = queue.Queue()
+        self.send_error: Optional[BaseException] = None
+        self.outgoing.put({})  # the process's options (none so far; each Tracker's come with its 'add')
+        self._reader = threading.Thread(target=self._read_replies, daemon=True, name="reftri-worker-reader")
+        self._sender = threading.Thread(target=self._send_loop, daemon=True, name="reftri-worker-sender")
+        self._reader.start()
+        self._sender.start()
+
+    def add(self, config_pickle: bytes, stop_on_error: bool) -> "tuple[int, queue.Queue]":
+        """Start one more Tracker in the process: its index and its reply queue."""
+        k = len(self.queues)
+        replies: "queue.Queue" = queue.Queue()
+        self.queues.append(replies)
+        self.n_open += 1
+        self.outgoing.put(("add", (k, config_pickle, {"stop_on_error": bool(stop_on_error)})))
+        return k, replies
+
+    def _broadcast(self, item) -> None:
+        for q in list(self.queues):
+            q.put(item)
+
+    def _send_loop(self) -> None:
+        while True:
+            item = self.outgoing.get()
+            try:
+                if isinstance(item, tuple) and item[0] == "frame":
+                    k, frame, scalars = item[1]
+                    if frame is self._last_frame:  # the same frame for another Tracker: not sent twice
+                        item = ("again", (k, scalars))
+                    else:
+                        self._last_frame = frame
+                        item = ("frame", (k, pickle.dumps(frame, protocol=pickle.HIGHEST_PROTOCOL), scalars))
+                _send(self.proc.stdin, item)
+            except (BrokenPipeError, OSError, ValueError) as exc:
+                self.send_error = exc
+                self._broadcast(("eof", None))
+                return
+            finally:
+                self.threads_cpu["sender"] = time.thread_time()
+            if isinstance(item, tuple) and item[0] == "close":
+                self._n_close_sent += 1
+                if self._n_close_sent >= len(self.queues):
+                    return
+
+    def _read_replies(self) -> None:
+        try:
+            while True:
+                item = _recv(self.proc.stdout)
+                self.threads_cpu["reader"] = time.thread_time()
+                self.queues[item[1]].put((item[0],) + tuple(item[2:]))
+        except (EOFError, OSError, ValueError):
+            self._broadcast(("eof", None))
+        except BaseException as exc:  # noqa: BLE001 - a reply that cannot be read: never leave submit waiting
+            self._broadcast(("eof", f"{type(exc).__name__}: {exc}"))
+
+    def request_stop(self) -> None:
+        """A byte on the stop pipe: the worker finishes the step it is on and starts no other (of any Tracker)."""
+        if self.stop_sent or self.stop_w is None:
+            return
+        self.stop_sent = True
+        try:
+            os.write(self.stop_w, b"s")
+        except OSError:  # the worker is gone: close reports it
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, self.proc.pid, os.getpriority(os.PRIO_PROCESS, 0))
+        except (OSError, AttributeError):  # not permitted: it finishes at nice 19
+            pass
+
+    def release(self) -> None:
+        """One TrackerWorker closed; after the last one, the process ends (its input closed) and is waited for."""
+        self.n_open -= 1
+        if self.n_open > 0:
+            return
+        self._sender.join(10)
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        self.close_stop_pipe()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+    def close_stop_pipe(self) -> None:
+        if self.stop_w is not None:
+            os.close(self.stop_w)
+            self.stop_w = None
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(5)
+        self.close_stop_pipe()
 
 
 class TrackerWorker:
@@ -275,7 +444,8 @@ class TrackerWorker:
     def __init__(self, config: TrackerConfig, *, inline: bool = False, max_pending: int = 4, nice: int = 19,
                  stop_on_error: bool = False, stall_timeout: float = 600.0, slow_report_after: float = 1.0,
                  slow_hint: str = "fewer simplices per output step or fewer output steps",
-                 name: str = "reftri", stop_requested: Optional[Callable[[], bool]] = None):
+                 name: str = "reftri", stop_requested: Optional[Callable[[], bool]] = None,
+                 share: Optional["TrackerWorker"] = None):
         self.config = config
         self.inline = inline
         self.name = name
@@ -305,72 +475,36 @@ class TrackerWorker:
         self._submit_times = collections.deque(maxlen=11)  # the last hand-overs (the gaps between them)
         self._first_submit: Optional[float] = None
         self._closed = False
-        self._stop_w: Optional[int] = None  # the write end of the stop pipe (see `request_stop`)
-        self.stop_sent = False
         if config.out is not None:  # a folder holding an earlier run is refused here, in the caller
             prepare_run_folder(Path(config.out), config.name, overwrite=config.overwrite)
         if inline:
             self._tracker = _new_tracker(config)
             return
         try:
-            pickle.dumps(config)
+            blob = pickle.dumps(config, protocol=pickle.HIGHEST_PROTOCOL)
         except Exception as exc:
             raise ValueError(f"the tracker options cannot be sent to a worker process ({exc}); use picklable "
                              "regions (Box, Polygon, ParticlePolygon, module-level functions) or run inline") from exc
-        env = dict(os.environ)
-        pkg_parent = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
-        env["PYTHONPATH"] = pkg_parent + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-        # start_new_session: a Ctrl-C at the terminal goes to the foreground process group, i.e. to the
-        # simulation only, also while the worker is still starting (before it can ignore signals itself)
-        stop_r, self._stop_w = os.pipe()  # a stop request is not queued behind the frames (see `request_stop`)
-        try:
-            self._proc = subprocess.Popen(
-                [sys.executable, "-m", "reftri.sim.worker", str(int(nice)), str(stop_r)], stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE, env=env, start_new_session=True, pass_fds=(stop_r,),
-            )
-        except BaseException:
-            os.close(self._stop_w)
-            self._stop_w = None
-            raise
-        finally:
-            os.close(stop_r)
-        self._replies: "queue.Queue" = queue.Queue()
-        self.threads_cpu = {"sender": 0.0, "reader": 0.0}  # CPU of the two threads in the simulation's process
-        self._reader = threading.Thread(target=self._read_replies, daemon=True, name="reftri-worker-reader")
-        self._reader.start()
-        # a sender thread writes to the pipe, so that submit() returns at once even while the worker is
-        # busy with the previous step and the pipe is full (the write releases the GIL)
-        self._outgoing: "queue.Queue" = queue.Queue()
-        self._send_error: Optional[BaseException] = None
-        self._sender = threading.Thread(target=self._send_loop, daemon=True, name="reftri-worker-sender")
-        self._sender.start()
-        self._outgoing.put((config, {"stop_on_error": bool(stop_on_error)}))
+        if share is not None:
+            if share.inline or share._closed:
+                raise ValueError("share: an open TrackerWorker with a worker process")
+            self._link = share._link
+        else:
+            self._link = _WorkerProcess(nice)
+        self._k, self._replies = self._link.add(blob, stop_on_error)
 
-    # ------------------------------------------------------------------ threads
-    def _send_loop(self) -> None:
-        while True:
-            item = self._outgoing.get()
-            try:
-                _send(self._proc.stdin, item)
-            except (BrokenPipeError, OSError, ValueError) as exc:
-                self._send_error = exc
-                self._replies.put(("eof", None))
-                return
-            finally:
-                self.threads_cpu["sender"] = time.thread_time()
-            if isinstance(item, tuple) and item[0] == "close":
-                return
+    @property
+    def _proc(self) -> subprocess.Popen:
+        return self._link.proc
 
-    def _read_replies(self) -> None:
-        try:
-            while True:
-                item = _recv(self._proc.stdout)
-                self.threads_cpu["reader"] = time.thread_time()
-                self._replies.put(item)
-        except (EOFError, OSError, ValueError):
-            self._replies.put(("eof", None))
-        except BaseException as exc:  # noqa: BLE001 - a reply that cannot be read: never leave submit waiting
-            self._replies.put(("eof", f"{type(exc).__name__}: {exc}"))
+    @property
+    def threads_cpu(self) -> Dict[str, float]:
+        """CPU of the two threads in the simulation's process (of the process, when shared)."""
+        return self._link.threads_cpu
+
+    @property
+    def stop_sent(self) -> bool:
+        return False if self.inline else self._link.stop_sent
 
     @property
     def tracker(self) -> Optional[Tracker]:
@@ -498,7 +632,7 @@ class TrackerWorker:
             self._submit_inline(frame, scalars)
             return
         self._drain()
-        if self._send_error is not None:
+        if self._link.send_error is not None:
             raise self._ended()
         waited = False
         if self.in_flight >= self.max_pending:  # back-pressure: at most max_pending frames ahead of the worker
@@ -511,7 +645,7 @@ class TrackerWorker:
                 self.wait_seconds += time.perf_counter() - t0
         # counted only now: a wait ended by an exception (a signal) leaves no frame counted but never sent
         self.n_submitted += 1
-        self._outgoing.put(("frame", (frame, dict(scalars) if scalars else None)))
+        self._link.outgoing.put(("frame", (self._k, frame, dict(scalars) if scalars else None)))
         if waited:
             self._report_if_slow()
         self._raise_unreported()
@@ -585,17 +719,8 @@ class TrackerWorker:
         at nice 19 so far, gets this process's priority back where the system allows it (root, or
         RLIMIT_NICE), so that finishing its step does not wait behind other processes. Idempotent.
         """
-        if self.inline or self.stop_sent or self._stop_w is None:
-            return
-        self.stop_sent = True
-        try:
-            os.write(self._stop_w, b"s")
-        except OSError:  # the worker is gone: close reports it
-            pass
-        try:
-            os.setpriority(os.PRIO_PROCESS, self._proc.pid, os.getpriority(os.PRIO_PROCESS, 0))
-        except (OSError, AttributeError):  # not permitted: it finishes at nice 19
-            pass
+        if not self.inline:
+            self._link.request_stop()
 
     def flush(self, timeout: Optional[float] = None) -> None:
         """Wait until the worker has answered every frame handed over so far (not timed as waiting).
@@ -662,7 +787,7 @@ class TrackerWorker:
                 last = time.perf_counter()
             self.close_wait_seconds = time.perf_counter() - t0
             summary.update(self.load_summary())
-            self._outgoing.put(("close", summary))
+            self._link.outgoing.put(("close", (self._k, summary)))
             while True:
                 try:
                     item = self._replies.get(timeout=max(1e-3, deadline - time.perf_counter()))
@@ -677,28 +802,13 @@ class TrackerWorker:
                     self._raise_unreported()
                     return out
         finally:
-            self._sender.join(10)
-            try:
-                self._proc.stdin.close()
-            except OSError:
-                pass
-            if self._stop_w is not None:
-                os.close(self._stop_w)
-                self._stop_w = None
-            try:
-                self._proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self._proc.kill()
+            self._link.release()
 
     def abort(self) -> None:
         """Stop the worker without waiting (files written so far stay valid)."""
         self._closed = True
-        if not self.inline and self._proc.poll() is None:
-            self._proc.kill()
-            self._proc.wait(5)
-        if not self.inline and self._stop_w is not None:
-            os.close(self._stop_w)
-            self._stop_w = None
+        if not self.inline:
+            self._link.kill()
 
 
 def main(argv: List[str]) -> None:

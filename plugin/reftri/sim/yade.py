@@ -509,7 +509,8 @@ def engine(
                                  "area_cell": 0.0,  # region means come from the resampled set
                                  **({} if eo.persistent_edge_diameters is None else
                                     {"edge_length": None, "edge_diameters": eo.persistent_edge_diameters})})
-        h.sinks.append(TrackerWorker(pconf, **worker_options))
+        # the same worker process (one start-up; each frame sent once), unless inline
+        h.sinks.append(TrackerWorker(pconf, **worker_options, share=None if eo.worker == "inline" else h.sink))
     _HOOKS[label] = h
     yade_stop.install(_close_all)
     # initRun: the first firing is at the iteration the engine is added (the initial state; with
