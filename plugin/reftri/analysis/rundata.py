@@ -186,11 +186,14 @@ def read_snapshot(path: Path, step: Optional[int] = None, time: Optional[float] 
 
 
 def read_stats(path: Path) -> Dict[str, np.ndarray]:
-    """stats.csv as float columns; unparsable entries become NaN (a damaged row does not break a column)."""
+    """stats.csv as float columns; unparsable entries become NaN (a damaged row does not break a column); a
+    partial last line (a run killed mid-write) is left out."""
     import csv
+    import io
 
-    with open(path, newline="") as fh:
-        rows = list(csv.reader(fh))
+    from reftri.io.vtu import complete_text
+
+    rows = list(csv.reader(io.StringIO(complete_text(path), newline="")))
     if not rows:
         return {}
     header = rows[0]

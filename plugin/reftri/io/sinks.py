@@ -160,7 +160,7 @@ class VtiSeriesSink:
 
 
 class StatsCsvSink:
-    """stats.csv: a row per step, rewritten atomically after each (`reftri.io.vtu.CsvTable`)."""
+    """stats.csv: a row per step, one complete line appended per step (`reftri.io.vtu.CsvTable`)."""
 
     def __init__(self, path: Path):
         self.table = CsvTable(Path(path))

@@ -268,10 +268,14 @@ class SeriesWriter(PvdSeries):
 
 
 class CsvTable:
-    """Per-step statistics as CSV, rewritten atomically after each row (columns may grow).
+    """Per-step statistics as CSV: each row appended as one complete line (columns may grow).
 
-    Rows are formatted once and kept as text, so each step costs one new line plus one
-    file write, not a reformat of the whole table (unless a new column appears).
+    Rows are formatted once and kept as text. A row with the known columns is appended (one ``write`` of the
+    whole line, on a file opened for appending, so the cost per step does not grow with the run); the first
+    row, and a row that brings a new column, rewrite the file atomically (`atomic_write_bytes`). A failed or
+    interrupted append (a full disk, a signal) is cut back to the rows before it, so the file stays valid;
+    a process killed in the middle of a write (SIGKILL, power loss) can leave a partial last line, which the
+    readers drop (`read_csv`, `complete_text`) and `repair_csv` removes.
     """
 
     def __init__(self, path: Path):
@@ -281,6 +285,7 @@ class CsvTable:
         self._known: set = set()
         self._lines: List[bytes] = []  # the rows, formatted and encoded once
         self._header = b""
+        self._size = 0  # bytes of the complete rows written so far
 
     def _line(self, row: Mapping[str, object]) -> bytes:
         buf = io.StringIO()
@@ -295,9 +300,61 @@ class CsvTable:
             self._known.update(new)
             self._lines = [self._line(r) for r in self.rows]
             self._header = self._line({k: k for k in self.columns})
-        else:
-            self._lines.append(self._line(row))
-        atomic_write_bytes(self.path, [self._header, *self._lines])
+            try:
+                atomic_write_bytes(self.path, [self._header, *self._lines])
+            except BaseException:
+                self.rows.pop()  # not written: the next row rewrites the file (with the columns known now)
+                self._header = b""
+                raise
+            self._size = len(self._header) + sum(map(len, self._lines))
+            return
+        line = self._line(row)
+        try:
+            _append_line(self.path, line, self._size)
+        except BaseException:
+            self.rows.pop()
+            raise
+        self._lines.append(line)
+        self._size += len(line)
+
+
+def _append_line(path: Path, line: bytes, size: int) -> None:
+    """Append `line` to `path` (which holds `size` bytes of complete lines); on any failure cut it back to `size`.
+
+    Never creates the file (a folder removed during the run is an error, as for the atomic writes).
+    """
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND)
+    try:
+        view = memoryview(line)
+        while view:
+            view = view[os.write(fd, view):]
+    except BaseException:
+        try:
+            os.ftruncate(fd, size)
+        except OSError:
+            pass
+        raise
+    finally:
+        os.close(fd)
+
+
+def complete_text(path: Path) -> str:
+    """The text of `path` up to its last newline: a partial last line (a process killed mid-write) is left out."""
+    data = Path(path).read_bytes()
+    end = data.rfind(b"\n") + 1
+    return data[:end].decode("utf-8")
+
+
+def repair_csv(path: Path) -> bool:
+    """Cut a partial last line (a process killed mid-write) off `path`; True if there was one."""
+    path = Path(path)
+    data = path.read_bytes()
+    end = data.rfind(b"\n") + 1
+    if end == len(data):
+        return False
+    with open(path, "r+b") as fh:
+        fh.truncate(end)
+    return True
 
 
 def _fmt(v):
@@ -330,9 +387,8 @@ def write_json(path: Path, obj) -> None:
 
 
 def read_csv(path: Path) -> Dict[str, np.ndarray]:
-    """A statistics CSV as columns (numbers where they parse)."""
-    with open(path, newline="") as fh:
-        rows = list(csv.DictReader(fh))
+    """A statistics CSV as columns (numbers where they parse); a partial last line is left out (`complete_text`)."""
+    rows = list(csv.DictReader(io.StringIO(complete_text(path), newline="")))
     cols: Dict[str, np.ndarray] = {}
     if not rows:
         return cols
