@@ -83,3 +83,11 @@ def test_a_writer_killed_mid_line_leaves_a_partial_line_the_readers_drop(tmp_pat
         assert c["step"].tolist() == [0, 1, 2, 3] and np.allclose(c["x"], np.arange(4) / 3)
     assert repair_csv(path) and path.read_bytes().endswith(b"3,0.30000000000000004,1.0\n")
     assert not repair_csv(path)
+
+
+def test_quoteattr_is_the_standard_librarys():
+    """The VTU/PVD writers' own quoteattr (no xml.sax.saxutils import on the worker's path) gives the same text."""
+    from xml.sax.saxutils import quoteattr as reference
+
+    for s in ["", "gdot_max", "a&b<c>d", 'say "hi"', "it's", "both ' and \"", "tab\tnew\nline\rret", "&amp;\"'<"]:
+        assert vtu.quoteattr(s) == reference(s), s

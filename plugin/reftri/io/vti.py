@@ -9,11 +9,10 @@ from __future__ import annotations
 
 from pathlib import Path
 from typing import Mapping, Sequence
-from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from reftri.io.vtu import PvdSeries, _prepare, _vtk_array, atomic_write_bytes
+from reftri.io.vtu import PvdSeries, _prepare, _vtk_array, atomic_write_bytes, quoteattr
 
 
 def _vti_chunks(shape: Sequence[int], origin: Sequence[float], spacing: float, point_data) -> list:

@@ -14,7 +14,6 @@ import os
 import threading
 from pathlib import Path
 from typing import Dict, List, Mapping, Optional, Sequence
-from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
@@ -31,6 +30,21 @@ def _remove_quietly(tmp: Path) -> None:
         os.unlink(tmp)
     except OSError:  # never created, or the folder itself is gone: nothing to clean up
         pass
+
+
+def quoteattr(data: str) -> str:
+    """An XML attribute value with its quotes, as `xml.sax.saxutils.quoteattr` makes it (the same text).
+
+    Written out here: importing xml.sax.saxutils imports urllib.request, http.client and email (about 0.03-0.05 s
+    of every worker's start-up), which nothing else on the worker's path needs.
+    """
+    data = data.replace("&", "&amp;").replace(">", "&gt;").replace("<", "&lt;")
+    data = data.replace("\n", "&#10;").replace("\r", "&#13;").replace("\t", "&#9;")
+    if '"' not in data:
+        return f'"{data}"'
+    if "'" not in data:
+        return f"'{data}'"
+    return '"' + data.replace('"', "&quot;") + '"'
 
 
 def atomic_write_bytes(path: Path, data) -> None:
