@@ -304,7 +304,9 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     c = remap[cg]  # cell of each value among the occupied ones
     counts_o = counts[occ]
     cell_mean = np.stack([np.bincount(c, weights=G[j], minlength=m) for j in range(k)]) / counts_o  # (k, m)
-    amean = cell_mean @ W / sw
+    # einsum, not @: a BLAS gemv of (k, cells) starts OpenBLAS's threads (at 10^6 particles ~12,000 cells),
+    # which then spin ~0.1 s of the other core's CPU per step
+    amean = np.einsum("km,m->k", cell_mean, W) / sw
     if n == 1:
         for j, q in enumerate(cols):
             area[q] = Summary(1, n_bad, float(amean[j]), np.nan, np.nan, np.nan, np.nan, ci, "area")
@@ -318,7 +320,7 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     else:
         pooled = std * std
     var_c = np.where(several, ss / np.maximum(counts_o - 1, 1), pooled[:, None])
-    asem = np.sqrt(var_c @ ((W / sw) ** 2 / counts_o))
+    asem = np.sqrt(np.einsum("km,m->k", var_c, (W / sw) ** 2 / counts_o))
     h = _t_quantile(0.5 + ci / 2.0, n - 1) * asem
     for j, q in enumerate(cols):
         area[q] = Summary(n, n_bad, float(amean[j]), float(std[j]), float(asem[j]), float(amean[j] - h[j]),
@@ -801,7 +803,7 @@ class ParticleBlocks:
         several = c > 1
         pooled = ss[several].sum(axis=0) / (c[several] - 1).sum() if several.any() else np.zeros(Q)
         var_c = np.where(several[:, None], ss / np.maximum(c - 1, 1)[:, None], pooled[None, :])
-        return (W * W / c) @ var_c
+        return np.einsum("m,mq->q", W * W / c, var_c)  # not @: see summarize_columns
 
 
 def particle_block_sem(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, weights: np.ndarray,
