@@ -121,7 +121,7 @@ def boundary_validation(stats_csv: Path, *, after: float = 0.01, region: str = "
     if estimator not in ("area", "plain"):
         raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
 
-    if ci == "auto":
+    if ci == "auto":  # the CI whose coverage is nearer nominal in 2D (README, Confidence intervals)
         ci = "simplices"
     if ci not in ("block", "simplices"):
         raise ValueError(f"ci must be 'block' or 'simplices', got {ci!r}")
@@ -284,14 +284,11 @@ def configure_parser(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    is_3d = validation3d.is_3d_run(Path(args.run_dir))
-    if getattr(args, "ci", "auto") == "auto":  # the CI whose coverage is nearer nominal (README, Confidence intervals)
-        args.ci = "block" if is_3d else "simplices"
-    if is_3d:  # tetrahedra: every principal rate against the walls
+    if validation3d.is_3d_run(Path(args.run_dir)):  # tetrahedra: every principal rate against the walls
         return validation3d.run(args)
     try:
         v = boundary_validation(find_stats(Path(args.run_dir)), after=args.after, region=args.region,
-                                estimator=args.estimator, ci=getattr(args, "ci", "simplices"),
+                                estimator=args.estimator, ci=getattr(args, "ci", "auto"),
                                 eq14_region=tuple(args.eq14_region))
     except (OSError, ValueError) as exc:
         print(f"reftri validate: {exc}", file=sys.stderr)

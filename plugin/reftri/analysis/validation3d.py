@@ -274,18 +274,15 @@ def wall_layer_profile(x: np.ndarray, v: np.ndarray, radii: np.ndarray, axis: in
     within NEAR_WALL mean diameters of either wall (the gap between the wall-touching centres and the next
     layer) and beyond INTERIOR of both, their volume fractions, and ``layer_dv``: the mean velocity along
     `axis` of the particles touching the upper wall minus that of those touching the lower one (within `tol`
-    mean radii of the wall, as `centre_layer_gap`), to be compared with the walls' ds/dt.
+    mean radii of the wall, `wall_touching`), to be compared with the walls' ds/dt.
     """
     cen, vol, DV = tiling
-    r = np.asarray(radii, dtype=float)
-    d = 2.0 * float(r.mean())
-    lo, hi = float((x[:, axis] - r).min()), float((x[:, axis] + r).max())
+    d = 2.0 * float(np.mean(radii))
+    top, bot, lo, hi = wall_touching(x, radii, axis, tol)
     dist = np.minimum(cen[:, axis] - lo, hi - cen[:, axis]) / d
     sel = np.ones(len(cen), dtype=bool) if inside is None else np.asarray(inside, dtype=bool)
     near, far = sel & (dist < NEAR_WALL), sel & (dist > INTERIOR)
     V = vol[sel].sum()
-    eps = tol * float(r.mean())
-    top, bot = x[:, axis] + r >= hi - eps, x[:, axis] - r <= lo + eps
 
     def mean(m: np.ndarray) -> float:
         return float(DV[m, axis, axis].sum() / vol[m].sum()) if m.any() else float("nan")
@@ -301,10 +298,22 @@ def centre_layer_gap(x: np.ndarray, radii: np.ndarray, axis: int, tol: float = 0
     A wall is taken at the outermost particle surface (max of x + r, min of x - r); particles within
     `tol` mean radii of it touch it (contact overlaps are about 1 % of a radius).
     """
+    top, bot, _, _ = wall_touching(x, radii, axis, tol)
+    return float(x[top, axis].mean() - x[bot, axis].mean())
+
+
+def wall_touching(x: np.ndarray, radii: np.ndarray, axis: int, tol: float = 0.05
+                  ) -> Tuple[np.ndarray, np.ndarray, float, float]:
+    """The particles touching the two walls normal to `axis` (masks: upper, lower) and the walls (lo, hi).
+
+    A wall is taken at the outermost particle surface (max of x + r, min of x - r); particles within
+    `tol` mean radii of it touch it (contact overlaps are about 1 % of a radius).
+    """
     r = np.asarray(radii, dtype=float)
-    top, bot = x[:, axis] + r, x[:, axis] - r
+    upper, lower = x[:, axis] + r, x[:, axis] - r
+    lo, hi = float(lower.min()), float(upper.max())
     eps = tol * float(r.mean())
-    return float(x[top >= top.max() - eps, axis].mean() - x[bot <= bot.min() + eps, axis].mean())
+    return upper >= hi - eps, lower <= lo + eps, lo, hi
 
 
 # ------------------------------------------------------------------------------------ criteria
@@ -385,6 +394,8 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         raise ValueError(f"estimator must be 'area', 'plain' or 'auto', got {estimator!r}")
     if reference not in REFERENCES:
         raise ValueError(f"reference must be one of {', '.join(REFERENCES)}, got {reference!r}")
+    if ci == "auto":  # the CI whose coverage is nearer nominal in 3D (README, Confidence intervals)
+        ci = "block"
     if ci not in ("block", "simplices"):
         raise ValueError(f"ci must be 'block' or 'simplices', got {ci!r}")
     if ci == "block" and schema.stat_column(region, "D22", "block_ci_lo", estimator) not in c:
@@ -792,7 +803,7 @@ def run(args: argparse.Namespace) -> int:
             warnings.simplefilter("ignore", RuntimeWarning)
             v = validate_3d(Path(args.run_dir), after=args.after, region=args.region, estimator=args.estimator,
                             boundary=getattr(args, "boundary", None), exact_every=getattr(args, "exact_every", 1),
-                            reference=getattr(args, "reference", "auto"), ci=getattr(args, "ci", "block"),
+                            reference=getattr(args, "reference", "auto"), ci=getattr(args, "ci", "auto"),
                             eq14_box=getattr(args, "eq14_box", (0.8, 0.8, 0.8)),
                             eq14_series=getattr(args, "eq14_series", None))
     except (OSError, ValueError) as exc:
