@@ -45,6 +45,40 @@ def test_exact_tiling_mean_of_an_affine_field_is_its_gradient():
     assert np.isfinite(v3.integrated_gradient(x2, x2 @ L2.T, s2)).all()
 
 
+@pytest.mark.parametrize("estimator", ["plain", "area"])
+def test_the_difference_from_the_exact_tiling_has_the_error_of_both(estimator):
+    """The exact tiling of a region spanning the gap is a surface integral over its outer particles, so their
+    non-affine motion is in it at full weight: against it the estimate's own error is too small, the error of
+    the difference (`tiling_difference_variances`) is the Monte Carlo spread of estimate - tiling."""
+    from test_block_sem import jittered
+
+    from reftri.core.sampling import sample_simplices
+    from reftri.core.stats import shape_gradients
+
+    rng = np.random.default_rng(4)
+    x = jittered(rng, 3, 10)
+    r = np.full(len(x), 0.4)
+    edge = 4.0
+    s = sample_simplices(x, r, edge, 2 * len(x), seed=5)
+    G = shape_gradients(x, s)
+    tiles = material_tiling_simplices(x, r)
+    valid = np.ones(len(s), dtype=bool)
+    rows, a = v3.estimator_weights(x, s, valid, None, estimator=estimator, cell=edge, rmax=0.4)
+    diff, var_e, var_d = [], [], []
+    for _ in range(40):
+        v = x @ np.diag([1.0, -2.0, 1.0]).T + rng.normal(scale=0.3, size=x.shape)
+        tiling = v3.exact_tiling(x, v, r, tiles)
+        E = np.dot(a, np.einsum("mk,mk->m", v[s[rows]][:, :, 0], G[rows][:, :, 0]))
+        diff.append(E - tiling[2][:, 0, 0].sum() / tiling[1].sum())
+        ve, _, vd = v3.tiling_difference_variances(x, v, s, valid, tiles, tiling, [("k", None, 0)],
+                                                   estimator=estimator, cell=edge, block=edge, rmax=0.4)["k"]
+        var_e.append(ve)
+        var_d.append(vd)
+    rms = np.sqrt(np.mean(np.square(diff)))
+    assert rms > 1.3 * np.sqrt(np.mean(var_e))  # the estimate's own error leaves out the tiling's
+    assert 0.8 * rms < np.sqrt(np.mean(var_d)) < 1.3 * rms
+
+
 def test_box_volume_change_of_an_affine_motion_is_ln_det():
     rng = np.random.default_rng(1)
     x0 = packing(rng, 9)

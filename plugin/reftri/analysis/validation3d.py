@@ -73,8 +73,8 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from reftri.analysis.step_criteria import STEP_TOLERANCE, step_criteria
-from reftri.core.tiling import material_tiling, material_tiling_simplices, tiling_measure
-from reftri.core.stats import CellGrid
+from reftri.core.tiling import MaterialCells, material_tiling, material_tiling_simplices, tiling_measure
+from reftri.core.stats import CellGrid, ParticleBlocks
 from reftri.io import schema
 from reftri.io.boundary import BoundaryTable
 from reftri.io.vtu import read_csv, read_pvd
@@ -233,10 +233,11 @@ def integrated_gradient(x: np.ndarray, v: np.ndarray, s: np.ndarray) -> np.ndarr
     return V @ adj / 2.0
 
 
-def exact_tiling(x: np.ndarray, v: np.ndarray, radii: np.ndarray
+def exact_tiling(x: np.ndarray, v: np.ndarray, radii: np.ndarray, simplices: Optional[np.ndarray] = None
                  ) -> Optional[Tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """The material tiling's tetrahedra: (centroids (K, 3), volumes (K,), int D dV (K, 3, 3)), or None."""
-    s = material_tiling_simplices(x, radii)
+    """The material tiling's tetrahedra: (centroids (K, 3), volumes (K,), int D dV (K, 3, 3)), or None.
+    `simplices`: the tiling's vertex rows when already made (`material_tiling_simplices`)."""
+    s = material_tiling_simplices(x, radii) if simplices is None else simplices
     if s is None:
         return None
     cen, vol = tiling_measure(x, s)
@@ -256,6 +257,62 @@ def exact_region_means(x: np.ndarray, v: np.ndarray, radii: np.ndarray,
     for name, reg in regions.items():
         inside = np.ones(len(cen), dtype=bool) if reg is None else reg.contains(cen)
         out[name] = DV[inside].sum(axis=0) / vol[inside].sum() if inside.any() else np.full(DV.shape[1:], np.nan)
+    return out
+
+
+def estimator_weights(x: np.ndarray, simplices: np.ndarray, valid: np.ndarray, region: Any, *, estimator: str,
+                      cell: Optional[float], rmax: float) -> Tuple[np.ndarray, np.ndarray]:
+    """The simplices (rows) of a region's mean and their weights: the plain mean 1/n, the area mean
+    W_c / (n_c sum W) in cell c (cells of side `cell` over the region's centres weighted by their volume of
+    material, `tiling.MaterialCells`, as the Tracker's `region_stats`). Rows: valid simplices centred in it."""
+    cen = x[simplices].mean(axis=1)
+    rows = np.flatnonzero(valid & (np.ones(len(cen), dtype=bool) if region is None else region.contains(cen)))
+    if rows.size == 0:
+        return rows, np.zeros(0)
+    if estimator != "area" or not cell:
+        return rows, np.full(rows.size, 1.0 / rows.size)
+    gp = x if region is None else x[region.contains(x)]
+    grid = MaterialCells(1).grid("r", gp, cell, rmax)
+    u, inv, cnt = np.unique(grid.index(cen[rows]), return_inverse=True, return_counts=True)
+    W = grid.weight[u]
+    if not W.sum() > 0:
+        return rows, np.full(rows.size, 1.0 / rows.size)
+    return rows, (W / W.sum())[inv.ravel()] / cnt[inv.ravel()]
+
+
+def tiling_difference_variances(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, valid: np.ndarray,
+                                tiling_simplices: np.ndarray, tiling: Tuple[np.ndarray, np.ndarray, np.ndarray],
+                                checks: Sequence[Tuple[int, Any, Any]], *, estimator: str, cell: Optional[float],
+                                block: float, rmax: float) -> Dict[Any, Tuple[float, float, float]]:
+    """The particle-block noise variances of a region mean, of its exact tiling and of their difference.
+
+    Both are linear in the particles' velocities: the estimate E = sum_p w_p . v_p (`stats.particle_block_sem`),
+    the exact tiling T = sum_p w'_p . v_p with w'_p from the tiling's tetrahedra weighted by volume / the
+    region's volume (for a region spanning the gap w'_p is nonzero only on the tiling's surface particles: the
+    divergence theorem). T is no fixed answer: it carries the non-affine motion of those surface particles at
+    full weight. So E - T is judged with the standard error of the difference, var(E - T) = var_E + var_T -
+    2 cov, the noise part summed per particle block with weights w - w' (same blocks, same smooth field as the
+    Tracker's errors). `checks`: (key, region, axis). Returns key -> (noise variance of E on these simplices,
+    of T, of E - T); the trend part (where the simplices sit in the smooth field) is E's alone.
+    """
+    cen_t, vol_t, _ = tiling
+    pb = ParticleBlocks(x, v, np.concatenate([simplices, tiling_simplices]), cell=block)
+    n = simplices.shape[0]
+    out: Dict[Any, Tuple[float, float, float]] = {}
+    for key, region, axis in checks:
+        rows, a = estimator_weights(x, simplices, valid, region, estimator=estimator, cell=cell, rmax=rmax)
+        inside = np.ones(len(cen_t), dtype=bool) if region is None else region.contains(cen_t)
+        if rows.size < 2 or not inside.any():
+            out[key] = (np.nan, np.nan, np.nan)
+            continue
+        rt = n + np.flatnonzero(inside)
+        wt = vol_t[inside] / vol_t[inside].sum()
+        A = np.zeros((1, 3, 3))
+        A[0, axis, axis] = 1.0
+        e = pb.sem_columns(rows, a, A)[0].noise_sem
+        t = pb.sem_columns(rt, wt, A)[0].noise_sem
+        dif = pb.sem_columns(np.r_[rows, rt], np.r_[a, -wt], A)[0].noise_sem
+        out[key] = (e * e, t * t, dif * dif)
     return out
 
 
@@ -449,6 +506,12 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
     layer = {axis: np.full(t.size, np.nan) for axis, _, _ in specs}
     profile_keys = ("near_wall", "interior", "near_fraction", "interior_fraction", "layer_motion")
     profile = {axis: {key: np.full(t.size, np.nan) for key in profile_keys} for axis, _, _ in specs}
+    # the standard error of estimate - exact tiling (`tiling_difference_variances`): what the tiling's own
+    # error and its covariance with the estimate add to the estimate's recorded variance, and the tiling's own
+    extra = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
+    tiling_var = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
+    edge = float(summary.get("edge_length") or 0.0)
+    area_cell = float(summary.get("config", {}).get("area_cell", 1.0) or 0.0)
     for k in range(0, len(entries), max(1, int(exact_every))) if specs else ():
         time, path = entries[k]
         i = int(np.argmin(np.abs(t - time)))
@@ -460,9 +523,22 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             continue
         xs, rs = snap["points"], snap["point_data"]["radius"]
         vs = np.asarray(vel, dtype=float)[:, :3]
-        tiling = exact_tiling(xs, vs, rs)
+        tiling_s = material_tiling_simplices(xs, rs)
+        tiling = None if tiling_s is None else exact_tiling(xs, vs, rs, tiling_s)
         if tiling is None:
             continue
+        tet = snap["tetra"]
+        if ci == "block" and tet is not None and len(tet) and edge > 0:
+            Lc = snap["cell_data"].get("L")
+            valid = (np.isfinite(np.asarray(Lc, dtype=float).reshape(len(tet), -1)).all(axis=1) if Lc is not None
+                     else np.ones(len(tet), dtype=bool))
+            var = tiling_difference_variances(
+                xs, vs, tet, valid, tiling_s, tiling, [((reg, axis), regions[reg], axis) for axis, _, reg in specs],
+                estimator=estimator, cell=area_cell * edge if area_cell > 0 else None,
+                block=(area_cell if area_cell > 0 else 1.0) * edge, rmax=float(np.max(rs)))
+            for key, (ve, vt, vd) in var.items():
+                extra[key][i] = vd - ve
+                tiling_var[key][i] = vt
         means = exact_region_means(xs, vs, rs, {reg: regions[reg] for _, _, reg in specs}, tiling=tiling)
         for axis, _, reg in specs:
             if reg in means:
@@ -494,7 +570,27 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
         have = np.isfinite(ex) & sel
         if have.any():
             e_over_w = ex[have] / bc[have]
-            chk["tiling"] = criteria(ex, m, lo, hi, have)
+            se = _stat(c, reg, q, "block_sem", estimator) if ci == "block" else None
+            if se is not None and np.isfinite(extra[(reg, axis)][have]).any():
+                # judged with the interval of the difference (`tiling_difference_variances`): the estimate's
+                # interval widened by SE(E - T) / SE(E) about its mean
+                k = np.sqrt(np.maximum(se ** 2 + extra[(reg, axis)], 0.0)) / se
+                k = np.where(np.isfinite(k), k, 1.0)
+                chk["tiling"] = criteria(ex, m, m - k * (m - lo), m + k * (hi - m), have)
+                chk["tiling"]["interval"] = "difference"
+                chk["tiling_own_ci"] = criteria(ex, m, lo, hi, have)
+                z = ((m - ex) / (se * k))[have]
+                z = z[np.isfinite(z)]
+                chk["tiling_errors"] = {
+                    "median_rel_sem_estimate": float(np.nanmedian(np.abs(se[have] / ex[have]))),
+                    "median_rel_sem_tiling": float(np.nanmedian(np.sqrt(tiling_var[(reg, axis)][have]) /
+                                                                np.abs(ex[have]))),
+                    "median_widening": float(np.nanmedian(k[have])),
+                    "z_mean": float(z.mean()) if z.size else float("nan"),
+                    "z_sd": float(z.std(ddof=1)) if z.size > 1 else float("nan")}
+            else:
+                chk["tiling"] = criteria(ex, m, lo, hi, have)
+                chk["tiling"]["interval"] = "estimate"
             chk["exact_tiling"] = {"steps": int(have.sum()), "median_ratio": float(np.median(e_over_w)),
                                    "sd_ratio": float(e_over_w.std(ddof=1)) if e_over_w.size > 1 else float("nan"),
                                    "centre_layer_ratio_median": float(np.nanmedian(layer[axis][have])),
@@ -738,6 +834,14 @@ def format_table(v: Dict[str, Any]) -> str:
                              f"{e['layer_motion']:.4f} of the walls'; exact tiling within {NEAR_WALL:g} d of the walls "
                              f"({100 * e['near_fraction']:.0f} % of the volume) {e['near_wall']:.3f}, beyond "
                              f"{INTERIOR:g} d ({100 * e['interior_fraction']:.0f} %) {e['interior']:.3f}")
+            if ch["tiling"].get("interval") == "difference":
+                te, own = ch["tiling_errors"], ch["tiling_own_ci"]
+                lines.append(f"    the exact tiling's own error (its surface particles' non-affine motion, particle blocks): "
+                             f"median {100 * te['median_rel_sem_tiling']:.1f} % of it, the estimate's "
+                             f"{100 * te['median_rel_sem_estimate']:.1f} %; the estimate's own 95 % CI holds the tiling "
+                             f"at {100 * own['frac_bc_inside_ci95']:.1f} % of the steps, so the steps are judged with "
+                             f"the interval of the difference (median {te['median_widening']:.2f} x the estimate's; "
+                             f"(estimate - tiling) / its SE: mean {te['z_mean']:+.2f}, sd {te['z_sd']:.2f})")
             lines.append(f"    vs the exact tiling: {figures(ch['tiling'])}")
         lines.append(f"    reference: {'the walls' if ch['reference'] == 'walls' else 'the exact tiling'} "
                      f"({ch.get('reference_why', '')})")
