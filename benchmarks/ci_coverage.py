@@ -45,7 +45,7 @@ from reftri.core import region_stats  # noqa: E402
 from reftri.core.regions import Box  # noqa: E402
 from reftri.core.sampling import sample_simplices  # noqa: E402
 from reftri.core.tiling import MaterialCells, material_tiling_simplices, tiling_measure  # noqa: E402
-from reftri.analysis.validation3d import integrated_gradient  # noqa: E402
+from reftri.analysis.validation3d import exact_tiling, integrated_gradient, tiling_difference_variances  # noqa: E402
 
 CI = 0.95
 
@@ -112,7 +112,11 @@ def exact_mean(x, v, tiling, region, name) -> float:
 
 
 def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None):
-    """The region's means and CI half-widths as the Tracker computes them (`region_statistics`, the same code)."""
+    """The region's means and CI half-widths as the Tracker computes them (`region_statistics`, the same code).
+
+    In 3D also the interval `reftri validate` judges a step against the exact tiling with: the particle-block
+    one widened to the error of estimate - tiling (`validation3d.tiling_difference_variances`), returned under
+    the key ("area", "difference") (and "plain"), to be tallied against the exact tiling only."""
     s = sample_simplices(x, radii, edge, count, seed=rng, exclude=exclude, warn=False)
     fields = simplex_fields(x, v, s)
     q = quantity(fields, name)
@@ -127,11 +131,23 @@ def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None)
     if stats.plain_block:
         out[("plain", "particle-block")] = hw(stats.plain_block[name])
         out[("area", "particle-block")] = hw(stats.area_block[name])
+        if tiling is not None:
+            st = tiling[0]
+            til = exact_tiling(x, v, radii, st)
+            valid = np.isfinite(np.asarray(fields.L, dtype=float).reshape(len(s), -1)).all(axis=1)
+            for est, summ in (("plain", stats.plain_block[name]), ("area", stats.area_block[name])):
+                A = region_stats.linear_component(name, x.shape[1])
+                ve, _, vd = tiling_difference_variances(x, v, s, valid, st, til, [("k", region, A)], estimator=est,
+                                                        cell=edge, block=edge, rmax=rmax)["k"]
+                k = np.sqrt(max(summ.sem ** 2 + vd - ve, 0.0)) / summ.sem
+                out[(est, "difference")] = (summ.mean, k * 0.5 * (summ.ci_high - summ.ci_low))
     return out
 
 
 def tally(table, key, est, answer):
     for (e, se), (m, h) in est.items():
+        if se == "difference" and key[1] != "exact tiling":
+            continue  # the interval of estimate - exact tiling: against the tiling only
         rec = table.setdefault((key, e, se), {"hit": [], "hw": []})
         rec["hit"].append(abs(m - answer) <= h)
         rec["hw"].append(h / abs(answer) if answer != 0 else np.nan)

@@ -59,6 +59,15 @@ Against the walls the area mean would meet the 3 % median from about 20-25 diame
 Targets (issue 16): on each checked axis the median ratio within 3 % of 1, and every step within 10 % or its
 boundary value inside the step's 95 % CI, judged for all the steps at once: each CI widened to simultaneous
 95 % bounds over the judged steps (`analysis.step_criteria`, as in 2D); eq. 14 within 5 % at the end.
+
+Against the exact tiling the interval is that of the difference (`tiling_difference_variances`). The estimate's
+particle-block CI is an interval for the region's mean of the smooth velocity field (the walls' rate, for a
+region spanning them); the exact tiling is itself a linear function of the particles' velocities, and for a
+region spanning the gap all of its weight sits on the tiling's surface particles, whose non-affine motion it
+carries at full weight (a standard error of 4-7 % of it on the default `triaxial3d.py` scene, more than the
+estimate's 3-5.5 %). Judged against the tiling with the estimate's own CI, (estimate - tiling) / SE scattered
+with an SD of 1.08-1.65 over the steps (the CI held the tiling in 71-91 % of them); with the error of the
+difference, both sets of weights summed per particle block (so their covariance counts), 0.84-1.00.
 """
 from __future__ import annotations
 
@@ -282,7 +291,7 @@ def estimator_weights(x: np.ndarray, simplices: np.ndarray, valid: np.ndarray, r
 
 def tiling_difference_variances(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, valid: np.ndarray,
                                 tiling_simplices: np.ndarray, tiling: Tuple[np.ndarray, np.ndarray, np.ndarray],
-                                checks: Sequence[Tuple[int, Any, Any]], *, estimator: str, cell: Optional[float],
+                                checks: Sequence[Tuple[Any, Any, Any]], *, estimator: str, cell: Optional[float],
                                 block: float, rmax: float) -> Dict[Any, Tuple[float, float, float]]:
     """The particle-block noise variances of a region mean, of its exact tiling and of their difference.
 
@@ -292,7 +301,8 @@ def tiling_difference_variances(x: np.ndarray, v: np.ndarray, simplices: np.ndar
     divergence theorem). T is no fixed answer: it carries the non-affine motion of those surface particles at
     full weight. So E - T is judged with the standard error of the difference, var(E - T) = var_E + var_T -
     2 cov, the noise part summed per particle block with weights w - w' (same blocks, same smooth field as the
-    Tracker's errors). `checks`: (key, region, axis). Returns key -> (noise variance of E on these simplices,
+    Tracker's errors). `checks`: (key, region, axis: D_aa, or a (d, d) array: the component sum_ij A_ij L_ij).
+    Any dimension (the tiling's triangles in 2D). Returns key -> (noise variance of E on these simplices,
     of T, of E - T); the trend part (where the simplices sit in the smooth field) is E's alone.
     """
     cen_t, vol_t, _ = tiling
@@ -307,8 +317,11 @@ def tiling_difference_variances(x: np.ndarray, v: np.ndarray, simplices: np.ndar
             continue
         rt = n + np.flatnonzero(inside)
         wt = vol_t[inside] / vol_t[inside].sum()
-        A = np.zeros((1, 3, 3))
-        A[0, axis, axis] = 1.0
+        if np.ndim(axis) == 0:
+            A = np.zeros((1, x.shape[1], x.shape[1]))
+            A[0, axis, axis] = 1.0
+        else:
+            A = np.asarray(axis, dtype=float)[None]
         e = pb.sem_columns(rows, a, A)[0].noise_sem
         t = pb.sem_columns(rt, wt, A)[0].noise_sem
         dif = pb.sem_columns(np.r_[rows, rt], np.r_[a, -wt], A)[0].noise_sem
