@@ -6,7 +6,10 @@ Prints one table: per case, estimator (plain mean over the simplices, post-strat
 error (the plain one std/sqrt(n), the area mean's stratified one, and the particle-block one,
 `reftri.core.stats.particle_block_sem`, written by the Tracker as the `*_block_*` columns; computed here
 by the Tracker's own `region_stats.region_statistics`), the fraction of trials whose 95 % CI holds the known answer, and the
-median CI half-width relative to the answer. Nominal: 95 %.
+median CI half-width relative to the answer. Nominal: 95 %. Against the exact tiling also the interval
+`reftri validate` judges a 3D step with there ("difference"): the particle-block one widened to the standard error
+of estimate - tiling (`validation3d.tiling_difference_variances`; the tiling is a statistic of the same
+particles' velocities, with an error of its own).
 
 Synthetic cases (each trial a new packing, a new non-affine motion and new simplices; the region is the
 `middle` window, the central half in x over the whole height and depth, as `reftri validate` uses):
