@@ -228,6 +228,9 @@ def test_yade_cuboid_every_axis_is_checked_against_its_walls(yade_run):
         assert "boundary.csv" in c["boundary_source"]
         assert c["walls"]["steps"] >= 5 and np.isfinite(c["walls"]["median_ratio"])
         assert c["exact_tiling"]["steps"] == c["walls"]["steps"]
+        # against the tiling: the interval of the difference (the tiling's own error and its covariance counted)
+        assert c["tiling"]["interval"] == "difference" and c["tiling"]["steps"] == c["walls"]["steps"]
+        assert np.isfinite(c["tiling_errors"]["median_widening"]) and c["tiling_errors"]["median_rel_sem_tiling"] > 0
         # the particles touching the walls move with them (rigid walls, contact overlaps of ~0.1 % of a radius)
         assert 0.9 < c["exact_tiling"]["layer_motion"] < 1.1
         assert (c["reference"], c["reference_why"]) == v3.choose_reference("auto", c["exact_tiling"])
