@@ -61,8 +61,13 @@ def cpu_jiffies() -> tuple:
 QUICK = {"2d": ["--n", "300", "--strain", "0.01", "--outputs", "10"], "3d": ["--n", "300", "--strain", "0.01"]}
 
 
+#: more options of every run of a scene (--options SCENE="..."), e.g. the engine's count or the output period
+EXTRA: Dict[str, List[str]] = {}
+
+
 def run_scene(scene: str, out: Path, cache: Path, engine: bool, extra: Optional[List[str]] = None) -> Dict:
     script, phase, options, _ = SCENES[scene]
+    options = options + EXTRA.get(scene, [])
     if QUICK_MODE:
         options = options + QUICK[scene]
     cmd = [sys.executable, YADE, "-n", "-j1", "-x", str(ROOT / "yade_scripts" / script), "--out", str(out),
@@ -171,7 +176,14 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", default="", help="folder for the runs and the packings (kept; default: a temporary one)")
     ap.add_argument("--json", default="", help="write the results here")
     ap.add_argument("--quick", action="store_true", help="tiny scenes (checks that the benchmark runs; no figures)")
+    ap.add_argument("--options", action="append", default=[], metavar='SCENE="OPTIONS"',
+                    help='more options of every run of a scene, after its own: 3d="--count 1000" (repeatable)')
     args = ap.parse_args(argv)
+    for item in args.options:
+        scene, _, text = item.partition("=")
+        if scene not in SCENES:
+            ap.error(f"--options {item!r}: the scene is one of {', '.join(SCENES)}")
+        EXTRA.setdefault(scene, []).extend(text.split())
     global QUICK_MODE
     QUICK_MODE = args.quick
     results = []
