@@ -183,3 +183,51 @@ def test_cell_grid_with_a_stray_particle_is_sparse():
     assert abs(a.mean - b.mean) < 0.05 and np.isfinite(a.sem)
     with np.errstate(all="raise"):
         CellGrid.over(np.vstack([p, [[1e300, -1e300]]]), 1.0)  # no overflow on any coordinate
+
+
+def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypatch):
+    """summarize_columns' compiled cell moments and the tetrahedra/triangles branches of field_gradient give the
+    array code's numbers to the last bit (the same sums in the same order)."""
+    pytest.importorskip("numba")
+    from reftri.core import _blocks_numba as B
+    from reftri.core.stats import summarize_columns
+
+    rng = np.random.default_rng(3)
+    V = rng.normal(size=(20000, 5)) * np.array([1.0, 1e-3, 1e3, 5.0, 1e-8])
+    V[::97] = np.nan  # invalid simplices: NaN in every column
+    cells = rng.integers(0, 300, size=V.shape[0])
+    cells[cells == 7] = 8  # an empty cell
+    weight = rng.uniform(0.5, 2.0, 300)
+    with_numba = summarize_columns(V, cells=cells, cell_weight=weight)
+    monkeypatch.setenv("REFTRI_NO_NUMBA", "1")
+    without = summarize_columns(V, cells=cells, cell_weight=weight)
+    monkeypatch.delenv("REFTRI_NO_NUMBA")
+    assert with_numba == without
+    for d in (2, 3):
+        M, n = 3000, 500
+        field = rng.normal(size=(n, d))
+        s = rng.integers(0, n, size=(M, d + 1))
+        G = rng.normal(size=(M, d + 1, d))
+        G[5] = -0.0
+        got = B.field_gradient(field, s, G)
+        want = np.einsum("mki,mkj->mij", field[s], G).reshape(M, d * d)
+        generic = np.zeros((M, d * d))
+        for k in range(d + 1):  # the generic loop's order: vertex by vertex from 0.0
+            generic += (field[s[:, k]][:, :, None] * G[:, k][:, None, :]).reshape(M, d * d)
+        assert np.array_equal(got, generic) and np.array_equal(np.signbit(got), np.signbit(generic))
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+def test_t_quantile_without_the_scipy_special_package():
+    """The t quantile loads scipy.special's compiled ufuncs alone (a worker's start-up), with scipy.stats' numbers,
+    and the package scipy.special imports normally afterwards."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom reftri.core.stats import _t_quantile\nq = _t_quantile(0.975, 10)\n"
+            "assert 'scipy.special._ufuncs' in sys.modules and 'scipy.special' not in sys.modules, sorted(sys.modules)\n"
+            "assert 'scipy.linalg' not in sys.modules\n"
+            "import scipy.special, scipy.stats\nassert scipy.special.stdtrit(10, 0.975) == q == scipy.stats.t.ppf(0.975, 10)\n"
+            "assert callable(scipy.special.gamma)\nprint('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

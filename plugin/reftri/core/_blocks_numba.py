@@ -57,6 +57,55 @@ def field_gradient(field, simplices, G):
     M, n_v = simplices.shape
     d = field.shape[1]
     out = np.zeros((M, d * d))
+    if d == 3 and n_v == 4:  # tetrahedra: the nine sums in registers (the generic loop below stored each partial
+        # sum, ~6x slower); the same additions in the same order, from 0.0, so the same numbers
+        for s in range(M):
+            o00 = o01 = o02 = o10 = o11 = o12 = o20 = o21 = o22 = 0.0
+            for k in range(4):
+                p = simplices[s, k]
+                f0 = field[p, 0]
+                f1 = field[p, 1]
+                f2 = field[p, 2]
+                g0 = G[s, k, 0]
+                g1 = G[s, k, 1]
+                g2 = G[s, k, 2]
+                o00 += f0 * g0
+                o01 += f0 * g1
+                o02 += f0 * g2
+                o10 += f1 * g0
+                o11 += f1 * g1
+                o12 += f1 * g2
+                o20 += f2 * g0
+                o21 += f2 * g1
+                o22 += f2 * g2
+            out[s, 0] = o00
+            out[s, 1] = o01
+            out[s, 2] = o02
+            out[s, 3] = o10
+            out[s, 4] = o11
+            out[s, 5] = o12
+            out[s, 6] = o20
+            out[s, 7] = o21
+            out[s, 8] = o22
+        return out
+    if d == 2 and n_v == 3:  # triangles: likewise
+        for s in range(M):
+            o00 = o01 = o10 = o11 = 0.0
+            for k in range(3):
+                p = simplices[s, k]
+                f0 = field[p, 0]
+                f1 = field[p, 1]
+                g0 = G[s, k, 0]
+                g1 = G[s, k, 1]
+                o00 += f0 * g0
+                o01 += f0 * g1
+                o10 += f1 * g0
+                o11 += f1 * g1
+            out[s, 0] = o00
+            out[s, 1] = o01
+            out[s, 2] = o10
+            out[s, 3] = o11
+        return out
     for s in range(M):
         for k in range(n_v):
             p = simplices[s, k]
@@ -609,3 +658,25 @@ def _moments2(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K):
         r[11] += a21
     glob = np.array([float(n), g1, g2, g11, g12, g22, gv0, gv1, g10, g11v, g20, g21])
     return flat, glob
+
+
+@njit(cache=True)
+def cell_moments(G, c, counts):
+    """Per row j of G (k, n) and cell b: the mean of G[j] over the values in cell b (c: each value's cell among
+    the m = counts.size occupied ones) and the sum of squared deviations from it, (k, m) each.
+
+    `stats.summarize_columns`'s np.bincount sums (in the values' order, from zero), the division by the counts
+    and (G - mean)^2, in two passes without the (k, n) temporaries: the same numbers."""
+    k, n = G.shape
+    m = counts.shape[0]
+    mean = np.zeros((k, m))
+    ss = np.zeros((k, m))
+    for j in range(k):
+        for i in range(n):
+            mean[j, c[i]] += G[j, i]
+        for b in range(m):
+            mean[j, b] = mean[j, b] / counts[b]
+        for i in range(n):
+            u = G[j, i] - mean[j, c[i]]
+            ss[j, c[i]] += u * u
+    return mean, ss

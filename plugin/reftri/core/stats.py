@@ -11,18 +11,61 @@ from functools import lru_cache
 from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
-from scipy.special import stdtrit
 
 from reftri.core.neighbours import CellKeys, column_bounds, typical_point
 
 SeedLike = Union[None, int, np.random.Generator]  #: as reftri.core.sampling's
 
 
+def _stdtrit():
+    """scipy.special's stdtrit ufunc (its compiled module `scipy.special._ufuncs`), imported at the first use.
+
+    Importing the package scipy.special runs its __init__, which imports all of scipy.special and with it
+    scipy.linalg and scipy.sparse: 0.04-0.1 s of CPU at every worker's start, for this one function. Where
+    scipy.special is not imported yet, the compiled module is loaded alone, under a bare placeholder package
+    that is removed at once (a later `import scipy.special` then imports the real package, which finds the
+    compiled module loaded); the same function, the same numbers. Anything unexpected: the plain import.
+    """
+    import sys
+
+    if "scipy.special" not in sys.modules:
+        import importlib.util
+        import types
+
+        try:
+            import scipy
+
+            placeholder = types.ModuleType("scipy.special")
+            placeholder.__path__ = [str(p) + "/special" for p in scipy.__path__]
+            sys.modules["scipy.special"] = placeholder
+            try:
+                if importlib.util.find_spec("scipy.special._ufuncs") is not None:
+                    from scipy.special._ufuncs import stdtrit
+
+                    return stdtrit
+            finally:
+                if sys.modules.get("scipy.special") is placeholder:
+                    del sys.modules["scipy.special"]
+                if vars(scipy).get("special") is placeholder:  # (not getattr: scipy's imports the package)
+                    del vars(scipy)["special"]
+        except Exception:  # noqa: BLE001 - any other layout of scipy: the package's own import below
+            pass
+    from scipy.special import stdtrit
+
+    return stdtrit
+
+
 @lru_cache(maxsize=4096)
 def _t_quantile(p: float, dof: int) -> float:
     """Student t quantile, cached (the tracker asks it every step). scipy.special's stdtrit is the same
     function as scipy.stats.t.ppf without importing scipy.stats (0.15 s of a worker process's start)."""
-    return float(stdtrit(dof, p))
+    global _STDTRIT
+    if _STDTRIT is None:
+        _STDTRIT = _stdtrit()
+    return float(_STDTRIT(dof, p))
+
+
+_STDTRIT = None
 
 
 @dataclass(frozen=True)
@@ -195,10 +238,14 @@ class CellGrid:
         p = np.asarray(points, dtype=float)
         if self.sparse:
             return CellKeys(self.lo, self.size, p.shape[1]).coords(p)
-        shape = np.asarray(self.shape)
         with np.errstate(over="ignore", invalid="ignore"):
-            k = np.floor((p - self.lo) / self.size)
-        return np.clip(k, 0, shape - 1, out=k).astype(np.int64)
+            k = np.subtract(p, self.lo)
+            k /= self.size
+            np.floor(k, out=k)
+        # np.clip(k, 0, shape - 1) without np.clip's checks (the same values: maximum then minimum, NaN kept)
+        np.maximum(k, 0.0, out=k)
+        np.minimum(k, np.asarray(self.shape, dtype=float) - 1.0, out=k)
+        return k.astype(np.int64)
 
     def index(self, points: np.ndarray) -> np.ndarray:
         """Cell number of each point (dense: points outside the box go to the nearest cell; sparse: points
@@ -212,7 +259,12 @@ class CellGrid:
             hit = pos < self.keys.size
             hit[hit] = self.keys[pos[hit]] == key[hit]
             return np.where(hit, pos, self.keys.size).astype(np.int64)
-        return np.ravel_multi_index(tuple(self.coords(p).T), self.shape)
+        k = self.coords(p)  # inside the grid: np.ravel_multi_index's numbers, without its checks
+        flat = k[:, 0].copy()
+        for a in range(1, k.shape[1]):
+            flat *= self.shape[a]
+            flat += k[:, a]
+        return flat
 
 
 def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np.ndarray] = None, *,
@@ -303,7 +355,12 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     remap[occ] = np.arange(m)
     c = remap[cg]  # cell of each value among the occupied ones
     counts_o = counts[occ]
-    cell_mean = np.stack([np.bincount(c, weights=G[j], minlength=m) for j in range(k)]) / counts_o  # (k, m)
+    kern = _block_kernels(G.size)
+    if kern is not None:  # the same sums in one compiled pass (no (k, n) temporaries)
+        cell_mean, ss = kern.cell_moments(G, c, counts_o.astype(float))
+    else:
+        cell_mean = np.stack([np.bincount(c, weights=G[j], minlength=m) for j in range(k)]) / counts_o  # (k, m)
+        ss = None
     # einsum, not @: a BLAS gemv of (k, cells) starts OpenBLAS's threads (at 10^6 particles ~12,000 cells),
     # which then spin ~0.1 s of the other core's CPU per step
     amean = np.einsum("km,m->k", cell_mean, W) / sw
@@ -311,9 +368,10 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
         for j, q in enumerate(cols):
             area[q] = Summary(1, n_bad, float(amean[j]), np.nan, np.nan, np.nan, np.nan, ci, "area")
         return plain, area
-    dev = G - cell_mean[:, c]
-    dev *= dev
-    ss = np.stack([np.bincount(c, weights=dev[j], minlength=m) for j in range(k)])  # (k, m)
+    if ss is None:
+        dev = G - cell_mean[:, c]
+        dev *= dev
+        ss = np.stack([np.bincount(c, weights=dev[j], minlength=m) for j in range(k)])  # (k, m)
     several = counts_o > 1
     if several.any():
         pooled = ss[:, several].sum(axis=1) / (counts_o[several] - 1).sum()
