@@ -216,6 +216,26 @@ def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypat
             generic += (field[s[:, k]][:, :, None] * G[:, k][:, None, :]).reshape(M, d * d)
         assert np.array_equal(got, generic) and np.array_equal(np.signbit(got), np.signbit(generic))
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    from reftri.core.stats import shape_gradients
+
+    x = rng.normal(size=(400, 3))
+    s = rng.integers(0, 400, size=(2000, 4))
+    s[3, 1:] = s[3, 0]  # a degenerate one (det = 0 exactly): NaN
+    got = B.shape_gradients(x, s)
+    e = x[s[:, 1:]] - x[s[:, :1]]  # (M, 3, 3): the generic loop's edges, cofactor rows and sums, in its order
+    r = np.empty((s.shape[0], 3, 3))
+    for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        r[:, k, 0] = e[:, a, 1] * e[:, b, 2] - e[:, a, 2] * e[:, b, 1]
+        r[:, k, 1] = e[:, a, 2] * e[:, b, 0] - e[:, a, 0] * e[:, b, 2]
+        r[:, k, 2] = e[:, a, 0] * e[:, b, 1] - e[:, a, 1] * e[:, b, 0]
+    det = e[:, 0, 0] * r[:, 0, 0] + e[:, 0, 1] * r[:, 0, 1] + e[:, 0, 2] * r[:, 0, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(det != 0, 1.0 / det, np.nan)
+    want = np.empty_like(got)
+    want[:, 1:] = r * inv[:, None, None]
+    want[:, 0] = -(((0.0 + want[:, 1]) + want[:, 2]) + want[:, 3])
+    assert np.array_equal(got, want, equal_nan=True) and np.isnan(got[3]).all()
+    assert np.allclose(got[:50], shape_gradients(x, s)[:50], rtol=1e-6, atol=1e-6, equal_nan=True)
 
 
 def test_t_quantile_without_the_scipy_special_package():

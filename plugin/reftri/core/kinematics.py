@@ -76,12 +76,15 @@ def _check_points(a: np.ndarray, name: str, d: int | None = None) -> np.ndarray:
 def _check_finite_used(arrays: dict, simplices: np.ndarray) -> None:
     """Raise a ValueError naming particle indices used by simplices that hold NaN/inf."""
     used = None
+    flat = simplices.ravel()
     for name, a in arrays.items():
-        if np.isfinite(a).all():
+        # only the vertices' rows matter: with fewer vertex entries than rows (10^6 particles, 12,000 triangles)
+        # checking those is the cheaper test, and it decides the same (a bad row used is among them)
+        if np.isfinite(a[flat] if flat.size < a.shape[0] else a).all():
             continue
         if used is None:
             used = np.zeros(a.shape[0], dtype=bool)
-            used[simplices.ravel()] = True
+            used[flat] = True
         bad = nonfinite_rows(a)
         bad_used = bad[used[bad]]
         if bad_used.size:

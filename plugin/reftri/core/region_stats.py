@@ -12,6 +12,7 @@ quantities linear in L (L.., D.., W.. components, tr_L), the particle-block stan
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable, Dict, List, Mapping, Optional, Tuple
 
 import numpy as np
@@ -41,6 +42,13 @@ class RegionStatistics:
 
 def linear_component(name: str, d: int) -> Optional[np.ndarray]:
     """The (d, d) matrix A with Q = sum_ij A_ij L_ij for a quantity linear in L, else None (gdot_max, integrals)."""
+    A = _linear_component(name, d)
+    return None if A is None else A.copy()
+
+
+@lru_cache(maxsize=256)
+def _linear_component(name: str, d: int) -> Optional[np.ndarray]:
+    """`linear_component`, made once per name (region_statistics asks every step; the result is only read)."""
     if name == "tr_L":
         return np.eye(d)
     if len(name) == 3 and name[0] in "LDW" and name[1:].isdigit():
@@ -135,7 +143,7 @@ def region_statistics(
     names: List[str] = list(values)
     whole_tiling = None
     d = points.shape[1]
-    linear = {q: A for q in names if (A := linear_component(q, d)) is not None}
+    linear = {q: A for q in names if (A := _linear_component(q, d)) is not None}  # (read only: np.stack copies)
     blocks = None
     gp = points if grid_points is None else grid_points
     if velocities is not None and simplices is not None and block_size and linear and len(centroids):

@@ -292,6 +292,21 @@ def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np
     return summarize_columns(v[:, None], ci=ci, cells=cells, cell_weight=cell_weight)[1][0]
 
 
+def _mean_std(G: np.ndarray, n: int) -> Tuple[np.ndarray, np.ndarray]:
+    """G.mean(axis=1) and G.std(axis=1, ddof=1) (NaN for n = 1) of a (k, n) array, with the rows' sum taken once:
+    numpy's own operations (numpy.core._methods' _mean and _var) in their order, so the same numbers."""
+    s = np.add.reduce(G, axis=1, keepdims=True)
+    np.true_divide(s, n, out=s)
+    mean = s[:, 0]
+    if n < 2:
+        return mean, np.full(G.shape[0], np.nan)
+    x = np.subtract(G, s)
+    np.multiply(x, x, out=x)
+    var = np.add.reduce(x, axis=1)
+    np.true_divide(var, n - 1, out=var)
+    return mean, np.sqrt(var, out=var)
+
+
 def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[np.ndarray] = None,
                       cell_weight: Optional[np.ndarray] = None) -> Tuple[list, Optional[list]]:
     """`summarize` (method 't') and, with `cells`, `area_summary` of every column of `values` (n, Q) at once.
@@ -325,8 +340,7 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     if n == 0:
         mean = std = sem = lo = hi = nan
     else:
-        mean = G.mean(axis=1)
-        std = G.std(axis=1, ddof=1) if n > 1 else nan
+        mean, std = _mean_std(G, n)
         sem = std / np.sqrt(n)
         h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else nan
         lo, hi = mean - h, mean + h
