@@ -221,7 +221,8 @@ def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypat
     x = rng.normal(size=(400, 3))
     s = rng.integers(0, 400, size=(2000, 4))
     s[3, 1:] = s[3, 0]  # a degenerate one (det = 0 exactly): NaN
-    got = B.shape_gradients(x, s)
+    got, valid = B.shape_gradients(x, s)
+    assert np.array_equal(valid, np.isfinite(got).all(axis=(1, 2))) and not valid[3] and valid.mean() > 0.9
     e = x[s[:, 1:]] - x[s[:, :1]]  # (M, 3, 3): the generic loop's edges, cofactor rows and sums, in its order
     r = np.empty((s.shape[0], 3, 3))
     for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
@@ -251,3 +252,25 @@ def test_t_quantile_without_the_scipy_special_package():
             "assert callable(scipy.special.gamma)\nprint('ok')\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_compiled_triangle_gradients_match_the_generic_order():
+    pytest.importorskip("numba")
+    from reftri.core import _blocks_numba as B
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(300, 2))
+    s = rng.integers(0, 300, size=(3000, 3))
+    s[7, 1:] = s[7, 0]
+    got, valid = B.shape_gradients(x, s)
+    e = x[s[:, 1:]] - x[s[:, :1]]
+    det = e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(det != 0, 1.0 / det, np.nan)
+    want = np.empty_like(got)
+    want[:, 1, 0], want[:, 1, 1] = e[:, 1, 1] * inv, -e[:, 1, 0] * inv
+    want[:, 2, 0], want[:, 2, 1] = -e[:, 0, 1] * inv, e[:, 0, 0] * inv
+    want[:, 0] = -((0.0 + want[:, 1]) + want[:, 2])
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.array_equal(valid, np.isfinite(want).all(axis=(1, 2))) and not valid[7]
+

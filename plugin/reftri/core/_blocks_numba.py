@@ -177,10 +177,12 @@ def _nonzeros(vec):
 @njit(cache=True)
 def shape_gradients(x, simplices):
     """(M, d+1, d) gradients of the barycentric coordinates (the adjugate over the determinant), NaN where the
-    determinant is 0 (`stats.shape_gradients`)."""
+    determinant is 0 (`stats.shape_gradients`), and (M,) whether all of a simplex's are finite (the
+    np.isfinite(G).all(axis=(1, 2)) of `stats.ParticleBlocks`, whose reduction over the small axes was slow)."""
     M, n_v = simplices.shape
     d = x.shape[1]
     out = np.empty((M, n_v, d))
+    valid = np.empty(M, np.bool_)
     if d == 3 and n_v == 4:  # tetrahedra in scalars (the generic loop below goes through memory): the same
         # products, the same rows and b_0 = -((0 + b_1) + b_2) + b_3), so the same numbers
         for s in range(M):
@@ -244,7 +246,42 @@ def shape_gradients(x, simplices):
             out[s, 0, 0] = -t0
             out[s, 0, 1] = -t1
             out[s, 0, 2] = -t2
-        return out
+            valid[s] = (np.isfinite(t0) and np.isfinite(t1) and np.isfinite(t2) and np.isfinite(b10)
+                        and np.isfinite(b11) and np.isfinite(b12) and np.isfinite(b20) and np.isfinite(b21)
+                        and np.isfinite(b22) and np.isfinite(b30) and np.isfinite(b31) and np.isfinite(b32))
+        return out, valid
+    if d == 2 and n_v == 3:  # triangles likewise
+        for s in range(M):
+            p0 = simplices[s, 0]
+            p1 = simplices[s, 1]
+            p2 = simplices[s, 2]
+            x0 = x[p0, 0]
+            y0 = x[p0, 1]
+            e00 = x[p1, 0] - x0
+            e01 = x[p1, 1] - y0
+            e10 = x[p2, 0] - x0
+            e11 = x[p2, 1] - y0
+            det = e00 * e11 - e01 * e10
+            inv = 1.0 / det if det != 0 else np.nan
+            b10 = e11 * inv
+            b11 = -e10 * inv
+            b20 = -e01 * inv
+            b21 = e00 * inv
+            out[s, 1, 0] = b10
+            out[s, 1, 1] = b11
+            out[s, 2, 0] = b20
+            out[s, 2, 1] = b21
+            t0 = 0.0
+            t0 += b10
+            t0 += b20
+            t1 = 0.0
+            t1 += b11
+            t1 += b21
+            out[s, 0, 0] = -t0
+            out[s, 0, 1] = -t1
+            valid[s] = (np.isfinite(t0) and np.isfinite(t1) and np.isfinite(b10) and np.isfinite(b11)
+                        and np.isfinite(b20) and np.isfinite(b21))
+        return out, valid
     e = np.empty((3, 3))
     for s in range(M):
         p0 = simplices[s, 0]
@@ -284,7 +321,13 @@ def shape_gradients(x, simplices):
             for k in range(1, n_v):
                 t += out[s, k, a]
             out[s, 0, a] = -t
-    return out
+        ok = True
+        for k in range(n_v):
+            for a in range(d):
+                if not np.isfinite(out[s, k, a]):
+                    ok = False
+        valid[s] = ok
+    return out, valid
 
 
 @njit(cache=True)

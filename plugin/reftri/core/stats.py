@@ -238,13 +238,19 @@ class CellGrid:
         p = np.asarray(points, dtype=float)
         if self.sparse:
             return CellKeys(self.lo, self.size, p.shape[1]).coords(p)
+        return np.stack([self._axis(p[:, a], a) for a in range(p.shape[1])], axis=1) if p.shape[0] else \
+            np.empty((0, p.shape[1]), dtype=np.int64)
+
+    def _axis(self, c: np.ndarray, a: int) -> np.ndarray:
+        """Dense grids: the clipped cell coordinates along axis a of the values c, column by column (an (n, d) array
+        against a (d,) one loops over rows of d in numpy: several times slower); np.clip's values without its
+        checks (maximum, then minimum; NaN stays NaN)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            k = np.subtract(p, self.lo)
-            k /= self.size
+            k = np.subtract(c, self.lo[a])
+            k /= self.size[a]
             np.floor(k, out=k)
-        # np.clip(k, 0, shape - 1) without np.clip's checks (the same values: maximum then minimum, NaN kept)
         np.maximum(k, 0.0, out=k)
-        np.minimum(k, np.asarray(self.shape, dtype=float) - 1.0, out=k)
+        np.minimum(k, float(self.shape[a] - 1), out=k)
         return k.astype(np.int64)
 
     def index(self, points: np.ndarray) -> np.ndarray:
@@ -259,11 +265,11 @@ class CellGrid:
             hit = pos < self.keys.size
             hit[hit] = self.keys[pos[hit]] == key[hit]
             return np.where(hit, pos, self.keys.size).astype(np.int64)
-        k = self.coords(p)  # inside the grid: np.ravel_multi_index's numbers, without its checks
-        flat = k[:, 0].copy()
-        for a in range(1, k.shape[1]):
+        # inside the grid: np.ravel_multi_index's numbers, without its checks, axis by axis
+        flat = self._axis(p[:, 0], 0)
+        for a in range(1, p.shape[1]):
             flat *= self.shape[a]
-            flat += k[:, a]
+            flat += self._axis(p[:, a], a)
         return flat
 
 
@@ -744,13 +750,11 @@ class ParticleBlocks:
             f = np.zeros((0, d))
         self.field = np.ascontiguousarray(f)  # (m, d) at the vertices
         self.noise = np.ascontiguousarray(va - f)
-        if gradients is not None:
-            G = np.asarray(gradients, dtype=float)
-        elif self._k is not None and s.shape[0]:
-            G = self._k.shape_gradients(xa, local)  # the same coordinates: the same numbers
+        if gradients is None and self._k is not None and s.shape[0]:
+            G, self.valid = self._k.shape_gradients(xa, local)  # the same coordinates: the same numbers
         else:
-            G = shape_gradients(x, s)
-        self.valid = np.isfinite(G).all(axis=(1, 2))
+            G = np.asarray(gradients, dtype=float) if gradients is not None else shape_gradients(x, s)
+            self.valid = np.isfinite(G).all(axis=(1, 2))
         if not self.valid.all():
             G = np.where(self.valid[:, None, None], G, 0.0)
         own = xa if same_block is None else x[np.asarray(same_block, dtype=np.int64)[at]]
@@ -772,18 +776,23 @@ class ParticleBlocks:
             return np.empty(0, dtype=np.int64), 1
         lo, hi = bounds
         with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
-            kf = np.floor(np.clip((points - lo) / side, 0.0, 2.0 ** 52))
+            cols = []
+            for a in range(points.shape[1]):  # column by column (an (n, d) - (d,) loops over rows of d in numpy)
+                c = np.subtract(points[:, a], lo[a])
+                c /= side
+                np.maximum(c, 0.0, out=c)  # np.clip(., 0, 2^52)'s values
+                np.minimum(c, 2.0 ** 52, out=c)
+                cols.append(np.floor(c, out=c).astype(np.int64))
             top = np.floor(np.clip((hi - lo) / side, 0.0, 2.0 ** 52))  # the largest block coordinate of all
-        k = kf.astype(np.int64)
         shape = top.astype(np.int64) + 1
         if np.sum(np.log(shape.astype(float))) <= np.log(8.0 * n + 64):
-            flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
+            flat = np.ravel_multi_index(tuple(cols), tuple(shape))
             used = np.zeros(int(np.prod(shape)), dtype=bool)
             used[flat] = True
             number = np.cumsum(used) - 1
             return np.ascontiguousarray(number[flat], dtype=np.int64), int(number[-1]) + 1
         # a particle far from the rest (issue #13): the occupied blocks only, not the empty space
-        _, label = np.unique(k, axis=0, return_inverse=True)
+        _, label = np.unique(np.stack(cols, axis=1), axis=0, return_inverse=True)
         label = label.reshape(-1).astype(np.int64)
         return np.ascontiguousarray(label), int(label.max()) + 1
 

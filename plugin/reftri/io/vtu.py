@@ -303,7 +303,8 @@ class CsvTable:
 
     def _line(self, row: Mapping[str, object]) -> bytes:
         buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerow([_fmt(row.get(k, "")) for k in self.columns])
+        get = row.get
+        csv.writer(buf, lineterminator="\n").writerow([_fmt(get(k, "")) for k in self.columns])
         return buf.getvalue().encode("utf-8")
 
     def append(self, row: Mapping[str, object]) -> None:
@@ -372,6 +373,8 @@ def repair_csv(path: Path) -> bool:
 
 
 def _fmt(v):
+    if type(v) is float and v - v == 0.0:  # the common case, a finite Python float (inf - inf and NaN are NaN)
+        return repr(v)
     if isinstance(v, (float, np.floating)):
         return repr(float(v)) if math.isfinite(v) else ("nan" if math.isnan(v) else str(float(v)))
     if isinstance(v, np.integer):
