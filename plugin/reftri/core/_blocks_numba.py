@@ -127,14 +127,34 @@ def noise_block_sums(rows, a, simplices, G, noise, label, n_labels, vec):
     Q = vec.shape[1]
     w = np.zeros((N, d))
     touched = np.zeros(N, np.bool_)
-    for i in range(rows.shape[0]):
-        s = rows[i]
-        ai = a[i]
-        for k in range(n_v):
-            p = simplices[s, k]
-            touched[p] = True
-            for j in range(d):
-                w[p, j] += ai * G[s, k, j]
+    if d == 2:  # the same sums with the component loop unrolled
+        for i in range(rows.shape[0]):
+            s = rows[i]
+            ai = a[i]
+            for k in range(n_v):
+                p = simplices[s, k]
+                touched[p] = True
+                w[p, 0] += ai * G[s, k, 0]
+                w[p, 1] += ai * G[s, k, 1]
+    elif d == 3:
+        for i in range(rows.shape[0]):
+            s = rows[i]
+            ai = a[i]
+            for k in range(n_v):
+                p = simplices[s, k]
+                touched[p] = True
+                w[p, 0] += ai * G[s, k, 0]
+                w[p, 1] += ai * G[s, k, 1]
+                w[p, 2] += ai * G[s, k, 2]
+    else:
+        for i in range(rows.shape[0]):
+            s = rows[i]
+            ai = a[i]
+            for k in range(n_v):
+                p = simplices[s, k]
+                touched[p] = True
+                for j in range(d):
+                    w[p, j] += ai * G[s, k, j]
     nz_j, nz_q, nz_v, n_nz = _nonzeros(vec)
     nz_r = np.empty(n_nz, np.int64)  # row and column of each nonzero of the (d, d) components (no division below)
     nz_c = np.empty(n_nz, np.int64)
@@ -331,34 +351,47 @@ def shape_gradients(x, simplices):
 
 
 @njit(cache=True)
-def trend_variance(rows, a, strata, n_strata, field_gradient, vec):
-    """(Q,) the stratified variance sum_c (sum_{s in c} a_s)^2 s_c^2 / n_c of the simplices' values on the smooth
-    field (field_gradient[rows] @ vec), s_c^2 the within-stratum variance (the pooled one for strata of one simplex)."""
-    m = rows.shape[0]
-    dd, Q = vec.shape
+def field_values(field_gradient, vec):
+    """(M, Q): each simplex's value on the smooth field of every quantity, field_gradient @ vec summed over the
+    nonzeros of vec in their order from 0.0 (what `trend_variance` needs; computed once per step for all
+    simplices, then read by every region and estimator)."""
+    M = field_gradient.shape[0]
+    Q = vec.shape[1]
     nz_j, nz_q, nz_v, n_nz = _nonzeros(vec)
+    t = np.zeros((M, Q))
+    for s in range(M):
+        for u in range(n_nz):
+            t[s, nz_q[u]] += field_gradient[s, nz_j[u]] * nz_v[u]
+    return t
+
+
+@njit(cache=True)
+def trend_variance(rows, a, strata, n_strata, values):
+    """(Q,) the stratified variance sum_c (sum_{s in c} a_s)^2 s_c^2 / n_c of the simplices' values on the smooth
+    field (values[rows], `field_values`), s_c^2 the within-stratum variance (the pooled one for strata of one
+    simplex)."""
+    m = rows.shape[0]
+    Q = values.shape[1]
     cnt = np.zeros(n_strata)
     W = np.zeros(n_strata)
     mean = np.zeros((n_strata, Q))
-    t = np.zeros((m, Q))
     for i in range(m):
         s = rows[i]
         c = strata[i]
         cnt[c] += 1.0
         W[c] += a[i]
-        for u in range(n_nz):
-            t[i, nz_q[u]] += field_gradient[s, nz_j[u]] * nz_v[u]
         for q in range(Q):
-            mean[c, q] += t[i, q]
+            mean[c, q] += values[s, q]
     for c in range(n_strata):
         if cnt[c] > 0:
             for q in range(Q):
                 mean[c, q] /= cnt[c]
     ss = np.zeros((n_strata, Q))
     for i in range(m):
+        s = rows[i]
         c = strata[i]
         for q in range(Q):
-            u = t[i, q] - mean[c, q]
+            u = values[s, q] - mean[c, q]
             ss[c, q] += u * u
     dof = 0.0
     pooled = np.zeros(Q)

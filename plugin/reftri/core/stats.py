@@ -829,7 +829,7 @@ class ParticleBlocks:
             else:
                 st = np.ascontiguousarray(np.asarray(strata, dtype=np.int64).ravel()[use])
                 K = int(st.max()) + 1
-            var_trend = self._k.trend_variance(r, a, st, K, self.field_gradient, vec)
+            var_trend = self._k.trend_variance(r, a, st, K, self._field_values(vec))
         else:
             sums, B, t = self._noise_sums_and_trend(r, a, vec)
             var_trend = self._trend_variance(a, t, strata, use, Q)
@@ -842,6 +842,15 @@ class ParticleBlocks:
             else:
                 out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
         return out
+
+    def _field_values(self, vec: np.ndarray) -> np.ndarray:
+        """(M, Q) every simplex's value on the smooth field for the quantities `vec` (`_blocks_numba.field_values`),
+        computed at the first call and kept: the regions and estimators of a step ask with the same quantities."""
+        key = (vec.shape, vec.tobytes())
+        if getattr(self, "_values_key", None) != key:
+            self._values = self._k.field_values(self.field_gradient, vec)
+            self._values_key = key
+        return self._values
 
     def _noise_sums_and_trend(self, r: np.ndarray, a: np.ndarray, vec: np.ndarray):
         """The array code of `_blocks_numba.noise_block_sums` and the simplices' values on the smooth field
