@@ -89,11 +89,25 @@ def _centroids(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
     intermediate and the strided reduction (3x faster)."""
     if idx.shape[0] == 0:
         return points[idx].mean(axis=1)
-    c = points[idx[:, 0]]
-    for k in range(1, idx.shape[1]):
-        c += points[idx[:, k]]
-    c /= idx.shape[1]
-    return c
+    if points.shape[0] > idx.size:  # far more particles than vertices (10^6, 12,000 triangles): rows, one cache
+        # line each
+        c = points[idx[:, 0]]
+        for k in range(1, idx.shape[1]):
+            c += points[idx[:, k]]
+        c /= idx.shape[1]
+        return c
+    # coordinate by coordinate (the columns stay in cache): gathering (M,) numbers from a column is 2-3x faster
+    # than (M, d) rows
+    out = np.empty((idx.shape[0], points.shape[1]))
+    cols = np.ascontiguousarray(idx.T)
+    for a in range(points.shape[1]):
+        x = points[:, a]
+        c = x.take(cols[0])
+        for k in range(1, cols.shape[0]):
+            c += x.take(cols[k])
+        c /= idx.shape[1]
+        out[:, a] = c
+    return out
 
 
 class Sink(Protocol):

@@ -97,26 +97,28 @@ class VtuSeriesSink:
             point_data[schema.POINT_ARRAY_IMAGE_OF] = np.concatenate(
                 [np.full(r.n_primary, -1, dtype=np.int64), np.asarray(r.image_of, dtype=np.int64)])
         point_data.update(r.point_data)  # per-particle fields (config.point_fields): field_*
-        cell_data: Dict[str, Any] = {
-            "L": f.L, "D": f.D, "W": f.W, "tr_L": f.tr_L, "gdot_max": f.gdot_max,
-            "quality": f.quality, "flag": f.flags, "simplex_id": r.simplex_index,
-        }
-        if f.theta is not None:
-            cell_data["theta"] = f.theta
-            cell_data["theta_deg"] = np.degrees(f.theta)
-            cell_data["plane_normal"] = pad3(np.stack([np.cos(f.theta), np.sin(f.theta)], axis=1))
-            cell_data["shear_direction"] = pad3(shear_direction_2d(f.theta))
-        else:
-            cell_data["plane_normal"] = f.normal
-            cell_data["shear_direction"] = f.tangent
-        if r.persistent:
-            for k, v in r.integrals.items():
-                cell_data[k] = v
         cells = r.simplices
         k = self.count
-        if k is not None and cells.shape[0] > k:  # the sample is in random order: the first k are a random subset
-            cells = cells[:k]
-            cell_data = {name: a[:k] for name, a in cell_data.items()}
+        # the sample is in random order: the first k are a random subset (cut before the derived arrays are made:
+        # the same values, elementwise, for only the simplices written)
+        cut = (lambda a: a[:k]) if k is not None and cells.shape[0] > k else (lambda a: a)
+        cells = cut(cells)
+        cell_data: Dict[str, Any] = {
+            "L": cut(f.L), "D": cut(f.D), "W": cut(f.W), "tr_L": cut(f.tr_L), "gdot_max": cut(f.gdot_max),
+            "quality": cut(f.quality), "flag": cut(f.flags), "simplex_id": cut(r.simplex_index),
+        }
+        if f.theta is not None:
+            theta = cut(f.theta)
+            cell_data["theta"] = theta
+            cell_data["theta_deg"] = np.degrees(theta)
+            cell_data["plane_normal"] = pad3(np.stack([np.cos(theta), np.sin(theta)], axis=1))
+            cell_data["shear_direction"] = pad3(shear_direction_2d(theta))
+        else:
+            cell_data["plane_normal"] = cut(f.normal)
+            cell_data["shear_direction"] = cut(f.tangent)
+        if r.persistent:
+            for name, v in r.integrals.items():
+                cell_data[name] = cut(v)
         path = self.writer.write(r.time, r.step, r.points, cells, point_data, cell_data)
         r.files["vtu"] = str(path)
         return path
