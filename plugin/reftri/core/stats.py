@@ -340,7 +340,11 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     cols = np.flatnonzero(same)
     if cols.size == 0:
         return plain, area
-    G = VT[cols] if n == n_all else np.ascontiguousarray(VT[cols][:, rows])  # (k, n), rows contiguous
+    every = cols.size == Q  # (the usual case: every column; then no copy of them all before the rows are taken)
+    if n == n_all:
+        G = VT if every else VT[cols]
+    else:
+        G = np.ascontiguousarray(VT[:, rows] if every else VT[cols][:, rows])  # (k, n), rows contiguous
     n_bad = n_all - n
     nan = np.full(cols.size, np.nan)
     if n == 0:
