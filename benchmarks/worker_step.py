@@ -17,6 +17,10 @@ which loads numba's kernels, is not counted):
 
 DIR/3d (yade_scripts/triaxial3d.py --n 1000 --period 200 --count 3000) and DIR/2d (yade_scripts/biaxial.py with
 its defaults: 12,000 triangles, and its 20,000 persistent ones) hold the frames.
+
+Measured (session 7, helper statsink; main before and the branch alternating A B B A, CPU, per frame the least of
+4 passes, sampling left out; load 1.6-4.6): 3D 8.3-8.9 -> 7.0-7.2 ms (statistics 3.9-4.3 -> 2.8-2.9), 2D
+14.6-15.0 -> 11.3-12.1 ms (statistics 10.8-11.1 -> 7.6-8.1); the same stats.csv and VTU bytes (README).
 """
 from __future__ import annotations
 

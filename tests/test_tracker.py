@@ -300,3 +300,25 @@ def test_delaunay_sampling_is_exact_for_a_linear_field_and_refuses_persistence()
         reftri.TrackerConfig(sampling="delaunay", adaptive_tolerance=1e-3)
     with pytest.raises(ValueError, match="sampling"):
         reftri.TrackerConfig(sampling="voronoi")
+
+
+def test_frame_index_of_by_table_and_by_search_agree():
+    """Frame.index_of: dense ids by a lookup table, sparse ones by the sorted search; the same rows, -1 where absent."""
+    import numpy as np
+
+    from reftri.core.frame import Frame
+
+    rng = np.random.default_rng(4)
+
+    def search(fids, q):
+        order = np.argsort(fids, kind="stable")
+        s = fids[order]
+        pc = np.minimum(np.searchsorted(s, q), len(s) - 1)
+        return np.where(s[pc] == q, order[pc], -1)
+
+    for ids in (rng.permutation(1200) + 7, np.array([3, 10 ** 12, 0]), rng.permutation(np.arange(0, 90000, 7))):
+        n = ids.size
+        f = Frame(ids, rng.normal(size=(n, 2)), rng.normal(size=(n, 2)), np.ones(n), time=0.0, step=0)
+        q = np.concatenate([rng.choice(ids, size=(500, 3)), rng.integers(-3, int(ids.max()) + 5, size=(500, 3))])
+        got = f.index_of(q)
+        assert got.dtype == np.int64 and got.shape == q.shape and np.array_equal(got, search(ids, q))

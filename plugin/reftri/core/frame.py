@@ -128,6 +128,10 @@ class Frame:
         Works on any shape of `ids` (e.g. (M, d+1) simplices given by ids).
         """
         ids = np.asarray(ids, dtype=np.int64)
+        table = self._id_table()
+        if table is not None:  # ids 0..~n: a lookup table (a binary search per id cost 7 ms for 60,000 of them)
+            inside = (ids >= 0) & (ids < table.size)
+            return np.where(inside, table[np.where(inside, ids, 0)], -1).astype(np.int64)
         order = np.argsort(self.ids, kind="stable")
         sorted_ids = self.ids[order]
         pos = np.searchsorted(sorted_ids, ids)
@@ -136,6 +140,24 @@ class Frame:
             return np.full(ids.shape, -1, dtype=np.int64)
         found = sorted_ids[pos_clipped] == ids
         return np.where(found, order[pos_clipped], -1).astype(np.int64)
+
+    def _id_table(self) -> Optional[np.ndarray]:
+        """id -> row (-1: absent) for ids that are distinct integers in 0..4n+1024, else None (then `index_of` searches
+        the sorted ids: the same answers). Made from the ids as they are at each call (a Frame's arrays may be
+        replaced)."""
+        own = np.asarray(self.ids)
+        n = own.shape[0]
+        if n == 0 or own.dtype.kind not in "iu":
+            return None
+        lo, hi = int(own.min()), int(own.max())
+        if lo < 0 or hi >= 4 * n + 1024:
+            return None
+        table = np.full(hi + 1, -1, dtype=np.int64)
+        rows = np.arange(n, dtype=np.int64)
+        table[own] = rows
+        if not np.array_equal(table[own], rows):  # a repeated id: the sorted search's answer (its first row)
+            return None
+        return table
 
     def subset(self, mask: np.ndarray) -> "Frame":
         """A frame with only the particles where `mask` is True."""

@@ -386,11 +386,18 @@ class Tracker:
         regions: Dict[str, Any] = {"all": None}
         for name, reg in c.regions.items():
             regions[name] = resolve_region(reg, ref)
-        values = {q: quantity(fields, q) for q in quantities_for(c.quantities, fields.dim)}
+        invalid = ~fields.valid  # (once: `quantity` of each name, with the mask computed once)
+        values = {}
+        for q in quantities_for(c.quantities, fields.dim):
+            if q not in QUANTITIES:
+                values[q] = quantity(fields, q)  # (its error)
+            v = np.array(QUANTITIES[q](fields), dtype=float)
+            v[invalid] = np.nan
+            values[q] = v
         if c.mode == "persistent":
             for k in ("int_tr_L", "gamma_max"):
                 v = self.simplices.integrals[k].copy()
-                v[~fields.valid] = np.nan
+                v[invalid] = np.nan
                 values[k] = v
         stats = region_statistics(
             values, centroids, fields, regions, ci=c.ci, ci_method=c.ci_method,
