@@ -21,7 +21,8 @@ def _stdtrit():
     """scipy.special's stdtrit ufunc (its compiled module `scipy.special._ufuncs`), imported at the first use.
 
     Importing the package scipy.special runs its __init__, which imports all of scipy.special and with it
-    scipy.linalg and scipy.sparse: 0.04-0.1 s of CPU at every worker's start, for this one function. Where
+    scipy.linalg and scipy.sparse (153 modules, 0.04-0.1 s of CPU) for this one function: in YADE's process,
+    which imports reftri, and in a worker (where numba's first kernel still imports scipy.linalg itself). Where
     scipy.special is not imported yet, the compiled module is loaded alone, under a bare placeholder package
     that is removed at once (a later `import scipy.special` then imports the real package, which finds the
     compiled module loaded); the same function, the same numbers. Anything unexpected: the plain import.
