@@ -98,7 +98,7 @@ def _centroids(points: np.ndarray, idx: np.ndarray) -> np.ndarray:
         return c
     # coordinate by coordinate (the columns stay in cache): gathering (M,) numbers from a column is 2-3x faster
     # than (M, d) rows
-    out = np.empty((idx.shape[0], points.shape[1]))
+    out = np.empty((idx.shape[0], points.shape[1]), dtype=points.dtype)
     cols = np.ascontiguousarray(idx.T)
     for a in range(points.shape[1]):
         x = points[:, a]
