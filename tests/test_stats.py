@@ -183,3 +183,94 @@ def test_cell_grid_with_a_stray_particle_is_sparse():
     assert abs(a.mean - b.mean) < 0.05 and np.isfinite(a.sem)
     with np.errstate(all="raise"):
         CellGrid.over(np.vstack([p, [[1e300, -1e300]]]), 1.0)  # no overflow on any coordinate
+
+
+def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypatch):
+    """summarize_columns' compiled cell moments and the tetrahedra/triangles branches of field_gradient give the
+    array code's numbers to the last bit (the same sums in the same order)."""
+    pytest.importorskip("numba")
+    from reftri.core import _blocks_numba as B
+    from reftri.core.stats import summarize_columns
+
+    rng = np.random.default_rng(3)
+    V = rng.normal(size=(20000, 5)) * np.array([1.0, 1e-3, 1e3, 5.0, 1e-8])
+    V[::97] = np.nan  # invalid simplices: NaN in every column
+    cells = rng.integers(0, 300, size=V.shape[0])
+    cells[cells == 7] = 8  # an empty cell
+    weight = rng.uniform(0.5, 2.0, 300)
+    with_numba = summarize_columns(V, cells=cells, cell_weight=weight)
+    monkeypatch.setenv("REFTRI_NO_NUMBA", "1")
+    without = summarize_columns(V, cells=cells, cell_weight=weight)
+    monkeypatch.delenv("REFTRI_NO_NUMBA")
+    assert with_numba == without
+    for d in (2, 3):
+        M, n = 3000, 500
+        field = rng.normal(size=(n, d))
+        s = rng.integers(0, n, size=(M, d + 1))
+        G = rng.normal(size=(M, d + 1, d))
+        G[5] = -0.0
+        got = B.field_gradient(field, s, G)
+        want = np.einsum("mki,mkj->mij", field[s], G).reshape(M, d * d)
+        generic = np.zeros((M, d * d))
+        for k in range(d + 1):  # the generic loop's order: vertex by vertex from 0.0
+            generic += (field[s[:, k]][:, :, None] * G[:, k][:, None, :]).reshape(M, d * d)
+        assert np.array_equal(got, generic) and np.array_equal(np.signbit(got), np.signbit(generic))
+        assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
+    from reftri.core.stats import shape_gradients
+
+    x = rng.normal(size=(400, 3))
+    s = rng.integers(0, 400, size=(2000, 4))
+    s[3, 1:] = s[3, 0]  # a degenerate one (det = 0 exactly): NaN
+    got, valid = B.shape_gradients(x, s)
+    assert np.array_equal(valid, np.isfinite(got).all(axis=(1, 2))) and not valid[3] and valid.mean() > 0.9
+    e = x[s[:, 1:]] - x[s[:, :1]]  # (M, 3, 3): the generic loop's edges, cofactor rows and sums, in its order
+    r = np.empty((s.shape[0], 3, 3))
+    for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        r[:, k, 0] = e[:, a, 1] * e[:, b, 2] - e[:, a, 2] * e[:, b, 1]
+        r[:, k, 1] = e[:, a, 2] * e[:, b, 0] - e[:, a, 0] * e[:, b, 2]
+        r[:, k, 2] = e[:, a, 0] * e[:, b, 1] - e[:, a, 1] * e[:, b, 0]
+    det = e[:, 0, 0] * r[:, 0, 0] + e[:, 0, 1] * r[:, 0, 1] + e[:, 0, 2] * r[:, 0, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(det != 0, 1.0 / det, np.nan)
+    want = np.empty_like(got)
+    want[:, 1:] = r * inv[:, None, None]
+    want[:, 0] = -(((0.0 + want[:, 1]) + want[:, 2]) + want[:, 3])
+    assert np.array_equal(got, want, equal_nan=True) and np.isnan(got[3]).all()
+    assert np.allclose(got[:50], shape_gradients(x, s)[:50], rtol=1e-6, atol=1e-6, equal_nan=True)
+
+
+def test_t_quantile_without_the_scipy_special_package():
+    """The t quantile loads scipy.special's compiled ufuncs alone (a worker's start-up), with scipy.stats' numbers,
+    and the package scipy.special imports normally afterwards."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom reftri.core.stats import _t_quantile\nq = _t_quantile(0.975, 10)\n"
+            "assert 'scipy.special._ufuncs' in sys.modules and 'scipy.special' not in sys.modules, sorted(sys.modules)\n"
+            "assert 'scipy.linalg' not in sys.modules\n"
+            "import scipy.special, scipy.stats\nassert scipy.special.stdtrit(10, 0.975) == q == scipy.stats.t.ppf(0.975, 10)\n"
+            "assert callable(scipy.special.gamma)\nprint('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+def test_compiled_triangle_gradients_match_the_generic_order():
+    pytest.importorskip("numba")
+    from reftri.core import _blocks_numba as B
+
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(300, 2))
+    s = rng.integers(0, 300, size=(3000, 3))
+    s[7, 1:] = s[7, 0]
+    got, valid = B.shape_gradients(x, s)
+    e = x[s[:, 1:]] - x[s[:, :1]]
+    det = e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = np.where(det != 0, 1.0 / det, np.nan)
+    want = np.empty_like(got)
+    want[:, 1, 0], want[:, 1, 1] = e[:, 1, 1] * inv, -e[:, 1, 0] * inv
+    want[:, 2, 0], want[:, 2, 1] = -e[:, 0, 1] * inv, e[:, 0, 0] * inv
+    want[:, 0] = -((0.0 + want[:, 1]) + want[:, 2])
+    assert np.array_equal(got, want, equal_nan=True)
+    assert np.array_equal(valid, np.isfinite(want).all(axis=(1, 2))) and not valid[7]
+

@@ -57,6 +57,55 @@ def field_gradient(field, simplices, G):
     M, n_v = simplices.shape
     d = field.shape[1]
     out = np.zeros((M, d * d))
+    if d == 3 and n_v == 4:  # tetrahedra: the nine sums in registers (the generic loop below stored each partial
+        # sum, ~6x slower); the same additions in the same order, from 0.0, so the same numbers
+        for s in range(M):
+            o00 = o01 = o02 = o10 = o11 = o12 = o20 = o21 = o22 = 0.0
+            for k in range(4):
+                p = simplices[s, k]
+                f0 = field[p, 0]
+                f1 = field[p, 1]
+                f2 = field[p, 2]
+                g0 = G[s, k, 0]
+                g1 = G[s, k, 1]
+                g2 = G[s, k, 2]
+                o00 += f0 * g0
+                o01 += f0 * g1
+                o02 += f0 * g2
+                o10 += f1 * g0
+                o11 += f1 * g1
+                o12 += f1 * g2
+                o20 += f2 * g0
+                o21 += f2 * g1
+                o22 += f2 * g2
+            out[s, 0] = o00
+            out[s, 1] = o01
+            out[s, 2] = o02
+            out[s, 3] = o10
+            out[s, 4] = o11
+            out[s, 5] = o12
+            out[s, 6] = o20
+            out[s, 7] = o21
+            out[s, 8] = o22
+        return out
+    if d == 2 and n_v == 3:  # triangles: likewise
+        for s in range(M):
+            o00 = o01 = o10 = o11 = 0.0
+            for k in range(3):
+                p = simplices[s, k]
+                f0 = field[p, 0]
+                f1 = field[p, 1]
+                g0 = G[s, k, 0]
+                g1 = G[s, k, 1]
+                o00 += f0 * g0
+                o01 += f0 * g1
+                o10 += f1 * g0
+                o11 += f1 * g1
+            out[s, 0] = o00
+            out[s, 1] = o01
+            out[s, 2] = o10
+            out[s, 3] = o11
+        return out
     for s in range(M):
         for k in range(n_v):
             p = simplices[s, k]
@@ -78,14 +127,34 @@ def noise_block_sums(rows, a, simplices, G, noise, label, n_labels, vec):
     Q = vec.shape[1]
     w = np.zeros((N, d))
     touched = np.zeros(N, np.bool_)
-    for i in range(rows.shape[0]):
-        s = rows[i]
-        ai = a[i]
-        for k in range(n_v):
-            p = simplices[s, k]
-            touched[p] = True
-            for j in range(d):
-                w[p, j] += ai * G[s, k, j]
+    if d == 2:  # the same sums with the component loop unrolled
+        for i in range(rows.shape[0]):
+            s = rows[i]
+            ai = a[i]
+            for k in range(n_v):
+                p = simplices[s, k]
+                touched[p] = True
+                w[p, 0] += ai * G[s, k, 0]
+                w[p, 1] += ai * G[s, k, 1]
+    elif d == 3:
+        for i in range(rows.shape[0]):
+            s = rows[i]
+            ai = a[i]
+            for k in range(n_v):
+                p = simplices[s, k]
+                touched[p] = True
+                w[p, 0] += ai * G[s, k, 0]
+                w[p, 1] += ai * G[s, k, 1]
+                w[p, 2] += ai * G[s, k, 2]
+    else:
+        for i in range(rows.shape[0]):
+            s = rows[i]
+            ai = a[i]
+            for k in range(n_v):
+                p = simplices[s, k]
+                touched[p] = True
+                for j in range(d):
+                    w[p, j] += ai * G[s, k, j]
     nz_j, nz_q, nz_v, n_nz = _nonzeros(vec)
     nz_r = np.empty(n_nz, np.int64)  # row and column of each nonzero of the (d, d) components (no division below)
     nz_c = np.empty(n_nz, np.int64)
@@ -128,10 +197,111 @@ def _nonzeros(vec):
 @njit(cache=True)
 def shape_gradients(x, simplices):
     """(M, d+1, d) gradients of the barycentric coordinates (the adjugate over the determinant), NaN where the
-    determinant is 0 (`stats.shape_gradients`)."""
+    determinant is 0 (`stats.shape_gradients`), and (M,) whether all of a simplex's are finite (the
+    np.isfinite(G).all(axis=(1, 2)) of `stats.ParticleBlocks`, whose reduction over the small axes was slow)."""
     M, n_v = simplices.shape
     d = x.shape[1]
     out = np.empty((M, n_v, d))
+    valid = np.empty(M, np.bool_)
+    if d == 3 and n_v == 4:  # tetrahedra in scalars (the generic loop below goes through memory): the same
+        # products, the same rows and b_0 = -((0 + b_1) + b_2) + b_3), so the same numbers
+        for s in range(M):
+            p0 = simplices[s, 0]
+            p1 = simplices[s, 1]
+            p2 = simplices[s, 2]
+            p3 = simplices[s, 3]
+            x0 = x[p0, 0]
+            y0 = x[p0, 1]
+            z0 = x[p0, 2]
+            e00 = x[p1, 0] - x0
+            e01 = x[p1, 1] - y0
+            e02 = x[p1, 2] - z0
+            e10 = x[p2, 0] - x0
+            e11 = x[p2, 1] - y0
+            e12 = x[p2, 2] - z0
+            e20 = x[p3, 0] - x0
+            e21 = x[p3, 1] - y0
+            e22 = x[p3, 2] - z0
+            r00 = e11 * e22 - e12 * e21
+            r01 = e12 * e20 - e10 * e22
+            r02 = e10 * e21 - e11 * e20
+            r10 = e21 * e02 - e22 * e01
+            r11 = e22 * e00 - e20 * e02
+            r12 = e20 * e01 - e21 * e00
+            r20 = e01 * e12 - e02 * e11
+            r21 = e02 * e10 - e00 * e12
+            r22 = e00 * e11 - e01 * e10
+            det = e00 * r00 + e01 * r01 + e02 * r02
+            inv = 1.0 / det if det != 0 else np.nan
+            b10 = r00 * inv
+            b11 = r01 * inv
+            b12 = r02 * inv
+            b20 = r10 * inv
+            b21 = r11 * inv
+            b22 = r12 * inv
+            b30 = r20 * inv
+            b31 = r21 * inv
+            b32 = r22 * inv
+            out[s, 1, 0] = b10
+            out[s, 1, 1] = b11
+            out[s, 1, 2] = b12
+            out[s, 2, 0] = b20
+            out[s, 2, 1] = b21
+            out[s, 2, 2] = b22
+            out[s, 3, 0] = b30
+            out[s, 3, 1] = b31
+            out[s, 3, 2] = b32
+            t0 = 0.0
+            t0 += b10
+            t0 += b20
+            t0 += b30
+            t1 = 0.0
+            t1 += b11
+            t1 += b21
+            t1 += b31
+            t2 = 0.0
+            t2 += b12
+            t2 += b22
+            t2 += b32
+            out[s, 0, 0] = -t0
+            out[s, 0, 1] = -t1
+            out[s, 0, 2] = -t2
+            valid[s] = (np.isfinite(t0) and np.isfinite(t1) and np.isfinite(t2) and np.isfinite(b10)
+                        and np.isfinite(b11) and np.isfinite(b12) and np.isfinite(b20) and np.isfinite(b21)
+                        and np.isfinite(b22) and np.isfinite(b30) and np.isfinite(b31) and np.isfinite(b32))
+        return out, valid
+    if d == 2 and n_v == 3:  # triangles likewise
+        for s in range(M):
+            p0 = simplices[s, 0]
+            p1 = simplices[s, 1]
+            p2 = simplices[s, 2]
+            x0 = x[p0, 0]
+            y0 = x[p0, 1]
+            e00 = x[p1, 0] - x0
+            e01 = x[p1, 1] - y0
+            e10 = x[p2, 0] - x0
+            e11 = x[p2, 1] - y0
+            det = e00 * e11 - e01 * e10
+            inv = 1.0 / det if det != 0 else np.nan
+            b10 = e11 * inv
+            b11 = -e10 * inv
+            b20 = -e01 * inv
+            b21 = e00 * inv
+            out[s, 1, 0] = b10
+            out[s, 1, 1] = b11
+            out[s, 2, 0] = b20
+            out[s, 2, 1] = b21
+            t0 = 0.0
+            t0 += b10
+            t0 += b20
+            t1 = 0.0
+            t1 += b11
+            t1 += b21
+            out[s, 0, 0] = -t0
+            out[s, 0, 1] = -t1
+            valid[s] = (np.isfinite(t0) and np.isfinite(t1) and np.isfinite(b10) and np.isfinite(b11)
+                        and np.isfinite(b20) and np.isfinite(b21))
+        return out, valid
     e = np.empty((3, 3))
     for s in range(M):
         p0 = simplices[s, 0]
@@ -171,38 +341,57 @@ def shape_gradients(x, simplices):
             for k in range(1, n_v):
                 t += out[s, k, a]
             out[s, 0, a] = -t
-    return out
+        ok = True
+        for k in range(n_v):
+            for a in range(d):
+                if not np.isfinite(out[s, k, a]):
+                    ok = False
+        valid[s] = ok
+    return out, valid
 
 
 @njit(cache=True)
-def trend_variance(rows, a, strata, n_strata, field_gradient, vec):
-    """(Q,) the stratified variance sum_c (sum_{s in c} a_s)^2 s_c^2 / n_c of the simplices' values on the smooth
-    field (field_gradient[rows] @ vec), s_c^2 the within-stratum variance (the pooled one for strata of one simplex)."""
-    m = rows.shape[0]
-    dd, Q = vec.shape
+def field_values(field_gradient, vec):
+    """(M, Q): each simplex's value on the smooth field of every quantity, field_gradient @ vec summed over the
+    nonzeros of vec in their order from 0.0 (what `trend_variance` needs; computed once per step for all
+    simplices, then read by every region and estimator)."""
+    M = field_gradient.shape[0]
+    Q = vec.shape[1]
     nz_j, nz_q, nz_v, n_nz = _nonzeros(vec)
+    t = np.zeros((M, Q))
+    for s in range(M):
+        for u in range(n_nz):
+            t[s, nz_q[u]] += field_gradient[s, nz_j[u]] * nz_v[u]
+    return t
+
+
+@njit(cache=True)
+def trend_variance(rows, a, strata, n_strata, values):
+    """(Q,) the stratified variance sum_c (sum_{s in c} a_s)^2 s_c^2 / n_c of the simplices' values on the smooth
+    field (values[rows], `field_values`), s_c^2 the within-stratum variance (the pooled one for strata of one
+    simplex)."""
+    m = rows.shape[0]
+    Q = values.shape[1]
     cnt = np.zeros(n_strata)
     W = np.zeros(n_strata)
     mean = np.zeros((n_strata, Q))
-    t = np.zeros((m, Q))
     for i in range(m):
         s = rows[i]
         c = strata[i]
         cnt[c] += 1.0
         W[c] += a[i]
-        for u in range(n_nz):
-            t[i, nz_q[u]] += field_gradient[s, nz_j[u]] * nz_v[u]
         for q in range(Q):
-            mean[c, q] += t[i, q]
+            mean[c, q] += values[s, q]
     for c in range(n_strata):
         if cnt[c] > 0:
             for q in range(Q):
                 mean[c, q] /= cnt[c]
     ss = np.zeros((n_strata, Q))
     for i in range(m):
+        s = rows[i]
         c = strata[i]
         for q in range(Q):
-            u = t[i, q] - mean[c, q]
+            u = values[s, q] - mean[c, q]
             ss[c, q] += u * u
     dof = 0.0
     pooled = np.zeros(Q)
@@ -609,3 +798,25 @@ def _moments2(x, v, lo, span, shape, h, centre, inv_cell, slot, s3, K):
         r[11] += a21
     glob = np.array([float(n), g1, g2, g11, g12, g22, gv0, gv1, g10, g11v, g20, g21])
     return flat, glob
+
+
+@njit(cache=True)
+def cell_moments(G, c, counts):
+    """Per row j of G (k, n) and cell b: the mean of G[j] over the values in cell b (c: each value's cell among
+    the m = counts.size occupied ones) and the sum of squared deviations from it, (k, m) each.
+
+    `stats.summarize_columns`'s np.bincount sums (in the values' order, from zero), the division by the counts
+    and (G - mean)^2, in two passes without the (k, n) temporaries: the same numbers."""
+    k, n = G.shape
+    m = counts.shape[0]
+    mean = np.zeros((k, m))
+    ss = np.zeros((k, m))
+    for j in range(k):
+        for i in range(n):
+            mean[j, c[i]] += G[j, i]
+        for b in range(m):
+            mean[j, b] = mean[j, b] / counts[b]
+        for i in range(n):
+            u = G[j, i] - mean[j, c[i]]
+            ss[j, c[i]] += u * u
+    return mean, ss

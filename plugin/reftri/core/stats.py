@@ -11,18 +11,62 @@ from functools import lru_cache
 from typing import Callable, Dict, List, Optional, Tuple, Union
 
 import numpy as np
-from scipy.special import stdtrit
 
 from reftri.core.neighbours import CellKeys, column_bounds, typical_point
 
 SeedLike = Union[None, int, np.random.Generator]  #: as reftri.core.sampling's
 
 
+def _stdtrit():
+    """scipy.special's stdtrit ufunc (its compiled module `scipy.special._ufuncs`), imported at the first use.
+
+    Importing the package scipy.special runs its __init__, which imports all of scipy.special and with it
+    scipy.linalg and scipy.sparse (153 modules, 0.04-0.1 s of CPU) for this one function: in YADE's process,
+    which imports reftri, and in a worker (where numba's first kernel still imports scipy.linalg itself). Where
+    scipy.special is not imported yet, the compiled module is loaded alone, under a bare placeholder package
+    that is removed at once (a later `import scipy.special` then imports the real package, which finds the
+    compiled module loaded); the same function, the same numbers. Anything unexpected: the plain import.
+    """
+    import sys
+
+    if "scipy.special" not in sys.modules:
+        import importlib.util
+        import types
+
+        try:
+            import scipy
+
+            placeholder = types.ModuleType("scipy.special")
+            placeholder.__path__ = [str(p) + "/special" for p in scipy.__path__]
+            sys.modules["scipy.special"] = placeholder
+            try:
+                if importlib.util.find_spec("scipy.special._ufuncs") is not None:
+                    from scipy.special._ufuncs import stdtrit
+
+                    return stdtrit
+            finally:
+                if sys.modules.get("scipy.special") is placeholder:
+                    del sys.modules["scipy.special"]
+                if vars(scipy).get("special") is placeholder:  # (not getattr: scipy's imports the package)
+                    del vars(scipy)["special"]
+        except Exception:  # noqa: BLE001 - any other layout of scipy: the package's own import below
+            pass
+    from scipy.special import stdtrit
+
+    return stdtrit
+
+
 @lru_cache(maxsize=4096)
 def _t_quantile(p: float, dof: int) -> float:
     """Student t quantile, cached (the tracker asks it every step). scipy.special's stdtrit is the same
     function as scipy.stats.t.ppf without importing scipy.stats (0.15 s of a worker process's start)."""
-    return float(stdtrit(dof, p))
+    global _STDTRIT
+    if _STDTRIT is None:
+        _STDTRIT = _stdtrit()
+    return float(_STDTRIT(dof, p))
+
+
+_STDTRIT = None
 
 
 @dataclass(frozen=True)
@@ -195,10 +239,20 @@ class CellGrid:
         p = np.asarray(points, dtype=float)
         if self.sparse:
             return CellKeys(self.lo, self.size, p.shape[1]).coords(p)
-        shape = np.asarray(self.shape)
+        return np.stack([self._axis(p[:, a], a) for a in range(p.shape[1])], axis=1) if p.shape[0] else \
+            np.empty((0, p.shape[1]), dtype=np.int64)
+
+    def _axis(self, c: np.ndarray, a: int) -> np.ndarray:
+        """Dense grids: the clipped cell coordinates along axis a of the values c, column by column (an (n, d) array
+        against a (d,) one loops over rows of d in numpy: several times slower); np.clip's values without its
+        checks (maximum, then minimum; NaN stays NaN)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            k = np.floor((p - self.lo) / self.size)
-        return np.clip(k, 0, shape - 1, out=k).astype(np.int64)
+            k = np.subtract(c, self.lo[a])
+            k /= self.size[a]
+            np.floor(k, out=k)
+        np.maximum(k, 0.0, out=k)
+        np.minimum(k, float(self.shape[a] - 1), out=k)
+        return k.astype(np.int64)
 
     def index(self, points: np.ndarray) -> np.ndarray:
         """Cell number of each point (dense: points outside the box go to the nearest cell; sparse: points
@@ -212,7 +266,12 @@ class CellGrid:
             hit = pos < self.keys.size
             hit[hit] = self.keys[pos[hit]] == key[hit]
             return np.where(hit, pos, self.keys.size).astype(np.int64)
-        return np.ravel_multi_index(tuple(self.coords(p).T), self.shape)
+        # inside the grid: np.ravel_multi_index's numbers, without its checks, axis by axis
+        flat = self._axis(p[:, 0], 0)
+        for a in range(1, p.shape[1]):
+            flat *= self.shape[a]
+            flat += self._axis(p[:, a], a)
+        return flat
 
 
 def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np.ndarray] = None, *,
@@ -238,6 +297,21 @@ def area_summary(values: np.ndarray, cells: np.ndarray, cell_weight: Optional[np
     """
     v = np.asarray(values, dtype=float).ravel()
     return summarize_columns(v[:, None], ci=ci, cells=cells, cell_weight=cell_weight)[1][0]
+
+
+def _mean_std(G: np.ndarray, n: int) -> Tuple[np.ndarray, np.ndarray]:
+    """G.mean(axis=1) and G.std(axis=1, ddof=1) (NaN for n = 1) of a (k, n) array, with the rows' sum taken once:
+    numpy's own operations (numpy.core._methods' _mean and _var) in their order, so the same numbers."""
+    s = np.add.reduce(G, axis=1, keepdims=True)
+    np.true_divide(s, n, out=s)
+    mean = s[:, 0]
+    if n < 2:
+        return mean, np.full(G.shape[0], np.nan)
+    x = np.subtract(G, s)
+    np.multiply(x, x, out=x)
+    var = np.add.reduce(x, axis=1)
+    np.true_divide(var, n - 1, out=var)
+    return mean, np.sqrt(var, out=var)
 
 
 def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[np.ndarray] = None,
@@ -267,14 +341,17 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     cols = np.flatnonzero(same)
     if cols.size == 0:
         return plain, area
-    G = VT[cols] if n == n_all else np.ascontiguousarray(VT[cols][:, rows])  # (k, n), rows contiguous
+    every = cols.size == Q  # (the usual case: every column; then no copy of them all before the rows are taken)
+    if n == n_all:
+        G = VT if every else VT[cols]
+    else:
+        G = np.ascontiguousarray(VT[:, rows] if every else VT[cols][:, rows])  # (k, n), rows contiguous
     n_bad = n_all - n
     nan = np.full(cols.size, np.nan)
     if n == 0:
         mean = std = sem = lo = hi = nan
     else:
-        mean = G.mean(axis=1)
-        std = G.std(axis=1, ddof=1) if n > 1 else nan
+        mean, std = _mean_std(G, n)
         sem = std / np.sqrt(n)
         h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else nan
         lo, hi = mean - h, mean + h
@@ -303,7 +380,12 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     remap[occ] = np.arange(m)
     c = remap[cg]  # cell of each value among the occupied ones
     counts_o = counts[occ]
-    cell_mean = np.stack([np.bincount(c, weights=G[j], minlength=m) for j in range(k)]) / counts_o  # (k, m)
+    kern = _block_kernels(G.size)
+    if kern is not None:  # the same sums in one compiled pass (no (k, n) temporaries)
+        cell_mean, ss = kern.cell_moments(G, c, counts_o.astype(float))
+    else:
+        cell_mean = np.stack([np.bincount(c, weights=G[j], minlength=m) for j in range(k)]) / counts_o  # (k, m)
+        ss = None
     # einsum, not @: a BLAS gemv of (k, cells) starts OpenBLAS's threads (at 10^6 particles ~12,000 cells),
     # which then spin ~0.1 s of the other core's CPU per step
     amean = np.einsum("km,m->k", cell_mean, W) / sw
@@ -311,9 +393,10 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
         for j, q in enumerate(cols):
             area[q] = Summary(1, n_bad, float(amean[j]), np.nan, np.nan, np.nan, np.nan, ci, "area")
         return plain, area
-    dev = G - cell_mean[:, c]
-    dev *= dev
-    ss = np.stack([np.bincount(c, weights=dev[j], minlength=m) for j in range(k)])  # (k, m)
+    if ss is None:
+        dev = G - cell_mean[:, c]
+        dev *= dev
+        ss = np.stack([np.bincount(c, weights=dev[j], minlength=m) for j in range(k)])  # (k, m)
     several = counts_o > 1
     if several.any():
         pooled = ss[:, several].sum(axis=1) / (counts_o[several] - 1).sum()
@@ -672,13 +755,11 @@ class ParticleBlocks:
             f = np.zeros((0, d))
         self.field = np.ascontiguousarray(f)  # (m, d) at the vertices
         self.noise = np.ascontiguousarray(va - f)
-        if gradients is not None:
-            G = np.asarray(gradients, dtype=float)
-        elif self._k is not None and s.shape[0]:
-            G = self._k.shape_gradients(xa, local)  # the same coordinates: the same numbers
+        if gradients is None and self._k is not None and s.shape[0]:
+            G, self.valid = self._k.shape_gradients(xa, local)  # the same coordinates: the same numbers
         else:
-            G = shape_gradients(x, s)
-        self.valid = np.isfinite(G).all(axis=(1, 2))
+            G = np.asarray(gradients, dtype=float) if gradients is not None else shape_gradients(x, s)
+            self.valid = np.isfinite(G).all(axis=(1, 2))
         if not self.valid.all():
             G = np.where(self.valid[:, None, None], G, 0.0)
         own = xa if same_block is None else x[np.asarray(same_block, dtype=np.int64)[at]]
@@ -700,18 +781,23 @@ class ParticleBlocks:
             return np.empty(0, dtype=np.int64), 1
         lo, hi = bounds
         with np.errstate(over="ignore", invalid="ignore"):  # coordinates far apart: blocks counted in floats
-            kf = np.floor(np.clip((points - lo) / side, 0.0, 2.0 ** 52))
+            cols = []
+            for a in range(points.shape[1]):  # column by column (an (n, d) - (d,) loops over rows of d in numpy)
+                c = np.subtract(points[:, a], lo[a])
+                c /= side
+                np.maximum(c, 0.0, out=c)  # np.clip(., 0, 2^52)'s values
+                np.minimum(c, 2.0 ** 52, out=c)
+                cols.append(np.floor(c, out=c).astype(np.int64))
             top = np.floor(np.clip((hi - lo) / side, 0.0, 2.0 ** 52))  # the largest block coordinate of all
-        k = kf.astype(np.int64)
         shape = top.astype(np.int64) + 1
         if np.sum(np.log(shape.astype(float))) <= np.log(8.0 * n + 64):
-            flat = np.ravel_multi_index(tuple(k.T), tuple(shape))
+            flat = np.ravel_multi_index(tuple(cols), tuple(shape))
             used = np.zeros(int(np.prod(shape)), dtype=bool)
             used[flat] = True
             number = np.cumsum(used) - 1
             return np.ascontiguousarray(number[flat], dtype=np.int64), int(number[-1]) + 1
         # a particle far from the rest (issue #13): the occupied blocks only, not the empty space
-        _, label = np.unique(k, axis=0, return_inverse=True)
+        _, label = np.unique(np.stack(cols, axis=1), axis=0, return_inverse=True)
         label = label.reshape(-1).astype(np.int64)
         return np.ascontiguousarray(label), int(label.max()) + 1
 
@@ -748,7 +834,7 @@ class ParticleBlocks:
             else:
                 st = np.ascontiguousarray(np.asarray(strata, dtype=np.int64).ravel()[use])
                 K = int(st.max()) + 1
-            var_trend = self._k.trend_variance(r, a, st, K, self.field_gradient, vec)
+            var_trend = self._k.trend_variance(r, a, st, K, self._field_values(vec))
         else:
             sums, B, t = self._noise_sums_and_trend(r, a, vec)
             var_trend = self._trend_variance(a, t, strata, use, Q)
@@ -761,6 +847,15 @@ class ParticleBlocks:
             else:
                 out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
         return out
+
+    def _field_values(self, vec: np.ndarray) -> np.ndarray:
+        """(M, Q) every simplex's value on the smooth field for the quantities `vec` (`_blocks_numba.field_values`),
+        computed at the first call and kept: the regions and estimators of a step ask with the same quantities."""
+        key = (vec.shape, vec.tobytes())
+        if getattr(self, "_values_key", None) != key:
+            self._values = self._k.field_values(self.field_gradient, vec)
+            self._values_key = key
+        return self._values
 
     def _noise_sums_and_trend(self, r: np.ndarray, a: np.ndarray, vec: np.ndarray):
         """The array code of `_blocks_numba.noise_block_sums` and the simplices' values on the smooth field
