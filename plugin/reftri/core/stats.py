@@ -18,39 +18,8 @@ SeedLike = Union[None, int, np.random.Generator]  #: as reftri.core.sampling's
 
 
 def _stdtrit():
-    """scipy.special's stdtrit ufunc (its compiled module `scipy.special._ufuncs`), imported at the first use.
-
-    Importing the package scipy.special runs its __init__, which imports all of scipy.special and with it
-    scipy.linalg and scipy.sparse (153 modules, 0.04-0.1 s of CPU) for this one function: in YADE's process,
-    which imports reftri, and in a worker (where numba's first kernel still imports scipy.linalg itself). Where
-    scipy.special is not imported yet, the compiled module is loaded alone, under a bare placeholder package
-    that is removed at once (a later `import scipy.special` then imports the real package, which finds the
-    compiled module loaded); the same function, the same numbers. Anything unexpected: the plain import.
-    """
-    import sys
-
-    if "scipy.special" not in sys.modules:
-        import importlib.util
-        import types
-
-        try:
-            import scipy
-
-            placeholder = types.ModuleType("scipy.special")
-            placeholder.__path__ = [str(p) + "/special" for p in scipy.__path__]
-            sys.modules["scipy.special"] = placeholder
-            try:
-                if importlib.util.find_spec("scipy.special._ufuncs") is not None:
-                    from scipy.special._ufuncs import stdtrit
-
-                    return stdtrit
-            finally:
-                if sys.modules.get("scipy.special") is placeholder:
-                    del sys.modules["scipy.special"]
-                if vars(scipy).get("special") is placeholder:  # (not getattr: scipy's imports the package)
-                    del vars(scipy)["special"]
-        except Exception:  # noqa: BLE001 - any other layout of scipy: the package's own import below
-            pass
+    """scipy.special's stdtrit ufunc, imported at the first use: YADE's process imports reftri but computes no
+    statistics (the worker does), and importing scipy.special loads about 150 modules (0.04-0.1 s of CPU)."""
     from scipy.special import stdtrit
 
     return stdtrit
