@@ -239,17 +239,15 @@ def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypat
     assert np.allclose(got[:50], shape_gradients(x, s)[:50], rtol=1e-6, atol=1e-6, equal_nan=True)
 
 
-def test_t_quantile_without_the_scipy_special_package():
-    """The t quantile loads scipy.special's compiled ufuncs alone (a worker's start-up), with scipy.stats' numbers,
-    and the package scipy.special imports normally afterwards."""
+def test_t_quantile_imports_scipy_special_at_first_use():
+    """Importing reftri (as YADE's process does) loads no scipy.special; the quantile is scipy.stats' t.ppf."""
     import subprocess
     import sys
 
-    code = ("import sys\nfrom reftri.core.stats import _t_quantile\nq = _t_quantile(0.975, 10)\n"
-            "assert 'scipy.special._ufuncs' in sys.modules and 'scipy.special' not in sys.modules, sorted(sys.modules)\n"
-            "assert 'scipy.linalg' not in sys.modules\n"
-            "import scipy.special, scipy.stats\nassert scipy.special.stdtrit(10, 0.975) == q == scipy.stats.t.ppf(0.975, 10)\n"
-            "assert callable(scipy.special.gamma)\nprint('ok')\n")
+    code = ("import sys\nimport reftri, reftri.yade\nfrom reftri.core.stats import _t_quantile\n"
+            "assert 'scipy.special' not in sys.modules, sorted(m for m in sys.modules if m.startswith('scipy'))\n"
+            "q = _t_quantile(0.975, 10)\nimport scipy.stats\nassert q == scipy.stats.t.ppf(0.975, 10), q\n"
+            "print('ok')\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
 
