@@ -303,10 +303,15 @@ def test_worker_behind_reported_once_with_numbers_nothing_dropped(tmp_path):
 O.run(200, True)
 s = reftri.yade.close()
 print("STEPS", s["n_steps"], "WAITED", s["engine_wait_seconds"], s["engine_waits"])
+sh = s["engine_cpu_share"]
+print("SHARE", sh["share"], sh["workers_cpu_seconds"], sh["yade_own_cpu_seconds"])
 """, out), timeout=300)
     text = output_of(p)
     assert p.returncode == 0, text[-3000:]
     assert text.count("the worker cannot keep up") == 1, text[-3000:]
+    # what the engine cost against YADE's own CPU, said once at close with what to change
+    assert text.count("of YADE's own") == 1 and "fewer simplices" in text, text[-3000:]
+    share, workers, own = map(float, re.search(r"SHARE (\S+) (\S+) (\S+)", text).groups())
     msg = re.search(r"it needs (\d+) ms of CPU per output step .* one is handed over every (\d+) ms of simulation", text)
     assert msg and int(msg.group(1)) > int(msg.group(2)), text[-3000:]
     assert "count=2000" in text  # what to change
@@ -314,6 +319,9 @@ print("STEPS", s["n_steps"], "WAITED", s["engine_wait_seconds"], s["engine_waits
     assert s["n_steps"] == 100 and s["engine_wait_seconds"] > 1.0 and s["engine_waits"] > 5
     assert "cannot keep up" in s["worker_behind"]
     assert len(steps_in_pvd(out)) == 100
+    assert workers == s["worker_cpu_seconds"] > 0 and 0 < own < s["yade_process_cpu_seconds"]
+    assert share > 0.05 and abs(share * own - workers - s["engine_cpu_seconds"]
+                                - sum(s["engine_threads_cpu_seconds"].values())) < 1e-9
 
 
 def test_scalars_are_the_frames_own_passed_raw(tmp_path):

@@ -137,6 +137,7 @@ class YadeHook:
         self._member_ids = np.empty(0, dtype=np.int64)
         self._member_owner = np.empty(0, dtype=np.int64)
         self._last_iter = -1
+        self._process_cpu0: Optional[float] = None  # YADE's process CPU at the first firing
 
     # ------------------------------------------------------------------ selecting bodies
     def _counts(self, b, Sphere) -> bool:
@@ -279,6 +280,8 @@ class YadeHook:
                       file=sys.stderr, flush=True)
             return
         t0, c0 = time.perf_counter(), time.thread_time()
+        if self._process_cpu0 is None:
+            self._process_cpu0 = time.process_time()
         yade, _ = _yade()
         O = yade.Omega()
         try:
@@ -381,6 +384,8 @@ class YadeHook:
                "engine_seconds_parts": dict(self.time_parts), "engine_firings": self.n_fired,
                "engine_errors": self.n_errors, "engine_label": self.label,
                "engine_worker": "inline" if self.sink.inline else "process"}
+        if self._process_cpu0 is not None:  # every thread of YADE's process (the engine's included), since firing 0
+            out["yade_process_cpu_seconds"] = time.process_time() - self._process_cpu0
         if self.errors:
             out["engine_logged_errors"] = self.errors[:100]
         if self.nonfinite_ids:
@@ -419,6 +424,8 @@ class YadeHook:
                 extra.setdefault("also", []).append({"out": other.config.out, "mode": other.config.mode,
                                                      "n_steps": done["n_steps"],
                                                      "worker_cpu_seconds": done.get("worker_cpu_seconds"),
+                                                     "worker_step_cpu_median_seconds":
+                                                         done.get("worker_step_cpu_median_seconds"),
                                                      "engine_wait_seconds": done.get("engine_wait_seconds")})
         try:
             self.summary = self.sink.close(extra)
@@ -430,6 +437,9 @@ class YadeHook:
                 late.append(exc)
         if self.summary is None:
             self.summary = extra
+        share = engine_cpu_share(self.summary)
+        if share is not None:
+            self.summary["engine_cpu_share"] = share
         self._report_close(late, fatal, quiet)
         return dict(self.summary)
 
@@ -444,10 +454,68 @@ class YadeHook:
                 print(f"reftri engine {self.label!r}: YADE waited {s.wait_seconds:.1f} s in all for the worker "
                       f"({s.n_waits} of {s.n_submitted} hand-overs) and {s.close_wait_seconds:.1f} s at close"
                       + (f" ({s.config.out})" if len(self.sinks) > 1 else ""), file=sys.stderr, flush=True)
+        share = (self.summary or {}).get("engine_cpu_share")
+        if share and share["share"] > CPU_SHARE_NOTE and not quiet:
+            print(f"reftri engine {self.label!r}: {share_text(share)}", file=sys.stderr, flush=True)
         if fatal is not None:
             raise RuntimeError(f"reftri engine {self.label!r}: {fatal} (summary.json not written)") from fatal
         if late and self.on_error == "stop" and not quiet:
             raise RuntimeError(f"reftri engine {self.label!r}: {late[0]}") from late[0]
+
+
+#: above this share of YADE's own CPU the engine says at close what it cost (issue 16: 5 % where no core is spare)
+CPU_SHARE_NOTE = 0.05
+
+
+def engine_cpu_share(summary: Mapping[str, Any]) -> Optional[Dict[str, float]]:
+    """The engine's CPU against YADE's own over the run, from a closed engine's summary: the engine's thread,
+    the hand-over threads and the worker processes (start-up included) against YADE's process CPU less the
+    engine's threads; of the workers' CPU, the part that grows with the steps (each tracker's median step CPU
+    times its steps) and the rest (start-up: imports, numba's kernels loaded at the first step). None without
+    the figures (an inline worker: its CPU is in YADE's thread)."""
+    yade_cpu = summary.get("yade_process_cpu_seconds")
+    trackers = [summary] + list(summary.get("also", []))
+    # a worker process shared by several trackers reports its CPU in one of their summaries (the others: None)
+    workers = [t.get("worker_cpu_seconds") for t in trackers if t.get("worker_cpu_seconds") is not None]
+    if yade_cpu is None or not workers or summary.get("engine_worker") != "process":
+        return None
+    threads = float(sum((summary.get("engine_threads_cpu_seconds") or {}).values()))
+    engine_thread = float(summary.get("engine_cpu_seconds") or 0.0)
+    own = float(yade_cpu) - engine_thread - threads
+    if not own > 0:
+        return None
+    total = engine_thread + threads + float(sum(workers))
+    steps = int(summary.get("n_steps") or 0)
+    per_steps = sum(float(t.get("worker_step_cpu_median_seconds") or 0.0) * int(t.get("n_steps") or 0)
+                    for t in trackers)
+    return {"share": total / own, "engine_cpu_seconds_total": total, "yade_own_cpu_seconds": own,
+            "engine_thread_cpu_seconds": engine_thread, "handover_threads_cpu_seconds": threads,
+            "workers_cpu_seconds": float(sum(workers)), "workers_steps_cpu_seconds": min(per_steps, sum(workers)),
+            "workers_ms_per_step": 1e3 * per_steps / steps if steps else float("nan"), "n_steps": steps}
+
+
+def share_text(share: Mapping[str, float]) -> str:
+    """One line: what the engine cost against YADE's own CPU, what that means, and what to change."""
+    fixed = share["engine_cpu_seconds_total"] - share["workers_steps_cpu_seconds"]
+    room = CPU_SHARE_NOTE * share["yade_own_cpu_seconds"] - fixed
+    text = (f"its CPU was {100 * share['share']:.1f} % of YADE's own ({share['engine_cpu_seconds_total']:.1f} s "
+            f"against {share['yade_own_cpu_seconds']:.1f} s: the worker(s) {share['workers_cpu_seconds']:.1f} s, of "
+            f"which {share['workers_ms_per_step']:.0f} ms per output step x {share['n_steps']} steps and the rest "
+            f"start-up; YADE's thread and the hand-over {share['engine_thread_cpu_seconds'] + share['handover_threads_cpu_seconds']:.2f} s). "
+            "With a spare core the worker runs beside YADE; where no core is spare the run takes about that "
+            "much longer. ")
+    steps_share = share["workers_steps_cpu_seconds"] / share["yade_own_cpu_seconds"]
+    if steps_share < CPU_SHARE_NOTE and room <= 0:
+        longer = fixed / ((CPU_SHARE_NOTE - steps_share) * share["yade_own_cpu_seconds"])
+        return text + (f"Most of it is the start-up ({fixed:.1f} s), paid once: the steps' part is "
+                       f"{100 * steps_share:.1f} %, and on a run {longer:.0f}x as long the whole would be about "
+                       f"{100 * CPU_SHARE_NOTE:.0f} %.")
+    factor = share["workers_steps_cpu_seconds"] / room if room > 0 else steps_share / CPU_SHARE_NOTE
+    return text + (f"The steps' part ({100 * steps_share:.1f} %) grows with the simplices per output step (count, "
+                   f"persistent_count) and with the output steps (iterPeriod): about {factor:.1f}x fewer simplices "
+                   f"per step, or output steps {factor:.1f}x further apart, bring the whole to about "
+                   f"{100 * CPU_SHARE_NOTE:.0f} %" + (f" on a longer run (the start-up, {fixed:.1f} s, is paid once)."
+                                                        if room <= 0 else "."))
 
 
 def _close_all(summary: Dict[str, Any]) -> List[str]:
