@@ -129,6 +129,58 @@ def bounds(x, cand):
 
 
 @njit(cache=True)
+def screen(x, radii):
+    """One pass over the particles for `sample_simplices`' input checks and box: (lo, hi, positions all finite,
+    radii all finite and positive). lo, hi as `bounds` gives them over all rows (NaN never counts)."""
+    n, d = x.shape
+    lo = np.full(d, np.inf)
+    hi = np.full(d, -np.inf)
+    fin = True
+    rok = True
+    if d == 2:
+        l0, l1, h0, h1 = np.inf, np.inf, -np.inf, -np.inf
+        for p in range(n):
+            a, b = x[p, 0], x[p, 1]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+            if not (a - a == 0.0 and b - b == 0.0):  # NaN or infinite
+                fin = False
+            r = radii[p]
+            if not (r > 0.0 and r - r == 0.0):
+                rok = False
+        lo[0], lo[1], hi[0], hi[1] = l0, l1, h0, h1
+    else:
+        l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
+        for p in range(n):
+            a, b, c = x[p, 0], x[p, 1], x[p, 2]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+            if c < l2:
+                l2 = c
+            if c > h2:
+                h2 = c
+            if not (a - a == 0.0 and b - b == 0.0 and c - c == 0.0):
+                fin = False
+            r = radii[p]
+            if not (r > 0.0 and r - r == 0.0):
+                rok = False
+        lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
+    return lo, hi, fin, rok
+
+
+@njit(cache=True)
 def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
     """Counting sort of the particles x[cand] by cell. Returns (starts (T+1,), pid (n,)).
 
@@ -174,6 +226,91 @@ def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
         pid[fill[c]] = q
         fill[c] += 1
     return starts, pid
+
+
+@njit(cache=True)
+def count_cells(x, cand, lo, inv_g, dims, inv_c, cdims, occ):
+    """The first pass of `build` on a dense grid, alone: (starts (T+1,), cell (n,) int32, each candidate's cell).
+
+    The particles are then placed by `place`, all of them or only those of the cells asked for (`request`): the
+    same cell list as `build`'s wherever it is read. Marks the coarse grid's occupied cells in `occ` as `build`
+    does (cdims[0] > 0).
+    """
+    n = cand.shape[0]
+    d = x.shape[1]
+    n_cells = dims[0] * dims[1] * dims[2]
+    starts = np.zeros(n_cells + 1, np.int64)
+    cell = np.empty(n, np.int32)
+    coarse = cdims[0] > 0
+    n0, n1, n2 = dims[0] - 1, dims[1] - 1, dims[2] - 1
+    for p in range(n):
+        q = cand[p]
+        i = min(max(_coord(x[q, 0], lo[0], inv_g), 0), n0)
+        j = min(max(_coord(x[q, 1], lo[1], inv_g), 0), n1)
+        k = min(max(_coord(x[q, 2], lo[2], inv_g), 0), n2) if d == 3 else np.int64(0)
+        c = (i * dims[1] + j) * dims[2] + k
+        cell[p] = c
+        starts[c + 1] += 1
+        if coarse:
+            ci = min(max(_coord(x[q, 0], lo[0], inv_c), 0), cdims[0] - 1)
+            cj = min(max(_coord(x[q, 1], lo[1], inv_c), 0), cdims[1] - 1)
+            ck = min(max(_coord(x[q, 2], lo[2], inv_c), 0), cdims[2] - 1) if d == 3 else np.int64(0)
+            occ[(ci * cdims[1] + cj) * cdims[2] + ck] = True
+    for c in range(n_cells):
+        starts[c + 1] += starts[c]
+    return starts, cell
+
+
+@njit(cache=True)
+def place(x, cand, cell, fill, state, every, pid, xs):
+    """The second pass of the counting sort (`count_cells`): each candidate of a cell with state 1 (or of every
+    cell, `every`) goes to the cell's next slot (`fill`, from starts[:-1]): its index to `pid`, its coordinates to
+    `xs` (the cell-ordered copy `_snap_dense` reads), in candidate order as `build` places them."""
+    n = cand.shape[0]
+    d = x.shape[1]
+    for p in range(n):
+        c = cell[p]
+        if every or state[c] == 1:
+            f = fill[c]
+            q = cand[p]
+            pid[f] = q
+            xs[f, 0] = x[q, 0]
+            xs[f, 1] = x[q, 1]
+            if d == 3:
+                xs[f, 2] = x[q, 2]
+            fill[c] = f + 1
+
+
+@njit(cache=True)
+def request(ideal, ok, d3, lo, inv_g, dims, state, fresh):
+    """Mark (state 0 -> 1) the cells a dense snap (`_snap_dense`) of each ideal vertex of the proposals `ok` reads:
+    the 3^d block around its cell, clipped to the grid. Their numbers go to `fresh`; returns how many."""
+    B, n_v, _ = ideal.shape
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    m = 0
+    for b in range(B):
+        if not ok[b]:
+            continue
+        for v in range(n_v):
+            ci = _axis_cell(ideal[b, v, 0], lo[0], inv_g, 1.0)[0]
+            cj = _axis_cell(ideal[b, v, 1], lo[1], inv_g, 1.0)[0]
+            ck = _axis_cell(ideal[b, v, 2], lo[2], inv_g, 1.0)[0] if d3 else np.int64(0)
+            for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
+                for j in range(max(cj - 1, 0), min(cj + 1, n1 - 1) + 1):
+                    for k in range(max(ck - 1, 0), min(ck + 1, n2 - 1) + 1):
+                        c = (i * n1 + j) * n2 + k
+                        if state[c] == 0:
+                            state[c] = 1
+                            fresh[m] = c
+                            m += 1
+    return m
+
+
+@njit(cache=True)
+def settle(state, fresh, m):
+    """The cells requested (state 1) are placed now: state 2."""
+    for u in range(m):
+        state[fresh[u]] = 2
 
 
 @njit(cache=True)
@@ -384,30 +521,17 @@ def nearest(q, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, 
 
 
 @njit(cache=True)
-def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
-            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs):
-    """The whole proposal of `sample_simplices` for each centre, compiled: rotate the regular simplex
-    (2D: turns = angles; 3D: unit quaternions (w, x, y, z)), snap each vertex, and keep the simplex if its
-    vertices are distinct particles and |quality| >= min_quality (`kinematics.simplex_quality`), reoriented
-    positively (vertices 1 and 2 swapped). An ideal vertex outside [reach_lo, reach_hi] (the candidates' box
-    widened by the snap radius) cannot snap: the proposal is dropped before any search. Returns (B, d+1)
-    particle indices, rows of -1 where rejected. `xs`: x[pid] (the particles' coordinates in cell order), read by
-    `_snap_dense` where it applies (k_near = 1 on a dense grid; the same answers as `_snap`). The 2D and 3D
-    arithmetic is written out (the same operations in the same order as the loops over axes it replaced).
-    """
+def ideal_vertices(centres, turns, template, reach_lo, reach_hi):
+    """The ideal vertices (B, d+1, 3) of the proposals (the regular simplex `template` rotated by `turns`, 2D:
+    angles, 3D: unit quaternions (w, x, y, z), about each centre; a zero third coordinate in 2D), and whether each
+    proposal may snap (B,): no ideal vertex outside [reach_lo, reach_hi] (the candidates' box widened by the
+    snap radius). The 2D and 3D arithmetic is written out (the same operations in the same order as the loops
+    over axes it replaced)."""
     B, d = centres.shape
-    fast = k_near <= 1 and bits == 0
     d3 = d == 3
-    g = 1.0 / inv_g
     n_v = d + 1
-    out = np.full((B, n_v), -1, np.int64)
-    kb = max(k_near, 1)
-    bd = np.empty(kb)
-    bi = np.empty(kb, np.int64)
-    gap = np.zeros(6)
-    p = np.zeros(3)
-    vid = np.empty(n_v, np.int64)
-    ideal = np.zeros((n_v, 3))
+    ideal = np.zeros((B, n_v, 3))
+    good = np.zeros(B, np.bool_)
     R = np.zeros((3, 3))
     rlo0, rlo1, rhi0, rhi1 = reach_lo[0], reach_lo[1], reach_hi[0], reach_hi[1]
     rlo2 = reach_lo[2] if d3 else 0.0
@@ -435,9 +559,9 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
                 t0 = c0 + r00 * u0 + r01 * u1 + r02 * u2
                 t1 = c1 + r10 * u0 + r11 * u1 + r12 * u2
                 t2 = c2 + r20 * u0 + r21 * u1 + r22 * u2
-                ideal[k, 0] = t0
-                ideal[k, 1] = t1
-                ideal[k, 2] = t2
+                ideal[b, k, 0] = t0
+                ideal[b, k, 1] = t1
+                ideal[b, k, 2] = t2
                 if t0 < rlo0 or t0 > rhi0 or t1 < rlo1 or t1 > rhi1 or t2 < rlo2 or t2 > rhi2:
                     ok = False
         else:
@@ -449,18 +573,46 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
                 u1 = template[k, 1]
                 t0 = c0 + cs * u0 + ms * u1
                 t1 = c1 + sn * u0 + cs * u1
-                ideal[k, 0] = t0
-                ideal[k, 1] = t1
+                ideal[b, k, 0] = t0
+                ideal[b, k, 1] = t1
                 if t0 < rlo0 or t0 > rhi0 or t1 < rlo1 or t1 > rhi1:
                     ok = False
-        if not ok:
+        good[b] = ok
+    return ideal, good
+
+
+@njit(cache=True)
+def snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+                   min_quality, xs):
+    """The rest of `propose` for the proposals `good` with ideal vertices `ideal` (`ideal_vertices`): snap each
+    vertex, and keep the simplex if its vertices are distinct particles and |quality| >= min_quality
+    (`kinematics.simplex_quality`), reoriented positively (vertices 1 and 2 swapped). Returns (B, d+1) particle
+    indices, rows of -1 where rejected. `xs`: the particles' coordinates in cell order, read by `_snap_dense`
+    where it applies (k_near = 1 on a dense grid; the same answers as `_snap`): only the cells a proposal's snaps
+    read need be in place (`request`, `place`)."""
+    B, n_v, _ = ideal.shape
+    d = n_v - 1
+    fast = k_near <= 1 and bits == 0
+    d3 = d == 3
+    g = 1.0 / inv_g
+    out = np.full((B, n_v), -1, np.int64)
+    kb = max(k_near, 1)
+    bd = np.empty(kb)
+    bi = np.empty(kb, np.int64)
+    gap = np.zeros(6)
+    p = np.zeros(3)
+    vid = np.empty(n_v, np.int64)
+    for b in range(B):
+        if not good[b]:
             continue
+        ok = True
         for k in range(n_v):
             if fast:
-                i = _snap_dense(ideal[k, 0], ideal[k, 1], ideal[k, 2], d3, starts, xs, pid, lo, inv_g, g, dims, r2)[0]
+                i = _snap_dense(ideal[b, k, 0], ideal[b, k, 1], ideal[b, k, 2], d3, starts, xs, pid, lo, inv_g, g,
+                                dims, r2)[0]
             else:
                 for a in range(d):
-                    p[a] = ideal[k, a]
+                    p[a] = ideal[b, k, a]
                 i = _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
                           bd, bi, gap)
             if i < 0:
@@ -542,6 +694,17 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
         for k in range(n_v):
             out[b, k] = vid[k]
     return out
+
+
+@njit(cache=True)
+def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
+            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs):
+    """The whole proposal of `sample_simplices` for each centre, compiled: `ideal_vertices` (an ideal vertex
+    beyond the snap radius of the candidates' box drops the proposal before any search), then `snap_proposals`.
+    Returns (B, d+1) particle indices, rows of -1 where rejected."""
+    ideal, good = ideal_vertices(centres, turns, template, reach_lo, reach_hi)
+    return snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge,
+                          prefer, min_quality, xs)
 
 
 @njit(cache=True)

@@ -36,6 +36,11 @@ _KERNELS = None  # the compiled module, False when numba is not importable
 #: same either way
 COMPILED_MIN_WORK = 8000
 
+#: `SnapIndex(lazy=...)` places the candidates cell by cell when the snaps' blocks of 3^d cells number less than
+#: this share of the grid's cells (the blocks overlap: at 0.65, 12,000 triangles over 10^6 disks, they meet
+#: half the cells; beyond 1.5 nearly every cell, and the extra pass of asking costs more than it saves)
+LAZY_COVER = 1.5
+
 
 def numba_kernels(work: Optional[float] = None):
     """The compiled kernels module, or None without numba (REFTRI_NO_NUMBA=1 forces None, for tests).
@@ -97,14 +102,21 @@ class SnapIndex:
     def __init__(self, x: np.ndarray, cand: np.ndarray, radius: float, *, lo: Optional[np.ndarray] = None,
                  hi: Optional[np.ndarray] = None, use_numba: Optional[bool] = None,
                  dense_limit: Optional[int] = None, mark: Optional[Tuple[float, np.ndarray]] = None,
-                 work: Optional[float] = None):
-        """use_numba: None (compiled when numba is there and `work` is worth it, `numba_kernels`), True, False."""
+                 work: Optional[float] = None, lazy: float = 0.0):
+        """use_numba: None (compiled when numba is there and `work` is worth it, `numba_kernels`), True, False.
+
+        lazy: the number of vertices `propose` is expected to snap. When their 3^d blocks of cells cover well
+        under the dense grid, the candidates are counted by cell at once but placed only when `propose` needs
+        their cells: the same answers, without sorting the particles no proposal comes near (about half of a
+        large 2D specimen at 12,000 triangles; in 3D, or on a small specimen, the blocks cover everything).
+        """
         x = np.ascontiguousarray(x, dtype=np.float64)  # one compiled variant: C-contiguous float64
         self.x = x
         self.cand = np.ascontiguousarray(cand, dtype=np.int64)
         self.radius = float(radius)
         self.d = x.shape[1]
         self.marked: Optional[np.ndarray] = None
+        self._lazy = False
         kern = numba_kernels(None if use_numba else work)
         if use_numba and kern is None:
             raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
@@ -138,10 +150,32 @@ class SnapIndex:
             inv_c = 1.0 / float(mark[0])
             self.marked = np.zeros(int(np.prod(cdims)), dtype=bool)
         occ = self.marked if self.marked is not None else np.zeros(1, dtype=bool)
-        self._starts, self._pid = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits, inv_c,
-                                             cdims, occ)
-        # the candidates' coordinates in cell order, for the dense grid's snaps (`_grid_numba._snap_dense`)
-        self._xs = x[self._pid] if self._bits == 0 else x
+        if self._bits == 0:  # dense: count, then place the candidates (all, or cell by cell as asked: `lazy`)
+            self._starts, self._cell = kern.count_cells(x, self.cand, self._lo, self._inv, self._dims, inv_c, cdims,
+                                                        occ)
+            self._fill = self._starts[:-1].copy()
+            self._pid = np.empty(n, dtype=np.int64)
+            self._xs = np.empty((n, self.d))  # the candidates' coordinates in cell order (`_grid_numba._snap_dense`)
+            self._state = np.zeros(1, dtype=np.uint8)
+            if lazy > 0 and lazy * 3 ** self.d < LAZY_COVER * (self._starts.size - 1):
+                self._lazy = True
+                self._state = np.zeros(self._starts.size - 1, dtype=np.uint8)
+                self._fresh = np.empty(self._starts.size - 1, dtype=np.int64)
+            else:
+                kern.place(x, self.cand, self._cell, self._fill, self._state, True, self._pid, self._xs)
+        else:
+            self._starts, self._pid = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits, inv_c,
+                                                 cdims, occ)
+            self._xs = x
+
+    def _place_all(self) -> None:
+        """A lazy index's remaining candidates in place (before any query that does not say which cells it reads)."""
+        if self._lazy:
+            k = self._k
+            self._state[self._state == 2] = 3  # placed already: `place` leaves them alone
+            self._state[self._state == 0] = 1
+            k.place(self.x, self.cand, self._cell, self._fill, self._state, False, self._pid, self._xs)
+            self._lazy = False
 
     @property
     def compiled(self) -> bool:
@@ -158,11 +192,26 @@ class SnapIndex:
         """Compiled only: the simplices (particle indices) of `sample_simplices`'s proposals
         (`_grid_numba.propose`); score_radius is indexed by particle."""
         sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
-        return self._k.propose(np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(turns, dtype=float),
-                               np.ascontiguousarray(template, dtype=float), self._starts, self._pid, self.x,
-                               self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
-                               1.0 / edge, float(prefer), float(min_quality),
-                               self._box_lo - self.radius, self._box_hi + self.radius, self._xs)
+        kern = self._k
+        if self._lazy and int(k) > 1:
+            self._place_all()
+        if not self._lazy:
+            return kern.propose(np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(turns, dtype=float),
+                                np.ascontiguousarray(template, dtype=float), self._starts, self._pid, self.x,
+                                self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
+                                1.0 / edge, float(prefer), float(min_quality),
+                                self._box_lo - self.radius, self._box_hi + self.radius, self._xs)
+        ideal, good = kern.ideal_vertices(np.ascontiguousarray(centres, dtype=float),
+                                          np.ascontiguousarray(turns, dtype=float),
+                                          np.ascontiguousarray(template, dtype=float),
+                                          self._box_lo - self.radius, self._box_hi + self.radius)
+        m = kern.request(ideal, good, self.d == 3, self._lo, self._inv, self._dims, self._state, self._fresh)
+        if m:  # the candidates of the cells these snaps read, not placed yet
+            kern.place(self.x, self.cand, self._cell, self._fill, self._state, False, self._pid, self._xs)
+            kern.settle(self._state, self._fresh, m)
+        return kern.snap_proposals(ideal, good, self._starts, self._pid, self.x, self._lo, self._inv, self._dims,
+                                   self._bits, self.radius ** 2, int(k), sr, 1.0 / edge, float(prefer),
+                                   float(min_quality), self._xs)
 
     def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
               prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:
@@ -185,6 +234,7 @@ class SnapIndex:
             miss = ~(dist <= r)
             return np.where(miss, -1, safe).astype(np.int64), np.where(miss, np.inf, dist)
         sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
+        self._place_all()
         return self._k.nearest(q, self._starts, self._pid, self.x, self._lo, self._inv, self._dims, self._bits,
                                r * r, int(k), sr, 1.0 / edge, float(prefer))
 

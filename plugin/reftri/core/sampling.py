@@ -28,7 +28,7 @@ from typing import Optional, Tuple, Union
 import numpy as np
 
 from reftri.core.kinematics import simplex_quality
-from reftri.core.neighbours import CellKeys, SnapIndex, column_bounds, grid_dims, typical_point
+from reftri.core.neighbours import CellKeys, SnapIndex, column_bounds, grid_dims, numba_kernels, typical_point
 
 SeedLike = Union[None, int, np.random.Generator]
 
@@ -116,6 +116,15 @@ def _whole_count(count, name: str = "count") -> int:
     if not (math.isfinite(f) and f == math.floor(f)):
         raise ValueError(f"{name} must be a whole number, got {count!r}")
     return int(f)
+
+
+def _count_or_zero(count) -> float:
+    """`count` as a number for the work estimate (0 when it is not one: `_whole_count` then says why)."""
+    try:
+        f = float(count)
+    except (TypeError, ValueError):
+        return 0.0
+    return f if math.isfinite(f) and f > 0 else 0.0
 
 
 def _name_particles(indices: np.ndarray, values: Optional[np.ndarray] = None, limit: int = 10) -> str:
@@ -258,12 +267,6 @@ class _Support:
         step = np.where(far, s, span / n_axis)
         flat = ~(step > 0)
         safe = np.where(flat, 1.0, step)
-        i0 = np.floor((self.cell_lo - start) / safe)
-        i1 = np.maximum(np.ceil((self.cell_hi - start) / safe) - 1, i0)
-        bottom = np.where(far, -np.inf, 0.0)
-        top = np.where(far, np.inf, n_axis - 1)
-        i0 = np.where(flat, 0.0, np.clip(i0, bottom, top)).astype(np.int64)
-        i1 = np.where(flat, 0.0, np.clip(i1, bottom, top)).astype(np.int64)
         step = np.where(flat, 0.0, step)
         if not far.any() and float(np.prod(n_axis)) <= 4.0 * batch:
             # the support fills most of the box (a compact specimen): every cell of the grid, then the test
@@ -274,6 +277,13 @@ class _Support:
             grid = np.stack(np.meshgrid(*[np.arange(int(k)) for k in n_axis], indexing="ij"), -1).reshape(-1, d)
             pts = start + (grid + rng.random(grid.shape)) * step
             return pts[self.contains(pts)]
+        # the grid cells meeting each supported cell
+        i0 = np.floor((self.cell_lo - start) / safe)
+        i1 = np.maximum(np.ceil((self.cell_hi - start) / safe) - 1, i0)
+        bottom = np.where(far, -np.inf, 0.0)
+        top = np.where(far, np.inf, n_axis - 1)
+        i0 = np.where(flat, 0.0, np.clip(i0, bottom, top)).astype(np.int64)
+        i1 = np.where(flat, 0.0, np.clip(i1, bottom, top)).astype(np.int64)
         width = i1 - i0 + 1
         cnt = np.prod(width, axis=1)
         total = int(cnt.sum())
@@ -396,7 +406,16 @@ def sample_simplices(
     if x.ndim != 2 or x.shape[1] not in (2, 3):
         raise ValueError(f"positions must have shape (N, 2) or (N, 3), got {x.shape}")
     n, d = x.shape
-    radii = _check_radii(radii, n)
+    # the input checks and the particles' box in one compiled pass where the kernels are loaded (or worth it)
+    kern = numba_kernels(n + (d + 1) * 1.25 * _count_or_zero(count))
+    screened = None
+    r_arr = np.asarray(radii)
+    if kern is not None and r_arr.shape == (n,) and r_arr.dtype == np.float64 and n > 0:
+        screened = kern.screen(x, np.ascontiguousarray(r_arr))
+    if screened is not None and screened[3]:
+        radii = r_arr
+    else:
+        radii = _check_radii(radii, n)
     if not (np.isfinite(edge_length) and edge_length > 0):
         raise ValueError(f"edge_length must be positive, got {edge_length}")
     count = _whole_count(count)
@@ -407,7 +426,7 @@ def sample_simplices(
     if not np.isfinite(min_quality):
         raise ValueError(f"min_quality must be finite, got {min_quality}")
     max_rounds = _whole_count(max_rounds, "max_rounds")
-    if not np.isfinite(x).all():
+    if not (screened[2] if screened is not None else np.isfinite(x).all()):
         bad = np.flatnonzero(~np.isfinite(x).all(axis=1))
         raise ValueError(f"non-finite positions for particle indices {bad[:10].tolist()}")
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
@@ -421,7 +440,10 @@ def sample_simplices(
         if warn and count > 0:
             warnings.warn(f"sample_simplices: only {cand.size} eligible particles, no simplex possible", RuntimeWarning)
         return empty
-    blo, bhi = column_bounds(x, None if cand.size == n else cand)
+    if screened is not None and cand.size == n:
+        blo, bhi = screened[0], screened[1]  # (all finite: what column_bounds(x) gives)
+    else:
+        blo, bhi = column_bounds(x, None if cand.size == n else cand)
     lo, hi = blo.copy(), bhi.copy()
     if region is not None and hasattr(region, "bounds"):
         rlo, rhi = (np.asarray(b, dtype=float) for b in region.bounds)
@@ -442,10 +464,11 @@ def sample_simplices(
     snap = snap_tolerance * edge_length
     reach = float(np.linalg.norm(template, axis=1).max()) + snap  # circumradius + snap distance
     coarse = grid_dims(blo, bhi, reach, limit=max(4 * cand.size, 1 << 16))
-    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse),
-                      work=cand.size + (d + 1) * 1.25 * count)
-    support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked, kernels=index.kernels)
     k_near = 1 if prefer_large <= 0 else min(4, cand.size)
+    # lazy: the candidates are sorted into the snap cells only where a proposal's vertices come near
+    index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse),
+                      work=cand.size + (d + 1) * 1.25 * count, lazy=(d + 1) * 1.25 * count if k_near == 1 else 0.0)
+    support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked, kernels=index.kernels)
     score_radius = radii / radii[cand].max() if k_near > 1 else None
 
     avoid = np.empty((0, d + 1), dtype=np.int64) if avoid is None else np.asarray(avoid, dtype=np.int64)
