@@ -441,6 +441,22 @@ def _scan_nearest(s0, s1, xs, pid, px, py, pz, d3, best, bi):
 _PRUNE = 1.0 + 1e-12
 
 
+@njit(cache=True, inline="always")
+def _scan_run(base, c, c0, c1, a, gl, gh, starts, xs, pid, px, py, pz, d3, best, bi):
+    """`_scan_nearest` over the run of cells base + c0 .. base + c1 along the last axis (the point's cell there: c),
+    whose gap across the other axes is `a` (squared): the point's own cell first, then the one below (gap a + gl)
+    and the one above (a + gh) unless farther than the best so far (`_PRUNE`). The cells are next to each other
+    in the cell list: the same particles as one scan of the run, in another order (the nearest, ties to the
+    lowest index, does not depend on the order)."""
+    if c0 <= c <= c1:
+        best, bi = _scan_nearest(starts[base + c], starts[base + c + 1], xs, pid, px, py, pz, d3, best, bi)
+    if c0 < c and a + gl <= best * _PRUNE:
+        best, bi = _scan_nearest(starts[base + c - 1], starts[base + c], xs, pid, px, py, pz, d3, best, bi)
+    if c1 > c and a + gh <= best * _PRUNE:
+        best, bi = _scan_nearest(starts[base + c + 1], starts[base + c + 2], xs, pid, px, py, pz, d3, best, bi)
+    return best, bi
+
+
 @njit(cache=True)
 def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     """`_snap` for k_near = 1 on a dense grid (bits = 0): the same answer (the nearest particle within sqrt(r2),
@@ -448,7 +464,8 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     runs of 3 cells along the last axis, which lie next to each other in the cell list (so, as in memory, the
     particles' coordinates `xs` sorted by cell; in 2D, 3 runs along y): the point's own run first, then the
     others unless their gap (squared distance from the point to the run's cells) exceeds the best so far
-    (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding)."""
+    (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding);
+    in 2D, in each run the point's own cell first, then the two beside it unless farther (`_scan_run`)."""
     ci, gl0, gh0 = _axis_cell(px, lo[0], inv_g, g)
     cj, gl1, gh1 = _axis_cell(py, lo[1], inv_g, g)
     n0 = dims[0]
@@ -463,18 +480,19 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
             return bi, best
         gl0 *= gl0
         gh0 *= gh0
+        gl1 *= gl1
+        gh1 *= gh1
         if 0 <= ci < n0:
-            best, bi = _scan_nearest(starts[ci * n1 + j0], starts[ci * n1 + j1 + 1], xs, pid, px, py, pz, d3,
-                                     best, bi)
+            best, bi = _scan_run(ci * n1, cj, j0, j1, 0.0, gl1, gh1, starts, xs, pid, px, py, pz, d3, best, bi)
         for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
             if i == ci:
                 continue
-            if (gl0 if i < ci else gh0) > best * _PRUNE:
+            a = gl0 if i < ci else gh0
+            if a > best * _PRUNE:
                 continue
-            best, bi = _scan_nearest(starts[i * n1 + j0], starts[i * n1 + j1 + 1], xs, pid, px, py, pz, d3,
-                                     best, bi)
+            best, bi = _scan_run(i * n1, cj, j0, j1, a, gl1, gh1, starts, xs, pid, px, py, pz, d3, best, bi)
         return bi, best
-    ck = _axis_cell(pz, lo[2], inv_g, g)[0]
+    ck = _axis_cell(pz, lo[2], inv_g, g)[0]  # (in 3D, pruning cells within a run costs more than it saves)
     k0 = max(ck - 1, 0)
     k1 = min(ck + 1, n2 - 1)
     if k0 > k1:
@@ -483,7 +501,7 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     gh0 *= gh0
     gl1 *= gl1
     gh1 *= gh1
-    if 0 <= ci < n0 and 0 <= cj < n1:
+    if 0 <= ci < n0 and 0 <= cj < n1:  # the point's own run, whole
         base = (ci * n1 + cj) * n2
         best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
     for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
@@ -753,6 +771,66 @@ def jittered_grid(n_axis, start, step, u, lo, hi, anchor, side, dense, ddims):
             idx[a] = 0
             a -= 1
     return out[:kept]
+
+
+@njit(cache=True)
+def support_cells(occ, dims, anchor, side, lo, hi):
+    """`sampling._Support` on a dense grid, compiled: the occupied cells `occ` (flat, `dims` (d,) cells per axis,
+    row-major) dilated by one cell (the 3^d neighbourhood), and for each supported cell, in row-major order, its
+    part of the box [lo, hi] (cell_lo, cell_hi, volume; cells missing the box left out). The same operations as
+    the array code it replaced (anchor + coordinate * side; the volume the product of the extents in axis order).
+    Returns (dense (flat bool), cell_lo, cell_hi, volume)."""
+    d = dims.shape[0]
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2] if d == 3 else 1
+    dense = np.zeros(n0 * n1 * n2, np.bool_)
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                if not occ[(i * n1 + j) * n2 + k]:
+                    continue
+                for a in range(max(i - 1, 0), min(i + 1, n0 - 1) + 1):
+                    for b in range(max(j - 1, 0), min(j + 1, n1 - 1) + 1):
+                        for c in range(max(k - 1, 0), min(k + 1, n2 - 1) + 1):
+                            dense[(a * n1 + b) * n2 + c] = True
+    m = 0
+    for c in range(dense.shape[0]):
+        if dense[c]:
+            m += 1
+    cell_lo = np.empty((m, d))
+    cell_hi = np.empty((m, d))
+    vol = np.empty(m)
+    crd = np.zeros(3, np.int64)
+    e = np.zeros(3)
+    kept = 0
+    c = -1
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                c += 1
+                if not dense[c]:
+                    continue
+                crd[0] = i
+                crd[1] = j
+                crd[2] = k
+                keep = True
+                for a in range(d):
+                    cl = anchor[a] + crd[a] * side
+                    u = max(cl, lo[a])
+                    w = min(cl + side, hi[a])
+                    cell_lo[kept, a] = u
+                    cell_hi[kept, a] = w
+                    e[a] = w - u
+                    if not (e[a] >= 0):
+                        keep = False
+                if keep:
+                    v = e[0]
+                    for a in range(1, d):
+                        v *= e[a]
+                    vol[kept] = v
+                    kept += 1
+    return dense, cell_lo[:kept], cell_hi[:kept], vol[:kept]
 
 
 @njit(cache=True)

@@ -180,6 +180,14 @@ class _Support:
         self.d, self.side, self.lo, self.hi = d, float(side), lo, hi
         self._dense = None
         self._k = kernels
+        if dims is not None and occ is not None and kernels is not None:
+            self.anchor = np.asarray(blo, dtype=float)
+            ddims = np.ascontiguousarray(dims[:d], dtype=np.int64)
+            self._dense_flat, self.cell_lo, self.cell_hi, self.volume = kernels.support_cells(
+                occ, ddims, self.anchor, self.side, np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+            self._dense = self._dense_flat.reshape(tuple(dims[:d]))
+            self._dense_dims = ddims
+            return
         if dims is not None:
             self.anchor = np.asarray(blo, dtype=float)
             if occ is None:
