@@ -229,14 +229,15 @@ def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
 
 
 @njit(cache=True)
-def count_cells(x, cand, lo, inv_g, dims, inv_c, cdims, occ):
+def count_cells(x, cand, every, lo, inv_g, dims, inv_c, cdims, occ):
     """The first pass of `build` on a dense grid, alone: (starts (T+1,), cell (n,) int32, each candidate's cell).
+    every: the candidates are every row of x (0, 1, ..., N-1; cand is not read).
 
     The particles are then placed by `place`, all of them or only those of the cells asked for (`request`): the
     same cell list as `build`'s wherever it is read. Marks the coarse grid's occupied cells in `occ` as `build`
     does (cdims[0] > 0).
     """
-    n = cand.shape[0]
+    n = x.shape[0] if every else cand.shape[0]
     d = x.shape[1]
     n_cells = dims[0] * dims[1] * dims[2]
     starts = np.zeros(n_cells + 1, np.int64)
@@ -244,7 +245,7 @@ def count_cells(x, cand, lo, inv_g, dims, inv_c, cdims, occ):
     coarse = cdims[0] > 0
     n0, n1, n2 = dims[0] - 1, dims[1] - 1, dims[2] - 1
     for p in range(n):
-        q = cand[p]
+        q = p if every else cand[p]
         i = min(max(_coord(x[q, 0], lo[0], inv_g), 0), n0)
         j = min(max(_coord(x[q, 1], lo[1], inv_g), 0), n1)
         k = min(max(_coord(x[q, 2], lo[2], inv_g), 0), n2) if d == 3 else np.int64(0)
@@ -262,17 +263,18 @@ def count_cells(x, cand, lo, inv_g, dims, inv_c, cdims, occ):
 
 
 @njit(cache=True)
-def place(x, cand, cell, fill, state, every, pid, xs):
-    """The second pass of the counting sort (`count_cells`): each candidate of a cell with state 1 (or of every
-    cell, `every`) goes to the cell's next slot (`fill`, from starts[:-1]): its index to `pid`, its coordinates to
-    `xs` (the cell-ordered copy `_snap_dense` reads), in candidate order as `build` places them."""
-    n = cand.shape[0]
+def place(x, cand, every, cell, fill, state, gen, pid, xs):
+    """The second pass of the counting sort (`count_cells`): each candidate of a cell with state `gen` (of every
+    cell if gen is 0) goes to the cell's next slot (`fill`, from starts[:-1]): its index to `pid`, its coordinates
+    to `xs` (the cell-ordered copy `_snap_dense` reads), in candidate order as `build` places them. every: the
+    candidates are every row of x."""
+    n = cell.shape[0]
     d = x.shape[1]
     for p in range(n):
         c = cell[p]
-        if every or state[c] == 1:
+        if gen == 0 or state[c] == gen:
             f = fill[c]
-            q = cand[p]
+            q = p if every else cand[p]
             pid[f] = q
             xs[f, 0] = x[q, 0]
             xs[f, 1] = x[q, 1]
@@ -282,9 +284,9 @@ def place(x, cand, cell, fill, state, every, pid, xs):
 
 
 @njit(cache=True)
-def request(ideal, ok, d3, lo, inv_g, dims, state, fresh):
-    """Mark (state 0 -> 1) the cells a dense snap (`_snap_dense`) of each ideal vertex of the proposals `ok` reads:
-    the 3^d block around its cell, clipped to the grid. Their numbers go to `fresh`; returns how many."""
+def request(ideal, ok, d3, lo, inv_g, dims, state, gen):
+    """Mark (state 0 -> gen) the cells a dense snap (`_snap_dense`) of each ideal vertex of the proposals `ok`
+    reads: the 3^d block around its cell, clipped to the grid. Returns how many cells were marked."""
     B, n_v, _ = ideal.shape
     n0, n1, n2 = dims[0], dims[1], dims[2]
     m = 0
@@ -300,17 +302,9 @@ def request(ideal, ok, d3, lo, inv_g, dims, state, fresh):
                     for k in range(max(ck - 1, 0), min(ck + 1, n2 - 1) + 1):
                         c = (i * n1 + j) * n2 + k
                         if state[c] == 0:
-                            state[c] = 1
-                            fresh[m] = c
+                            state[c] = gen
                             m += 1
     return m
-
-
-@njit(cache=True)
-def settle(state, fresh, m):
-    """The cells requested (state 1) are placed now: state 2."""
-    for u in range(m):
-        state[fresh[u]] = 2
 
 
 @njit(cache=True)

@@ -102,13 +102,14 @@ class SnapIndex:
     def __init__(self, x: np.ndarray, cand: np.ndarray, radius: float, *, lo: Optional[np.ndarray] = None,
                  hi: Optional[np.ndarray] = None, use_numba: Optional[bool] = None,
                  dense_limit: Optional[int] = None, mark: Optional[Tuple[float, np.ndarray]] = None,
-                 work: Optional[float] = None, lazy: float = 0.0):
+                 work: Optional[float] = None, lazy: float = 0.0, every_row: bool = False):
         """use_numba: None (compiled when numba is there and `work` is worth it, `numba_kernels`), True, False.
 
         lazy: the number of vertices `propose` is expected to snap. When their 3^d blocks of cells cover well
         under the dense grid, the candidates are counted by cell at once but placed only when `propose` needs
         their cells: the same answers, without sorting the particles no proposal comes near (about half of a
         large 2D specimen at 12,000 triangles; in 3D, or on a small specimen, the blocks cover everything).
+        every_row: the caller says cand is 0, 1, ..., N-1 (every particle; the kernels then read no index array).
         """
         x = np.ascontiguousarray(x, dtype=np.float64)  # one compiled variant: C-contiguous float64
         self.x = x
@@ -151,18 +152,20 @@ class SnapIndex:
             self.marked = np.zeros(int(np.prod(cdims)), dtype=bool)
         occ = self.marked if self.marked is not None else np.zeros(1, dtype=bool)
         if self._bits == 0:  # dense: count, then place the candidates (all, or cell by cell as asked: `lazy`)
-            self._starts, self._cell = kern.count_cells(x, self.cand, self._lo, self._inv, self._dims, inv_c, cdims,
-                                                        occ)
+            # (every particle a candidate: the kernels read no index array)
+            self._every = bool(every_row) and n == x.shape[0]
+            self._starts, self._cell = kern.count_cells(x, self.cand, self._every, self._lo, self._inv, self._dims,
+                                                        inv_c, cdims, occ)
             self._fill = self._starts[:-1].copy()
             self._pid = np.empty(n, dtype=np.int64)
             self._xs = np.empty((n, self.d))  # the candidates' coordinates in cell order (`_grid_numba._snap_dense`)
             self._state = np.zeros(1, dtype=np.uint8)
+            self._gen = 0
             if lazy > 0 and lazy * 3 ** self.d < LAZY_COVER * (self._starts.size - 1):
                 self._lazy = True
                 self._state = np.zeros(self._starts.size - 1, dtype=np.uint8)
-                self._fresh = np.empty(self._starts.size - 1, dtype=np.int64)
             else:
-                kern.place(x, self.cand, self._cell, self._fill, self._state, True, self._pid, self._xs)
+                kern.place(x, self.cand, self._every, self._cell, self._fill, self._state, 0, self._pid, self._xs)
         else:
             self._starts, self._pid = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits, inv_c,
                                                  cdims, occ)
@@ -171,10 +174,10 @@ class SnapIndex:
     def _place_all(self) -> None:
         """A lazy index's remaining candidates in place (before any query that does not say which cells it reads)."""
         if self._lazy:
-            k = self._k
-            self._state[self._state == 2] = 3  # placed already: `place` leaves them alone
-            self._state[self._state == 0] = 1
-            k.place(self.x, self.cand, self._cell, self._fill, self._state, False, self._pid, self._xs)
+            self._gen += 1
+            self._state[self._state == 0] = self._gen
+            self._k.place(self.x, self.cand, self._every, self._cell, self._fill, self._state, self._gen, self._pid,
+                          self._xs)
             self._lazy = False
 
     @property
@@ -205,10 +208,14 @@ class SnapIndex:
                                           np.ascontiguousarray(turns, dtype=float),
                                           np.ascontiguousarray(template, dtype=float),
                                           self._box_lo - self.radius, self._box_hi + self.radius)
-        m = kern.request(ideal, good, self.d == 3, self._lo, self._inv, self._dims, self._state, self._fresh)
-        if m:  # the candidates of the cells these snaps read, not placed yet
-            kern.place(self.x, self.cand, self._cell, self._fill, self._state, False, self._pid, self._xs)
-            kern.settle(self._state, self._fresh, m)
+        if self._gen == 254:  # (state is uint8: every cell not placed yet, from here on)
+            self._place_all()
+        else:
+            self._gen += 1
+            if kern.request(ideal, good, self.d == 3, self._lo, self._inv, self._dims, self._state, self._gen):
+                # the candidates of the cells these snaps read, not placed yet
+                kern.place(self.x, self.cand, self._every, self._cell, self._fill, self._state, self._gen, self._pid,
+                           self._xs)
         return kern.snap_proposals(ideal, good, self._starts, self._pid, self.x, self._lo, self._inv, self._dims,
                                    self._bits, self.radius ** 2, int(k), sr, 1.0 / edge, float(prefer),
                                    float(min_quality), self._xs)

@@ -475,7 +475,8 @@ def sample_simplices(
     k_near = 1 if prefer_large <= 0 else min(4, cand.size)
     # lazy: the candidates are sorted into the snap cells only where a proposal's vertices come near
     index = SnapIndex(x, cand, snap, lo=blo, hi=bhi, mark=None if coarse is None else (reach, coarse),
-                      work=cand.size + (d + 1) * 1.25 * count, lazy=(d + 1) * 1.25 * count if k_near == 1 else 0.0)
+                      work=cand.size + (d + 1) * 1.25 * count, lazy=(d + 1) * 1.25 * count if k_near == 1 else 0.0,
+                      every_row=cand.size == n)
     support = _Support(x, cand, blo, bhi, reach, lo, hi, coarse, index.marked, kernels=index.kernels)
     score_radius = radii / radii[cand].max() if k_near > 1 else None
 
