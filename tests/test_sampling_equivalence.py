@@ -269,3 +269,54 @@ def test_key_set_marks_first_occurrences_as_np_unique_does():
         assert np.array_equal(seen.insert(s), want)
         taken = np.concatenate([taken, keys[want]])
     assert seen.size == taken.size and seen.table.size >= 2 * seen.size
+
+
+@pytest.mark.parametrize("every", [False, True])
+@pytest.mark.parametrize("d", [2, 3])
+def test_lazy_cell_list_proposes_what_the_whole_one_does(d, every):
+    """`SnapIndex(lazy=...)` places the candidates only in the cells the proposals' snaps read, round by round;
+    over several rounds of proposals (each asking for more cells) it gives the simplices of the index with every
+    candidate in place, and after a query (which places the rest) the same nearest particles. On a lattice
+    (exact ties) and with proposals reaching past the particles' box."""
+    pytest.importorskip("numba")
+    from reftri.core.neighbours import SnapIndex
+
+    rng = np.random.default_rng(30 + d)
+    n = 4000
+    x = np.round(rng.random((n, d)) * 40) / 2 if d == 2 else np.round(rng.random((n, d)) * 14 * 2) / 2
+    cand = np.arange(n) if every else np.flatnonzero(rng.random(n) < 0.75)
+    edge, r = 2.0, 0.6
+    template = _regular_simplex(d, edge)
+    lo, hi = x[cand].min(axis=0), x[cand].max(axis=0)
+    whole = SnapIndex(x, cand, r, lo=lo, hi=hi, use_numba=True)
+    lazy = SnapIndex(x, cand, r, lo=lo, hi=hi, use_numba=True, lazy=1.0, every_row=every)
+    assert lazy._lazy and not whole._lazy
+    placed, accepted, rejected = [], 0, 0
+    for batch in (10, 60, 600):
+        centres = lo - 1.0 + rng.random((batch, d)) * (hi - lo + 2.0)
+        turns = _random_turns(rng, batch, d)
+        a = whole.propose(centres, turns, template, 0.5)
+        b = lazy.propose(centres, turns, template, 0.5)
+        assert np.array_equal(a, b)
+        placed.append(int((lazy._state > 0).sum()))
+        accepted += int((a[:, 0] >= 0).sum())
+        rejected += int((a[:, 0] < 0).sum())
+    assert accepted > 30 and rejected > 10
+    assert placed[0] < placed[1] < placed[2] and placed[0] < 0.5 * lazy._state.size  # round by round
+    q = lo - 1.0 + rng.random((3000, d)) * (hi - lo + 2.0)
+    assert np.array_equal(whole.query(q)[0], lazy.query(q)[0])
+    assert not lazy._lazy
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_sampler_gives_the_same_simplices_with_the_lazy_cell_list_or_without(d, monkeypatch):
+    """sample_simplices with the lazy cell list forced on (LAZY_COVER huge) and off (0): the same simplices."""
+    pytest.importorskip("numba")
+    from reftri.core import neighbours
+
+    x, r = packing(3000 if d == 2 else 1500, d, 7)
+    out = []
+    for cover in (0.0, 1e9):
+        monkeypatch.setattr(neighbours, "LAZY_COVER", cover)
+        out.append(reftri.sample_simplices(x, r, 3.0, 400, seed=5, warn=False))
+    assert out[0].shape[0] > 300 and np.array_equal(out[0], out[1])
