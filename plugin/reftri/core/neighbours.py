@@ -12,6 +12,11 @@ asks. Two implementations give the same answers:
   (rotation, snaps, distinct vertices, quality, orientation) in the same pass; on a dense grid with k = 1 (the
   default sampler) its snaps read the 3^d block as runs of cells along the last axis over the candidates'
   coordinates sorted by cell (`_grid_numba._snap_dense`, 2-3x faster; ties to the lowest index as well).
+  On a dense grid the counting sort is two kernels: `count_cells` (each candidate's cell, the counts, the
+  sampler's coarse support marked) and `place` (index and coordinates to the cell's slots); with `lazy` the
+  sampler's proposals first say which cells their snaps read (`request`) and only those cells' candidates are
+  placed, round by round: at 10^6 disks and 12,000 triangles about half of them (the same answers: a snap reads
+  only the cells around its point, each complete and in candidate order).
 - scipy's cKDTree over the candidates, where numba is not importable (the same answers, several times slower).
 
 The grid is dense over the candidates' bounding box when that takes at most a few cells per particle, else
@@ -151,8 +156,9 @@ class SnapIndex:
             inv_c = 1.0 / float(mark[0])
             self.marked = np.zeros(int(np.prod(cdims)), dtype=bool)
         occ = self.marked if self.marked is not None else np.zeros(1, dtype=bool)
-        if self._bits == 0:  # dense: count, then place the candidates (all, or cell by cell as asked: `lazy`)
-            # (every particle a candidate: the kernels read no index array)
+        if self._bits == 0 and int(np.prod(self._dims)) < 2 ** 31 - 1:
+            # dense (cell numbers in int32): count, then place the candidates (all, or cell by cell: `lazy`);
+            # every particle a candidate: the kernels read no index array
             self._every = bool(every_row) and n == x.shape[0]
             self._starts, self._cell = kern.count_cells(x, self.cand, self._every, self._lo, self._inv, self._dims,
                                                         inv_c, cdims, occ)
@@ -169,7 +175,7 @@ class SnapIndex:
         else:
             self._starts, self._pid = kern.build(x, self.cand, self._lo, self._inv, self._dims, self._bits, inv_c,
                                                  cdims, occ)
-            self._xs = x
+            self._xs = x[self._pid] if self._bits == 0 else x  # (the dense snaps read the coordinates in cell order)
 
     def _place_all(self) -> None:
         """A lazy index's remaining candidates in place (before any query that does not say which cells it reads)."""
