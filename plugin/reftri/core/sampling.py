@@ -15,7 +15,10 @@ neighbours, is never a vertex.) The first round is stratified, one uniform point
 the box with as many cells as centres wanted (counting only the support); refills are uniform.
 
 Snapping asks `neighbours.SnapIndex` for the nearest eligible particle within r_s of each ideal vertex (a
-cell list, compiled with numba where available; else scipy's cKDTree, with the same answers).
+cell list, compiled with numba where available; else scipy's cKDTree, with the same answers). The cell list is
+counted over every candidate (the pass that also marks the support) but, where the rounds' snaps reach well under
+its cells (a large 2D specimen), its candidates are placed only in the cells each round's vertices read
+(`SnapIndex(lazy=...)`); the answers are the same.
 """
 from __future__ import annotations
 
