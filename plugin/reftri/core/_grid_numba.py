@@ -129,6 +129,58 @@ def bounds(x, cand):
 
 
 @njit(cache=True)
+def screen(x, radii):
+    """One pass over the particles for `sample_simplices`' input checks and box: (lo, hi, positions all finite,
+    radii all finite and positive). lo, hi as `bounds` gives them over all rows (NaN never counts)."""
+    n, d = x.shape
+    lo = np.full(d, np.inf)
+    hi = np.full(d, -np.inf)
+    fin = True
+    rok = True
+    if d == 2:
+        l0, l1, h0, h1 = np.inf, np.inf, -np.inf, -np.inf
+        for p in range(n):
+            a, b = x[p, 0], x[p, 1]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+            if not (a - a == 0.0 and b - b == 0.0):  # NaN or infinite
+                fin = False
+            r = radii[p]
+            if not (r > 0.0 and r - r == 0.0):
+                rok = False
+        lo[0], lo[1], hi[0], hi[1] = l0, l1, h0, h1
+    else:
+        l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
+        for p in range(n):
+            a, b, c = x[p, 0], x[p, 1], x[p, 2]
+            if a < l0:
+                l0 = a
+            if a > h0:
+                h0 = a
+            if b < l1:
+                l1 = b
+            if b > h1:
+                h1 = b
+            if c < l2:
+                l2 = c
+            if c > h2:
+                h2 = c
+            if not (a - a == 0.0 and b - b == 0.0 and c - c == 0.0):
+                fin = False
+            r = radii[p]
+            if not (r > 0.0 and r - r == 0.0):
+                rok = False
+        lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
+    return lo, hi, fin, rok
+
+
+@njit(cache=True)
 def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
     """Counting sort of the particles x[cand] by cell. Returns (starts (T+1,), pid (n,)).
 
@@ -174,6 +226,85 @@ def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
         pid[fill[c]] = q
         fill[c] += 1
     return starts, pid
+
+
+@njit(cache=True)
+def count_cells(x, cand, every, lo, inv_g, dims, inv_c, cdims, occ):
+    """The first pass of `build` on a dense grid, alone: (starts (T+1,), cell (n,) int32, each candidate's cell).
+    every: the candidates are every row of x (0, 1, ..., N-1; cand is not read).
+
+    The particles are then placed by `place`, all of them or only those of the cells asked for (`request`): the
+    same cell list as `build`'s wherever it is read. Marks the coarse grid's occupied cells in `occ` as `build`
+    does (cdims[0] > 0).
+    """
+    n = x.shape[0] if every else cand.shape[0]
+    d = x.shape[1]
+    n_cells = dims[0] * dims[1] * dims[2]
+    starts = np.zeros(n_cells + 1, np.int64)
+    cell = np.empty(n, np.int32)
+    coarse = cdims[0] > 0
+    n0, n1, n2 = dims[0] - 1, dims[1] - 1, dims[2] - 1
+    for p in range(n):
+        q = p if every else cand[p]
+        i = min(max(_coord(x[q, 0], lo[0], inv_g), 0), n0)
+        j = min(max(_coord(x[q, 1], lo[1], inv_g), 0), n1)
+        k = min(max(_coord(x[q, 2], lo[2], inv_g), 0), n2) if d == 3 else np.int64(0)
+        c = (i * dims[1] + j) * dims[2] + k
+        cell[p] = c
+        starts[c + 1] += 1
+        if coarse:
+            ci = min(max(_coord(x[q, 0], lo[0], inv_c), 0), cdims[0] - 1)
+            cj = min(max(_coord(x[q, 1], lo[1], inv_c), 0), cdims[1] - 1)
+            ck = min(max(_coord(x[q, 2], lo[2], inv_c), 0), cdims[2] - 1) if d == 3 else np.int64(0)
+            occ[(ci * cdims[1] + cj) * cdims[2] + ck] = True
+    for c in range(n_cells):
+        starts[c + 1] += starts[c]
+    return starts, cell
+
+
+@njit(cache=True)
+def place(x, cand, every, cell, fill, state, gen, pid, xs):
+    """The second pass of the counting sort (`count_cells`): each candidate of a cell with state `gen` (of every
+    cell if gen is 0) goes to the cell's next slot (`fill`, from starts[:-1]): its index to `pid`, its coordinates
+    to `xs` (the cell-ordered copy `_snap_dense` reads), in candidate order as `build` places them. every: the
+    candidates are every row of x."""
+    n = cell.shape[0]
+    d = x.shape[1]
+    for p in range(n):
+        c = cell[p]
+        if gen == 0 or state[c] == gen:
+            f = fill[c]
+            q = p if every else cand[p]
+            pid[f] = q
+            xs[f, 0] = x[q, 0]
+            xs[f, 1] = x[q, 1]
+            if d == 3:
+                xs[f, 2] = x[q, 2]
+            fill[c] = f + 1
+
+
+@njit(cache=True)
+def request(ideal, ok, d3, lo, inv_g, dims, state, gen):
+    """Mark (state 0 -> gen) the cells a dense snap (`_snap_dense`) of each ideal vertex of the proposals `ok`
+    reads: the 3^d block around its cell, clipped to the grid. Returns how many cells were marked."""
+    B, n_v, _ = ideal.shape
+    n0, n1, n2 = dims[0], dims[1], dims[2]
+    m = 0
+    for b in range(B):
+        if not ok[b]:
+            continue
+        for v in range(n_v):
+            ci = _axis_cell(ideal[b, v, 0], lo[0], inv_g, 1.0)[0]
+            cj = _axis_cell(ideal[b, v, 1], lo[1], inv_g, 1.0)[0]
+            ck = _axis_cell(ideal[b, v, 2], lo[2], inv_g, 1.0)[0] if d3 else np.int64(0)
+            for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
+                for j in range(max(cj - 1, 0), min(cj + 1, n1 - 1) + 1):
+                    for k in range(max(ck - 1, 0), min(ck + 1, n2 - 1) + 1):
+                        c = (i * n1 + j) * n2 + k
+                        if state[c] == 0:
+                            state[c] = gen
+                            m += 1
+    return m
 
 
 @njit(cache=True)
@@ -304,6 +435,22 @@ def _scan_nearest(s0, s1, xs, pid, px, py, pz, d3, best, bi):
 _PRUNE = 1.0 + 1e-12
 
 
+@njit(cache=True, inline="always")
+def _scan_run(base, c, c0, c1, a, gl, gh, starts, xs, pid, px, py, pz, d3, best, bi):
+    """`_scan_nearest` over the run of cells base + c0 .. base + c1 along the last axis (the point's cell there: c),
+    whose gap across the other axes is `a` (squared): the point's own cell first, then the one below (gap a + gl)
+    and the one above (a + gh) unless farther than the best so far (`_PRUNE`). The cells are next to each other
+    in the cell list: the same particles as one scan of the run, in another order (the nearest, ties to the
+    lowest index, does not depend on the order)."""
+    if c0 <= c <= c1:
+        best, bi = _scan_nearest(starts[base + c], starts[base + c + 1], xs, pid, px, py, pz, d3, best, bi)
+    if c0 < c and a + gl <= best * _PRUNE:
+        best, bi = _scan_nearest(starts[base + c - 1], starts[base + c], xs, pid, px, py, pz, d3, best, bi)
+    if c1 > c and a + gh <= best * _PRUNE:
+        best, bi = _scan_nearest(starts[base + c + 1], starts[base + c + 2], xs, pid, px, py, pz, d3, best, bi)
+    return best, bi
+
+
 @njit(cache=True)
 def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     """`_snap` for k_near = 1 on a dense grid (bits = 0): the same answer (the nearest particle within sqrt(r2),
@@ -311,7 +458,8 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     runs of 3 cells along the last axis, which lie next to each other in the cell list (so, as in memory, the
     particles' coordinates `xs` sorted by cell; in 2D, 3 runs along y): the point's own run first, then the
     others unless their gap (squared distance from the point to the run's cells) exceeds the best so far
-    (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding)."""
+    (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding);
+    in 2D, in each run the point's own cell first, then the two beside it unless farther (`_scan_run`)."""
     ci, gl0, gh0 = _axis_cell(px, lo[0], inv_g, g)
     cj, gl1, gh1 = _axis_cell(py, lo[1], inv_g, g)
     n0 = dims[0]
@@ -326,18 +474,19 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
             return bi, best
         gl0 *= gl0
         gh0 *= gh0
+        gl1 *= gl1
+        gh1 *= gh1
         if 0 <= ci < n0:
-            best, bi = _scan_nearest(starts[ci * n1 + j0], starts[ci * n1 + j1 + 1], xs, pid, px, py, pz, d3,
-                                     best, bi)
+            best, bi = _scan_run(ci * n1, cj, j0, j1, 0.0, gl1, gh1, starts, xs, pid, px, py, pz, d3, best, bi)
         for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
             if i == ci:
                 continue
-            if (gl0 if i < ci else gh0) > best * _PRUNE:
+            a = gl0 if i < ci else gh0
+            if a > best * _PRUNE:
                 continue
-            best, bi = _scan_nearest(starts[i * n1 + j0], starts[i * n1 + j1 + 1], xs, pid, px, py, pz, d3,
-                                     best, bi)
+            best, bi = _scan_run(i * n1, cj, j0, j1, a, gl1, gh1, starts, xs, pid, px, py, pz, d3, best, bi)
         return bi, best
-    ck = _axis_cell(pz, lo[2], inv_g, g)[0]
+    ck = _axis_cell(pz, lo[2], inv_g, g)[0]  # (in 3D, pruning cells within a run costs more than it saves)
     k0 = max(ck - 1, 0)
     k1 = min(ck + 1, n2 - 1)
     if k0 > k1:
@@ -346,7 +495,7 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     gh0 *= gh0
     gl1 *= gl1
     gh1 *= gh1
-    if 0 <= ci < n0 and 0 <= cj < n1:
+    if 0 <= ci < n0 and 0 <= cj < n1:  # the point's own run, whole
         base = (ci * n1 + cj) * n2
         best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
     for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
@@ -384,30 +533,17 @@ def nearest(q, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, 
 
 
 @njit(cache=True)
-def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
-            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs):
-    """The whole proposal of `sample_simplices` for each centre, compiled: rotate the regular simplex
-    (2D: turns = angles; 3D: unit quaternions (w, x, y, z)), snap each vertex, and keep the simplex if its
-    vertices are distinct particles and |quality| >= min_quality (`kinematics.simplex_quality`), reoriented
-    positively (vertices 1 and 2 swapped). An ideal vertex outside [reach_lo, reach_hi] (the candidates' box
-    widened by the snap radius) cannot snap: the proposal is dropped before any search. Returns (B, d+1)
-    particle indices, rows of -1 where rejected. `xs`: x[pid] (the particles' coordinates in cell order), read by
-    `_snap_dense` where it applies (k_near = 1 on a dense grid; the same answers as `_snap`). The 2D and 3D
-    arithmetic is written out (the same operations in the same order as the loops over axes it replaced).
-    """
+def ideal_vertices(centres, turns, template, reach_lo, reach_hi):
+    """The ideal vertices (B, d+1, 3) of the proposals (the regular simplex `template` rotated by `turns`, 2D:
+    angles, 3D: unit quaternions (w, x, y, z), about each centre; a zero third coordinate in 2D), and whether each
+    proposal may snap (B,): no ideal vertex outside [reach_lo, reach_hi] (the candidates' box widened by the
+    snap radius). The 2D and 3D arithmetic is written out (the same operations in the same order as the loops
+    over axes it replaced)."""
     B, d = centres.shape
-    fast = k_near <= 1 and bits == 0
     d3 = d == 3
-    g = 1.0 / inv_g
     n_v = d + 1
-    out = np.full((B, n_v), -1, np.int64)
-    kb = max(k_near, 1)
-    bd = np.empty(kb)
-    bi = np.empty(kb, np.int64)
-    gap = np.zeros(6)
-    p = np.zeros(3)
-    vid = np.empty(n_v, np.int64)
-    ideal = np.zeros((n_v, 3))
+    ideal = np.zeros((B, n_v, 3))
+    good = np.zeros(B, np.bool_)
     R = np.zeros((3, 3))
     rlo0, rlo1, rhi0, rhi1 = reach_lo[0], reach_lo[1], reach_hi[0], reach_hi[1]
     rlo2 = reach_lo[2] if d3 else 0.0
@@ -435,9 +571,9 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
                 t0 = c0 + r00 * u0 + r01 * u1 + r02 * u2
                 t1 = c1 + r10 * u0 + r11 * u1 + r12 * u2
                 t2 = c2 + r20 * u0 + r21 * u1 + r22 * u2
-                ideal[k, 0] = t0
-                ideal[k, 1] = t1
-                ideal[k, 2] = t2
+                ideal[b, k, 0] = t0
+                ideal[b, k, 1] = t1
+                ideal[b, k, 2] = t2
                 if t0 < rlo0 or t0 > rhi0 or t1 < rlo1 or t1 > rhi1 or t2 < rlo2 or t2 > rhi2:
                     ok = False
         else:
@@ -449,18 +585,46 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
                 u1 = template[k, 1]
                 t0 = c0 + cs * u0 + ms * u1
                 t1 = c1 + sn * u0 + cs * u1
-                ideal[k, 0] = t0
-                ideal[k, 1] = t1
+                ideal[b, k, 0] = t0
+                ideal[b, k, 1] = t1
                 if t0 < rlo0 or t0 > rhi0 or t1 < rlo1 or t1 > rhi1:
                     ok = False
-        if not ok:
+        good[b] = ok
+    return ideal, good
+
+
+@njit(cache=True)
+def snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
+                   min_quality, xs):
+    """The rest of `propose` for the proposals `good` with ideal vertices `ideal` (`ideal_vertices`): snap each
+    vertex, and keep the simplex if its vertices are distinct particles and |quality| >= min_quality
+    (`kinematics.simplex_quality`), reoriented positively (vertices 1 and 2 swapped). Returns (B, d+1) particle
+    indices, rows of -1 where rejected. `xs`: the particles' coordinates in cell order, read by `_snap_dense`
+    where it applies (k_near = 1 on a dense grid; the same answers as `_snap`): only the cells a proposal's snaps
+    read need be in place (`request`, `place`)."""
+    B, n_v, _ = ideal.shape
+    d = n_v - 1
+    fast = k_near <= 1 and bits == 0
+    d3 = d == 3
+    g = 1.0 / inv_g
+    out = np.full((B, n_v), -1, np.int64)
+    kb = max(k_near, 1)
+    bd = np.empty(kb)
+    bi = np.empty(kb, np.int64)
+    gap = np.zeros(6)
+    p = np.zeros(3)
+    vid = np.empty(n_v, np.int64)
+    for b in range(B):
+        if not good[b]:
             continue
+        ok = True
         for k in range(n_v):
             if fast:
-                i = _snap_dense(ideal[k, 0], ideal[k, 1], ideal[k, 2], d3, starts, xs, pid, lo, inv_g, g, dims, r2)[0]
+                i = _snap_dense(ideal[b, k, 0], ideal[b, k, 1], ideal[b, k, 2], d3, starts, xs, pid, lo, inv_g, g,
+                                dims, r2)[0]
             else:
                 for a in range(d):
-                    p[a] = ideal[k, a]
+                    p[a] = ideal[b, k, a]
                 i = _snap(p, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
                           bd, bi, gap)
             if i < 0:
@@ -545,6 +709,17 @@ def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2,
 
 
 @njit(cache=True)
+def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
+            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs):
+    """The whole proposal of `sample_simplices` for each centre, compiled: `ideal_vertices` (an ideal vertex
+    beyond the snap radius of the candidates' box drops the proposal before any search), then `snap_proposals`.
+    Returns (B, d+1) particle indices, rows of -1 where rejected."""
+    ideal, good = ideal_vertices(centres, turns, template, reach_lo, reach_hi)
+    return snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge,
+                          prefer, min_quality, xs)
+
+
+@njit(cache=True)
 def occupancy(x, lo, inv_f, offset, dims, grid):
     """grid[cell] = 1 for the fine cell (sides 1/inv_f, shifted by `offset` cells, dense `dims`) of every x."""
     n, d = x.shape
@@ -590,6 +765,66 @@ def jittered_grid(n_axis, start, step, u, lo, hi, anchor, side, dense, ddims):
             idx[a] = 0
             a -= 1
     return out[:kept]
+
+
+@njit(cache=True)
+def support_cells(occ, dims, anchor, side, lo, hi):
+    """`sampling._Support` on a dense grid, compiled: the occupied cells `occ` (flat, `dims` (d,) cells per axis,
+    row-major) dilated by one cell (the 3^d neighbourhood), and for each supported cell, in row-major order, its
+    part of the box [lo, hi] (cell_lo, cell_hi, volume; cells missing the box left out). The same operations as
+    the array code it replaced (anchor + coordinate * side; the volume the product of the extents in axis order).
+    Returns (dense (flat bool), cell_lo, cell_hi, volume)."""
+    d = dims.shape[0]
+    n0 = dims[0]
+    n1 = dims[1]
+    n2 = dims[2] if d == 3 else 1
+    dense = np.zeros(n0 * n1 * n2, np.bool_)
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                if not occ[(i * n1 + j) * n2 + k]:
+                    continue
+                for a in range(max(i - 1, 0), min(i + 1, n0 - 1) + 1):
+                    for b in range(max(j - 1, 0), min(j + 1, n1 - 1) + 1):
+                        for c in range(max(k - 1, 0), min(k + 1, n2 - 1) + 1):
+                            dense[(a * n1 + b) * n2 + c] = True
+    m = 0
+    for c in range(dense.shape[0]):
+        if dense[c]:
+            m += 1
+    cell_lo = np.empty((m, d))
+    cell_hi = np.empty((m, d))
+    vol = np.empty(m)
+    crd = np.zeros(3, np.int64)
+    e = np.zeros(3)
+    kept = 0
+    c = -1
+    for i in range(n0):
+        for j in range(n1):
+            for k in range(n2):
+                c += 1
+                if not dense[c]:
+                    continue
+                crd[0] = i
+                crd[1] = j
+                crd[2] = k
+                keep = True
+                for a in range(d):
+                    cl = anchor[a] + crd[a] * side
+                    u = max(cl, lo[a])
+                    w = min(cl + side, hi[a])
+                    cell_lo[kept, a] = u
+                    cell_hi[kept, a] = w
+                    e[a] = w - u
+                    if not (e[a] >= 0):
+                        keep = False
+                if keep:
+                    v = e[0]
+                    for a in range(1, d):
+                        v *= e[a]
+                    vol[kept] = v
+                    kept += 1
+    return dense, cell_lo[:kept], cell_hi[:kept], vol[:kept]
 
 
 @njit(cache=True)
