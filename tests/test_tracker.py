@@ -322,3 +322,26 @@ def test_frame_index_of_by_table_and_by_search_agree():
         q = np.concatenate([rng.choice(ids, size=(500, 3)), rng.integers(-3, int(ids.max()) + 5, size=(500, 3))])
         got = f.index_of(q)
         assert got.dtype == np.int64 and got.shape == q.shape and np.array_equal(got, search(ids, q))
+
+
+def test_block_cell_sets_the_particle_blocks_apart_from_the_area_cells():
+    """block_cell (edge lengths) is the side of the particle blocks of the *_block_* errors; by default it is the
+    area cell. The plain mean's block error depends on the blocks only: finer area cells with block_cell=1 give
+    the default's, finer cells alone change it (smaller blocks)."""
+    x, r = packing(1500, 2, seed=4)
+    ids = np.arange(len(x)) + 1
+    rng = np.random.default_rng(5)
+    v = x @ np.array([[0.0, 0.02], [0.0, -0.01]]).T + 0.01 * rng.standard_normal(x.shape)  # non-affine part
+    frame = reftri.Frame(ids, x, v, r, time=0.0, step=0)
+
+    def row(**kw):
+        return stats_row(reftri.Tracker(edge_length=5.0, count=600, seed=3, **kw).step(frame))
+
+    base, fine, kept = row(), row(area_cell=1 / 3), row(area_cell=1 / 3, block_cell=1.0)
+    assert kept["all_D22_block_sem"] == base["all_D22_block_sem"]
+    assert fine["all_D22_block_sem"] != base["all_D22_block_sem"]
+    assert kept["all_D22_area_mean"] == fine["all_D22_area_mean"]  # the area mean's cells are area_cell's
+    assert kept["all_D22_area_block_sem"] != fine["all_D22_area_block_sem"]
+    assert row(block_cell=1.0) == base  # the default is the area cell
+    with pytest.raises(ValueError, match="block_cell"):
+        reftri.Tracker(edge_length=5.0, block_cell=0.0)

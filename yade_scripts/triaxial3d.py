@@ -100,6 +100,10 @@ OPTIONS = [
     ("persistent_count", int, 0, "reftri: also follow this many persistent tetrahedra (OUT/persistent/)"),
     ("persistent_edge_diameters", float, -1.0, "reftri: edge of the persistent tetrahedra in mean particle "
      "diameters; <0: the statistics' edge (eq. 14 on a material box: README, 'Eq. 14 in 3D')"),
+    ("area_cell", float, -1.0, "reftri: side of the area means' cells in edge lengths; <0: the Tracker's default "
+     "(area_cell, 1 edge)"),
+    ("block_cell", float, -1.0, "reftri: side of the particle blocks of the *_block_* errors in edge lengths; <0: the "
+     "Tracker's default (block_cell: the area cell)"),
     ("rate_mode", str, "increment", "reftri: L from position increments (increment) or velocities (velocity)"),
     ("middle", float, 0.5, "reftri: width and depth fraction of the 'middle' region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
@@ -340,7 +344,9 @@ def add_reftri(scene):
                                      persistent_count=a.persistent_count,
                                      persistent_edge_diameters=(a.persistent_edge_diameters
                                                                 if a.persistent_edge_diameters > 0 else None),
-                                     vtu_count=a.vtu_count if a.vtu_count > 0 else None, rattler_every=5)]
+                                     vtu_count=a.vtu_count if a.vtu_count > 0 else None, rattler_every=5,
+                                     **({"area_cell": a.area_cell} if a.area_cell > 0 else {}),
+                                     **({"block_cell": a.block_cell} if a.block_cell > 0 else {}))]
     scene.log(f"reftri engine added: {a.count} tetrahedra of edge {edge_text} per output step, "
               f"rate {a.rate_mode}, middle = central {a.middle:.0%} of width and depth")
     return True

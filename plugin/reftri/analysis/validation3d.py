@@ -525,6 +525,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
     tiling_var = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
     edge = float(summary.get("edge_length") or 0.0)
     area_cell = float(summary.get("config", {}).get("area_cell", 1.0) or 0.0)
+    block_cell = float(summary.get("config", {}).get("block_cell") or (area_cell if area_cell > 0 else 1.0))
     for k in range(0, len(entries), max(1, int(exact_every))) if specs else ():
         time, path = entries[k]
         i = int(np.argmin(np.abs(t - time)))
@@ -548,7 +549,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             var = tiling_difference_variances(
                 xs, vs, tet, valid, tiling_s, tiling, [((reg, axis), regions[reg], axis) for axis, _, reg in specs],
                 estimator=estimator, cell=area_cell * edge if area_cell > 0 else None,
-                block=(area_cell if area_cell > 0 else 1.0) * edge, rmax=float(np.max(rs)))
+                block=block_cell * edge, rmax=float(np.max(rs)))
             for key, (ve, vt, vd) in var.items():
                 extra[key][i] = vd - ve
                 tiling_var[key][i] = vt

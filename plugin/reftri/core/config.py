@@ -131,11 +131,15 @@ class TrackerConfig:
     block_sem: str = option(
         "particles", group="statistics", cli="--block-sem", choices=("particles", "off"),
         help="particles: also the particle-block standard error and CI of the linear quantities' plain and area "
-             "means (the *_block_* columns: the particles, in blocks of one area cell, as the units; about "
+             "means (the *_block_* columns: the particles, in blocks of block_cell, as the units; about "
              "a fifth of the worker's CPU per step); off: not computed (no *_block_* columns)")
     area_cell: float = option(
         1.0, group="statistics", unit="edge lengths", cli="--area-cell",
         help="cell side of the post-stratified area means written beside the plain means (0: none)")
+    block_cell: Optional[float] = option(
+        None, group="statistics", unit="edge lengths", cli="--block-cell",
+        help="side of the particle blocks (and of the smooth field's cells) of the *_block_* errors (None: "
+             "area_cell, or 1 edge when area_cell is 0); set it to keep the blocks when area_cell is made finer")
     tiling_every: int = option(10, group="statistics",
                                help="recompute the area means' cell weights (each cell's area of material) every "
                                     "this many steps")
@@ -191,6 +195,8 @@ class TrackerConfig:
         if isinstance(self.count, bool) or int(self.count) != self.count or int(self.count) <= 0:
             raise ValueError(f"count must be a positive whole number, got {self.count!r}")
         self.count = int(self.count)
+        if self.block_cell is not None and not (self.block_cell > 0):
+            raise ValueError(f"block_cell must be positive or None, got {self.block_cell}")
         if int(self.tiling_every) < 1:
             raise ValueError(f"tiling_every must be >= 1, got {self.tiling_every}")
         if self.field_edge is not None and not (self.field_edge > 0):

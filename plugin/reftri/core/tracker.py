@@ -405,7 +405,7 @@ class Tracker:
             cell_grid=lambda name, region_points: self._material_cells(name, region_points, ref),
             # the particle-block errors (cells of one area cell, else one edge), unless block_sem='off'
             velocities=vel if c.block_sem != "off" else None, simplices=idx,
-            block_size=(c.area_cell if c.area_cell > 0 else 1.0) * self.edge_length,
+            block_size=(c.block_cell or (c.area_cell if c.area_cell > 0 else 1.0)) * self.edge_length,
             grid_points=grid_points, same_block=same_block,
         )
         for rname, s in stats.items():
