@@ -1,6 +1,6 @@
 """Coverage of the step confidence intervals: how often the 95 % CI of a region's mean holds the known answer.
 
-    .venv/bin/python benchmarks/ci_coverage.py [--seeds 200] [--runs RUN_DIR ...] [--quick]
+    .venv/bin/python benchmarks/ci_coverage.py [--seeds 200] [--runs RUN_DIR ...] [--area-cell F] [--quick]
 
 Prints one table: per case, estimator (plain mean over the simplices, post-stratified area mean) and standard
 error (the plain one std/sqrt(n), the area mean's stratified one, and the particle-block one,
@@ -114,20 +114,21 @@ def exact_mean(x, v, tiling, region, name) -> float:
     return float(np.einsum("ij,mij->", A, LV) / vol[inside].sum())
 
 
-def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None):
+def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None, area_cell=1.0):
     """The region's means and CI half-widths as the Tracker computes them (`region_statistics`, the same code).
 
     In 3D also the interval `reftri validate` judges a step against the exact tiling with: the particle-block
     one widened to the error of estimate - tiling (`validation3d.tiling_difference_variances`), returned under
-    the key ("area", "difference") (and "plain"), to be tallied against the exact tiling only."""
+    the key ("area", "difference") (and "plain"), to be tallied against the exact tiling only. `area_cell`: the
+    area means' cells in edge lengths (the particle blocks stay at one edge, block_cell = 1)."""
     s = sample_simplices(x, radii, edge, count, seed=rng, exclude=exclude, warn=False)
     fields = simplex_fields(x, v, s)
     q = quantity(fields, name)
     cells = MaterialCells(1)  # the Tracker's cell weights (tiling.MaterialCells)
     rmax = float(np.max(radii))
     stats = region_stats.region_statistics(
-        {name: q}, x[s].mean(axis=1), fields, {"r": region}, ci=CI, ci_method="t", cell_size=edge, points=x,
-        cell_grid=lambda rname, pts: cells.grid(rname, pts, edge, rmax), velocities=v, simplices=s,
+        {name: q}, x[s].mean(axis=1), fields, {"r": region}, ci=CI, ci_method="t", cell_size=area_cell * edge,
+        points=x, cell_grid=lambda rname, pts: cells.grid(rname, pts, area_cell * edge, rmax), velocities=v, simplices=s,
         block_size=edge)["r"]
     hw = lambda summ: (summ.mean, 0.5 * (summ.ci_high - summ.ci_low))  # noqa: E731
     out = {("plain", "plain"): hw(stats.plain[name]), ("area", "stratified"): hw(stats.area[name])}
@@ -141,7 +142,7 @@ def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None)
             for est, summ in (("plain", stats.plain_block[name]), ("area", stats.area_block[name])):
                 A = region_stats.linear_component(name, x.shape[1])
                 ve, _, vd = tiling_difference_variances(x, v, s, valid, st, til, [("k", region, A)], estimator=est,
-                                                        cell=edge, block=edge, rmax=rmax)["k"]
+                                                        cell=area_cell * edge, block=edge, rmax=rmax)["k"]
                 k = np.sqrt(max(summ.sem ** 2 + vd - ve, 0.0)) / summ.sem
                 out[(est, "difference")] = (summ.mean, k * 0.5 * (summ.ci_high - summ.ci_low))
     return out
@@ -156,7 +157,7 @@ def tally(table, key, est, answer):
         rec["hw"].append(h / abs(answer) if answer != 0 else np.nan)
 
 
-def run_synthetic(seeds: int, cases, dims, table):
+def run_synthetic(seeds: int, cases, dims, table, area_cell: float = 1.0):
     for d in dims:
         for case in cases:
             t0 = time.process_time()
@@ -168,7 +169,8 @@ def run_synthetic(seeds: int, cases, dims, table):
                 tiling = (s, cen, vol)
                 region = middle_box(x)
                 edge, count = 5.0, 3000
-                est = estimates(x, v, radii, tiling, region, A, edge, count, rng)  # A: the quantity's name
+                est = estimates(x, v, radii, tiling, region, A, edge, count, rng,  # A: the quantity's name
+                                area_cell=area_cell)
                 smooth_answer = imposed if imposed is not None else exact_mean(x, smooth, tiling, region, A)
                 tally(table, (f"{case} {d}D", "smooth field"), est, smooth_answer)
                 tally(table, (f"{case} {d}D", "exact tiling"), est, exact_mean(x, v, tiling, region, A))
@@ -176,7 +178,7 @@ def run_synthetic(seeds: int, cases, dims, table):
 
 
 # ------------------------------------------------------------------------------------------- real runs
-def run_real(run: Path, seeds: int, table, after: float = 0.01, every: int = 1):
+def run_real(run: Path, seeds: int, table, after: float = 0.01, every: int = 1, area_cell: float = 1.0):
     import meshio
 
     from reftri.analysis.validation3d import find_boundary_table, wall_rates
@@ -213,7 +215,7 @@ def run_real(run: Path, seeds: int, table, after: float = 0.01, every: int = 1):
             ex = exact_mean(x, v, (s, cen, vol), reg, A)
             for j in range(seeds):
                 est = estimates(x, v, radii, (s, cen, vol), reg, A, edge, count, np.random.default_rng(j + 100 * k),
-                                exclude=exclude)
+                                exclude=exclude, area_cell=area_cell)
                 tally(table, (f"{run.name} {name}", "walls"), est, wall)
                 tally(table, (f"{run.name} {name}", "exact tiling"), est, ex)
     print(f"  {run}: {time.process_time() - t0:.0f} s CPU", file=sys.stderr, flush=True)
@@ -227,15 +229,17 @@ def main(argv=None) -> int:
     p.add_argument("--runs", nargs="*", default=[], help="run folders (every particle in each VTU)")
     p.add_argument("--run-seeds", type=int, default=3, help="fresh samples per VTU step of a run (default 3)")
     p.add_argument("--run-every", type=int, default=1, help="every N-th VTU step of a run")
+    p.add_argument("--area-cell", type=float, default=1.0,
+                   help="the area means' cells in edge lengths (default 1; the particle blocks stay at 1 edge)")
     p.add_argument("--quick", action="store_true", help="40 trials, 1 sample per step of every 3rd step")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.run_seeds, a.run_every = 40, 1, 3
     warnings.simplefilter("ignore", RuntimeWarning)
     table = {}
-    run_synthetic(a.seeds, a.cases, a.dims, table)
+    run_synthetic(a.seeds, a.cases, a.dims, table, a.area_cell)
     for r in a.runs:
-        run_real(Path(r), a.run_seeds, table, every=a.run_every)
+        run_real(Path(r), a.run_seeds, table, every=a.run_every, area_cell=a.area_cell)
     print(f"coverage of the {100 * CI:.0f} % CI (nominal {100 * CI:.0f} %); hw = median CI half-width / |answer|")
     print(f"{'case':34s} {'answer':13s} {'estimator':9s} {'standard error':15s} {'trials':>6s} {'coverage':>8s} "
           f"{'hw':>7s}")
