@@ -38,8 +38,9 @@ _KERNELS = None  # the compiled module, False when numba is not importable
 #: below this much work (about one unit per particle and per vertex snapped) a call is done without the compiled
 #: kernels unless they are loaded already: importing numba and loading them costs about 0.35 s of CPU once, more
 #: than the whole sampling of a small scene (a few hundred particles, a hundred simplices); the results are the
-#: same either way
-COMPILED_MIN_WORK = 8000
+#: same either way. (It was 8000: a worker stepping 1,000 tetrahedra among 1,000 spheres, work 6,000, then ran
+#: the array code at every step, 17-23 ms per step against 10 ms compiled, dearer than 3,000 tetrahedra.)
+COMPILED_MIN_WORK = 2000
 
 #: `SnapIndex(lazy=...)` places the candidates cell by cell when the snaps' blocks of 3^d cells number less than
 #: this share of the grid's cells (the blocks overlap: at 0.65, 12,000 triangles over 10^6 disks, they meet
