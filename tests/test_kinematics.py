@@ -281,3 +281,26 @@ def test_no_shear_plane_for_special_matrices_directly(rng):
     L = np.array([[1e-8, 1.0], [-1.0, 0.0]])
     g, th = reftri.shear_flow(L[None])
     assert np.isfinite(th).all()
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_many_particles_few_vertices_same_fields_and_errors_by_own_index(d):
+    """With far more particles than vertex entries the vertices' rows are gathered first (_velocity_inputs): the
+    fields equal those of the same vertices in an array no larger than the vertex entries, bit for bit, and a
+    non-finite vertex is still named by its own particle index."""
+    rng = np.random.default_rng(3)
+    n = 50000
+    x = rng.random((n, d)) * 100.0
+    v = rng.normal(size=(n, d))
+    s = rng.integers(0, n, size=(2000, d + 1))
+    s[7, 1] = s[7, 0]  # a degenerate one
+    a = reftri.simplex_fields(x, v, s)
+    keep = np.unique(s)
+    b = reftri.simplex_fields(x[keep], v[keep], np.searchsorted(keep, s))  # keep.size <= s.size: whole arrays
+    assert keep.size <= s.size
+    for name in ("L", "D", "W", "tr_L", "gdot_max", "quality", "flags"):
+        assert np.array_equal(getattr(a, name), getattr(b, name), equal_nan=True), name
+    assert a.flags[7] != 0 and np.isnan(a.L[7]).all()
+    x[s[11, 2], 0] = np.inf
+    with pytest.raises(ValueError, match=rf"non-finite position for particle indices \[{s[11, 2]}\]"):
+        reftri.simplex_fields(x, v, s)

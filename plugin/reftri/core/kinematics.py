@@ -102,6 +102,15 @@ def _velocity_inputs(x, v, simplices):
     if v.shape[0] != x.shape[0]:
         raise ValueError(f"{x.shape[0]} positions but {v.shape[0]} velocities")
     s = _check_simplices(simplices, x.shape[0], x.shape[1])
+    if x.shape[0] > s.size:
+        # far more particles than vertex entries (10^6 particles, 12,000 triangles): each vertex's row gathered
+        # once (one cache line for all its components; the kernels' per-component gathers from the whole arrays
+        # were 12 random reads per triangle), then the simplices renumbered over those rows. The same numbers,
+        # so the same results; a non-finite vertex is named below by its own index
+        flat = s.ravel()
+        xs, vs = x[flat], v[flat]
+        if np.isfinite(xs).all() and np.isfinite(vs).all():
+            return xs, vs, np.arange(flat.size, dtype=np.int64).reshape(s.shape)
     _check_finite_used({"position": x, "velocity": v}, s)
     return x, v, s
 

@@ -5,7 +5,7 @@ L11..L33, D11..D33, W11..W33 (components of L, D = sym L, W = skew L, method.md 
 """
 from __future__ import annotations
 
-from typing import Callable, Dict
+from typing import Callable, Dict, Optional
 
 import numpy as np
 
@@ -24,10 +24,11 @@ for _i in range(3):
 QUANTITY_NAMES = frozenset(QUANTITIES)
 
 
-def quantity(fields: SimplexFields, name: str) -> np.ndarray:
-    """Per-simplex values of a named quantity (L11.., D11.., W12.., tr_L, gdot_max), NaN where invalid."""
+def quantity(fields: SimplexFields, name: str, invalid: Optional[np.ndarray] = None) -> np.ndarray:
+    """Per-simplex values of a named quantity (L11.., D11.., W12.., tr_L, gdot_max), NaN where invalid.
+    `invalid`: ~fields.valid, when the caller asks for several quantities of the same fields."""
     if name not in QUANTITIES:
         raise KeyError(f"unknown quantity {name!r}; known: {sorted(QUANTITIES)}")
     vals = np.array(QUANTITIES[name](fields), dtype=float)
-    vals[~fields.valid] = np.nan
+    vals[~fields.valid if invalid is None else invalid] = np.nan
     return vals

@@ -386,14 +386,8 @@ class Tracker:
         regions: Dict[str, Any] = {"all": None}
         for name, reg in c.regions.items():
             regions[name] = resolve_region(reg, ref)
-        invalid = ~fields.valid  # (once: `quantity` of each name, with the mask computed once)
-        values = {}
-        for q in quantities_for(c.quantities, fields.dim):
-            if q not in QUANTITIES:
-                values[q] = quantity(fields, q)  # (its error)
-            v = np.array(QUANTITIES[q](fields), dtype=float)
-            v[invalid] = np.nan
-            values[q] = v
+        invalid = ~fields.valid  # computed once for every quantity
+        values = {q: quantity(fields, q, invalid) for q in quantities_for(c.quantities, fields.dim)}
         if c.mode == "persistent":
             for k in ("int_tr_L", "gamma_max"):
                 v = self.simplices.integrals[k].copy()
