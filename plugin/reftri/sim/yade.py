@@ -498,8 +498,8 @@ def share_text(share: Mapping[str, float]) -> str:
     """One line: what the engine cost against YADE's own CPU, what that means, and what to change."""
     fixed = share["engine_cpu_seconds_total"] - share["workers_steps_cpu_seconds"]
     room = CPU_SHARE_NOTE * share["yade_own_cpu_seconds"] - fixed
-    text = (f"its CPU was {100 * share['share']:.1f} % of YADE's own ({share['engine_cpu_seconds_total']:.1f} s "
-            f"against {share['yade_own_cpu_seconds']:.1f} s: the worker(s) {share['workers_cpu_seconds']:.1f} s, of "
+    text = (f"its CPU was {100 * share['share']:.1f} % of YADE's own ({share['engine_cpu_seconds_total']:.3g} s "
+            f"against {share['yade_own_cpu_seconds']:.3g} s: the worker(s) {share['workers_cpu_seconds']:.3g} s, of "
             f"which {share['workers_ms_per_step']:.0f} ms per output step x {share['n_steps']} steps and the rest "
             f"start-up; YADE's thread and the hand-over {share['engine_thread_cpu_seconds'] + share['handover_threads_cpu_seconds']:.2f} s). "
             "With a spare core the worker runs beside YADE; where no core is spare the run takes about that "
