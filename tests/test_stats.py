@@ -212,7 +212,7 @@ def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypat
         got = B.field_gradient(field, s, G)
         want = np.einsum("mki,mkj->mij", field[s], G).reshape(M, d * d)
         generic = np.zeros((M, d * d))
-        for k in range(d + 1):  # the generic loop's order: vertex by vertex from 0.0
+        for k in range(d + 1):  # the sums' order: vertex by vertex from 0.0
             generic += (field[s[:, k]][:, :, None] * G[:, k][:, None, :]).reshape(M, d * d)
         assert np.array_equal(got, generic) and np.array_equal(np.signbit(got), np.signbit(generic))
         assert np.allclose(got, want, rtol=1e-12, atol=1e-12)
@@ -223,7 +223,7 @@ def test_compiled_area_moments_and_field_gradient_match_the_array_code(monkeypat
     s[3, 1:] = s[3, 0]  # a degenerate one (det = 0 exactly): NaN
     got, valid = B.shape_gradients(x, s)
     assert np.array_equal(valid, np.isfinite(got).all(axis=(1, 2))) and not valid[3] and valid.mean() > 0.9
-    e = x[s[:, 1:]] - x[s[:, :1]]  # (M, 3, 3): the generic loop's edges, cofactor rows and sums, in its order
+    e = x[s[:, 1:]] - x[s[:, :1]]  # (M, 3, 3): the edges, cofactor rows and sums, in the kernel's order
     r = np.empty((s.shape[0], 3, 3))
     for k, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
         r[:, k, 0] = e[:, a, 1] * e[:, b, 2] - e[:, a, 2] * e[:, b, 1]

@@ -56,9 +56,9 @@ def field_gradient(field, simplices, G):
     """(M, d*d): sum_k field[s_k] (outer) G[s, k] per simplex (the smooth field's L)."""
     M, n_v = simplices.shape
     d = field.shape[1]
-    out = np.zeros((M, d * d))
-    if d == 3 and n_v == 4:  # tetrahedra: the nine sums in registers (the generic loop below stored each partial
-        # sum, ~6x slower); the same additions in the same order, from 0.0, so the same numbers
+    out = np.empty((M, d * d))  # (every entry written below)
+    if d == 3 and n_v == 4:  # tetrahedra: the nine sums in registers (a loop storing each partial sum was
+        # ~6x slower); the same additions in the same order, from 0.0, so the same numbers
         for s in range(M):
             o00 = o01 = o02 = o10 = o11 = o12 = o20 = o21 = o22 = 0.0
             for k in range(4):
@@ -106,14 +106,7 @@ def field_gradient(field, simplices, G):
             out[s, 2] = o10
             out[s, 3] = o11
         return out
-    for s in range(M):
-        for k in range(n_v):
-            p = simplices[s, k]
-            for i in range(d):
-                f = field[p, i]
-                for j in range(d):
-                    out[s, i * d + j] += f * G[s, k, j]
-    return out
+    raise ValueError("field_gradient: triangles in 2D or tetrahedra in 3D")
 
 
 @njit(cache=True)
@@ -203,7 +196,7 @@ def shape_gradients(x, simplices):
     d = x.shape[1]
     out = np.empty((M, n_v, d))
     valid = np.empty(M, np.bool_)
-    if d == 3 and n_v == 4:  # tetrahedra in scalars (the generic loop below goes through memory): the same
+    if d == 3 and n_v == 4:  # tetrahedra in scalars (a loop through memory was slower): the same
         # products, the same rows and b_0 = -((0 + b_1) + b_2) + b_3), so the same numbers
         for s in range(M):
             p0 = simplices[s, 0]
@@ -302,52 +295,7 @@ def shape_gradients(x, simplices):
             valid[s] = (np.isfinite(t0) and np.isfinite(t1) and np.isfinite(b10) and np.isfinite(b11)
                         and np.isfinite(b20) and np.isfinite(b21))
         return out, valid
-    e = np.empty((3, 3))
-    for s in range(M):
-        p0 = simplices[s, 0]
-        for k in range(d):
-            for a in range(d):
-                e[k, a] = x[simplices[s, k + 1], a] - x[p0, a]
-        if d == 3:
-            r00 = e[1, 1] * e[2, 2] - e[1, 2] * e[2, 1]
-            r01 = e[1, 2] * e[2, 0] - e[1, 0] * e[2, 2]
-            r02 = e[1, 0] * e[2, 1] - e[1, 1] * e[2, 0]
-            r10 = e[2, 1] * e[0, 2] - e[2, 2] * e[0, 1]
-            r11 = e[2, 2] * e[0, 0] - e[2, 0] * e[0, 2]
-            r12 = e[2, 0] * e[0, 1] - e[2, 1] * e[0, 0]
-            r20 = e[0, 1] * e[1, 2] - e[0, 2] * e[1, 1]
-            r21 = e[0, 2] * e[1, 0] - e[0, 0] * e[1, 2]
-            r22 = e[0, 0] * e[1, 1] - e[0, 1] * e[1, 0]
-            det = e[0, 0] * r00 + e[0, 1] * r01 + e[0, 2] * r02
-            inv = 1.0 / det if det != 0 else np.nan
-            out[s, 1, 0] = r00 * inv
-            out[s, 1, 1] = r01 * inv
-            out[s, 1, 2] = r02 * inv
-            out[s, 2, 0] = r10 * inv
-            out[s, 2, 1] = r11 * inv
-            out[s, 2, 2] = r12 * inv
-            out[s, 3, 0] = r20 * inv
-            out[s, 3, 1] = r21 * inv
-            out[s, 3, 2] = r22 * inv
-        else:
-            det = e[0, 0] * e[1, 1] - e[0, 1] * e[1, 0]
-            inv = 1.0 / det if det != 0 else np.nan
-            out[s, 1, 0] = e[1, 1] * inv
-            out[s, 1, 1] = -e[1, 0] * inv
-            out[s, 2, 0] = -e[0, 1] * inv
-            out[s, 2, 1] = e[0, 0] * inv
-        for a in range(d):
-            t = 0.0
-            for k in range(1, n_v):
-                t += out[s, k, a]
-            out[s, 0, a] = -t
-        ok = True
-        for k in range(n_v):
-            for a in range(d):
-                if not np.isfinite(out[s, k, a]):
-                    ok = False
-        valid[s] = ok
-    return out, valid
+    raise ValueError("shape_gradients: triangles in 2D or tetrahedra in 3D")
 
 
 @njit(cache=True)
