@@ -74,6 +74,16 @@ def quaternion_rotation(w, qx, qy, qz, R):
     R[2, 2] = 1 - 2 * (qx * qx + qy * qy)
 
 
+@njit(cache=True, inline="always")
+def _widen(t, lo, hi):
+    """(lo, hi) widened to hold t; NaN never counts (`bounds`, `screen`: the extremes stay in registers)."""
+    if t < lo:
+        lo = t
+    if t > hi:
+        hi = t
+    return lo, hi
+
+
 @njit(cache=True)
 def bounds(x, cand):
     """(lo, hi) per axis of the rows x[cand] (all rows if cand is empty; NaN never counts) in one pass, the
@@ -89,32 +99,17 @@ def bounds(x, cand):
         for p in range(n):
             q = p if every else cand[p]
             a, b = x[q, 0], x[q, 1]
-            if a < l0:
-                l0 = a
-            if a > h0:
-                h0 = a
-            if b < l1:
-                l1 = b
-            if b > h1:
-                h1 = b
+            l0, h0 = _widen(a, l0, h0)
+            l1, h1 = _widen(b, l1, h1)
         lo[0], lo[1], hi[0], hi[1] = l0, l1, h0, h1
     elif d == 3:
         l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
         for p in range(n):
             q = p if every else cand[p]
             a, b, c = x[q, 0], x[q, 1], x[q, 2]
-            if a < l0:
-                l0 = a
-            if a > h0:
-                h0 = a
-            if b < l1:
-                l1 = b
-            if b > h1:
-                h1 = b
-            if c < l2:
-                l2 = c
-            if c > h2:
-                h2 = c
+            l0, h0 = _widen(a, l0, h0)
+            l1, h1 = _widen(b, l1, h1)
+            l2, h2 = _widen(c, l2, h2)
         lo[0], lo[1], lo[2], hi[0], hi[1], hi[2] = l0, l1, l2, h0, h1, h2
     else:
         for p in range(n):
@@ -141,14 +136,8 @@ def screen(x, radii):
         l0, l1, h0, h1 = np.inf, np.inf, -np.inf, -np.inf
         for p in range(n):
             a, b = x[p, 0], x[p, 1]
-            if a < l0:
-                l0 = a
-            if a > h0:
-                h0 = a
-            if b < l1:
-                l1 = b
-            if b > h1:
-                h1 = b
+            l0, h0 = _widen(a, l0, h0)
+            l1, h1 = _widen(b, l1, h1)
             if not (a - a == 0.0 and b - b == 0.0):  # NaN or infinite
                 fin = False
             r = radii[p]
@@ -159,18 +148,9 @@ def screen(x, radii):
         l0, l1, l2, h0, h1, h2 = np.inf, np.inf, np.inf, -np.inf, -np.inf, -np.inf
         for p in range(n):
             a, b, c = x[p, 0], x[p, 1], x[p, 2]
-            if a < l0:
-                l0 = a
-            if a > h0:
-                h0 = a
-            if b < l1:
-                l1 = b
-            if b > h1:
-                h1 = b
-            if c < l2:
-                l2 = c
-            if c > h2:
-                h2 = c
+            l0, h0 = _widen(a, l0, h0)
+            l1, h1 = _widen(b, l1, h1)
+            l2, h2 = _widen(c, l2, h2)
             if not (a - a == 0.0 and b - b == 0.0 and c - c == 0.0):
                 fin = False
             r = radii[p]
