@@ -11,9 +11,13 @@ import io
 import json
 import math
 import os
+import struct
+import sys
 import threading
+from functools import lru_cache
+from itertools import repeat
 from pathlib import Path
-from typing import Dict, List, Mapping, Optional, Sequence
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -22,7 +26,13 @@ CELL_TYPES = {2: "triangle", 3: "tetra"}
 
 def _temporary_name(path: Path) -> Path:
     """A hidden name beside `path`, unique to this process and thread (the worker writes from one thread)."""
-    return path.with_name(f".{path.name}.tmp{os.getpid()}_{threading.get_ident()}")
+    return Path(_temporary_path(os.fspath(path)))
+
+
+def _temporary_path(path: str) -> str:
+    """`_temporary_name` as a string, by os.path (pathlib's parsing costs more than the rest of a small write)."""
+    head, name = os.path.split(path)
+    return os.path.join(head, f".{name}.tmp{os.getpid()}_{threading.get_ident()}")
 
 
 def _remove_quietly(tmp: Path) -> None:
@@ -32,11 +42,13 @@ def _remove_quietly(tmp: Path) -> None:
         pass
 
 
+@lru_cache(maxsize=1024)
 def quoteattr(data: str) -> str:
     """An XML attribute value with its quotes, as `xml.sax.saxutils.quoteattr` makes it (the same text).
 
     Written out here: importing xml.sax.saxutils imports urllib.request, http.client and email (about 0.03-0.05 s
-    of every worker's start-up), which nothing else on the worker's path needs.
+    of every worker's start-up), which nothing else on the worker's path needs. Cached: the writers quote the same
+    array and file names at every step.
     """
     data = data.replace("&", "&amp;").replace(">", "&gt;").replace("<", "&lt;")
     data = data.replace("\n", "&#10;").replace("\r", "&#13;").replace("\t", "&#9;")
@@ -54,8 +66,8 @@ def atomic_write_bytes(path: Path, data) -> None:
     the exception propagates: `path` keeps its old content (or stays absent) and no temporary file is left.
     A full disk may only show when the file is closed (buffered data is flushed then): that is inside too.
     """
-    path = Path(path)
-    tmp = _temporary_name(path)
+    path = os.fspath(path)
+    tmp = _temporary_path(path)
     try:
         with open(tmp, "wb") as fh:
             if isinstance(data, (bytes, bytearray, memoryview)):
@@ -65,8 +77,8 @@ def atomic_write_bytes(path: Path, data) -> None:
         os.replace(tmp, path)
     except OSError as exc:
         _remove_quietly(tmp)
-        if exc.errno is not None and exc.filename in (None, str(tmp)):  # name the file meant, not the temporary
-            raise OSError(exc.errno, exc.strerror, str(path)) from exc
+        if exc.errno is not None and exc.filename in (None, tmp):  # name the file meant, not the temporary
+            raise OSError(exc.errno, exc.strerror, path) from exc
         raise
     except BaseException:
         _remove_quietly(tmp)
@@ -104,26 +116,72 @@ def _prepare(name: str, a: np.ndarray, n: int, kind: str) -> np.ndarray:
         a = tensor9(a)
     elif a.ndim == 2 and a.shape[1] == 2:
         a = pad3(a)
-    if a.dtype == bool:
+    if a.dtype.kind == "b":
         a = a.astype(np.int8)
-    return np.ascontiguousarray(a)
+    return a if a.flags.c_contiguous else np.ascontiguousarray(a)
 
 
 _VTK_TYPES = {("f", 8): "Float64", ("f", 4): "Float32", ("i", 8): "Int64", ("i", 4): "Int32", ("i", 2): "Int16",
               ("i", 1): "Int8", ("u", 8): "UInt64", ("u", 4): "UInt32", ("u", 2): "UInt16", ("u", 1): "UInt8"}
 _VTK_CELL_TYPE = {2: 5, 3: 10}  # VTK_TRIANGLE, VTK_TETRA
+_BIG_ENDIAN_HOST = sys.byteorder != "little"
 
 
 def _vtk_array(name: str, a: np.ndarray):
     """(contiguous little-endian array, VTK type name, number of components) of one data array."""
     a = np.asarray(a)
-    if a.dtype == bool:
+    dt = a.dtype
+    if dt.kind == "b":
         a = a.astype(np.int8)
-    vtype = _VTK_TYPES.get((a.dtype.kind, a.dtype.itemsize))
+        dt = a.dtype
+    vtype = _VTK_TYPES.get((dt.kind, dt.itemsize))
     if vtype is None:
         raise ValueError(f"data array {name!r} has dtype {a.dtype}; VTU arrays must be numbers")
-    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
-    return a, vtype, (1 if a.ndim == 1 else int(np.prod(a.shape[1:])))
+    if dt.byteorder == ">" or (dt.byteorder == "=" and _BIG_ENDIAN_HOST):
+        a = np.ascontiguousarray(a, dtype=dt.newbyteorder("<"))
+    elif not a.flags.c_contiguous or a.ndim == 0:
+        a = np.ascontiguousarray(a)
+    return a, vtype, (1 if a.ndim == 1 else math.prod(a.shape[1:]))
+
+
+_UINT64 = struct.Struct("<Q")
+
+
+@lru_cache(maxsize=8)
+def _cell_arrays(n_cells: int, nv: int, cell_type: int) -> Tuple[np.ndarray, np.ndarray]:
+    """The VTU's offsets and types arrays of n_cells cells of nv vertices (the same every step: made once, read
+    only)."""
+    offs = np.arange(1, n_cells + 1, dtype="<i8") * nv
+    types = np.full(n_cells, cell_type, dtype=np.uint8)
+    offs.flags.writeable = types.flags.writeable = False
+    return offs, types
+
+
+@lru_cache(maxsize=16)
+def _vtu_head(n_pts: int, n_cells: int, n_point_arrays: int, arrays: Tuple[tuple, ...]) -> bytes:
+    """The XML of a raw appended VTU, from its arrays' (name, VTK type, components or None for scalars, bytes):
+    the point data, the cell data, then Points, connectivity, offsets, types. The same text every step of a run
+    (the same arrays and counts): made once."""
+    xml = []
+    offset = 0
+    for name, vtype, ncomp, nbytes in arrays:
+        comps = "" if ncomp is None else f' NumberOfComponents="{ncomp}"'  # scalars: readers give (N,)
+        xml.append(f'<DataArray type="{vtype}" Name={quoteattr(name)}{comps} format="appended" offset="{offset}"/>')
+        offset += 8 + nbytes
+    pd, cd = "".join(xml[:n_point_arrays]), "".join(xml[n_point_arrays:-4])
+    pts, conn, offs, types = xml[-4:]
+    return (
+        '<?xml version="1.0"?>\n'
+        '<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
+        f'<UnstructuredGrid><Piece NumberOfPoints="{n_pts}" NumberOfCells="{n_cells}">\n'
+        f"<PointData>{pd}</PointData>\n<CellData>{cd}</CellData>\n"
+        f"<Points>{pts}</Points>\n<Cells>{conn}{offs}{types}</Cells>\n"
+        "</Piece></UnstructuredGrid>\n"
+        '<AppendedData encoding="raw">\n_'
+    ).encode("utf-8")
+
+
+_VTU_TAIL = b"\n</AppendedData>\n</VTKFile>\n"
 
 
 def _raw_vtu_chunks(points: np.ndarray, cells: np.ndarray, cell_type: int, point_data, cell_data) -> list:
@@ -135,34 +193,20 @@ def _raw_vtu_chunks(points: np.ndarray, cells: np.ndarray, cell_type: int, point
     """
     n_pts, n_cells = points.shape[0], cells.shape[0]
     nv = cells.shape[1] if cells.ndim == 2 else 0
+    offs, types = _cell_arrays(n_cells, nv, cell_type)
+    named = [*point_data.items(), *cell_data.items(), ("Points", points),
+             ("connectivity", np.ascontiguousarray(cells, dtype="<i8").reshape(-1)), ("offsets", offs),
+             ("types", types)]
     blocks: list = []
-    offset = 0
-
-    def add(name: str, a: np.ndarray) -> str:
-        nonlocal offset
+    layout = []
+    pack = _UINT64.pack
+    for name, a in named:
         arr, vtype, ncomp = _vtk_array(name, a)
-        blocks.extend((np.uint64(arr.nbytes).tobytes(), arr.reshape(-1).view(np.uint8).data))  # no copy
-        comps = "" if arr.ndim == 1 else f' NumberOfComponents="{ncomp}"'  # scalars: readers give (N,)
-        xml = f'<DataArray type="{vtype}" Name={quoteattr(name)}{comps} format="appended" offset="{offset}"/>'
-        offset += 8 + arr.nbytes
-        return xml
-
-    pd = "".join(add(k, v) for k, v in point_data.items())
-    cd = "".join(add(k, v) for k, v in cell_data.items())
-    pts = add("Points", points)
-    conn = add("connectivity", cells.reshape(-1).astype("<i8"))
-    offs = add("offsets", (np.arange(1, n_cells + 1, dtype="<i8") * nv))
-    types = add("types", np.full(n_cells, cell_type, dtype=np.uint8))
-    head = (
-        '<?xml version="1.0"?>\n'
-        '<VTKFile type="UnstructuredGrid" version="1.0" byte_order="LittleEndian" header_type="UInt64">\n'
-        f'<UnstructuredGrid><Piece NumberOfPoints="{n_pts}" NumberOfCells="{n_cells}">\n'
-        f"<PointData>{pd}</PointData>\n<CellData>{cd}</CellData>\n"
-        f"<Points>{pts}</Points>\n<Cells>{conn}{offs}{types}</Cells>\n"
-        "</Piece></UnstructuredGrid>\n"
-        '<AppendedData encoding="raw">\n_'
-    )
-    return [head.encode("utf-8"), *blocks, b"\n</AppendedData>\n</VTKFile>\n"]
+        nbytes = arr.nbytes
+        layout.append((name, vtype, None if arr.ndim == 1 else ncomp, nbytes))
+        blocks.append(pack(nbytes))
+        blocks.append(arr.reshape(-1).view(np.uint8).data)  # no copy
+    return [_vtu_head(n_pts, n_cells, len(point_data), tuple(layout)), *blocks, _VTU_TAIL]
 
 
 def write_vtu(
@@ -186,14 +230,15 @@ def write_vtu(
     d = s.shape[1] - 1 if s.size else (2 if np.asarray(points).shape[1] == 2 else 3)
     if s.size == 0:
         s = s.reshape(0, d + 1)
-    pd = {k: _prepare(k, v, pts.shape[0], "point") for k, v in point_data.items()}
-    cd = {k: _prepare(k, v, s.shape[0], "cell") for k, v in cell_data.items()}
-    path = Path(path)
+    n_pts, n_cells = pts.shape[0], s.shape[0]
+    pd = {k: _prepare(k, v, n_pts, "point") for k, v in point_data.items()}
+    cd = {k: _prepare(k, v, n_cells, "cell") for k, v in cell_data.items()}
     if compression is None:
         atomic_write_bytes(path, _raw_vtu_chunks(pts, s, _VTK_CELL_TYPE[d], pd, cd))
         return
     import meshio  # imported here: the package imports without it
 
+    path = Path(path)
     mesh = meshio.Mesh(pts, [(CELL_TYPES[d], s.reshape(-1, d + 1))], point_data=pd,
                        cell_data={k: [v] for k, v in cd.items()})
     tmp = _temporary_name(path)
@@ -205,17 +250,20 @@ def write_vtu(
         raise
 
 
+_PVD_HEAD = ('<?xml version="1.0"?>\n<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">\n'
+             "  <Collection>\n")
+_PVD_TAIL = "  </Collection>\n</VTKFile>\n"
+_PVD_HEAD_BYTES, _PVD_TAIL_BYTES = _PVD_HEAD.encode("utf-8"), _PVD_TAIL.encode("utf-8")
+
+
+def _pvd_line(t: float, fname) -> str:
+    """One entry of a .pvd collection, with its newline."""
+    return f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(str(fname))}/>\n'
+
+
 def pvd_text(entries: Sequence[tuple]) -> str:
     """A ParaView collection listing (time, relative file name) entries."""
-    lines = [
-        '<?xml version="1.0"?>',
-        '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
-        "  <Collection>",
-    ]
-    for t, fname in entries:
-        lines.append(f'    <DataSet timestep="{float(t)!r}" group="" part="0" file={quoteattr(str(fname))}/>')
-    lines += ["  </Collection>", "</VTKFile>", ""]
-    return "\n".join(lines)
+    return "".join([_PVD_HEAD, *(_pvd_line(t, fname) for t, fname in entries), _PVD_TAIL])
 
 
 def read_pvd(path: Path) -> List[tuple]:
@@ -245,8 +293,13 @@ class PvdSeries:
         self.out.mkdir(parents=True, exist_ok=True)
         self.name = name
         self.entries: List[tuple] = []
+        self._folder = os.fspath(self.out)
+        self._pvd = os.path.join(self._folder, f"{name}.pvd")
         if resume and self.pvd_path.exists():
             self.entries = [(t, p.name) for t, p in read_pvd(self.pvd_path)]
+        # the PVD's entries as encoded lines (`_pvd_line`), each made once: the PVD is rewritten every step
+        self._lines: List[bytes] = []
+        self._listed: Dict[str, float] = {}
 
     @property
     def pvd_path(self) -> Path:
@@ -255,9 +308,22 @@ class PvdSeries:
     def _file_name(self, step: int) -> str:
         return f"{self.name}_{int(step):09d}.{self.extension}"
 
+    def _path(self, fname: str) -> str:
+        """The path of a file of the series, as a string (os.path: cheaper than pathlib)."""
+        return os.path.join(self._folder, fname)
+
     def _publish(self, time: float, fname: str) -> Path:
-        self.entries = [e for e in self.entries if e[1] != fname] + [(time, fname)]
-        atomic_write_text(self.pvd_path, pvd_text(self.entries))
+        if len(self._lines) != len(self.entries):  # (entries set from outside, or resumed): formatted again
+            self._lines = [_pvd_line(t, f).encode("utf-8") for t, f in self.entries]
+            self._listed = {f: t for t, f in self.entries}
+        if fname in self._listed:  # a step written again: its entry moves to the end
+            keep = [k for k, e in enumerate(self.entries) if e[1] != fname]
+            self.entries = [self.entries[k] for k in keep]
+            self._lines = [self._lines[k] for k in keep]
+        self.entries.append((time, fname))
+        self._lines.append(_pvd_line(time, fname).encode("utf-8"))
+        self._listed[fname] = time
+        atomic_write_bytes(self._pvd, [_PVD_HEAD_BYTES, *self._lines, _PVD_TAIL_BYTES])
         return self.out / fname
 
 
@@ -277,7 +343,7 @@ class SeriesWriter(PvdSeries):
 
     def write(self, time: float, step: int, points, simplices, point_data, cell_data) -> Path:
         fname = self._file_name(step)
-        write_vtu(self.out / fname, points, simplices, point_data, cell_data, compression=self.compression)
+        write_vtu(self._path(fname), points, simplices, point_data, cell_data, compression=self.compression)
         return self._publish(time, fname)
 
 
@@ -300,12 +366,16 @@ class CsvTable:
         self._lines: List[bytes] = []  # the rows, formatted and encoded once
         self._header = b""
         self._size = 0  # bytes of the complete rows written so far
+        self._sink = _LastLine()
+        self._writer = csv.writer(self._sink, lineterminator="\n")  # made once: it writes one line per row
 
     def _line(self, row: Mapping[str, object]) -> bytes:
-        buf = io.StringIO()
         get = row.get
-        csv.writer(buf, lineterminator="\n").writerow([_fmt(get(k, "")) for k in self.columns])
-        return buf.getvalue().encode("utf-8")
+        # _fmt of every value; a finite or not Python float (nearly every value of a statistics row) is its repr
+        # (what _fmt gives), without the call
+        self._writer.writerow([repr(v) if v.__class__ is float else _fmt(v) for v in map(get, self.columns,
+                                                                                          repeat(""))])
+        return self._sink.text.encode("utf-8")
 
     def append(self, row: Mapping[str, object]) -> None:
         self.rows.append(dict(row))
@@ -331,6 +401,18 @@ class CsvTable:
             raise
         self._lines.append(line)
         self._size += len(line)
+
+
+class _LastLine:
+    """What the CSV writer writes to: it keeps the line of the last row (csv.writer writes a row in one call)."""
+
+    __slots__ = ("text",)
+
+    def __init__(self) -> None:
+        self.text = ""
+
+    def write(self, text: str) -> None:
+        self.text = text
 
 
 def _append_line(path: Path, line: bytes, size: int) -> None:
