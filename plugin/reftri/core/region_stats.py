@@ -18,8 +18,8 @@ from typing import Callable, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from reftri.core.kinematics import SimplexFields
-from reftri.core.stats import (CellGrid, ParticleBlocks, Summary, area_summary, conjugate_direction_means, summarize,
-                               summarize_columns)
+from reftri.core.stats import (CellGrid, ParticleBlocks, Summary, _Strata, _summarize_rows, _summary, area_summary,
+                               conjugate_direction_means, summarize, summarize_columns)
 
 #: fewer valid simplices than this in a region: its confidence interval is not to be trusted (and is NaN below 2)
 MIN_SIMPLICES_FOR_CI = 10
@@ -65,45 +65,65 @@ def _linear_component(name: str, d: int) -> Optional[np.ndarray]:
     return None
 
 
+@lru_cache(maxsize=64)
+def _components(names: Tuple[str, ...], d: int) -> np.ndarray:
+    """The (Q, d, d) matrices of linear quantities (`linear_component`), stacked once per set of names (read
+    only)."""
+    A = np.stack([_linear_component(q, d) for q in names])
+    A.flags.writeable = False
+    return A
+
+
 def _block_summaries(blocks: ParticleBlocks, rows: np.ndarray, V: np.ndarray, plain: List[Summary],
                      area: Optional[List[Summary]], components: np.ndarray, cells: Optional[np.ndarray],
-                     cell_weight: Optional[np.ndarray], ci: float) -> Tuple[List[Summary], Optional[List[Summary]]]:
-    """The plain and area means of one region's linear quantities (columns of V) with their particle-block errors.
+                     cell_weight: Optional[np.ndarray], ci: float,
+                     strata: Optional[_Strata] = None) -> Tuple[List[Summary], Optional[List[Summary]]]:
+    """The plain and area means of one region's linear quantities (rows of the (k, n) array V) with their
+    particle-block errors.
 
     The simplices that count are those valid in every column (invalid simplices are NaN in all of them);
-    a column NaN elsewhere too is left out (its block summaries are NaN).
+    a column NaN elsewhere too is left out (its block summaries are NaN). `strata`: the area mean's cells as
+    `summarize_columns` numbered them, when its simplices are these (every column finite on the same ones).
     """
-    fin = np.isfinite(V)
-    ok = fin.all(axis=1)
-    r = rows[ok]
-    n = int(ok.sum())
-    bad = (fin != ok[:, None]).any(axis=0).tolist()
+    n_all = V.shape[1]
+    if strata is not None:
+        ok = strata.rows
+        bad = [False] * V.shape[0]
+    else:
+        fin = np.isfinite(V)
+        ok = fin.all(axis=0)
+        bad = (fin != ok).any(axis=1).tolist()
+    n = int(np.count_nonzero(ok))
+    r = rows if n == n_all else rows[ok]
 
-    def summaries(means: List[float], errs) -> List[Summary]:
+    def summaries(means: List[float], errs, nan_sem: bool = False) -> List[Summary]:
         out = []
         for j, (m, e) in enumerate(zip(means, errs)):
             lo, hi = e.interval(m, ci) if not bad[j] else (np.nan, np.nan)
-            out.append(Summary(n, int(V.shape[0] - n), m, plain[j].std, np.nan if bad[j] else e.sem, lo, hi, ci,
-                               "block"))
+            out.append(_summary((n, n_all - n, m, plain[j].std, np.nan if bad[j] else e.sem, lo, hi, ci, "block")))
         return out
 
     pb = summaries([p.mean for p in plain], blocks.sem_columns(r, np.full(n, 1.0 / max(n, 1)), components))
     if area is None or cells is None:
         return pb, None
-    c = np.asarray(cells, dtype=np.int64)[ok]
-    # np.unique(c, return_inverse=True, return_counts=True) of cell numbers, by counting (no sort)
-    counts = np.bincount(c) if c.size else np.zeros(0, dtype=np.int64)
-    u = np.flatnonzero(counts)
-    remap = np.zeros(counts.size, dtype=np.int64)
-    remap[u] = np.arange(u.size)
-    inv, cnt = remap[c], counts[u]
-    W = np.ones(u.size) if cell_weight is None else np.asarray(cell_weight, dtype=float)[u]
-    if not (n and W.sum() > 0):
-        nan = [Summary(n, int(V.shape[0] - n), a.mean, p.std, np.nan, np.nan, np.nan, ci, "block")
+    if strata is not None:
+        inv, cnt, W, total = strata.cell, strata.count, strata.weight, strata.total
+    else:
+        c = np.asarray(cells, dtype=np.int64)[ok]
+        # np.unique(c, return_inverse=True, return_counts=True) of cell numbers, by counting (no sort)
+        counts = np.bincount(c) if c.size else np.zeros(0, dtype=np.int64)
+        u = np.flatnonzero(counts)
+        remap = np.zeros(counts.size, dtype=np.int64)
+        remap[u] = np.arange(u.size)
+        inv, cnt = remap[c], counts[u]
+        W = np.ones(u.size) if cell_weight is None else np.asarray(cell_weight, dtype=float)[u]
+        total = W.sum()
+    if not (n and total > 0):
+        nan = [Summary(n, int(n_all - n), a.mean, p.std, np.nan, np.nan, np.nan, ci, "block")
                for a, p in zip(area, plain)]
         return pb, nan
     inv = inv.ravel()
-    a = (W / W.sum())[inv] / cnt[inv]
+    a = (W / total)[inv] / cnt[inv]
     return pb, summaries([x.mean for x in area], blocks.sem_columns(r, a, components, strata=inv))
 
 
@@ -143,20 +163,29 @@ def region_statistics(
     names: List[str] = list(values)
     whole_tiling = None
     d = points.shape[1]
-    linear = {q: A for q in names if (A := _linear_component(q, d)) is not None}  # (read only: np.stack copies)
+    linear = [j for j, q in enumerate(names) if _linear_component(q, d) is not None]
     blocks = None
     gp = points if grid_points is None else grid_points
     if velocities is not None and simplices is not None and block_size and linear and len(centroids):
         blocks = ParticleBlocks(points, velocities, simplices, cell=block_size, same_block=same_block)
-    # every quantity as a row of VT, once (a region takes its columns); V = VT.T is the (n, Q) table, laid out as
+        components = _components(tuple(names[j] for j in linear), d)
+        every_linear = len(linear) == len(names)
+    # every quantity as a row of VT, once (a region takes its columns): the (Q, n) table laid out as
     # summarize_columns reads it (quantity by quantity, contiguous)
     VT_all = np.stack([np.asarray(values[q], dtype=float) for q in names]) if names else np.empty((0, len(centroids)))
+    valid = fields.valid
     for rname, reg in regions.items():
-        inside = np.ones(len(centroids), dtype=bool) if reg is None else reg.contains(centroids)
+        if reg is None:  # the whole specimen: no masks, no copies
+            inside = None
+            at, VT, region_points = centroids, VT_all, gp
+        else:
+            inside = reg.contains(centroids)
+            # (VT_all[:, inside] is laid out column-major: the rows made contiguous, as the reductions' sums need)
+            at, VT, region_points = centroids[inside], np.ascontiguousarray(VT_all[:, inside]), gp[reg.contains(gp)]
         grid = cells = None
         if cell_size is not None and cell_grid is not None:
-            grid = cell_grid(rname, gp if reg is None else gp[reg.contains(gp)])
-            cells = grid.index(centroids[inside])
+            grid = cell_grid(rname, region_points)
+            cells = grid.index(at)
         elif cell_size is not None:
             if whole_tiling is None:
                 whole_tiling = tiling()
@@ -164,34 +193,35 @@ def region_statistics(
             if reg is not None and tc is not None:
                 keep = reg.contains(tc)
                 tc, ta = tc[keep], ta[keep]
-            grid = CellGrid.over(gp if reg is None else gp[reg.contains(gp)], cell_size, tc, ta)
-            cells = grid.index(centroids[inside])
-        V = (VT_all if reg is None else VT_all[:, inside]).T
+            grid = CellGrid.over(region_points, cell_size, tc, ta)
+            cells = grid.index(at)
+        strata = None
         if ci_method == "t":  # all quantities at once
-            plain, area = summarize_columns(V, ci=ci, cells=cells, cell_weight=None if grid is None else grid.weight)
+            plain, area, every, strata = _summarize_rows(VT, ci, cells, None if grid is None else grid.weight)
+            if not every:
+                strata = None
         else:
-            plain = [summarize(V[:, j], ci=ci, method=ci_method) for j in range(len(names))]
-            area = None if cells is None else [area_summary(V[:, j], cells, grid.weight, ci=ci)
+            plain = [summarize(VT[j], ci=ci, method=ci_method) for j in range(len(names))]
+            area = None if cells is None else [area_summary(VT[j], cells, grid.weight, ci=ci)
                                                for j in range(len(names))]
+        ok = valid if inside is None else inside & valid
         directions = None
         if fields.theta is not None:
-            ok = inside & fields.valid
             directions = conjugate_direction_means(fields.theta[ok], fields.gdot_max[ok])
         plain_block = area_block = None
         if blocks is not None:
-            cols = [j for j, q in enumerate(names) if q in linear]
-            pbs, abs_ = _block_summaries(blocks, np.flatnonzero(inside), V[:, cols], [plain[j] for j in cols],
-                                         None if area is None else [area[j] for j in cols],
-                                         np.stack([linear[names[j]] for j in cols]), cells,
-                                         None if grid is None else grid.weight, ci)
-            plain_block = {names[j]: pbs[k] for k, j in enumerate(cols)}
-            area_block = None if abs_ is None else {names[j]: abs_[k] for k, j in enumerate(cols)}
+            rows = np.arange(len(centroids)) if inside is None else np.flatnonzero(inside)
+            pbs, abs_ = _block_summaries(blocks, rows, VT if every_linear else VT[linear], [plain[j] for j in linear],
+                                         None if area is None else [area[j] for j in linear], components, cells,
+                                         None if grid is None else grid.weight, ci, strata)
+            plain_block = {names[j]: pbs[k] for k, j in enumerate(linear)}
+            area_block = None if abs_ is None else {names[j]: abs_[k] for k, j in enumerate(linear)}
         out[rname] = RegionStatistics(
-            n=int(inside.sum()),
+            n=len(centroids) if inside is None else int(np.count_nonzero(inside)),
             plain={q: plain[j] for j, q in enumerate(names)},
             area=None if area is None else {q: area[j] for j, q in enumerate(names)},
             directions=directions,
-            n_valid=int((inside & fields.valid).sum()),
+            n_valid=int(np.count_nonzero(ok)),
             plain_block=plain_block,
             area_block=area_block,
         )

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
-from typing import Callable, Dict, List, Optional, Tuple, Union
+from typing import Callable, Dict, List, NamedTuple, Optional, Tuple, Union
 
 import numpy as np
 
-from reftri.core.neighbours import CellKeys, column_bounds, typical_point
+from reftri.core.neighbours import COMPILED_MIN_WORK, CellKeys, column_bounds, numba_kernels, typical_point
 
 SeedLike = Union[None, int, np.random.Generator]  #: as reftri.core.sampling's
 
@@ -65,6 +65,18 @@ class Summary:
     @property
     def half_width(self) -> float:
         return 0.5 * (self.ci_high - self.ci_low)
+
+
+_SUMMARY_FIELDS = ("n", "n_invalid", "mean", "std", "sem", "ci_low", "ci_high", "ci", "method")
+_new_object = object.__new__
+
+
+def _summary(values: tuple) -> Summary:
+    """Summary(*values) without the frozen dataclass's __init__ (nine object.__setattr__ calls): the same object
+    (its fields in its __dict__), made the ~50 times a step asks in a third of the time."""
+    out = _new_object(Summary)
+    out.__dict__.update(zip(_SUMMARY_FIELDS, values))
+    return out
 
 
 def bootstrap_ci(
@@ -295,44 +307,70 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     V = np.asarray(values, dtype=float)
     if V.ndim != 2:
         raise ValueError(f"values must be (n, Q), got shape {V.shape}")
-    n_all, Q = V.shape
-    VT = np.ascontiguousarray(V.T)  # (Q, n): reductions along contiguous rows (several times faster than axis 0)
+    # (Q, n): reductions along contiguous rows (several times faster than axis 0)
+    return _summarize_rows(np.ascontiguousarray(V.T), ci, cells, cell_weight)[:2]
+
+
+class _Strata(NamedTuple):
+    """The area mean's cells as `summarize_columns` numbered them, for the block errors of the same simplices."""
+
+    rows: np.ndarray  #: (n_all,) bool: the simplices finite in every column (those the cells are of)
+    cell: np.ndarray  #: cell of each of them among the occupied cells
+    count: np.ndarray  #: simplices per occupied cell
+    weight: np.ndarray  #: weight of each occupied cell
+    total: float  #: weight.sum()
+
+
+def _summarize_rows(VT: np.ndarray, ci: float, cells: Optional[np.ndarray], cell_weight: Optional[np.ndarray]
+                    ) -> Tuple[list, Optional[list], bool, Optional[_Strata]]:
+    """`summarize_columns` of the rows of a C-contiguous (Q, n) array: (plain, area, whether every column is finite
+    on the same simplices, the area mean's strata or None)."""
+    VT = np.ascontiguousarray(VT)  # (numpy's sums along a row depend on its layout: the same numbers need rows)
+    Q, n_all = VT.shape
     fin = np.isfinite(VT)
     rows = fin.all(axis=0)
     n = int(np.count_nonzero(rows))
     same = np.count_nonzero(fin, axis=1) == n  # columns finite exactly on `rows` (they are finite there at least)
     plain: list = [None] * Q
     area: Optional[list] = None if cells is None else [None] * Q
-    for q in np.flatnonzero(~same):
-        plain[q] = summarize(V[:, q], ci=ci)
-        if cells is not None:
-            area[q] = area_summary(V[:, q], cells, cell_weight, ci=ci)
-    cols = np.flatnonzero(same)
-    if cols.size == 0:
-        return plain, area
-    every = cols.size == Q  # (the usual case: every column; then no copy of them all before the rows are taken)
+    every = bool(same.all())  # (the usual case: every column; then no copy of them all before the rows are taken)
+    if every:
+        cols: List[int] = list(range(Q))
+    else:
+        for q in np.flatnonzero(~same).tolist():
+            plain[q] = summarize(VT[q], ci=ci)
+            if cells is not None:
+                area[q] = area_summary(VT[q], cells, cell_weight, ci=ci)
+        cols = np.flatnonzero(same).tolist()
+        if not cols:
+            return plain, area, every, None
     if n == n_all:
         G = VT if every else VT[cols]
     else:
         G = np.ascontiguousarray(VT[:, rows] if every else VT[cols][:, rows])  # (k, n), rows contiguous
     n_bad = n_all - n
-    nan = np.full(cols.size, np.nan)
+    k = len(cols)
     if n == 0:
-        mean = std = sem = lo = hi = nan
+        mean = std = [np.nan] * k
+        plain_rows = [(n, n_bad, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "t")] * k
     else:
-        mean, std = _mean_std(G, n)
-        sem = std / np.sqrt(n)
-        h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else nan
-        lo, hi = mean - h, mean + h
-    for j, q in enumerate(cols):
-        plain[q] = Summary(n, n_bad, float(mean[j]), float(std[j]), float(sem[j]), float(lo[j]), float(hi[j]),
-                           ci, "t")
+        mean_a, std_a = _mean_std(G, n)
+        sem = std_a / np.sqrt(n)
+        if n > 1:
+            h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem
+            lo, hi = (mean_a - h).tolist(), (mean_a + h).tolist()
+        else:
+            lo = hi = [np.nan] * k
+        mean, std = mean_a.tolist(), std_a.tolist()  # Python floats: float(mean[j]), without the numpy scalars
+        plain_rows = [(n, n_bad, *v, ci, "t") for v in zip(mean, std, sem.tolist(), lo, hi)]
+    for q, v in zip(cols, plain_rows):
+        plain[q] = _summary(v)
     if cells is None:
-        return plain, area
+        return plain, area, every, None
     cg = np.asarray(cells).ravel()
     if cg.shape[0] != n_all:
         raise ValueError(f"cells has {cg.size} entries for {n_all} values")
-    cg = cg[rows].astype(np.int64)
+    cg = (cg if n == n_all else cg[rows]).astype(np.int64, copy=False)
     if n and cg.min() < 0:
         raise ValueError("cell numbers must be non-negative (CellGrid.index)")
     size = max(int(cg.max()) + 1 if n else 0, 0 if cell_weight is None else len(cell_weight))
@@ -343,12 +381,13 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     if n == 0 or not sw > 0:
         for q in cols:
             area[q] = Summary(n, n_bad, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area")
-        return plain, area
-    k, m = cols.size, occ.size
+        return plain, area, every, None
+    m = occ.size
     remap = np.zeros(size, dtype=np.int64)
     remap[occ] = np.arange(m)
     c = remap[cg]  # cell of each value among the occupied ones
     counts_o = counts[occ]
+    strata = _Strata(rows, c, counts_o, W, sw)
     kern = _block_kernels(G.size)
     if kern is not None:  # the same sums in one compiled pass (no (k, n) temporaries)
         cell_mean, ss = kern.cell_moments(G, c, counts_o.astype(float))
@@ -359,9 +398,9 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     # which then spin ~0.1 s of the other core's CPU per step
     amean = np.einsum("km,m->k", cell_mean, W) / sw
     if n == 1:
-        for j, q in enumerate(cols):
-            area[q] = Summary(1, n_bad, float(amean[j]), np.nan, np.nan, np.nan, np.nan, ci, "area")
-        return plain, area
+        for q, am in zip(cols, amean.tolist()):
+            area[q] = Summary(1, n_bad, am, np.nan, np.nan, np.nan, np.nan, ci, "area")
+        return plain, area, every, strata
     if ss is None:
         dev = G - cell_mean[:, c]
         dev *= dev
@@ -370,14 +409,13 @@ def summarize_columns(values: np.ndarray, *, ci: float = 0.95, cells: Optional[n
     if several.any():
         pooled = ss[:, several].sum(axis=1) / (counts_o[several] - 1).sum()
     else:
-        pooled = std * std
+        pooled = std_a * std_a
     var_c = np.where(several, ss / np.maximum(counts_o - 1, 1), pooled[:, None])
     asem = np.sqrt(np.einsum("km,m->k", var_c, (W / sw) ** 2 / counts_o))
     h = _t_quantile(0.5 + ci / 2.0, n - 1) * asem
-    for j, q in enumerate(cols):
-        area[q] = Summary(n, n_bad, float(amean[j]), float(std[j]), float(asem[j]), float(amean[j] - h[j]),
-                          float(amean[j] + h[j]), ci, "area")
-    return plain, area
+    for q, v in zip(cols, zip(amean.tolist(), std, asem.tolist(), (amean - h).tolist(), (amean + h).tolist())):
+        area[q] = _summary((n, n_bad, *v, ci, "area"))
+    return plain, area, every, strata
 
 
 def direction_histogram(
@@ -491,8 +529,6 @@ def adaptive_sample(
 def _block_kernels(work: Optional[float], use_numba: Optional[bool] = None):
     """The compiled kernels of `ParticleBlocks` (`_blocks_numba`), or None: without numba, with use_numba=False,
     or for little work (below `neighbours.COMPILED_MIN_WORK`)."""
-    from reftri.core.neighbours import COMPILED_MIN_WORK, numba_kernels
-
     if use_numba is False or (use_numba is None and work is not None and work < COMPILED_MIN_WORK):
         # by the size alone, not by whether numba is loaded already: the same frame then gives the same digits in
         # the worker process and inline (the compiled sums differ from the array code's in the last bits)
@@ -501,9 +537,15 @@ def _block_kernels(work: Optional[float], use_numba: Optional[bool] = None):
         if use_numba:
             raise RuntimeError("use_numba=True but numba is not importable (Debian: apt-get install python3-numba)")
         return None
-    from reftri.core import _blocks_numba
+    global _BLOCKS_NUMBA
+    if _BLOCKS_NUMBA is None:
+        from reftri.core import _blocks_numba
 
-    return _blocks_numba
+        _BLOCKS_NUMBA = _blocks_numba
+    return _BLOCKS_NUMBA
+
+
+_BLOCKS_NUMBA = None
 
 
 def shape_gradients(x: np.ndarray, simplices: np.ndarray) -> np.ndarray:

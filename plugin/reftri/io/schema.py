@@ -340,12 +340,50 @@ def _region_from_repr(text: str):
 
 
 # ------------------------------------------------------------------------------------------- rows
+def _region_columns(rname: str, s: Any) -> Tuple[str, ...]:
+    """The stats.csv columns of one region's statistics, in `stats_row`'s order (cached by `_region_layout`)."""
+    plain_block = getattr(s, "plain_block", None) or {}
+    area_block = getattr(s, "area_block", None) or {}
+    names = [count_column(rname)]
+    for q in s.plain:
+        names += [stat_column(rname, q, k) for k in PLAIN_STATS]
+        if plain_block.get(q) is not None:
+            names += [stat_column(rname, q, k) for k in BLOCK_STATS]
+        if s.area is not None:
+            names += [stat_column(rname, q, k, "area") for k in AREA_STATS]
+            if area_block.get(q) is not None:
+                names += [stat_column(rname, q, k, "area") for k in BLOCK_STATS]
+    if s.directions is not None:
+        names += [direction_column(rname, k) for k in DIRECTION_KEYS]
+    return tuple(names)
+
+
+_LAYOUTS: Dict[tuple, Tuple[str, ...]] = {}
+
+
+def _region_layout(rname: str, s: Any) -> Tuple[str, ...]:
+    """The column names of one region's statistics, made once per layout (the region's name, its quantities,
+    which have block errors, area means, directions: a run's steps share theirs), not ~100 `stat_column` calls
+    per region and step."""
+    plain_block = getattr(s, "plain_block", None) or {}
+    area_block = getattr(s, "area_block", None) or {}
+    key = (rname, tuple(s.plain), tuple(q for q, b in plain_block.items() if b is not None),
+           s.area is not None, tuple(q for q, b in area_block.items() if b is not None), s.directions is not None)
+    names = _LAYOUTS.get(key)
+    if names is None:
+        if len(_LAYOUTS) > 256:
+            _LAYOUTS.clear()
+        names = _LAYOUTS[key] = _region_columns(rname, s)
+    return names
+
+
 def stats_row(result: Any) -> Dict[str, Any]:
     """The stats.csv row of a `reftri.core.tracker.StepResult`: step columns, statistics, boundary scalars.
 
     Per region, in this order: ``<region>_n``; per quantity the plain statistics then the area ones; the
     direction means. Boundary scalars follow and never replace a statistics column. Made once per result (kept
-    in ``result.row``); callers do not change it.
+    in ``result.row``); callers do not change it. The column names of a region come from `_region_layout`
+    (made once per layout), the values in the same order.
     """
     if getattr(result, "row", None) is not None:
         return result.row
@@ -354,25 +392,27 @@ def stats_row(result: Any) -> Dict[str, Any]:
         row["dt"] = float(result.dt)
     row.update(result.counts)
     for rname, s in result.statistics.items():
-        row[count_column(rname)] = int(s.n)
+        names = _region_layout(rname, s)
+        plain_block = getattr(s, "plain_block", None) or {}
+        area_block = getattr(s, "area_block", None) or {}
+        area = s.area
+        values: List[Any] = [int(s.n)]
+        add = values.extend
         for q, p in s.plain.items():
-            for k, v in zip(PLAIN_STATS, (p.mean, p.std, p.sem, p.ci_low, p.ci_high)):
-                row[stat_column(rname, q, k)] = v
-            b = (getattr(s, "plain_block", None) or {}).get(q)
+            add((p.mean, p.std, p.sem, p.ci_low, p.ci_high))
+            b = plain_block.get(q)
             if b is not None:
-                for k, v in zip(BLOCK_STATS, (b.sem, b.ci_low, b.ci_high)):
-                    row[stat_column(rname, q, k)] = v
-            if s.area is not None:
-                a = s.area[q]
-                for k, v in zip(AREA_STATS, (a.mean, a.sem, a.ci_low, a.ci_high)):
-                    row[stat_column(rname, q, k, "area")] = v
-                b = (getattr(s, "area_block", None) or {}).get(q)
+                add((b.sem, b.ci_low, b.ci_high))
+            if area is not None:
+                a = area[q]
+                add((a.mean, a.sem, a.ci_low, a.ci_high))
+                b = area_block.get(q)
                 if b is not None:
-                    for k, v in zip(BLOCK_STATS, (b.sem, b.ci_low, b.ci_high)):
-                        row[stat_column(rname, q, k, "area")] = v
+                    add((b.sem, b.ci_low, b.ci_high))
         if s.directions is not None:
-            for k in DIRECTION_KEYS:
-                row[direction_column(rname, k)] = s.directions[k]
+            d = s.directions
+            add([d[k] for k in DIRECTION_KEYS])
+        row.update(zip(names, values))
     for k, v in (result.scalars or {}).items():
         row.setdefault(k, v)
     if hasattr(result, "row"):
