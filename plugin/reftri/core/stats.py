@@ -6,6 +6,7 @@ and a confidence interval (Student t, or a percentile bootstrap). Invalid values
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 from functools import lru_cache
 from typing import Callable, Dict, List, NamedTuple, Optional, Tuple, Union
@@ -228,9 +229,17 @@ class CellGrid:
         against a (d,) one loops over rows of d in numpy: several times slower); np.clip's values without its
         checks (maximum, then minimum; NaN stays NaN)."""
         with np.errstate(over="ignore", invalid="ignore"):
-            k = np.subtract(c, self.lo[a])
-            k /= self.size[a]
-            np.floor(k, out=k)
+            k = self._floor(c, a)
+        return self._clip(k, a)
+
+    def _floor(self, c: np.ndarray, a: int) -> np.ndarray:
+        """`_axis`'s cell coordinates before the clip, in floats (inside the caller's np.errstate)."""
+        k = np.subtract(c, self.lo[a])
+        k /= self.size[a]
+        return np.floor(k, out=k)
+
+    def _clip(self, k: np.ndarray, a: int) -> np.ndarray:
+        """`_axis`'s clip into the grid and cast (outside np.errstate, as `_axis` does them)."""
         np.maximum(k, 0.0, out=k)
         np.minimum(k, float(self.shape[a] - 1), out=k)
         return k.astype(np.int64)
@@ -247,11 +256,15 @@ class CellGrid:
             hit = pos < self.keys.size
             hit[hit] = self.keys[pos[hit]] == key[hit]
             return np.where(hit, pos, self.keys.size).astype(np.int64)
-        # inside the grid: np.ravel_multi_index's numbers, without its checks, axis by axis
-        flat = self._axis(p[:, 0], 0)
-        for a in range(1, p.shape[1]):
+        # inside the grid: np.ravel_multi_index's numbers, without its checks, axis by axis (`_axis`, with one
+        # np.errstate for all axes)
+        d = p.shape[1]
+        with np.errstate(over="ignore", invalid="ignore"):
+            ks = [self._floor(p[:, a], a) for a in range(d)]
+        flat = self._clip(ks[0], 0)
+        for a in range(1, d):
             flat *= self.shape[a]
-            flat += self._axis(p[:, a], a)
+            flat += self._clip(ks[a], a)
         return flat
 
 
@@ -701,6 +714,12 @@ def local_affine_field(x: np.ndarray, v: np.ndarray, cell: float, at: Optional[n
     return np.einsum("na,nad->nd", z1, blended)
 
 
+def _sqrt(x: float) -> float:
+    """float(np.sqrt(x)) of a Python float without the numpy scalar: the same correctly rounded root (NaN below
+    zero, as numpy's)."""
+    return math.sqrt(x) if x >= 0.0 else math.nan
+
+
 @dataclass(frozen=True)
 class BlockError:
     """The particle-block standard error of a linear estimate (`particle_block_sem`)."""
@@ -833,17 +852,22 @@ class ParticleBlocks:
             raise ValueError(f"components must be (Q, {d}, {d}), got {A.shape}")
         Q = A.shape[0]
         use = (a != 0) & np.isfinite(a) & self.valid[rows]
-        if use.sum() < 2:
+        n_use = int(np.count_nonzero(use))
+        if n_use < 2:
             return [BlockError(np.nan, 0, np.nan, np.nan)] * Q
-        r, a = rows[use], a[use]
-        vec = np.ascontiguousarray(A.reshape(Q, d * d).T)  # (d*d, Q)
+        every = n_use == rows.size  # (the usual case: no row to leave out, no copies)
+        if not every:
+            rows, a = rows[use], a[use]
+        r = rows
+        vec = self._vec(A)
         if self._k is not None:
             sums, B = self._k.noise_block_sums(r, a, self.simplices, self.gradients, self.noise, self.label,
                                                self.n_labels, vec)
             if strata is None:
                 st, K = np.zeros(r.size, dtype=np.int64), 1
             else:
-                st = np.ascontiguousarray(np.asarray(strata, dtype=np.int64).ravel()[use])
+                st = np.asarray(strata, dtype=np.int64).ravel()
+                st = np.ascontiguousarray(st if every else st[use])
                 K = int(st.max()) + 1
             var_trend = self._k.trend_variance(r, a, st, K, self._field_values(vec))
         else:
@@ -851,13 +875,24 @@ class ParticleBlocks:
             var_trend = self._trend_variance(a, t, strata, use, Q)
         var_noise = B / (B - 1) * np.sum(sums ** 2, axis=0) if B > 1 else np.full(Q, np.nan)
         out = []
-        for q in range(Q):
-            vn, vt = float(var_noise[q]), float(var_trend[q])
-            if not np.isfinite(vn):
-                out.append(BlockError(np.nan, B, np.nan, float(np.sqrt(vt))))
+        sqrt = _sqrt
+        for vn, vt in zip(var_noise.tolist(), var_trend.tolist()):
+            if not math.isfinite(vn):
+                out.append(BlockError(np.nan, B, np.nan, sqrt(vt)))
             else:
-                out.append(BlockError(float(np.sqrt(vn + vt)), B, float(np.sqrt(vn)), float(np.sqrt(vt))))
+                out.append(BlockError(sqrt(vn + vt), B, sqrt(vn), sqrt(vt)))
         return out
+
+    def _vec(self, A: np.ndarray) -> np.ndarray:
+        """(d*d, Q) the components as the kernels take them, kept for the last components asked (the regions and
+        estimators of a step ask with the same ones)."""
+        last = getattr(self, "_vec_of", None)
+        if last is not None and last[0] is A:
+            return last[1]
+        vec = np.ascontiguousarray(A.reshape(A.shape[0], self.d * self.d).T)  # (d*d, Q)
+        if not A.flags.writeable:  # (read only: the same numbers next time)
+            self._vec_of = (A, vec)
+        return vec
 
     def _field_values(self, vec: np.ndarray) -> np.ndarray:
         """(M, Q) every simplex's value on the smooth field for the quantities `vec` (`_blocks_numba.field_values`),

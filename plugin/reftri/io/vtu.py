@@ -7,6 +7,7 @@ file and the `.pvd` collection always lists only complete steps.
 from __future__ import annotations
 
 import csv
+import errno
 import io
 import json
 import math
@@ -73,7 +74,7 @@ def atomic_write_bytes(path: Path, data) -> None:
             if isinstance(data, (bytes, bytearray, memoryview)):
                 fh.write(data)
             else:
-                fh.writelines(data)
+                _write_chunks(fh, data)
         os.replace(tmp, path)
     except OSError as exc:
         _remove_quietly(tmp)
@@ -83,6 +84,35 @@ def atomic_write_bytes(path: Path, data) -> None:
     except BaseException:
         _remove_quietly(tmp)
         raise
+
+
+#: at most this many buffers per os.writev (Linux's IOV_MAX)
+_IOV_MAX = 1024
+
+
+def _write_chunks(fh, chunks) -> None:
+    """Write byte chunks (bytes, views of arrays) to the open file `fh`: by os.writev on its descriptor, a few
+    system calls for the whole file (the buffered writer's writelines makes about two per chunk, which for a VTU of
+    ~40 chunks cost more than the copy of its megabyte); partial writes go on where they stopped. A file object
+    without a descriptor gets writelines."""
+    views = [memoryview(c).cast("B") for c in chunks]
+    try:
+        fd = fh.fileno()
+    except (AttributeError, OSError, ValueError):  # (io.UnsupportedOperation is an OSError and a ValueError)
+        fh.writelines(views)
+        return
+    fh.flush()
+    i, n = 0, len(views)
+    while i < n:
+        batch = views[i:i + _IOV_MAX]
+        done = os.writev(fd, batch)
+        if not done and any(map(len, batch)):
+            raise OSError(errno.EIO, "write made no progress", getattr(fh, "name", None))
+        while i < n and len(views[i]) <= done:  # the chunks written whole (and empty ones)
+            done -= len(views[i])
+            i += 1
+        if done:  # a partial write: the rest of that chunk next
+            views[i] = views[i][done:]
 
 
 def atomic_write_text(path: Path, text: str) -> None:
