@@ -343,13 +343,15 @@ def _summarize_rows(VT: np.ndarray, ci: float, cells: Optional[np.ndarray], cell
     fin = np.isfinite(VT)
     rows = fin.all(axis=0)
     n = int(np.count_nonzero(rows))
-    same = np.count_nonzero(fin, axis=1) == n  # columns finite exactly on `rows` (they are finite there at least)
     plain: list = [None] * Q
     area: Optional[list] = None if cells is None else [None] * Q
-    every = bool(same.all())  # (the usual case: every column; then no copy of them all before the rows are taken)
+    # every column finite exactly on `rows` (each is finite there at least, so: n Q finite values in all): the usual
+    # case, then no copy of them all before the rows are taken
+    every = int(np.count_nonzero(fin)) == n * Q
     if every:
         cols: List[int] = list(range(Q))
     else:
+        same = np.count_nonzero(fin, axis=1) == n  # the columns finite exactly on `rows`
         for q in np.flatnonzero(~same).tolist():
             plain[q] = summarize(VT[q], ci=ci)
             if cells is not None:
