@@ -102,14 +102,17 @@ def profile(folder: Path, persistent: bool, repeat: int, changes: Dict[str, obje
                 acc[name] += time.process_time() - c0
         return wrapper
 
+    means = "_summarize_rows" if hasattr(RS, "_summarize_rows") else "summarize_columns"  # (main before: the latter)
     saved = (T.sample_simplices, T.simplex_fields, T.region_statistics, RS.ParticleBlocks,
-             S.ParticleBlocks.sem_columns, T.Tracker._material_cells)
+             S.ParticleBlocks.sem_columns, T.Tracker._material_cells, getattr(RS, means), S.CellGrid.index)
     T.sample_simplices = timed("sampling", T.sample_simplices)
     T.simplex_fields = timed("kernel", T.simplex_fields)
     T.region_statistics = timed("statistics in all", T.region_statistics)
     RS.ParticleBlocks = timed("  block SE: field, gradients", RS.ParticleBlocks)
     S.ParticleBlocks.sem_columns = timed("  block SE: regions x estimators", S.ParticleBlocks.sem_columns)
     T.Tracker._material_cells = timed("  area means' cell weights", T.Tracker._material_cells)
+    setattr(RS, means, timed("  plain and area means", getattr(RS, means)))
+    S.CellGrid.index = timed("  cells of the simplices", S.CellGrid.index)
     try:
         frames = [pickle.load(open(f, "rb")) for f in sorted(glob.glob(str(folder / "frame_*.pkl")))]
         config = frames[0][2]
@@ -139,7 +142,8 @@ def profile(folder: Path, persistent: bool, repeat: int, changes: Dict[str, obje
         return {k: v + [0.0] * (n - len(v)) for k, v in rows.items()}
     finally:
         (T.sample_simplices, T.simplex_fields, T.region_statistics, RS.ParticleBlocks,
-         S.ParticleBlocks.sem_columns, T.Tracker._material_cells) = saved
+         S.ParticleBlocks.sem_columns, T.Tracker._material_cells, _, S.CellGrid.index) = saved
+        setattr(RS, means, saved[6])
 
 
 def main(argv=None) -> int:

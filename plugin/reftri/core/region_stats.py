@@ -180,8 +180,9 @@ def region_statistics(
             at, VT, region_points = centroids, VT_all, gp
         else:
             inside = reg.contains(centroids)
-            # (VT_all[:, inside] is laid out column-major: the rows made contiguous, as the reductions' sums need)
-            at, VT, region_points = centroids[inside], np.ascontiguousarray(VT_all[:, inside]), gp[reg.contains(gp)]
+            # compress, not VT_all[:, inside] (2-3x dearer, and laid out column-major): contiguous rows, as the
+            # reductions' sums need
+            at, VT, region_points = centroids[inside], VT_all.compress(inside, axis=1), gp[reg.contains(gp)]
         grid = cells = None
         if cell_size is not None and cell_grid is not None:
             grid = cell_grid(rname, region_points)

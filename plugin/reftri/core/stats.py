@@ -362,7 +362,7 @@ def _summarize_rows(VT: np.ndarray, ci: float, cells: Optional[np.ndarray], cell
     if n == n_all:
         G = VT if every else VT[cols]
     else:
-        G = np.ascontiguousarray(VT[:, rows] if every else VT[cols][:, rows])  # (k, n), rows contiguous
+        G = (VT if every else VT[cols]).compress(rows, axis=1)  # (k, n), rows contiguous (VT[:, rows]'s values)
     n_bad = n_all - n
     k = len(cols)
     if n == 0:
