@@ -9,7 +9,8 @@ which loads numba's kernels, is not counted):
 
 - sampling (`sample_simplices`), kernel (`simplex_fields`: L, D, W, gdot_max, normals),
 - statistics in all (`region_statistics`), of which the particle-block errors (`ParticleBlocks`: the smooth
-  field, shape gradients; `sem_columns`: per region and estimator) and the area means' cell weights,
+  field, shape gradients; `sem_columns`: per region and estimator), the area means' cell weights, the
+  simplices' cells (`CellGrid.index`) and the plain and area means (`summarize_columns`' work),
 - the sinks (VTU series, stats.csv).
 
     .venv/bin/python benchmarks/worker_step.py --capture DIR       # run the scenes in YADE (about 1-2 min)
@@ -21,6 +22,15 @@ its defaults: 12,000 triangles, and its 20,000 persistent ones) hold the frames.
 Measured (session 7, helper statsink; main before and the branch alternating A B B A, CPU, per frame the least of
 4 passes, sampling left out; load 1.6-4.6): 3D 8.3-8.9 -> 7.0-7.2 ms (statistics 3.9-4.3 -> 2.8-2.9), 2D
 14.6-15.0 -> 11.3-12.1 ms (statistics 10.8-11.1 -> 7.6-8.1); the same stats.csv and VTU bytes (README).
+
+Measured (session 8, helper statsvtu: statistics and sinks; main at 9b7caa0 and the branch alternating A B B A,
+`PYTHONPATH=<tree>/plugin .venv/bin/python benchmarks/worker_step.py /tmp/w2_cap --repeat 3`, CPU medians, load
+1.2-3.2 on 2 shared cores): 3D statistics 3.08-3.29 -> 2.68-2.71 ms (plain and area means 0.63-0.68 -> 0.57,
+regions x estimators 0.64 -> 0.51), VTU sink 1.32-1.36 -> 0.99-1.00, stats.csv 0.31-0.34 -> 0.26, so statistics
+and sinks 4.7-5.0 -> 3.9-4.0 ms, the step 11.9-12.6 -> 11.2-11.3 ms; 2D (12,000 triangles) statistics 6.98-7.00
+-> 6.37 ms (a second pass under more load 8.24), VTU 1.56-1.66 -> 1.41 ms. The VTU's gain is the write: the
+chunks by os.writev (a few system calls instead of about two per chunk). The same stats.csv, VTU and PVD bytes
+(/tmp/rows.py's hashes) and tests/test_same_numbers.py.
 """
 from __future__ import annotations
 
