@@ -465,11 +465,14 @@ def _fits(flat, glob, fit, slot, s3, reach, d, prior):
 @njit(cache=True, inline="always")
 def _fits_of(flat, glob, fit, slot, s3, reach, d, prior):
     """(K, p * d): the regularized affine fit of each cell in `fit` (by its moment cell number): the moments of the
-    cells around it plus prior times the global ones, solved by Gaussian elimination without pivoting."""
+    cells around it plus prior times the global ones, solved by Gaussian elimination without pivoting.
+    The cells around are listed first (in the order of their coordinates, the last axis fastest) and their rows
+    added one by one to a row of the constant width of the dimension's moments (kept in registers): per entry
+    the same sum in the same order as adding them cell by cell."""
     p = d + 1
     r0 = reach
     r2 = reach if d >= 3 else 0
-    width = flat.shape[1]
+    width = (p * (p + 1)) // 2 + p * d  # = flat.shape[1], a constant of the compiled code
     pos = _layout(d)  # where each entry of [XX | XV] sits in a moments row
     pg = np.empty(width)
     for u in range(width):
@@ -477,28 +480,25 @@ def _fits_of(flat, glob, fit, slot, s3, reach, d, prior):
     coef = np.zeros((flat.shape[0], p * d))
     M = np.empty((p, p + d))
     acc = np.empty(width)
+    around = np.empty((2 * r0 + 1) * (2 * reach + 1) * (2 * r2 + 1), np.int64)
     for ci in range(s3[0]):
         for cj in range(s3[1]):
             for ck in range(s3[2]):
                 c = (ci * s3[1] + cj) * s3[2] + ck
                 if not fit[c]:
                     continue
-                acc[:] = 0.0
-                for oi in range(-r0, r0 + 1):
-                    i = ci + oi
-                    if i < 0 or i >= s3[0]:
-                        continue
-                    for oj in range(-reach, reach + 1):
-                        j = cj + oj
-                        if j < 0 or j >= s3[1]:
-                            continue
-                        for ok in range(-r2, r2 + 1):
-                            k = ck + ok
-                            if k < 0 or k >= s3[2]:
-                                continue
-                            g = slot[(i * s3[1] + j) * s3[2] + k]
-                            for u in range(width):
-                                acc[u] += flat[g, u]
+                m = 0
+                for i in range(max(ci - r0, 0), min(ci + r0, s3[0] - 1) + 1):
+                    for j in range(max(cj - reach, 0), min(cj + reach, s3[1] - 1) + 1):
+                        for k in range(max(ck - r2, 0), min(ck + r2, s3[2] - 1) + 1):
+                            around[m] = slot[(i * s3[1] + j) * s3[2] + k]
+                            m += 1
+                for u in range(width):
+                    acc[u] = 0.0
+                for q in range(m):
+                    g = around[q]
+                    for u in range(width):
+                        acc[u] += flat[g, u]
                 for a in range(p):
                     for b in range(p + d):
                         u = pos[a, b]
@@ -552,7 +552,8 @@ def _blend_of(xw, centre, span, inv_cell, base, frac, coef, slot, shape, d):
     for row in range(m):
         for a in range(d):
             z[a + 1] = _scaled(xw[row, a], centre[a], span[a], inv_cell)
-        bl[:] = 0.0
+        for u in range(pd):
+            bl[u] = 0.0
         for corner in range(1 << d):
             wgt = 1.0
             f = 0
@@ -563,19 +564,15 @@ def _blend_of(xw, centre, span, inv_cell, base, frac, coef, slot, shape, d):
                     k = shape[a] - 1
                 f = f * shape[a] + k
                 wgt *= frac[row, a] if bit == 1 else 1.0 - frac[row, a]
-            _add_scaled(bl, wgt, coef[slot[f]])
+            g = slot[f]
+            for u in range(pd):
+                bl[u] += wgt * coef[g, u]
         for b in range(d):
             t = 0.0
             for a in range(p):
                 t += z[a] * bl[a * d + b]
             out[row, b] = t
     return out
-
-
-@njit(cache=True, inline="always")
-def _add_scaled(acc, w, row):
-    for u in range(acc.shape[0]):
-        acc[u] += w * row[u]
 
 
 @njit(cache=True)
