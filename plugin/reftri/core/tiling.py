@@ -243,10 +243,30 @@ def _closed_counts(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.nda
         if R[a] > 0:
             Z = _dilate_numpy(Z, a, int(R[a]), True)
     out = Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
-    idx = np.nonzero(out)
-    per = [idx[a] // m[a] for a in range(d)]
+    # the cells left out, by their coordinates: np.nonzero of the few rows (along the first axis) that hold one
+    # (a strided view's nonzero walks every cell: 10^6 particles, 4.5 M fine cells in 2D, none left out: 8.2
+    # against 0.2 ms; 8.9 M in 3D: 24 against 1.4 ms)
+    rows = np.flatnonzero(out.any(axis=tuple(range(1, d))))
+    idx = np.nonzero(out[rows])
+    per = [(rows[idx[0]] if a == 0 else idx[a]) // m[a] for a in range(d)]
     n_out = np.bincount(np.ravel_multi_index(per, tuple(cells)), minlength=int(np.prod(cells)))
     return (int(np.prod(m)) - n_out).reshape(tuple(cells))
+
+
+def _same_place(old: CellGrid, shape) -> np.ndarray:
+    """The cell of the dense grid `old` at the centre of each cell of a dense grid of `shape` over the same box,
+    relative to it: old.index(old.lo + centres * old.span), centres = (coordinates + 1/2) / shape, axis by axis
+    (a dense grid's cell number is its coordinates' np.ravel_multi_index, each coordinate clipped from its own
+    axis): the same numbers without the (cells, d) arrays of every centre."""
+    shape = np.asarray(shape, dtype=np.int64)
+    d = shape.size
+    # row k: the k-th centre along every axis (an axis with fewer cells repeats its last, never read)
+    centres = np.minimum(np.arange(int(shape.max()))[:, None] + 0.5, shape - 0.5) / shape
+    per = old.coords(old.lo + centres * old.span)
+    flat = per[:shape[0], 0]
+    for a in range(1, d):
+        flat = (flat[:, None] * old.shape[a] + per[:shape[a], a][None, :]).ravel()
+    return flat
 
 
 class MaterialCells:
@@ -275,8 +295,7 @@ class MaterialCells:
                 and (ids is None) == (c[2] is None) and (ids is None or np.array_equal(ids, c[2]))):
             old, fraction = c[1], c[3]
             if old.shape != g.shape:  # the same place relative to the bounding box
-                centres = (np.stack(np.unravel_index(np.arange(g.n_cells), g.shape), axis=1) + 0.5) / g.shape
-                fraction = fraction[old.index(old.lo + centres * old.span)]
+                fraction = fraction[_same_place(old, g.shape)]
         else:
             fraction = material_volumes(g, points, rmax) / g.cell_volume
             self._cache[name] = (step, g, None if ids is None else np.array(ids, copy=True), fraction)
