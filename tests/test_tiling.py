@@ -136,3 +136,59 @@ def test_tracker_area_means_with_a_hole_weigh_by_area():
     row = stats_row(tr.step(reftri.Frame(np.arange(len(x)), x, v, r)))
     assert row["all_D22_area_mean"] == pytest.approx(-0.01, abs=1e-12)
     assert np.isfinite(row["all_D22_area_sem"])
+
+
+def test_carried_shares_find_the_old_cell_at_each_new_centre():
+    """`_same_place` (axis by axis) gives old.index of every new cell's centre, relative to the box."""
+    from reftri.core.tiling import _same_place
+
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(60):
+        d = int(rng.integers(2, 4))
+        p = rng.uniform(-3, 7, (int(rng.integers(50, 400)), d)) * rng.uniform(0.5, 3, d)
+        cell = float(rng.uniform(0.3, 2.0))
+        old = CellGrid.geometry(p, cell)
+        new = CellGrid.geometry(p * rng.uniform(0.7, 1.4, d), cell)
+        if old.shape == new.shape:
+            continue
+        centres = (np.stack(np.unravel_index(np.arange(new.n_cells), new.shape), axis=1) + 0.5) / new.shape
+        want = old.index(old.lo + centres * old.span)
+        got = _same_place(old, new.shape)
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+        checked += 1
+    assert checked > 30
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_closed_counts_count_every_cell_left_out(d):
+    """The counts per coarse cell against counting the complement's cells one by one (a notch in the box: cells
+    left out in some rows (along the first axis), none in others)."""
+    from reftri.core.tiling import _closed_counts
+
+    rng = np.random.default_rng(d)
+    q = rng.uniform(0.0, 6.0, (3000 if d == 2 else 20000, d))
+    q = q[~((q[:, 0] > 4.0) & (q[:, 1] > 3.0))]  # a notch: the rows (first axis) below it are all material
+    fs, m, R, M = np.full(d, 0.5), np.full(d, 2), np.full(d, 1), np.full(d, 2)
+    cells = np.full(d, 6)
+    F = cells * m + 2 * M
+    origin = -M * fs
+    got = _closed_counts(q, origin, fs, F, R, M, m, cells, None)
+    # the same closing, counted cell by cell
+    k = np.floor((q - origin) / fs).astype(np.int64)
+    occ = np.zeros(tuple(F), dtype=bool)
+    occ[tuple(k.T)] = True
+    from reftri.core.tiling import _dilate_numpy
+    D = occ
+    for a in range(d):
+        D = _dilate_numpy(D, a, 1, False)
+    Z = ~D
+    for a in range(d):
+        Z = _dilate_numpy(Z, a, 1, True)
+    out = Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
+    want = np.zeros(tuple(cells), dtype=np.int64)
+    for c in np.ndindex(*cells):
+        want[c] = m.prod() - out[tuple(slice(c[a] * m[a], (c[a] + 1) * m[a]) for a in range(d))].sum()
+    left = out.any(axis=tuple(range(1, d)))
+    assert left.any() and not left.all()  # rows with cells left out and rows without
+    assert np.array_equal(got, want)
