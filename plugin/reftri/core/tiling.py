@@ -243,13 +243,20 @@ def _closed_counts(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.nda
         if R[a] > 0:
             Z = _dilate_numpy(Z, a, int(R[a]), True)
     out = Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
-    # the cells left out, by their coordinates: np.nonzero of the few rows (along the first axis) that hold one
-    # (a strided view's nonzero walks every cell: 10^6 particles, 4.5 M fine cells in 2D, none left out: 8.2
-    # against 0.2 ms; 8.9 M in 3D: 24 against 1.4 ms)
-    rows = np.flatnonzero(out.any(axis=tuple(range(1, d))))
-    idx = np.nonzero(out[rows])
-    per = [(rows[idx[0]] if a == 0 else idx[a]) // m[a] for a in range(d)]
-    n_out = np.bincount(np.ravel_multi_index(per, tuple(cells)), minlength=int(np.prod(cells)))
+    # the fine cells left out per coarse cell: none at all (a specimen filling its box) is the common case; else
+    # sums over each coarse cell's fine cells, axis by axis (whatever their number; np.nonzero of a strided
+    # view walks every fine cell and then every one left out: 10^6 particles, 4.5 M fine cells in 2D, none
+    # left out, 8.2 against 0.1 ms; 8.9 M in 3D, 30 % left out, 106 against 7 ms)
+    if not out.any():
+        n_out = np.zeros(int(np.prod(cells)), dtype=np.int64)
+    else:
+        split = []
+        for a in range(d):
+            split += [int(cells[a]), int(m[a])]
+        n_out = out.view(np.uint8).reshape(split)
+        for a in range(d):  # the first sum fits in a byte (at most m[0] ones): byte adds, the fastest
+            n_out = np.add.reduce(n_out, axis=a + 1, dtype=np.uint8 if a == 0 and m[0] < 256 else np.int64)
+        n_out = n_out.astype(np.int64).ravel()
     return (int(np.prod(m)) - n_out).reshape(tuple(cells))
 
 
