@@ -163,7 +163,7 @@ def test_carried_shares_find_the_old_cell_at_each_new_centre():
 @pytest.mark.parametrize("d", [2, 3])
 def test_closed_counts_count_every_cell_left_out(d):
     """The counts per coarse cell against counting the complement's cells one by one (a notch in the box: cells
-    left out in some rows (along the first axis), none in others)."""
+    left out in some rows along the first axis, none in others; coarse cells of 2 x 2 (x 2) fine ones)."""
     from reftri.core.tiling import _closed_counts
 
     rng = np.random.default_rng(d)
