@@ -10,18 +10,28 @@ mean includes one recomputation) and the whole step. Each copy of reftri runs in
     python benchmarks/step_passes.py [--dims 2 3] [--code /path/to/plugin] [--compare /path/to/other/plugin]
     python benchmarks/step_passes.py --compare /work/main/plugin --rounds 2   # this copy against another
 
-Figures (2026-12-25, the 2-core machine shared with 4 other jobs, load 4-6; CPU ms per step, mean of 11 steps,
-A B B A; branch affine against main at 9b7caa0), 2D:
+Figures (2026-12-25, the 2-core machine shared with 4 other jobs, load 4-6; CPU ms per step, mean of 11 steps;
+`--compare /work/main/plugin --dims 2 3`, A B B A: main at 938a54c, then branch affine twice, then main):
 
-    pass                   main          affine
-    local_affine_field     21-29         19-22     (fits 7.1-7.3 -> 5.4-5.5, blend 2.4-2.5 -> 2.0, best of 7)
-    _velocity_inputs       4.9 (gather)  0.8       (x.take(flat, axis=0) for x[flat])
-    _centroids             2.5           0.4       (likewise)
-    MaterialCells.grid     7.0-7.5       4.3-4.4   (nonzero of the rows holding a cell left out; _same_place)
+    2D                  main          affine        (how)
+    local_affine_field  32.2, 32.8    26.6, 30.5    fits: the cells around listed, rows added in registers;
+                                                    blend without row views (fits 7.1-7.3 -> 5.4-5.5 ms, blend
+                                                    2.4-2.5 -> 2.0 ms, captured arguments, best of 7)
+    _velocity_inputs     6.9, 7.0      1.2, 1.4     x.take(flat, axis=0) for x[flat]
+    _centroids           3.4, 3.5      0.5, 0.6     likewise
+    MaterialCells.grid   9.3, 8.6      3.3, 3.9     left-out fine cells: one any(), else sums per coarse cell
+                                                    (not np.nonzero of a strided view); _same_place
+    step               138.6, 139.6  106.9, 121.3
 
-3D: affine_field 26-28 -> 24-25 ms (best of 15, captured arguments). The numbers are the same to the last bit
-(tests/test_same_numbers.py, the captured runs' stats.csv and VTUs, and the 10^6 steps' statistics, fields and
-centroids hashed).
+    3D
+    local_affine_field  35.2, 27.1    24.0, 24.1
+    _velocity_inputs     9.3, 8.0      3.3, 3.1
+    _centroids           4.8, 3.8      1.5, 1.6
+    MaterialCells.grid  28.3, 27.8     7.8, 7.7     (the step-10 recomputation: 250-330 -> 55-58 ms)
+    step               173.3, 149.2  119.4, 123.2
+
+The numbers are the same to the last bit: tests/test_same_numbers.py, the captured runs' stats.csv and VTUs
+(/tmp/rows.py), and 13 steps of this scene (statistics, fields, centroids hashed), 2D and 3D.
 """
 from __future__ import annotations
 
