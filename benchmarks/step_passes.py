@@ -30,6 +30,10 @@ Figures (2026-12-25, the 2-core machine shared with 4 other jobs, load 4-6; CPU 
     MaterialCells.grid  28.3, 27.8     7.8, 7.7     (the step-10 recomputation: 250-330 -> 55-58 ms)
     step               173.3, 149.2  119.4, 123.2
 
+The whole step, `benchmarks/scale.py --sizes 1e6 --dims 2 --png '' --code ...`, A B B A at load 1.9-2.3 (mean
+of 12 later steps, wall, CPU in brackets): main 0.120 (0.112), affine 0.094 (0.092), affine 0.121 (0.091), main
+0.147 (0.146) s; max of the 12: 0.154, 0.123, 0.183, 0.235 s.
+
 The numbers are the same to the last bit: tests/test_same_numbers.py, the captured runs' stats.csv and VTUs
 (/tmp/rows.py), and 13 steps of this scene (statistics, fields, centroids hashed), 2D and 3D.
 """
