@@ -104,6 +104,8 @@ OPTIONS = [
      "(area_cell, 1 edge)"),
     ("block_cell", float, -1.0, "reftri: side of the particle blocks of the *_block_* errors in edge lengths; <0: the "
      "Tracker's default (block_cell: the area cell)"),
+    ("area_mean", str, "", "reftri: the area means, cells or regression (empty: the Tracker's default, area_mean "
+     "'auto': regression in 3D)"),
     ("rate_mode", str, "increment", "reftri: L from position increments (increment) or velocities (velocity)"),
     ("middle", float, 0.5, "reftri: width and depth fraction of the 'middle' region (central, full height)"),
     ("worker", str, "process", "reftri: tracker in a worker process (process) or in YADE's thread (inline)"),
@@ -346,7 +348,8 @@ def add_reftri(scene):
                                                                 if a.persistent_edge_diameters > 0 else None),
                                      vtu_count=a.vtu_count if a.vtu_count > 0 else None, rattler_every=5,
                                      **({"area_cell": a.area_cell} if a.area_cell > 0 else {}),
-                                     **({"block_cell": a.block_cell} if a.block_cell > 0 else {}))]
+                                     **({"block_cell": a.block_cell} if a.block_cell > 0 else {}),
+                                     **({"area_mean": a.area_mean} if a.area_mean else {}))]
     scene.log(f"reftri engine added: {a.count} tetrahedra of edge {edge_text} per output step, "
               f"rate {a.rate_mode}, middle = central {a.middle:.0%} of width and depth")
     return True

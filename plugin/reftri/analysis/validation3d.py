@@ -82,7 +82,9 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 from reftri.analysis.step_criteria import STEP_TOLERANCE, step_criteria
-from reftri.core.tiling import MaterialCells, material_tiling, material_tiling_simplices, tiling_measure
+from reftri.core.regression_mean import regression_weights
+from reftri.core.tiling import (MaterialCells, material_moments, material_tiling, material_tiling_simplices,
+                                tiling_measure)
 from reftri.core.stats import CellGrid, ParticleBlocks
 from reftri.io import schema
 from reftri.io.boundary import BoundaryTable
@@ -270,10 +272,12 @@ def exact_region_means(x: np.ndarray, v: np.ndarray, radii: np.ndarray,
 
 
 def estimator_weights(x: np.ndarray, simplices: np.ndarray, valid: np.ndarray, region: Any, *, estimator: str,
-                      cell: Optional[float], rmax: float) -> Tuple[np.ndarray, np.ndarray]:
+                      cell: Optional[float], rmax: float, regression: bool = False) -> Tuple[np.ndarray, np.ndarray]:
     """The simplices (rows) of a region's mean and their weights: the plain mean 1/n, the area mean
     W_c / (n_c sum W) in cell c (cells of side `cell` over the region's centres weighted by their volume of
-    material, `tiling.MaterialCells`, as the Tracker's `region_stats`). Rows: valid simplices centred in it."""
+    material, `tiling.MaterialCells`, as the Tracker's `region_stats`), or with `regression` the regression
+    area mean's (`regression_mean.regression_weights`, the cells' material centroids from
+    `tiling.material_moments`). Rows: valid simplices centred in it."""
     cen = x[simplices].mean(axis=1)
     rows = np.flatnonzero(valid & (np.ones(len(cen), dtype=bool) if region is None else region.contains(cen)))
     if rows.size == 0:
@@ -286,13 +290,24 @@ def estimator_weights(x: np.ndarray, simplices: np.ndarray, valid: np.ndarray, r
     W = grid.weight[u]
     if not W.sum() > 0:
         return rows, np.full(rows.size, 1.0 / rows.size)
+    if regression and not grid.sparse:
+        return rows, regression_weights(grid.index(cen[rows]), cen[rows], grid.weight,
+                                        material_moments(grid, gp, rmax)[1])
     return rows, (W / W.sum())[inv.ravel()] / cnt[inv.ravel()]
+
+
+def uses_regression(summary: Dict[str, Any], d: int = 3) -> bool:
+    """Whether a run's area means are the regression ones (`TrackerConfig.area_mean`; runs written before the
+    option: the cell means)."""
+    m = summary.get("config", {}).get("area_mean", "cells")
+    return m == "regression" or (m == "auto" and d == 3)
 
 
 def tiling_difference_variances(x: np.ndarray, v: np.ndarray, simplices: np.ndarray, valid: np.ndarray,
                                 tiling_simplices: np.ndarray, tiling: Tuple[np.ndarray, np.ndarray, np.ndarray],
                                 checks: Sequence[Tuple[Any, Any, Any]], *, estimator: str, cell: Optional[float],
-                                block: float, rmax: float) -> Dict[Any, Tuple[float, float, float]]:
+                                block: float, rmax: float, regression: bool = False
+                                ) -> Dict[Any, Tuple[float, float, float]]:
     """The particle-block noise variances of a region mean, of its exact tiling and of their difference.
 
     Both are linear in the particles' velocities: the estimate E = sum_p w_p . v_p (`stats.particle_block_sem`),
@@ -310,7 +325,8 @@ def tiling_difference_variances(x: np.ndarray, v: np.ndarray, simplices: np.ndar
     n = simplices.shape[0]
     out: Dict[Any, Tuple[float, float, float]] = {}
     for key, region, axis in checks:
-        rows, a = estimator_weights(x, simplices, valid, region, estimator=estimator, cell=cell, rmax=rmax)
+        rows, a = estimator_weights(x, simplices, valid, region, estimator=estimator, cell=cell, rmax=rmax,
+                                    regression=regression)
         inside = np.ones(len(cen_t), dtype=bool) if region is None else region.contains(cen_t)
         if rows.size < 2 or not inside.any():
             out[key] = (np.nan, np.nan, np.nan)
@@ -549,7 +565,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             var = tiling_difference_variances(
                 xs, vs, tet, valid, tiling_s, tiling, [((reg, axis), regions[reg], axis) for axis, _, reg in specs],
                 estimator=estimator, cell=area_cell * edge if area_cell > 0 else None,
-                block=block_cell * edge, rmax=float(np.max(rs)))
+                block=block_cell * edge, rmax=float(np.max(rs)), regression=uses_regression(summary))
             for key, (ve, vt, vd) in var.items():
                 extra[key][i] = vd - ve
                 tiling_var[key][i] = vt

@@ -136,6 +136,12 @@ class TrackerConfig:
     area_cell: float = option(
         1.0, group="statistics", unit="edge lengths", cli="--area-cell",
         help="cell side of the post-stratified area means written beside the plain means (0: none)")
+    area_mean: str = option(
+        "auto", group="statistics", cli="--area-mean", choices=("auto", "cells", "regression"),
+        help="the area means: cells, each cell's plain mean of its simplices; regression, each cell's simplices "
+             "fitted linearly in their centroids and read at the cell's material centroid (core.regression_mean: "
+             "the cells along the specimen's surface, whose simplices sit inward of their material); auto: "
+             "regression in 3D, cells in 2D")
     block_cell: Optional[float] = option(
         None, group="statistics", unit="edge lengths", cli="--block-cell",
         help="side of the particle blocks (and of the smooth field's cells) of the *_block_* errors (None: "

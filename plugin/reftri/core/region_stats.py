@@ -18,6 +18,7 @@ from typing import Callable, Dict, List, Mapping, Optional, Tuple
 import numpy as np
 
 from reftri.core.kinematics import SimplexFields
+from reftri.core.regression_mean import regression_summaries, regression_weights
 from reftri.core.stats import (CellGrid, ParticleBlocks, Summary, _Strata, _summarize_rows, _summary, area_summary,
                                conjugate_direction_means, summarize, summarize_columns)
 
@@ -77,13 +78,17 @@ def _components(names: Tuple[str, ...], d: int) -> np.ndarray:
 def _block_summaries(blocks: ParticleBlocks, rows: np.ndarray, V: np.ndarray, plain: List[Summary],
                      area: Optional[List[Summary]], components: np.ndarray, cells: Optional[np.ndarray],
                      cell_weight: Optional[np.ndarray], ci: float,
-                     strata: Optional[_Strata] = None) -> Tuple[List[Summary], Optional[List[Summary]]]:
+                     strata: Optional[_Strata] = None,
+                     area_weights: Optional[Callable[[np.ndarray], np.ndarray]] = None
+                     ) -> Tuple[List[Summary], Optional[List[Summary]]]:
     """The plain and area means of one region's linear quantities (rows of the (k, n) array V) with their
     particle-block errors.
 
     The simplices that count are those valid in every column (invalid simplices are NaN in all of them);
     a column NaN elsewhere too is left out (its block summaries are NaN). `strata`: the area mean's cells as
     `summarize_columns` numbered them, when its simplices are these (every column finite on the same ones).
+    `area_weights(ok)`: the area mean's weights of the simplices `ok` (a mask) when they are not W_c / (n_c sum W)
+    (the regression area mean).
     """
     n_all = V.shape[1]
     if strata is not None:
@@ -123,7 +128,7 @@ def _block_summaries(blocks: ParticleBlocks, rows: np.ndarray, V: np.ndarray, pl
                for a, p in zip(area, plain)]
         return pb, nan
     inv = inv.ravel()
-    a = (W / total)[inv] / cnt[inv]
+    a = (W / total)[inv] / cnt[inv] if area_weights is None else area_weights(ok)
     return pb, summaries([x.mean for x in area], blocks.sem_columns(r, a, components, strata=inv))
 
 
@@ -144,6 +149,7 @@ def region_statistics(
     block_size: Optional[float] = None,
     grid_points: Optional[np.ndarray] = None,
     same_block: Optional[np.ndarray] = None,
+    cell_centroids: Optional[Callable[[str, CellGrid, np.ndarray], np.ndarray]] = None,
 ) -> Dict[str, RegionStatistics]:
     """Statistics of every region.
 
@@ -158,6 +164,8 @@ def region_statistics(
     In a periodic cell `points` hold the particles and the image copies the simplices use: `grid_points` (the
     particles wrapped into the cell) are what the area means' cells cover, and `same_block` maps each point to
     the particle whose block it shares (an image moves with its particle's non-affine motion).
+    `cell_centroids(region name, grid, the region's particle centres)`: the cells' material centroids; with it
+    the area means are the regression area means (`regression_mean`: each cell's fit read at its centroid).
     """
     out: Dict[str, RegionStatistics] = {}
     names: List[str] = list(values)
@@ -197,14 +205,26 @@ def region_statistics(
             grid = CellGrid.over(region_points, cell_size, tc, ta)
             cells = grid.index(at)
         strata = None
+        regression = cells is not None and cell_centroids is not None  # the area means made below instead
         if ci_method == "t":  # all quantities at once
-            plain, area, every, strata = _summarize_rows(VT, ci, cells, None if grid is None else grid.weight)
-            if not every:
+            plain, area, every, strata = _summarize_rows(VT, ci, None if regression else cells,
+                                                         None if grid is None else grid.weight)
+            if not every or regression:
                 strata = None
         else:
             plain = [summarize(VT[j], ci=ci, method=ci_method) for j in range(len(names))]
-            area = None if cells is None else [area_summary(VT[j], cells, grid.weight, ci=ci)
-                                               for j in range(len(names))]
+            area = None if cells is None or regression else [area_summary(VT[j], cells, grid.weight, ci=ci)
+                                                             for j in range(len(names))]
+        area_weights = None
+        if regression:
+            cm = cell_centroids(rname, grid, region_points)
+            area, w_reg, rows_reg = regression_summaries(VT.T, cells, at, grid.weight, cm, ci=ci)
+
+            def area_weights(ok: np.ndarray, cells=cells, at=at, W=grid.weight, cm=cm, w=w_reg, rows=rows_reg
+                             ) -> np.ndarray:  # the same simplices (the usual case): the summaries' weights
+                if np.count_nonzero(ok) == rows.size and ok[rows].all():
+                    return w
+                return regression_weights(np.asarray(cells)[ok], at[ok], W, cm)
         ok = valid if inside is None else inside & valid
         directions = None
         if fields.theta is not None:
@@ -214,7 +234,7 @@ def region_statistics(
             rows = np.arange(len(centroids)) if inside is None else np.flatnonzero(inside)
             pbs, abs_ = _block_summaries(blocks, rows, VT if every_linear else VT[linear], [plain[j] for j in linear],
                                          None if area is None else [area[j] for j in linear], components, cells,
-                                         None if grid is None else grid.weight, ci, strata)
+                                         None if grid is None else grid.weight, ci, strata, area_weights)
             plain_block = {names[j]: pbs[k] for k, j in enumerate(linear)}
             area_block = None if abs_ is None else {names[j]: abs_[k] for k, j in enumerate(linear)}
         out[rname] = RegionStatistics(

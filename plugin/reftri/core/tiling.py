@@ -308,3 +308,82 @@ class MaterialCells:
             self._cache[name] = (step, g, None if ids is None else np.array(ids, copy=True), fraction)
             self.computed[name] = step
         return g.with_weight(fraction * g.cell_volume)
+
+
+# --------------------------------------------------------------------------- material centroids (regression area mean)
+def _closed_mask(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.ndarray:
+    """`_closed_counts`' material (the closed fine cells) as a bool array over the coarse cells' fine cells
+    (shape cells * m): the same occupancy and closing, not counted."""
+    d = q.shape[1]
+    with np.errstate(divide="ignore"):
+        inv = np.where(fs > 1e-300, 1.0 / np.where(fs > 1e-300, fs, 1.0), 0.0)
+    F = np.asarray(F, dtype=np.int64)
+    if kern is not None:
+        dims = np.ones(3, dtype=np.int64)
+        dims[:d] = F
+        o3, i3 = np.zeros(3), np.zeros(3)
+        o3[:d], i3[:d] = origin, inv
+        flat = np.zeros(int(np.prod(dims)), dtype=np.uint8)
+        kern.occupancy(q, o3, i3, np.zeros(3, np.int64), dims, flat)
+        occ = flat.view(bool).reshape(tuple(F))
+    else:
+        k = np.floor((q - origin) * inv).astype(np.int64)
+        k = k[np.all((k >= 0) & (k < F), axis=1)]
+        occ = np.zeros(tuple(F), dtype=bool)
+        occ[tuple(k.T)] = True
+    D = occ
+    for a in range(d):
+        if R[a] > 0:
+            D = _dilate_numpy(D, a, int(R[a]), False)
+    Z = ~D
+    del D
+    for a in range(d):
+        if R[a] > 0:
+            Z = _dilate_numpy(Z, a, int(R[a]), True)
+    return ~Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
+
+
+def material_moments(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fine_cells: Optional[int] = None,
+                     use_numba: Optional[bool] = None):
+    """Volume and centroid of the material in each cell of a dense `grid`: ((n_cells,), (n_cells, d)).
+
+    The material of `material_volumes` (the same fine grid and closing; its volumes to rounding), with the
+    first moments of its fine cells: where in each cell the material sits. A cell with no material has a NaN
+    centroid. Sparse grids: None (the regression area mean falls back to the cell means there).
+    """
+    p = np.ascontiguousarray(points, dtype=float)
+    d = p.shape[1]
+    if grid.sparse:
+        return None
+    vol = np.zeros(grid.n_cells)
+    cen = np.full((grid.n_cells, d), np.nan)
+    if p.shape[0] == 0 or not rmax > 0:
+        return vol, cen
+    cap = max(16 * p.shape[0], 1 << 20) if max_fine_cells is None else int(max_fine_cells)
+    kern = numba_kernels(None if use_numba else p.shape[0]) if use_numba is not False else None
+    size = np.asarray(grid.size, dtype=float)
+    cells = np.asarray(grid.shape, dtype=np.int64)
+    flat_axis = ~(size > 1e-300)
+    f = float(rmax)
+    while True:
+        m = np.where(flat_axis, 1, np.maximum(1, np.ceil(size / f))).astype(np.int64)
+        fs = size / m
+        R = np.where(flat_axis, 0, np.maximum(1, np.round(MATERIAL_REACH * rmax / np.where(flat_axis, 1, fs))))
+        R = R.astype(np.int64)
+        M = R + np.where(flat_axis, 0, 1)
+        F = cells * m + 2 * M
+        if float(np.prod(F.astype(float))) <= cap or np.all(m == 1):
+            break
+        f *= 1.5
+    origin = grid.lo - M * fs
+    mat = _closed_mask(p, origin, fs, F, R, M, m, cells, kern)
+    idx = np.nonzero(mat)
+    flat = np.ravel_multi_index([idx[a] // m[a] for a in range(d)], tuple(cells))
+    n = np.bincount(flat, minlength=grid.n_cells).astype(float)
+    fine_vol = float(np.prod(np.where(flat_axis, 1.0, fs)))
+    vol[:] = n * fine_vol
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for a in range(d):
+            s = np.bincount(flat, weights=grid.lo[a] + (idx[a] + 0.5) * fs[a], minlength=grid.n_cells)
+            cen[:, a] = np.where(n > 0, s / np.where(n > 0, n, 1.0), np.nan)
+    return vol, cen

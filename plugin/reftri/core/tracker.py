@@ -36,6 +36,7 @@ from reftri.core.periodic import PeriodicCell, extend_points, periodic_tiling, s
 from reftri.core.persistent import PersistentSimplices
 from reftri.core.quantities import QUANTITIES, quantity
 from reftri.core.region_stats import MIN_SIMPLICES_FOR_CI, RegionStatistics, region_statistics
+from reftri.core.regression_mean import CellCentroids
 from reftri.core.regions import resolve_region
 from reftri.core.sampling import delaunay_simplices, rattler_mask, sample_simplices
 from reftri.core.stats import CellGrid
@@ -165,6 +166,7 @@ class Tracker:
         self.aligner = BoundaryAligner(increment=config.rate == "increment")
         self.n_steps = 0
         self._tiling: Optional[MaterialCells] = None  # the area means' cell weights
+        self._centroids: Optional[CellCentroids] = None  # their material centroids (the regression area means)
         self._cell: Optional[PeriodicCell] = None  # this step's periodic cell (None: open specimen)
         self.last: Optional[StepResult] = None
         self.assumptions: Dict[str, str] = {}  #: what the run assumed (key -> message), in summary.json
@@ -402,6 +404,8 @@ class Tracker:
             velocities=vel if c.block_sem != "off" else None, simplices=idx,
             block_size=(c.block_cell or (c.area_cell if c.area_cell > 0 else 1.0)) * self.edge_length,
             grid_points=grid_points, same_block=same_block,
+            cell_centroids=(lambda name, grid, region_points: self._cell_centroids(name, grid, region_points, ref))
+            if self._regression_area_mean(ref) else None,
         )
         for rname, s in stats.items():
             if s.n_valid < MIN_SIMPLICES_FOR_CI:
@@ -418,6 +422,19 @@ class Tracker:
             self._tiling = MaterialCells(self.config.tiling_every)
         return self._tiling.grid(region, region_points, self.config.area_cell * self.edge_length,
                                  float(ref.radii.max()), ids=ref.ids, step=self.n_steps)
+
+    def _regression_area_mean(self, ref: Frame) -> bool:
+        """Whether the area means are the regression ones (area_mean; 'auto': in 3D)."""
+        m = self.config.area_mean
+        return m == "regression" or (m == "auto" and ref.x.shape[1] == 3)
+
+    def _cell_centroids(self, region: str, grid: CellGrid, region_points: np.ndarray, ref: Frame) -> np.ndarray:
+        """The material centroids of a region's area-mean cells (`regression_mean.CellCentroids`), computed when
+        `tiling.MaterialCells` recomputes the weights."""
+        if self._centroids is None:
+            self._centroids = CellCentroids()
+        computed = None if self._tiling is None else self._tiling.computed.get(region)
+        return self._centroids.centroids(region, grid, region_points, float(ref.radii.max()), computed)
 
     # ------------------------------------------------------------------ a whole run
     def run(self, frames: Iterable[FrameItem], *, close: bool = True,

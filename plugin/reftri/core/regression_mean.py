@@ -1,0 +1,180 @@
+"""The regression area mean: each cell's simplices fitted linearly in position and read at the cell's material
+centroid (method.md sec. 5-6; README, "3D runs").
+
+The area mean (`stats.area_summary`) gives cell c the weight W_c of its material and the plain mean of the
+simplices centred in it, i.e. it reads the cell's field at the mean centroid of those simplices, ybar_c. A
+simplex's vertices are particle centres, so its centroid stays about a quarter of its height inside the
+outermost centres: in the cells along the specimen's surface ybar_c lies inward of where the cell's material
+is, m_c (its centroid), by a fraction of a cell, while the field grows towards walls that the particles next to
+them follow (the first layer gap deforms at 1.4-1.5 times the wall rate on the YADE cuboid). The regression
+estimator of survey sampling, with the simplices' centroids as the auxiliary variable whose population mean
+(m_c) is known, corrects that location to first order:
+
+    est_c = Qbar_c + b_c . (m_c - ybar_c),   b_c = S_c^-1 cov_c(y, Q),   S_c = cov_c(y, y)
+
+    est = sum_c W_c est_c / sum_c W_c                         (occupied cells, as the area mean)
+
+Exact for a field linear inside each cell, the same as the area mean where m_c = ybar_c (interior cells, up to
+the scatter of ybar_c), and linear in the simplices' values with weights
+
+    w_i = W_c / (n_c sum W) (1 + (y_i - ybar_c) . S_c^-1 (m_c - ybar_c))           (sum over a cell: W_c / sum W)
+
+so the particle-block standard error (`stats.ParticleBlocks.sem_columns`, any linear weights) applies as it is.
+Cells with fewer than MIN_COUNT simplices, or whose centroids do not span d dimensions, keep the plain cell
+mean. The simplices' own (stratified) standard error is the regression's: sum_i w_i^2 e_i^2 n_c/(n_c - 1 - d)
+from the residuals e_i of each cell's fit (the stratified one of `area_summary` where a cell keeps its mean).
+
+`tiling.material_moments` gives m_c (the same material as the cells' weights); `CellCentroids` carries it
+between recomputations as `tiling.MaterialCells` carries the weights.
+"""
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+from reftri.core.stats import CellGrid, Summary, _t_quantile
+
+#: a cell's fit needs at least this many simplices (d + 1 parameters; fewer: the plain cell mean)
+MIN_COUNT = 8
+
+
+def _cell_fits(cells: np.ndarray, y: np.ndarray, mbar: np.ndarray, n_cells: int):
+    """Per occupied cell: counts, ybar, S^-1 (m - ybar) (zero where the cell keeps its plain mean)."""
+    n, d = y.shape
+    counts = np.bincount(cells, minlength=n_cells).astype(float)
+    safe = np.maximum(counts, 1.0)
+    ybar = np.stack([np.bincount(cells, weights=y[:, a], minlength=n_cells) for a in range(d)], axis=1) / safe[:, None]
+    dy = y - ybar[cells]
+    S = np.empty((n_cells, d, d))
+    for a in range(d):
+        for b in range(a, d):
+            S[:, a, b] = S[:, b, a] = np.bincount(cells, weights=dy[:, a] * dy[:, b], minlength=n_cells) / safe
+    delta = mbar - ybar
+    tr = np.einsum("cii->c", S)
+    with np.errstate(invalid="ignore", over="ignore"):
+        use = (counts >= MIN_COUNT) & np.all(np.isfinite(delta), axis=1) & (tr > 0)
+        use &= np.abs(np.linalg.det(np.where(use[:, None, None], S, np.eye(d)))) > 1e-9 * np.where(use, tr, 1.0) ** d
+    g = np.zeros((n_cells, d))
+    if use.any():
+        g[use] = np.linalg.solve(S[use], delta[use][:, :, None])[:, :, 0]
+    return counts, ybar, dy, S, g, use
+
+
+def regression_weights(cells: np.ndarray, y: np.ndarray, cell_weight: np.ndarray, centroids: np.ndarray
+                       ) -> np.ndarray:
+    """The weights w_i of the regression area mean (module docstring) of simplices in `cells` centred at `y`.
+
+    `cell_weight` (n_cells,): the cells' material W_c; `centroids` (n_cells, d): the cells' material centroids
+    m_c (NaN: the cell keeps its plain mean). Cells without simplices are left out and the rest renormalized, as
+    in the area mean. Sum of the weights: 1 (0 when no cell holds both simplices and material).
+    """
+    c = np.asarray(cells, dtype=np.int64).ravel()
+    y = np.asarray(y, dtype=float)
+    W = np.asarray(cell_weight, dtype=float)
+    if c.size == 0:
+        return np.zeros(0)
+    n_cells = max(int(c.max()) + 1, W.size)
+    Wf = np.zeros(n_cells)
+    Wf[:W.size] = W
+    M = np.full((n_cells, y.shape[1]), np.nan)
+    M[:len(centroids)] = centroids
+    counts, _, dy, _, g, _ = _cell_fits(c, y, M, n_cells)
+    sw = float(Wf[counts > 0].sum())
+    if not sw > 0:
+        return np.zeros(c.size)
+    return Wf[c] / (sw * counts[c]) * (1.0 + np.einsum("ij,ij->i", dy, g[c]))
+
+
+def regression_summaries(values: np.ndarray, cells: np.ndarray, y: np.ndarray, cell_weight: np.ndarray,
+                         centroids: np.ndarray, *, ci: float = 0.95) -> Tuple[List[Summary], np.ndarray, np.ndarray]:
+    """The regression area mean of every column of `values` (n, Q): (summaries, weights, rows used).
+
+    Rows with a non-finite value in any column are left out (invalid simplices are NaN in every quantity); a
+    column NaN elsewhere too gets NaN. std: the plain standard deviation; sem: the regression's (module
+    docstring); CI: mean +- t_{(1+ci)/2, n-1} sem. `weights` are those of the rows used (`rows`), for the
+    particle-block errors.
+    """
+    V = np.asarray(values, dtype=float)
+    n_all, Q = V.shape
+    fin = np.isfinite(V)
+    ok = fin.all(axis=1)
+    rows = np.flatnonzero(ok)
+    n = rows.size
+    bad = (fin != ok[:, None]).any(axis=0)
+    if n == 0:
+        nan = Summary(0, n_all, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area")
+        return [nan] * Q, np.zeros(0), rows
+    c = np.asarray(cells, dtype=np.int64).ravel()[rows]
+    yy = np.asarray(y, dtype=float)[rows]
+    w = regression_weights(c, yy, cell_weight, centroids)
+    G = V[rows]
+    mean = w @ G if w.sum() > 0 else np.full(Q, np.nan)
+    std = G.std(axis=0, ddof=1) if n > 1 else np.full(Q, np.nan)
+    n_cells = int(c.max()) + 1
+    M = np.full((n_cells, yy.shape[1]), np.nan)
+    k = min(n_cells, len(centroids))
+    M[:k] = np.asarray(centroids, dtype=float)[:k]
+    counts, _, dy, S, _, use = _cell_fits(c, yy, M, n_cells)
+    safe = np.maximum(counts, 1.0)
+    gbar = np.stack([np.bincount(c, weights=G[:, q], minlength=n_cells) for q in range(Q)], axis=1) / safe[:, None]
+    e = G - gbar[c]  # (n, Q) residuals about the cell means, then about the cells' fits where they are used
+    if use.any():
+        cov = np.stack([np.stack([np.bincount(c, weights=dy[:, a] * e[:, q], minlength=n_cells)
+                                  for q in range(Q)], axis=1) for a in range(yy.shape[1])], axis=1) / safe[:, None, None]
+        B = np.zeros_like(cov)  # (cells, d, Q) slopes
+        B[use] = np.linalg.solve(S[use], cov[use])
+        e = e - np.einsum("ia,iaq->iq", dy, B[c])
+    p = np.where(use, yy.shape[1], 0)
+    dof = counts - 1 - p
+    ss = np.stack([np.bincount(c, weights=e[:, q] ** 2, minlength=n_cells) for q in range(Q)], axis=1)
+    good = dof > 0
+    pooled = ss[good].sum(axis=0) / dof[good].sum() if good.any() else (std * std)
+    # a cell with residual degrees of freedom: its own residual variance, else the pooled one
+    var_i = np.where(good[c][:, None], (ss / np.maximum(dof, 1)[:, None])[c], pooled[None, :])
+    sem = np.sqrt(np.einsum("i,iq->q", w * w, var_i)) if n > 1 else np.full(Q, np.nan)
+    h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else np.full(Q, np.nan)
+    out = []
+    for q in range(Q):
+        if bad[q]:
+            out.append(Summary(n, n_all - n, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area"))
+        else:
+            out.append(Summary(n, n_all - n, float(mean[q]), float(std[q]), float(sem[q]), float(mean[q] - h[q]),
+                               float(mean[q] + h[q]), ci, "area"))
+    return out, w, rows
+
+
+class CellCentroids:
+    """The material centroid of each cell of a region's area-mean grid, computed with its weights.
+
+    `centroids(name, grid, points, rmax, computed)`: (n_cells, d). Computed (`tiling.material_moments`) when
+    `computed` (the step `tiling.MaterialCells` recomputed the region's weights) differs from the last one;
+    in between, each centroid keeps its place as a fraction of its cell, so it follows the grid as the
+    weights' fractions do (a grid that gained or lost a row takes the fraction of the old cell at the same
+    place relative to the box). Sparse grids: NaN (the cells keep their plain means).
+    """
+
+    def __init__(self) -> None:
+        self._cache: Dict[str, tuple] = {}
+
+    def centroids(self, name: str, grid: CellGrid, points: np.ndarray, rmax: float,
+                  computed: Optional[int]) -> np.ndarray:
+        from reftri.core.tiling import material_moments
+
+        d = np.asarray(points).shape[1]
+        if grid.sparse:
+            return np.full((grid.n_cells, d), np.nan)
+        c = self._cache.get(name)
+        coords = np.stack(np.unravel_index(np.arange(grid.n_cells), grid.shape), axis=1)
+        size = np.where(grid.size > 1e-300, grid.size, 1.0)
+        if c is None or c[0] != computed or c[1].sparse:
+            mm = material_moments(grid, points, rmax)
+            m = mm[1] if mm is not None else np.full((grid.n_cells, d), np.nan)
+            frac = (m - (grid.lo + coords * grid.size)) / size
+            self._cache[name] = (computed, grid, frac)
+            return m
+        old, frac = c[1], c[2]
+        if old.shape != grid.shape:  # as MaterialCells: the old cell at the same place relative to the box
+            centres = (coords + 0.5) / np.asarray(grid.shape)
+            frac = frac[old.index(old.lo + centres * old.span)]
+        return grid.lo + (coords + frac) * grid.size
