@@ -150,6 +150,12 @@ def test_auto_reference_takes_the_walls_only_where_the_exact_tiling_meets_them()
     assert v3.choose_reference("walls", dict(ex, median_ratio=1.06))[0] == "walls"
     assert v3.choose_reference("tiling", ex)[0] == "tiling"
     assert v3.choose_reference("auto", None)[0] == "walls"
+    # the bracket allows for the median's own sampling error (BRACKET_SE of them): seed 1's D22 of triaxial3d.py,
+    # 1.0610 against s / s_c = 1.0582 with a median uncertain by 0.0074, is the wall layers' offset
+    seed1 = {"median_ratio": 1.0610, "centre_layer_ratio_median": 1.0582}
+    assert v3.choose_reference("auto", seed1)[0] == "walls"  # without a standard error: the bare bracket
+    assert v3.choose_reference("auto", dict(seed1, median_ratio_se=0.0074))[0] == "tiling"
+    assert v3.choose_reference("auto", dict(seed1, median_ratio=1.08, median_ratio_se=0.0074))[0] == "walls"
 
 
 def test_criteria_count_steps_within_ten_percent_or_inside_the_ci():

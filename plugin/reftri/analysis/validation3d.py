@@ -94,6 +94,8 @@ AXES = ("x", "y", "z")
 #: the boundary column of the wall gap along each axis (`schema.BOUNDARY_ALIASES`: span_x is also W, ...)
 SPAN_COLUMNS = ("span_x", "span_y", "span_z")
 MEDIAN_TOLERANCE = 0.03
+#: `choose_reference`'s bracket [1, s / s_c] is widened by this many standard errors of the tiling's median ratio
+BRACKET_SE = 2.0
 EQ14_TOLERANCE = 0.05
 #: an axis whose median |d ln s/dt| is below this fraction of the largest axis's is trivially zero (fixed walls)
 TRIVIAL_FRACTION = 1e-3
@@ -444,14 +446,23 @@ def choose_reference(requested: str, exact: Optional[Dict[str, Any]]) -> Tuple[s
     if not exact:
         return "walls", "no exact tiling to arbitrate (no VTU step with velocities)"
     ew, sc = exact["median_ratio"], exact["centre_layer_ratio_median"]
+    se = float(exact.get("median_ratio_se", 0.0) or 0.0)
+    if not np.isfinite(se):
+        se = 0.0
     if abs(ew - 1.0) <= MEDIAN_TOLERANCE:
         return "walls", f"the exact tiling reads {ew:.4f} of the wall rate: the walls are a valid reference"
-    if not 1.0 <= ew <= sc:
-        return "walls", (f"the exact tiling reads {ew:.4f} of the wall rate, outside [1, s / s_c = {sc:.4f}]: not "
-                         "the wall layers' offset, so the walls stay the reference")
+    # the bracket is judged with the median's own sampling error (BRACKET_SE of them): the exact tiling's ratio to
+    # the wall rate scatters by 5-6 % from step to step, so its median over ~100 steps is uncertain by ~0.7 %,
+    # more than seed 1's 0.3 % beyond s / s_c (README, "3D runs")
+    lo, hi = 1.0 - BRACKET_SE * se, sc + BRACKET_SE * se
+    if not lo <= ew <= hi:
+        return "walls", (f"the exact tiling reads {ew:.4f} of the wall rate, outside [1, s / s_c = {sc:.4f}] widened "
+                         f"by {BRACKET_SE:g} standard errors of its median ({se:.4f}): not the wall layers' offset, so "
+                         "the walls stay the reference")
     return "tiling", (f"not checkable against the walls at this size: the material the simplices sample (between "
-                      f"the outer centres) deforms at {ew:.4f} of the wall rate (exact tiling; the centre layers "
-                      f"would say {sc:.4f}), more than {100 * MEDIAN_TOLERANCE:.0f} % off")
+                      f"the outer centres) deforms at {ew:.4f} of the wall rate (exact tiling, median's standard "
+                      f"error {se:.4f}; the centre layers would say {sc:.4f}), more than "
+                      f"{100 * MEDIAN_TOLERANCE:.0f} % off")
 
 
 def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", estimator: str = "auto",
@@ -621,8 +632,11 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             else:
                 chk["tiling"] = criteria(ex, m, lo, hi, have)
                 chk["tiling"]["interval"] = "estimate"
+            sd_ratio = float(e_over_w.std(ddof=1)) if e_over_w.size > 1 else float("nan")
             chk["exact_tiling"] = {"steps": int(have.sum()), "median_ratio": float(np.median(e_over_w)),
-                                   "sd_ratio": float(e_over_w.std(ddof=1)) if e_over_w.size > 1 else float("nan"),
+                                   "sd_ratio": sd_ratio,
+                                   # the median's standard error, sqrt(pi/2) sd / sqrt(n) (normal steps)
+                                   "median_ratio_se": float(np.sqrt(np.pi / 2) * sd_ratio / np.sqrt(e_over_w.size)),
                                    "centre_layer_ratio_median": float(np.nanmedian(layer[axis][have])),
                                    **{key: float(np.nanmedian(val[have])) for key, val in profile[axis].items()}}
         elif reference == "tiling":
