@@ -39,26 +39,60 @@ from reftri.core.stats import CellGrid, Summary, _t_quantile
 MIN_COUNT = 8
 
 
+def _sums(c: np.ndarray, X: np.ndarray, n_cells: int) -> np.ndarray:
+    """Per-cell sums of the columns of X (n, k): (n_cells, k), one bincount."""
+    k = X.shape[1]
+    idx = (c[:, None] * k + np.arange(k)).ravel()
+    return np.bincount(idx, weights=X.ravel(), minlength=n_cells * k).reshape(n_cells, k)
+
+
+def _det(S: np.ndarray) -> np.ndarray:
+    """Determinants of (C, d, d) matrices (d = 2, 3 written out; numpy's otherwise)."""
+    d = S.shape[1]
+    if d == 3:
+        return (S[:, 0, 0] * (S[:, 1, 1] * S[:, 2, 2] - S[:, 1, 2] * S[:, 2, 1])
+                - S[:, 0, 1] * (S[:, 1, 0] * S[:, 2, 2] - S[:, 1, 2] * S[:, 2, 0])
+                + S[:, 0, 2] * (S[:, 1, 0] * S[:, 2, 1] - S[:, 1, 1] * S[:, 2, 0]))
+    if d == 2:
+        return S[:, 0, 0] * S[:, 1, 1] - S[:, 0, 1] * S[:, 1, 0]
+    return np.linalg.det(S)
+
+
 def _cell_fits(cells: np.ndarray, y: np.ndarray, mbar: np.ndarray, n_cells: int):
-    """Per occupied cell: counts, ybar, S^-1 (m - ybar) (zero where the cell keeps its plain mean)."""
+    """Per cell: counts, dy = y - ybar (per simplex), S, g = S^-1 (m - ybar) (zero where the cell keeps its plain
+    mean) and whether the cell's fit is used."""
     n, d = y.shape
     counts = np.bincount(cells, minlength=n_cells).astype(float)
-    safe = np.maximum(counts, 1.0)
-    ybar = np.stack([np.bincount(cells, weights=y[:, a], minlength=n_cells) for a in range(d)], axis=1) / safe[:, None]
+    safe = np.maximum(counts, 1.0)[:, None]
+    ybar = _sums(cells, y, n_cells) / safe
     dy = y - ybar[cells]
-    S = np.empty((n_cells, d, d))
-    for a in range(d):
-        for b in range(a, d):
-            S[:, a, b] = S[:, b, a] = np.bincount(cells, weights=dy[:, a] * dy[:, b], minlength=n_cells) / safe
+    S = (_sums(cells, (dy[:, :, None] * dy[:, None, :]).reshape(n, d * d), n_cells) / safe).reshape(n_cells, d, d)
     delta = mbar - ybar
     tr = np.einsum("cii->c", S)
     with np.errstate(invalid="ignore", over="ignore"):
         use = (counts >= MIN_COUNT) & np.all(np.isfinite(delta), axis=1) & (tr > 0)
-        use &= np.abs(np.linalg.det(np.where(use[:, None, None], S, np.eye(d)))) > 1e-9 * np.where(use, tr, 1.0) ** d
+        use &= np.abs(_det(S)) > 1e-9 * np.where(use, tr, 1.0) ** d
     g = np.zeros((n_cells, d))
     if use.any():
         g[use] = np.linalg.solve(S[use], delta[use][:, :, None])[:, :, 0]
-    return counts, ybar, dy, S, g, use
+    return counts, dy, S, g, use
+
+
+def _padded(cells: np.ndarray, cell_weight: np.ndarray, centroids: np.ndarray, d: int):
+    n_cells = max(int(cells.max()) + 1, len(cell_weight))
+    W = np.zeros(n_cells)
+    W[:len(cell_weight)] = cell_weight
+    M = np.full((n_cells, d), np.nan)
+    k = min(n_cells, len(centroids))
+    M[:k] = np.asarray(centroids, dtype=float)[:k]
+    return n_cells, W, M
+
+
+def _weights(cells: np.ndarray, W: np.ndarray, counts: np.ndarray, dy: np.ndarray, g: np.ndarray) -> np.ndarray:
+    sw = float(W[counts > 0].sum())
+    if not sw > 0:
+        return np.zeros(cells.size)
+    return W[cells] / (sw * counts[cells]) * (1.0 + np.einsum("ij,ij->i", dy, g[cells]))
 
 
 def regression_weights(cells: np.ndarray, y: np.ndarray, cell_weight: np.ndarray, centroids: np.ndarray
@@ -71,19 +105,11 @@ def regression_weights(cells: np.ndarray, y: np.ndarray, cell_weight: np.ndarray
     """
     c = np.asarray(cells, dtype=np.int64).ravel()
     y = np.asarray(y, dtype=float)
-    W = np.asarray(cell_weight, dtype=float)
     if c.size == 0:
         return np.zeros(0)
-    n_cells = max(int(c.max()) + 1, W.size)
-    Wf = np.zeros(n_cells)
-    Wf[:W.size] = W
-    M = np.full((n_cells, y.shape[1]), np.nan)
-    M[:len(centroids)] = centroids
-    counts, _, dy, _, g, _ = _cell_fits(c, y, M, n_cells)
-    sw = float(Wf[counts > 0].sum())
-    if not sw > 0:
-        return np.zeros(c.size)
-    return Wf[c] / (sw * counts[c]) * (1.0 + np.einsum("ij,ij->i", dy, g[c]))
+    n_cells, W, M = _padded(c, np.asarray(cell_weight, dtype=float), centroids, y.shape[1])
+    counts, dy, _, g, _ = _cell_fits(c, y, M, n_cells)
+    return _weights(c, W, counts, dy, g)
 
 
 def regression_summaries(values: np.ndarray, cells: np.ndarray, y: np.ndarray, cell_weight: np.ndarray,
@@ -107,32 +133,29 @@ def regression_summaries(values: np.ndarray, cells: np.ndarray, y: np.ndarray, c
         return [nan] * Q, np.zeros(0), rows
     c = np.asarray(cells, dtype=np.int64).ravel()[rows]
     yy = np.asarray(y, dtype=float)[rows]
-    w = regression_weights(c, yy, cell_weight, centroids)
-    G = V[rows]
-    mean = w @ G if w.sum() > 0 else np.full(Q, np.nan)
+    d = yy.shape[1]
+    G = V[rows] if n < n_all else V
+    n_cells, W, M = _padded(c, np.asarray(cell_weight, dtype=float), centroids, d)
+    counts, dy, S, g, use = _cell_fits(c, yy, M, n_cells)
+    w = _weights(c, W, counts, dy, g)
+    # einsum, not @: a BLAS gemv starts OpenBLAS's threads, which spin the other core (stats.summarize_columns)
+    mean = np.einsum("i,iq->q", w, G) if w.sum() > 0 else np.full(Q, np.nan)
     std = G.std(axis=0, ddof=1) if n > 1 else np.full(Q, np.nan)
-    n_cells = int(c.max()) + 1
-    M = np.full((n_cells, yy.shape[1]), np.nan)
-    k = min(n_cells, len(centroids))
-    M[:k] = np.asarray(centroids, dtype=float)[:k]
-    counts, _, dy, S, _, use = _cell_fits(c, yy, M, n_cells)
-    safe = np.maximum(counts, 1.0)
-    gbar = np.stack([np.bincount(c, weights=G[:, q], minlength=n_cells) for q in range(Q)], axis=1) / safe[:, None]
-    e = G - gbar[c]  # (n, Q) residuals about the cell means, then about the cells' fits where they are used
+    safe = np.maximum(counts, 1.0)[:, None]
+    e = G - (_sums(c, G, n_cells) / safe)[c]  # (n, Q) residuals about the cell means, then about the fits
     if use.any():
-        cov = np.stack([np.stack([np.bincount(c, weights=dy[:, a] * e[:, q], minlength=n_cells)
-                                  for q in range(Q)], axis=1) for a in range(yy.shape[1])], axis=1) / safe[:, None, None]
+        cov = (_sums(c, (dy[:, :, None] * e[:, None, :]).reshape(n, d * Q), n_cells) / safe).reshape(n_cells, d, Q)
         B = np.zeros_like(cov)  # (cells, d, Q) slopes
         B[use] = np.linalg.solve(S[use], cov[use])
         e = e - np.einsum("ia,iaq->iq", dy, B[c])
-    p = np.where(use, yy.shape[1], 0)
-    dof = counts - 1 - p
-    ss = np.stack([np.bincount(c, weights=e[:, q] ** 2, minlength=n_cells) for q in range(Q)], axis=1)
+    dof = counts - 1 - np.where(use, d, 0)
+    ss = _sums(c, e * e, n_cells)
     good = dof > 0
     pooled = ss[good].sum(axis=0) / dof[good].sum() if good.any() else (std * std)
     # a cell with residual degrees of freedom: its own residual variance, else the pooled one
-    var_i = np.where(good[c][:, None], (ss / np.maximum(dof, 1)[:, None])[c], pooled[None, :])
-    sem = np.sqrt(np.einsum("i,iq->q", w * w, var_i)) if n > 1 else np.full(Q, np.nan)
+    var_c = np.where(good[:, None], ss / np.maximum(dof, 1)[:, None], pooled[None, :])
+    sem = np.sqrt(np.einsum("cq,c->q", var_c, _sums(c, (w * w)[:, None], n_cells)[:, 0])) if n > 1 else \
+        np.full(Q, np.nan)
     h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else np.full(Q, np.nan)
     out = []
     for q in range(Q):
