@@ -47,6 +47,7 @@ from reftri.core.quantities import quantity  # noqa: E402
 from reftri.core import region_stats  # noqa: E402
 from reftri.core.regions import Box  # noqa: E402
 from reftri.core.sampling import sample_simplices  # noqa: E402
+from reftri.core.regression_mean import CellCentroids  # noqa: E402
 from reftri.core.tiling import MaterialCells, material_tiling_simplices, tiling_measure  # noqa: E402
 from reftri.analysis.validation3d import exact_tiling, integrated_gradient, tiling_difference_variances  # noqa: E402
 
@@ -114,22 +115,31 @@ def exact_mean(x, v, tiling, region, name) -> float:
     return float(np.einsum("ij,mij->", A, LV) / vol[inside].sum())
 
 
-def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None, area_cell=1.0):
+#: the area means (`--area-mean`, as TrackerConfig.area_mean; auto: regression in 3D)
+AREA_MEAN = "auto"
+
+
+def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None, area_cell=1.0, area_mean=None):
     """The region's means and CI half-widths as the Tracker computes them (`region_statistics`, the same code).
 
     In 3D also the interval `reftri validate` judges a step against the exact tiling with: the particle-block
     one widened to the error of estimate - tiling (`validation3d.tiling_difference_variances`), returned under
     the key ("area", "difference") (and "plain"), to be tallied against the exact tiling only. `area_cell`: the
-    area means' cells in edge lengths (the particle blocks stay at one edge, block_cell = 1)."""
+    area means' cells in edge lengths (the particle blocks stay at one edge, block_cell = 1). `area_mean`: as the
+    Tracker's option (auto: the regression area mean in 3D, `regression_mean`)."""
     s = sample_simplices(x, radii, edge, count, seed=rng, exclude=exclude, warn=False)
     fields = simplex_fields(x, v, s)
     q = quantity(fields, name)
     cells = MaterialCells(1)  # the Tracker's cell weights (tiling.MaterialCells)
     rmax = float(np.max(radii))
+    area_mean = AREA_MEAN if area_mean is None else area_mean
+    regression = area_mean == "regression" or (area_mean == "auto" and x.shape[1] == 3)
+    centroids = CellCentroids()
     stats = region_stats.region_statistics(
         {name: q}, x[s].mean(axis=1), fields, {"r": region}, ci=CI, ci_method="t", cell_size=area_cell * edge,
         points=x, cell_grid=lambda rname, pts: cells.grid(rname, pts, area_cell * edge, rmax), velocities=v, simplices=s,
-        block_size=edge)["r"]
+        block_size=edge, cell_centroids=(lambda rname, grid, pts: centroids.centroids(rname, grid, pts, rmax, 0))
+        if regression else None)["r"]
     hw = lambda summ: (summ.mean, 0.5 * (summ.ci_high - summ.ci_low))  # noqa: E731
     out = {("plain", "plain"): hw(stats.plain[name]), ("area", "stratified"): hw(stats.area[name])}
     if stats.plain_block:
@@ -142,7 +152,8 @@ def estimates(x, v, radii, tiling, region, name, edge, count, rng, exclude=None,
             for est, summ in (("plain", stats.plain_block[name]), ("area", stats.area_block[name])):
                 A = region_stats.linear_component(name, x.shape[1])
                 ve, _, vd = tiling_difference_variances(x, v, s, valid, st, til, [("k", region, A)], estimator=est,
-                                                        cell=area_cell * edge, block=edge, rmax=rmax)["k"]
+                                                        cell=area_cell * edge, block=edge, rmax=rmax,
+                                                        regression=regression)["k"]
                 k = np.sqrt(max(summ.sem ** 2 + vd - ve, 0.0)) / summ.sem
                 out[(est, "difference")] = (summ.mean, k * 0.5 * (summ.ci_high - summ.ci_low))
     return out
@@ -231,11 +242,15 @@ def main(argv=None) -> int:
     p.add_argument("--run-every", type=int, default=1, help="every N-th VTU step of a run")
     p.add_argument("--area-cell", type=float, default=1.0,
                    help="the area means' cells in edge lengths (default 1; the particle blocks stay at 1 edge)")
+    p.add_argument("--area-mean", choices=("auto", "cells", "regression"), default="auto",
+                   help="the area means, as TrackerConfig.area_mean (auto: the regression area mean in 3D)")
     p.add_argument("--quick", action="store_true", help="40 trials, 1 sample per step of every 3rd step")
     a = p.parse_args(argv)
     if a.quick:
         a.seeds, a.run_seeds, a.run_every = 40, 1, 3
     warnings.simplefilter("ignore", RuntimeWarning)
+    global AREA_MEAN
+    AREA_MEAN = a.area_mean
     table = {}
     run_synthetic(a.seeds, a.cases, a.dims, table, a.area_cell)
     for r in a.runs:
