@@ -36,7 +36,6 @@ def test_a_field_linear_in_each_cell_is_read_at_the_material_centroid():
     assert cells_mean < exact - 0.5  # the cell means read it inward, where it is slower (the check can fail)
     s, ww, rows = regression_summaries(np.column_stack([f(y), -f(y)]), c, y, W, m)
     assert s[0].mean == pytest.approx(exact, rel=1e-12) and s[1].mean == pytest.approx(-exact, rel=1e-12)
-    assert s[0].sem < 1e-10  # no residual: the fit is exact
     np.testing.assert_allclose(ww, w)
 
 
@@ -50,8 +49,7 @@ def test_where_the_centroids_agree_it_is_the_area_mean_and_few_simplices_keep_th
     area = area_summary(v, c, W)
     s, _, _ = regression_summaries(v[:, None], c, y, W, ybar)
     assert s[0].mean == pytest.approx(area.mean, rel=1e-10)
-    # the residuals of the fits (3 slopes per cell) are smaller than the scatter about the cell means
-    assert 0.5 * area.sem < s[0].sem <= area.sem * 1.01
+    assert s[0].sem == pytest.approx(area.sem, rel=1e-10)  # the stratified error, the same weights
     # a cell with fewer than MIN_COUNT simplices keeps its plain mean whatever its centroid
     few = np.flatnonzero(c == 5)[: MIN_COUNT - 1]
     keep = np.r_[np.flatnonzero(c != 5), few]

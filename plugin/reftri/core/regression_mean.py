@@ -21,8 +21,11 @@ the scatter of ybar_c), and linear in the simplices' values with weights
 
 so the particle-block standard error (`stats.ParticleBlocks.sem_columns`, any linear weights) applies as it is.
 Cells with fewer than MIN_COUNT simplices, or whose centroids do not span d dimensions, keep the plain cell
-mean. The simplices' own (stratified) standard error is the regression's: sum_i w_i^2 e_i^2 n_c/(n_c - 1 - d)
-from the residuals e_i of each cell's fit (the stratified one of `area_summary` where a cell keeps its mean).
+mean. The simplices' own (stratified) standard error: sum_c s_c^2 sum_{i in c} w_i^2, s_c^2 the scatter about
+the cell's mean (pooled for cells of one simplex): `area_summary`'s, with these weights (the same where the
+centroids agree). Not about the fits: where a shear band crosses a cell its profile is no straight line, and the
+fits' residuals gave intervals that held a band's smooth field in 40 % of the trials of
+benchmarks/ci_coverage.py (about the cell means 85 %; in 3D the particle-block errors are the ones to use).
 
 `tiling.material_moments` gives m_c (the same material as the cells' weights); `CellCentroids` carries it
 between recomputations as `tiling.MaterialCells` carries the weights.
@@ -136,23 +139,21 @@ def regression_summaries(values: np.ndarray, cells: np.ndarray, y: np.ndarray, c
     d = yy.shape[1]
     G = V[rows] if n < n_all else V
     n_cells, W, M = _padded(c, np.asarray(cell_weight, dtype=float), centroids, d)
-    counts, dy, S, g, use = _cell_fits(c, yy, M, n_cells)
+    counts, dy, _, g, _ = _cell_fits(c, yy, M, n_cells)
     w = _weights(c, W, counts, dy, g)
     # einsum, not @: a BLAS gemv starts OpenBLAS's threads, which spin the other core (stats.summarize_columns)
     mean = np.einsum("i,iq->q", w, G) if w.sum() > 0 else np.full(Q, np.nan)
     std = G.std(axis=0, ddof=1) if n > 1 else np.full(Q, np.nan)
     safe = np.maximum(counts, 1.0)[:, None]
-    e = G - (_sums(c, G, n_cells) / safe)[c]  # (n, Q) residuals about the cell means, then about the fits
-    if use.any():
-        cov = (_sums(c, (dy[:, :, None] * e[:, None, :]).reshape(n, d * Q), n_cells) / safe).reshape(n_cells, d, Q)
-        B = np.zeros_like(cov)  # (cells, d, Q) slopes
-        B[use] = np.linalg.solve(S[use], cov[use])
-        e = e - np.einsum("ia,iaq->iq", dy, B[c])
-    dof = counts - 1 - np.where(use, d, 0)
+    # the scatter about the cell means, as the area mean's stratified error (not about the fits: where a band
+    # crosses a cell its profile is no straight line, and the fit's residuals made the interval cover a
+    # band's smooth field in 40 % of the trials, benchmarks/ci_coverage.py)
+    e = G - (_sums(c, G, n_cells) / safe)[c]
+    dof = counts - 1
     ss = _sums(c, e * e, n_cells)
     good = dof > 0
     pooled = ss[good].sum(axis=0) / dof[good].sum() if good.any() else (std * std)
-    # a cell with residual degrees of freedom: its own residual variance, else the pooled one
+    # a cell of several simplices: its own variance, else the pooled one
     var_c = np.where(good[:, None], ss / np.maximum(dof, 1)[:, None], pooled[None, :])
     sem = np.sqrt(np.einsum("cq,c->q", var_c, _sums(c, (w * w)[:, None], n_cells)[:, 0])) if n > 1 else \
         np.full(Q, np.nan)
