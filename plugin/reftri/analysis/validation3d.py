@@ -550,6 +550,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
     # error and its covariance with the estimate add to the estimate's recorded variance, and the tiling's own
     extra = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
     tiling_var = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
+    diff_var = {(reg, axis): np.full(t.size, np.nan) for axis, _, reg in specs}
     edge = float(summary.get("edge_length") or 0.0)
     area_cell = float(summary.get("config", {}).get("area_cell", 1.0) or 0.0)
     block_cell = float(summary.get("config", {}).get("block_cell") or (area_cell if area_cell > 0 else 1.0))
@@ -580,6 +581,7 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             for key, (ve, vt, vd) in var.items():
                 extra[key][i] = vd - ve
                 tiling_var[key][i] = vt
+                diff_var[key][i] = vd
         means = exact_region_means(xs, vs, rs, {reg: regions[reg] for _, _, reg in specs}, tiling=tiling)
         for axis, _, reg in specs:
             if reg in means:
@@ -615,7 +617,10 @@ def validate_3d(run_dir: Path, *, after: float = 0.01, region: str = "middle", e
             if se is not None and np.isfinite(extra[(reg, axis)][have]).any():
                 # judged with the interval of the difference (`tiling_difference_variances`): the estimate's
                 # interval widened by SE(E - T) / SE(E) about its mean
-                k = np.sqrt(np.maximum(se ** 2 + extra[(reg, axis)], 0.0)) / se
+                # (at least the difference's noise variance: the recorded error's weights may differ a little
+                # from these, e.g. cell weights or centroids carried between recomputations, and se^2 - ve is the
+                # estimate's trend part, never negative)
+                k = np.sqrt(np.maximum(se ** 2 + extra[(reg, axis)], diff_var[(reg, axis)])) / se
                 k = np.where(np.isfinite(k), k, 1.0)
                 chk["tiling"] = criteria(ex, m, m - k * (m - lo), m + k * (hi - m), have)
                 chk["tiling"]["interval"] = "difference"
