@@ -87,3 +87,29 @@ def test_material_moments_match_the_volumes_and_the_centroids_follow_the_grid():
     np.testing.assert_allclose(carried[:, 1], first[:, 1] * 1.1, rtol=1e-9, atol=1e-9)
     fresh = cc.centroids("r", g3, y, 0.4, computed=10)
     assert np.nanmax(np.abs(fresh - carried)) < 0.3
+
+
+def test_compiled_kernel_gives_the_array_codes_numbers_to_rounding():
+    pytest.importorskip("numba")
+    from reftri.core import _regression_numba
+    from reftri.core.regression_mean import _array_summaries, _padded
+
+    rng = np.random.default_rng(11)
+    for trial in range(6):
+        d = 2 + trial % 2
+        n = int(rng.integers(40, 3000))
+        y = rng.random((n, d)) * 3
+        c = np.floor(y[:, 0]).astype(np.int64) * 3 + np.floor(y[:, 1]).astype(np.int64)
+        if trial == 2:
+            c[:5] = 9  # a cell of few simplices (the plain cell mean) ...
+            c[5] = 10  # ... and one of a single simplex (the pooled variance)
+        n_cells = int(c.max()) + 1
+        W = 0.2 + rng.random(n_cells)
+        m = rng.random((n_cells, d)) * 3
+        m[1] = np.nan  # a sparse cell's centroid: the plain mean
+        G = np.column_stack([np.sin(2 * y[:, 0]) + rng.normal(0, 0.2, n), y @ rng.normal(size=d), rng.random(n)])
+        nc, Wp, Mp = _padded(c, W, m, d)
+        a = _array_summaries(c, y, G, Wp, Mp, nc)
+        b = _regression_numba.regression_fit(c, y, G, Wp, Mp, float(MIN_COUNT))
+        for x1, x2, what in zip(a, b, ("weights", "mean", "std", "sem")):
+            np.testing.assert_allclose(x2, x1, rtol=1e-11, atol=1e-14, err_msg=f"{what}, trial {trial}")

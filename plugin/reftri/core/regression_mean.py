@@ -36,10 +36,25 @@ from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 
-from reftri.core.stats import CellGrid, Summary, _t_quantile
+from reftri.core.stats import CellGrid, Summary, _block_kernels, _t_quantile
 
 #: a cell's fit needs at least this many simplices (d + 1 parameters; fewer: the plain cell mean)
 MIN_COUNT = 8
+
+_NUMBA = None
+
+
+def _kernels(work: float):
+    """The compiled kernel (`_regression_numba`) where numba is there and the work (simplices x columns) is worth
+    it (`neighbours.COMPILED_MIN_WORK`, by size alone, as `stats._block_kernels`), else None: the array code."""
+    global _NUMBA
+    if _block_kernels(work) is None:
+        return None
+    if _NUMBA is None:
+        from reftri.core import _regression_numba
+
+        _NUMBA = _regression_numba
+    return _NUMBA
 
 
 def _sums(c: np.ndarray, X: np.ndarray, n_cells: int) -> np.ndarray:
@@ -111,6 +126,9 @@ def regression_weights(cells: np.ndarray, y: np.ndarray, cell_weight: np.ndarray
     if c.size == 0:
         return np.zeros(0)
     n_cells, W, M = _padded(c, np.asarray(cell_weight, dtype=float), centroids, y.shape[1])
+    kern = _kernels(c.size * (y.shape[1] + 1))
+    if kern is not None:
+        return kern.regression_fit(c, np.ascontiguousarray(y), np.zeros((c.size, 0)), W, M, float(MIN_COUNT))[0]
     counts, dy, _, g, _ = _cell_fits(c, y, M, n_cells)
     return _weights(c, W, counts, dy, g)
 
@@ -139,6 +157,26 @@ def regression_summaries(values: np.ndarray, cells: np.ndarray, y: np.ndarray, c
     d = yy.shape[1]
     G = V[rows] if n < n_all else V
     n_cells, W, M = _padded(c, np.asarray(cell_weight, dtype=float), centroids, d)
+    kern = _kernels(n * (d + Q))
+    if kern is not None:  # the same estimator in a few compiled passes (the same numbers to rounding)
+        w, mean, std, sem = kern.regression_fit(c, np.ascontiguousarray(yy), np.ascontiguousarray(G), W, M,
+                                                float(MIN_COUNT))
+    else:
+        w, mean, std, sem = _array_summaries(c, yy, G, W, M, n_cells)
+    h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else np.full(Q, np.nan)
+    out = []
+    for q in range(Q):
+        if bad[q]:
+            out.append(Summary(n, n_all - n, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area"))
+        else:
+            out.append(Summary(n, n_all - n, float(mean[q]), float(std[q]), float(sem[q]), float(mean[q] - h[q]),
+                               float(mean[q] + h[q]), ci, "area"))
+    return out, w, rows
+
+
+def _array_summaries(c: np.ndarray, yy: np.ndarray, G: np.ndarray, W: np.ndarray, M: np.ndarray, n_cells: int):
+    """(weights, mean, std, sem) of `regression_summaries` by array code (`_regression_numba.regression_fit`)."""
+    n, Q = G.shape
     counts, dy, _, g, _ = _cell_fits(c, yy, M, n_cells)
     w = _weights(c, W, counts, dy, g)
     # einsum, not @: a BLAS gemv starts OpenBLAS's threads, which spin the other core (stats.summarize_columns)
@@ -157,15 +195,7 @@ def regression_summaries(values: np.ndarray, cells: np.ndarray, y: np.ndarray, c
     var_c = np.where(good[:, None], ss / np.maximum(dof, 1)[:, None], pooled[None, :])
     sem = np.sqrt(np.einsum("cq,c->q", var_c, _sums(c, (w * w)[:, None], n_cells)[:, 0])) if n > 1 else \
         np.full(Q, np.nan)
-    h = _t_quantile(0.5 + ci / 2.0, n - 1) * sem if n > 1 else np.full(Q, np.nan)
-    out = []
-    for q in range(Q):
-        if bad[q]:
-            out.append(Summary(n, n_all - n, np.nan, np.nan, np.nan, np.nan, np.nan, ci, "area"))
-        else:
-            out.append(Summary(n, n_all - n, float(mean[q]), float(std[q]), float(sem[q]), float(mean[q] - h[q]),
-                               float(mean[q] + h[q]), ci, "area"))
-    return out, w, rows
+    return w, mean, std, sem
 
 
 class CellCentroids:
