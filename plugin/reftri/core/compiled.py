@@ -14,8 +14,8 @@ from reftri.core.tiling import material_volumes
 
 
 def warm_up() -> bool:
-    """Compile (or load from numba's cache) every kernel of the sampler, the area means and the particle-block
-    errors, 2D and 3D, dense and hashed grids; False without numba."""
+    """Compile (or load from numba's cache) every kernel of the sampler, the area means (also the regression
+    area mean's) and the particle-block errors, 2D and 3D, dense and hashed grids; False without numba."""
     if numba_kernels(work=None) is None:
         return False
 
@@ -36,4 +36,8 @@ def warm_up() -> bool:
         rows, a = np.arange(len(s)), np.full(len(s), 1.0 / max(len(s), 1))
         pb.sem_columns(rows, a, np.eye(d)[None])
         pb.sem_columns(rows, a, np.eye(d)[None], strata=np.arange(len(s)) % 3)
+        from reftri.core import _regression_numba  # the regression area mean (3D's default)
+
+        _regression_numba.regression_fit(np.arange(40, dtype=np.int64) % 2, x[:40].copy(), np.ones((40, 2)),
+                                         np.ones(2), np.zeros((2, d)), 8.0)
     return True
