@@ -478,19 +478,29 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     if 0 <= ci < n0 and 0 <= cj < n1:  # the point's own run, whole
         base = (ci * n1 + cj) * n2
         best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
-    for i in range(max(ci - 1, 0), min(ci + 1, n0 - 1) + 1):
-        a = 0.0 if i == ci else (gl0 if i < ci else gh0)
-        if a > best * _PRUNE:
-            continue
-        for j in range(max(cj - 1, 0), min(cj + 1, n1 - 1) + 1):
-            if i == ci and j == cj:
-                continue
-            b = a + (0.0 if j == cj else (gl1 if j < cj else gh1))
-            if b > best * _PRUNE:
-                continue
-            base = (i * n1 + j) * n2
-            best, bi = _scan_nearest(starts[base + k0], starts[base + k1 + 1], xs, pid, px, py, pz, d3, best, bi)
+    # the 8 runs around it, those across a face first (nearer): each one a range of the cell list, empty where
+    # outside the grid or farther than the best so far (selects, not branches: which runs are read depends on
+    # the point, and a mispredicted branch cost more than the range; 10-15 % faster than nested loops)
+    best, bi = _run_beside(ci - 1, cj, gl0, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci + 1, cj, gh0, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci, cj - 1, gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci, cj + 1, gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci - 1, cj - 1, gl0 + gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci - 1, cj + 1, gl0 + gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci + 1, cj - 1, gh0 + gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci + 1, cj + 1, gh0 + gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
     return bi, best
+
+
+@njit(cache=True, inline="always")
+def _run_beside(i, j, a, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi):
+    """`_snap_dense`'s 3D run of cells k0..k1 along z at (i, j), gap a (squared) from the point: scanned unless
+    outside the grid or farther than the best so far (`_PRUNE`), then an empty range."""
+    read = 0 <= i < n0 and 0 <= j < n1 and a <= best * _PRUNE
+    base = (i * n1 + j) * n2 if read else 0
+    s0 = starts[base + k0] if read else 0
+    s1 = starts[base + k1 + 1] if read else 0
+    return _scan_nearest(s0, s1, xs, pid, px, py, pz, True, best, bi)
 
 
 @njit(cache=True)
@@ -513,12 +523,13 @@ def nearest(q, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, 
 
 
 @njit(cache=True)
-def ideal_vertices(centres, turns, template, reach_lo, reach_hi):
+def ideal_vertices(centres, turns, template, reach_lo, reach_hi, raw):
     """The ideal vertices (B, d+1, 3) of the proposals (the regular simplex `template` rotated by `turns`, 2D:
     angles, 3D: unit quaternions (w, x, y, z), about each centre; a zero third coordinate in 2D), and whether each
     proposal may snap (B,): no ideal vertex outside [reach_lo, reach_hi] (the candidates' box widened by the
     snap radius). The 2D and 3D arithmetic is written out (the same operations in the same order as the loops
-    over axes it replaced)."""
+    over axes it replaced). raw: the 3D turns are `_random_turns`' normal draws not yet divided by their norm,
+    divided here as numpy does it (sqrt(((w^2 + x^2) + y^2) + z^2): the same unit quaternions)."""
     B, d = centres.shape
     d3 = d == 3
     n_v = d + 1
@@ -533,7 +544,21 @@ def ideal_vertices(centres, turns, template, reach_lo, reach_hi):
         c0 = centres[b, 0]
         c1 = centres[b, 1]
         if d3:
-            quaternion_rotation(turns[b, 0], turns[b, 1], turns[b, 2], turns[b, 3], R)
+            w = turns[b, 0]
+            qx = turns[b, 1]
+            qy = turns[b, 2]
+            qz = turns[b, 3]
+            if raw:
+                nq = w * w
+                nq += qx * qx
+                nq += qy * qy
+                nq += qz * qz
+                nq = np.sqrt(nq)
+                w = w / nq
+                qx = qx / nq
+                qy = qy / nq
+                qz = qz / nq
+            quaternion_rotation(w, qx, qy, qz, R)
             r00 = R[0, 0]
             r01 = R[0, 1]
             r02 = R[0, 2]
@@ -575,11 +600,12 @@ def ideal_vertices(centres, turns, template, reach_lo, reach_hi):
 
 @njit(cache=True)
 def snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge, prefer,
-                   min_quality, xs):
+                   min_quality, xs, order):
     """The rest of `propose` for the proposals `good` with ideal vertices `ideal` (`ideal_vertices`): snap each
     vertex, and keep the simplex if its vertices are distinct particles and |quality| >= min_quality
     (`kinematics.simplex_quality`), reoriented positively (vertices 1 and 2 swapped). Returns (B, d+1) particle
-    indices, rows of -1 where rejected. `xs`: the particles' coordinates in cell order, read by `_snap_dense`
+    indices, rows of -1 where rejected; with `order` (B,), only the rows kept, in that order (`_in_order`). `xs`: the
+    particles' coordinates in cell order, read by `_snap_dense`
     where it applies (k_near = 1 on a dense grid; the same answers as `_snap`): only the cells a proposal's snaps
     read need be in place (`request`, `place`)."""
     B, n_v, _ = ideal.shape
@@ -685,18 +711,39 @@ def snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_nea
             vid[2] = t
         for k in range(n_v):
             out[b, k] = vid[k]
+    if order.shape[0] == B and B > 0:
+        return _in_order(out, order)
     return out
 
 
 @njit(cache=True)
+def _in_order(out, order):
+    """The rows out[order] not rejected (first entry >= 0), in that order: `sample_simplices`' random order."""
+    m = 0
+    for j in range(order.shape[0]):
+        if out[order[j], 0] >= 0:
+            m += 1
+    res = np.empty((m, out.shape[1]), np.int64)
+    m = 0
+    for j in range(order.shape[0]):
+        b = order[j]
+        if out[b, 0] >= 0:
+            for k in range(out.shape[1]):
+                res[m, k] = out[b, k]
+            m += 1
+    return res
+
+
+@njit(cache=True)
 def propose(centres, turns, template, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius,
-            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs):
+            inv_edge, prefer, min_quality, reach_lo, reach_hi, xs, raw, order):
     """The whole proposal of `sample_simplices` for each centre, compiled: `ideal_vertices` (an ideal vertex
-    beyond the snap radius of the candidates' box drops the proposal before any search), then `snap_proposals`.
-    Returns (B, d+1) particle indices, rows of -1 where rejected."""
-    ideal, good = ideal_vertices(centres, turns, template, reach_lo, reach_hi)
+    beyond the snap radius of the candidates' box drops the proposal before any search; raw: 3D turns not yet
+    divided by their norm), then `snap_proposals`. Returns (B, d+1) particle indices, rows of -1 where rejected;
+    with `order` (B,), only the rows kept, in that order."""
+    ideal, good = ideal_vertices(centres, turns, template, reach_lo, reach_hi, raw)
     return snap_proposals(ideal, good, starts, pid, x, lo, inv_g, dims, bits, r2, k_near, score_radius, inv_edge,
-                          prefer, min_quality, xs)
+                          prefer, min_quality, xs, order)
 
 
 @njit(cache=True)

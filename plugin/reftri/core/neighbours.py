@@ -47,6 +47,8 @@ COMPILED_MIN_WORK = 2000
 #: half the cells; beyond 1.5 nearly every cell, and the extra pass of asking costs more than it saves)
 LAZY_COVER = 1.5
 
+_NO_ORDER = np.empty(0, dtype=np.int64)  # `SnapIndex.propose` without an order: every row, rejected ones as -1
+
 
 def numba_kernels(work: Optional[float] = None):
     """The compiled kernels module, or None without numba (REFTRI_NO_NUMBA=1 forces None, for tests).
@@ -139,6 +141,8 @@ class SnapIndex:
             hi = np.array([pts[:, a].max() for a in range(self.d)])
         self._box_lo = np.asarray(lo, dtype=float).copy()
         self._box_hi = np.asarray(hi, dtype=float).copy()
+        self._reach_lo = self._box_lo - self.radius  # (where an ideal vertex may still snap)
+        self._reach_hi = self._box_hi + self.radius
         n = self.cand.size
         dims = grid_dims(lo, hi, self.radius, limit=max(4 * n, 1 << 16) if dense_limit is None else dense_limit)
         self._lo = np.zeros(3)
@@ -198,23 +202,24 @@ class SnapIndex:
 
     def propose(self, centres: np.ndarray, turns: np.ndarray, template: np.ndarray, min_quality: float, *,
                 k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
-                prefer: float = 0.0) -> np.ndarray:
+                prefer: float = 0.0, raw: bool = False, order: Optional[np.ndarray] = None) -> np.ndarray:
         """Compiled only: the simplices (particle indices) of `sample_simplices`'s proposals
-        (`_grid_numba.propose`); score_radius is indexed by particle."""
+        (`_grid_numba.propose`); score_radius is indexed by particle. (B, d+1), rows of -1 where rejected; with
+        `order` (a permutation of the B proposals), only the simplices kept, in that order. raw: 3D turns are
+        `_random_turns`' normal draws not yet divided by their norm (the kernels do it, the same numbers)."""
         sr = np.zeros(1) if score_radius is None else np.ascontiguousarray(score_radius, dtype=float)
         kern = self._k
+        order = _NO_ORDER if order is None else np.ascontiguousarray(order, dtype=np.int64)
+        centres = np.ascontiguousarray(centres, dtype=float)
+        turns = np.ascontiguousarray(turns, dtype=float)
+        template = np.ascontiguousarray(template, dtype=float)
         if self._lazy and int(k) > 1:
             self._place_all()
         if not self._lazy:
-            return kern.propose(np.ascontiguousarray(centres, dtype=float), np.ascontiguousarray(turns, dtype=float),
-                                np.ascontiguousarray(template, dtype=float), self._starts, self._pid, self.x,
-                                self._lo, self._inv, self._dims, self._bits, self.radius ** 2, int(k), sr,
-                                1.0 / edge, float(prefer), float(min_quality),
-                                self._box_lo - self.radius, self._box_hi + self.radius, self._xs)
-        ideal, good = kern.ideal_vertices(np.ascontiguousarray(centres, dtype=float),
-                                          np.ascontiguousarray(turns, dtype=float),
-                                          np.ascontiguousarray(template, dtype=float),
-                                          self._box_lo - self.radius, self._box_hi + self.radius)
+            return kern.propose(centres, turns, template, self._starts, self._pid, self.x, self._lo, self._inv,
+                                self._dims, self._bits, self.radius ** 2, int(k), sr, 1.0 / edge, float(prefer),
+                                float(min_quality), self._reach_lo, self._reach_hi, self._xs, bool(raw), order)
+        ideal, good = kern.ideal_vertices(centres, turns, template, self._reach_lo, self._reach_hi, bool(raw))
         if self._gen == 254:  # (state is uint8: every cell not placed yet, from here on)
             self._place_all()
         else:
@@ -225,7 +230,7 @@ class SnapIndex:
                            self._xs)
         return kern.snap_proposals(ideal, good, self._starts, self._pid, self.x, self._lo, self._inv, self._dims,
                                    self._bits, self.radius ** 2, int(k), sr, 1.0 / edge, float(prefer),
-                                   float(min_quality), self._xs)
+                                   float(min_quality), self._xs, order)
 
     def query(self, q: np.ndarray, k: int = 1, score_radius: Optional[np.ndarray] = None, edge: float = 1.0,
               prefer: float = 0.0) -> Tuple[np.ndarray, np.ndarray]:

@@ -511,13 +511,15 @@ def sample_simplices(
             if dry >= 2:
                 break
             continue
-        turns = _random_turns(rng, B, d)
-        order = rng.permutation(B)  # proposed in grid order (neighbours together), used in random order
         if index.compiled:  # the whole proposal in one compiled pass
+            # `_random_turns`' draws (3D: the normal quaternions, divided by their norm in the kernel)
+            turns = rng.normal(size=(B, 4)) if d == 3 else _random_turns(rng, B, d)
+            order = rng.permutation(B)  # proposed in grid order (neighbours together), used in random order
             s = index.propose(centres, turns, template, min_quality, k=k_near, score_radius=score_radius,
-                              edge=edge_length, prefer=prefer_large)[order]
-            s = s[s[:, 0] >= 0]
+                              edge=edge_length, prefer=prefer_large, raw=d == 3, order=order)
         else:
+            turns = _random_turns(rng, B, d)
+            order = rng.permutation(B)
             ideal = centres[:, None, :] + np.matmul(_rotations(turns, d), template.T).transpose(0, 2, 1)
             nbr, _ = index.query(ideal.reshape(-1, d), k=k_near, score_radius=score_radius, edge=edge_length,
                                  prefer=prefer_large)
