@@ -210,12 +210,14 @@ def build(x, cand, lo, inv_g, dims, bits, inv_c, cdims, occ):
 
 @njit(cache=True)
 def count_cells(x, cand, every, lo, inv_g, dims, inv_c, cdims, occ):
-    """The first pass of `build` on a dense grid, alone: (starts (T+1,), cell (n,) int32, each candidate's cell).
-    every: the candidates are every row of x (0, 1, ..., N-1; cand is not read).
+    """The first pass of `build` on a dense grid, alone: (starts (T+1,), cell (n,) int32, each candidate's cell,
+    fill (T,), a copy of starts[:-1] for `place`). every: the candidates are every row of x (0, 1, ..., N-1; cand
+    is not read).
 
     The particles are then placed by `place`, all of them or only those of the cells asked for (`request`): the
     same cell list as `build`'s wherever it is read. Marks the coarse grid's occupied cells in `occ` as `build`
-    does (cdims[0] > 0).
+    does (cdims[0] > 0). The grids' corners and sizes are read into locals once (numba cannot know that the
+    stores to starts and occ leave them alone; 2D at 10^6 particles: 6.3 -> 4.5 ms).
     """
     n = x.shape[0] if every else cand.shape[0]
     d = x.shape[1]
@@ -224,22 +226,52 @@ def count_cells(x, cand, every, lo, inv_g, dims, inv_c, cdims, occ):
     cell = np.empty(n, np.int32)
     coarse = cdims[0] > 0
     n0, n1, n2 = dims[0] - 1, dims[1] - 1, dims[2] - 1
-    for p in range(n):
-        q = p if every else cand[p]
-        i = min(max(_coord(x[q, 0], lo[0], inv_g), 0), n0)
-        j = min(max(_coord(x[q, 1], lo[1], inv_g), 0), n1)
-        k = min(max(_coord(x[q, 2], lo[2], inv_g), 0), n2) if d == 3 else np.int64(0)
-        c = (i * dims[1] + j) * dims[2] + k
-        cell[p] = c
-        starts[c + 1] += 1
-        if coarse:
-            ci = min(max(_coord(x[q, 0], lo[0], inv_c), 0), cdims[0] - 1)
-            cj = min(max(_coord(x[q, 1], lo[1], inv_c), 0), cdims[1] - 1)
-            ck = min(max(_coord(x[q, 2], lo[2], inv_c), 0), cdims[2] - 1) if d == 3 else np.int64(0)
-            occ[(ci * cdims[1] + cj) * cdims[2] + ck] = True
+    l0 = lo[0]
+    l1 = lo[1]
+    l2 = lo[2]
+    d1 = dims[1]
+    d2 = dims[2]
+    c0, c1, c2 = cdims[0] - 1, cdims[1] - 1, cdims[2] - 1
+    e1 = cdims[1]
+    e2 = cdims[2]
+    if d == 2:
+        for p in range(n):
+            q = p if every else cand[p]
+            u = x[q, 0]
+            v = x[q, 1]
+            i = min(max(_coord(u, l0, inv_g), 0), n0)
+            j = min(max(_coord(v, l1, inv_g), 0), n1)
+            c = i * d1 + j
+            cell[p] = c
+            starts[c + 1] += 1
+            if coarse:
+                ci = min(max(_coord(u, l0, inv_c), 0), c0)
+                cj = min(max(_coord(v, l1, inv_c), 0), c1)
+                occ[ci * e1 + cj] = True
+    else:
+        for p in range(n):
+            q = p if every else cand[p]
+            u = x[q, 0]
+            v = x[q, 1]
+            w = x[q, 2]
+            i = min(max(_coord(u, l0, inv_g), 0), n0)
+            j = min(max(_coord(v, l1, inv_g), 0), n1)
+            k = min(max(_coord(w, l2, inv_g), 0), n2)
+            c = (i * d1 + j) * d2 + k
+            cell[p] = c
+            starts[c + 1] += 1
+            if coarse:
+                ci = min(max(_coord(u, l0, inv_c), 0), c0)
+                cj = min(max(_coord(v, l1, inv_c), 0), c1)
+                ck = min(max(_coord(w, l2, inv_c), 0), c2)
+                occ[(ci * e1 + cj) * e2 + ck] = True
+    fill = np.empty(n_cells, np.int64)
+    acc = np.int64(0)
     for c in range(n_cells):
-        starts[c + 1] += starts[c]
-    return starts, cell
+        fill[c] = acc
+        acc += starts[c + 1]
+        starts[c + 1] = acc
+    return starts, cell, fill
 
 
 @njit(cache=True)
@@ -439,7 +471,12 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     particles' coordinates `xs` sorted by cell; in 2D, 3 runs along y): the point's own run first, then the
     others unless their gap (squared distance from the point to the run's cells) exceeds the best so far
     (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding);
-    in 2D, in each run the point's own cell first, then the two beside it unless farther (`_scan_run`)."""
+    in 2D, in each run the point's own cell first, then the two beside it unless farther (`_scan_run`); in 3D,
+    those across a face first, each as a range of the cell list that is empty where skipped (`_run_beside`; in
+    2D the same made the captured 2D frames' sampling 5 % slower). (Tried in 3D and dropped, same answers but slower on the captured 3D frames: the cells of a run pruned along z as
+    well, branchless or not; the particles of a cell sorted along the run's axis and read outwards from the
+    point with an early stop; pruning the runs in nested loops, which mispredicts; a whole proposal fused into
+    one loop with its ideal vertices.)"""
     ci, gl0, gh0 = _axis_cell(px, lo[0], inv_g, g)
     cj, gl1, gh1 = _axis_cell(py, lo[1], inv_g, g)
     n0 = dims[0]
@@ -481,26 +518,26 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     # the 8 runs around it, those across a face first (nearer): each one a range of the cell list, empty where
     # outside the grid or farther than the best so far (selects, not branches: which runs are read depends on
     # the point, and a mispredicted branch cost more than the range; 10-15 % faster than nested loops)
-    best, bi = _run_beside(ci - 1, cj, gl0, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci + 1, cj, gh0, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci, cj - 1, gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci, cj + 1, gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci - 1, cj - 1, gl0 + gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci - 1, cj + 1, gl0 + gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci + 1, cj - 1, gh0 + gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
-    best, bi = _run_beside(ci + 1, cj + 1, gh0 + gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi)
+    best, bi = _run_beside(ci - 1, cj, gl0, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci + 1, cj, gh0, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci, cj - 1, gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci, cj + 1, gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci - 1, cj - 1, gl0 + gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci - 1, cj + 1, gl0 + gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci + 1, cj - 1, gh0 + gl1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
+    best, bi = _run_beside(ci + 1, cj + 1, gh0 + gh1, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi)
     return bi, best
 
 
 @njit(cache=True, inline="always")
-def _run_beside(i, j, a, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, best, bi):
-    """`_snap_dense`'s 3D run of cells k0..k1 along z at (i, j), gap a (squared) from the point: scanned unless
-    outside the grid or farther than the best so far (`_PRUNE`), then an empty range."""
+def _run_beside(i, j, a, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi):
+    """`_snap_dense`'s 3D run of cells k0..k1 along z at (i, j), gap a (squared) from the point: scanned unless outside the grid or farther than the best so
+    far (`_PRUNE`), then an empty range."""
     read = 0 <= i < n0 and 0 <= j < n1 and a <= best * _PRUNE
     base = (i * n1 + j) * n2 if read else 0
     s0 = starts[base + k0] if read else 0
     s1 = starts[base + k1 + 1] if read else 0
-    return _scan_nearest(s0, s1, xs, pid, px, py, pz, True, best, bi)
+    return _scan_nearest(s0, s1, xs, pid, px, py, pz, d3, best, bi)
 
 
 @njit(cache=True)
@@ -800,57 +837,101 @@ def support_cells(occ, dims, anchor, side, lo, hi):
     row-major) dilated by one cell (the 3^d neighbourhood), and for each supported cell, in row-major order, its
     part of the box [lo, hi] (cell_lo, cell_hi, volume; cells missing the box left out). The same operations as
     the array code it replaced (anchor + coordinate * side; the volume the product of the extents in axis order).
-    Returns (dense (flat bool), cell_lo, cell_hi, volume)."""
+    Returns (dense (flat bool), cell_lo, cell_hi, volume).
+
+    The dilation axis by axis (the same cells as the 3^d block around each occupied one), and each axis' part of
+    the box computed once per coordinate, not per cell (the same numbers: 2D at 10^6 particles, 72,000 cells,
+    2.4 -> 1.3 ms CPU for 268 x 268 cells, 30 % occupied)."""
     d = dims.shape[0]
     n0 = dims[0]
     n1 = dims[1]
     n2 = dims[2] if d == 3 else 1
-    dense = np.zeros(n0 * n1 * n2, np.bool_)
+    m_all = n0 * n1 * n2
+    dense = np.zeros(m_all, np.bool_)
+    tmp = np.zeros(m_all, np.bool_)
+    # along the last axis (k), then j, then i: a cell is supported if some cell within one step per axis is occupied
+    for r in range(n0 * n1):
+        b = r * n2
+        for k in range(n2):
+            if occ[b + k]:
+                tmp[b + k] = True
+                if k > 0:
+                    tmp[b + k - 1] = True
+                if k + 1 < n2:
+                    tmp[b + k + 1] = True
     for i in range(n0):
         for j in range(n1):
+            b = (i * n1 + j) * n2
             for k in range(n2):
-                if not occ[(i * n1 + j) * n2 + k]:
-                    continue
-                for a in range(max(i - 1, 0), min(i + 1, n0 - 1) + 1):
-                    for b in range(max(j - 1, 0), min(j + 1, n1 - 1) + 1):
-                        for c in range(max(k - 1, 0), min(k + 1, n2 - 1) + 1):
-                            dense[(a * n1 + b) * n2 + c] = True
+                if tmp[b + k]:
+                    dense[b + k] = True
+                    if j > 0:
+                        dense[b - n2 + k] = True
+                    if j + 1 < n1:
+                        dense[b + n2 + k] = True
+    tmp[:] = False
+    row = n1 * n2
+    for i in range(n0):
+        b = i * row
+        for t in range(row):
+            if dense[b + t]:
+                tmp[b + t] = True
+                if i > 0:
+                    tmp[b - row + t] = True
+                if i + 1 < n0:
+                    tmp[b + row + t] = True
+    dense = tmp
+    # each axis' coordinates' parts of the box: u = max(anchor + c * side, lo), w = min(that + side, hi)
+    nmax = max(n0, max(n1, n2))
+    axu = np.empty((3, nmax))
+    axw = np.empty((3, nmax))
+    axe = np.empty((3, nmax))
+    for a in range(d):
+        for c in range(dims[a]):
+            cl = anchor[a] + c * side
+            u = max(cl, lo[a])
+            w = min(cl + side, hi[a])
+            axu[a, c] = u
+            axw[a, c] = w
+            axe[a, c] = w - u
     m = 0
-    for c in range(dense.shape[0]):
+    for c in range(m_all):
         if dense[c]:
             m += 1
     cell_lo = np.empty((m, d))
     cell_hi = np.empty((m, d))
     vol = np.empty(m)
-    crd = np.zeros(3, np.int64)
-    e = np.zeros(3)
     kept = 0
     c = -1
     for i in range(n0):
+        e0 = axe[0, i]
         for j in range(n1):
+            e1 = axe[1, j]
             for k in range(n2):
                 c += 1
                 if not dense[c]:
                     continue
-                crd[0] = i
-                crd[1] = j
-                crd[2] = k
-                keep = True
-                for a in range(d):
-                    cl = anchor[a] + crd[a] * side
-                    u = max(cl, lo[a])
-                    w = min(cl + side, hi[a])
-                    cell_lo[kept, a] = u
-                    cell_hi[kept, a] = w
-                    e[a] = w - u
-                    if not (e[a] >= 0):
-                        keep = False
-                if keep:
-                    v = e[0]
-                    for a in range(1, d):
-                        v *= e[a]
-                    vol[kept] = v
-                    kept += 1
+                if d == 3:
+                    e2 = axe[2, k]
+                    if not (e0 >= 0 and e1 >= 0 and e2 >= 0):
+                        continue
+                    cell_lo[kept, 0] = axu[0, i]
+                    cell_lo[kept, 1] = axu[1, j]
+                    cell_lo[kept, 2] = axu[2, k]
+                    cell_hi[kept, 0] = axw[0, i]
+                    cell_hi[kept, 1] = axw[1, j]
+                    cell_hi[kept, 2] = axw[2, k]
+                    v = e0 * e1
+                    vol[kept] = v * e2
+                else:
+                    if not (e0 >= 0 and e1 >= 0):
+                        continue
+                    cell_lo[kept, 0] = axu[0, i]
+                    cell_lo[kept, 1] = axu[1, j]
+                    cell_hi[kept, 0] = axw[0, i]
+                    cell_hi[kept, 1] = axw[1, j]
+                    vol[kept] = e0 * e1
+                kept += 1
     return dense, cell_lo[:kept], cell_hi[:kept], vol[:kept]
 
 

@@ -165,9 +165,8 @@ class SnapIndex:
             # dense (cell numbers in int32): count, then place the candidates (all, or cell by cell: `lazy`);
             # every particle a candidate: the kernels read no index array
             self._every = bool(every_row) and n == x.shape[0]
-            self._starts, self._cell = kern.count_cells(x, self.cand, self._every, self._lo, self._inv, self._dims,
-                                                        inv_c, cdims, occ)
-            self._fill = self._starts[:-1].copy()
+            self._starts, self._cell, self._fill = kern.count_cells(x, self.cand, self._every, self._lo, self._inv,
+                                                                    self._dims, inv_c, cdims, occ)
             self._pid = np.empty(n, dtype=np.int64)
             self._xs = np.empty((n, self.d))  # the candidates' coordinates in cell order (`_grid_numba._snap_dense`)
             self._state = np.zeros(1, dtype=np.uint8)

@@ -22,6 +22,7 @@ its cells (a large 2D specimen), its candidates are placed only in the cells eac
 """
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 import operator
@@ -60,6 +61,15 @@ def _regular_simplex(d: int, edge: float) -> np.ndarray:
     if np.linalg.det(E) < 0:
         v = v[[0, 2, 1, 3]]
     return v
+
+
+@functools.lru_cache(maxsize=32)
+def _template(d: int, edge: float) -> Tuple[np.ndarray, float]:
+    """`_regular_simplex(d, edge)` and its circumradius, the largest vertex norm: kept, as a worker samples with
+    the same edge every step (its determinant and norms cost more than the rest of a round's set-up). Shared:
+    not to be written to (left writeable: the kernels would compile a second, read-only variant)."""
+    t = _regular_simplex(d, edge)
+    return t, float(np.linalg.norm(t, axis=1).max())
 
 
 def _random_turns(rng: np.random.Generator, count: int, d: int) -> np.ndarray:
@@ -228,7 +238,11 @@ class _Support:
 
     @property
     def total(self) -> float:
-        return float(self.volume.sum())
+        """The supported volume (computed once: the sampling loop asks every round)."""
+        t = self.__dict__.get("_total")
+        if t is None:
+            t = self._total = float(self.volume.sum())
+        return t
 
     def contains(self, p: np.ndarray) -> np.ndarray:
         """Whether points lie in a supported cell and in the box."""
@@ -313,7 +327,9 @@ class _Support:
 
     def uniform(self, rng: np.random.Generator, batch: int) -> np.ndarray:
         """`batch` independent uniform points over the supported part of the box (sorted by cell)."""
-        cum = np.cumsum(self.volume)
+        cum = self.__dict__.get("_cum")
+        if cum is None:  # (once: every refill round draws from it)
+            cum = self._cum = np.cumsum(self.volume)
         c = np.sort(np.minimum(np.searchsorted(cum, rng.random(batch) * cum[-1], side="right"), cum.size - 1))
         lo = self.cell_lo[c]
         return lo + rng.random((batch, self.d)) * (self.cell_hi[c] - lo)
@@ -471,9 +487,9 @@ def sample_simplices(
                 RuntimeWarning)
         return empty
 
-    template = _regular_simplex(d, edge_length)
+    template, circumradius = _template(d, float(edge_length))
     snap = snap_tolerance * edge_length
-    reach = float(np.linalg.norm(template, axis=1).max()) + snap  # circumradius + snap distance
+    reach = circumradius + snap  # circumradius + snap distance
     coarse = grid_dims(blo, bhi, reach, limit=max(4 * cand.size, 1 << 16))
     k_near = 1 if prefer_large <= 0 else min(4, cand.size)
     # lazy: the candidates are sorted into the snap cells only where a proposal's vertices come near
