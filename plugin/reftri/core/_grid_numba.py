@@ -936,6 +936,38 @@ def support_cells(occ, dims, anchor, side, lo, hi):
 
 
 @njit(cache=True)
+def uniform_points(cum, u, w, cell_lo, cell_hi):
+    """`sampling._Support.uniform`, compiled: for each uniform u[i] (in [0, 1)) the supported cell
+    min(searchsorted(cum, u[i] * cum[-1], side="right"), size - 1) (cum: the cells' cumulative volumes), the cells
+    sorted, and in the i-th the point cell_lo + w[i] * (cell_hi - cell_lo) (w (batch, d) uniform): the numbers of
+    the array code it replaced."""
+    m = u.shape[0]
+    n = cum.shape[0]
+    d = cell_lo.shape[1]
+    total = cum[n - 1]
+    c = np.empty(m, np.int64)
+    for i in range(m):
+        v = u[i] * total
+        a = 0
+        b = n
+        while a < b:  # the first cumulative volume above v
+            h = (a + b) >> 1
+            if cum[h] <= v:
+                a = h + 1
+            else:
+                b = h
+        c[i] = min(a, n - 1)
+    c.sort()
+    out = np.empty((m, d))
+    for i in range(m):
+        k = c[i]
+        for a in range(d):
+            lo = cell_lo[k, a]
+            out[i, a] = lo + w[i, a] * (cell_hi[k, a] - lo)
+    return out
+
+
+@njit(cache=True)
 def dense_contains(p, lo, hi, anchor, side, dense, ddims):
     """`sampling._Support.contains` on its dense grid, compiled."""
     m, d = p.shape
@@ -1023,3 +1055,15 @@ def keyset_grow(table, size):
                 j = (j + 1) & mask
             new[j] = t
     return new
+
+
+@njit(cache=True)
+def keyset_add(table, s, n, size):
+    """`sampling._KeySet.insert` in one call: the simplices' keys (`simplex_keys`), the set grown (doubled,
+    `keyset_grow`) until at most half full after them (`size` keys in it now), then `keyset_insert`. Returns
+    (table, fresh, number inserted)."""
+    keys = simplex_keys(s, n)
+    while 2 * (size + keys.shape[0]) > table.shape[0]:
+        table = keyset_grow(table, 2 * table.shape[0])
+    fresh, added = keyset_insert(table, keys)
+    return table, fresh, added

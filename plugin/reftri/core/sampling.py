@@ -330,6 +330,9 @@ class _Support:
         cum = self.__dict__.get("_cum")
         if cum is None:  # (once: every refill round draws from it)
             cum = self._cum = np.cumsum(self.volume)
+        if self._k is not None:  # the same numbers in one compiled pass (the same draws, in the same order)
+            u = rng.random(batch)
+            return self._k.uniform_points(cum, u, rng.random((batch, self.d)), self.cell_lo, self.cell_hi)
         c = np.sort(np.minimum(np.searchsorted(cum, rng.random(batch) * cum[-1], side="right"), cum.size - 1))
         lo = self.cell_lo[c]
         return lo + rng.random((batch, self.d)) * (self.cell_hi[c] - lo)
@@ -361,10 +364,8 @@ class _KeySet:
         self.size = 0
 
     def insert(self, s: np.ndarray) -> np.ndarray:
-        keys = self._k.simplex_keys(np.ascontiguousarray(s, dtype=np.int64), self.n)
-        while 2 * (self.size + keys.shape[0]) > self.table.shape[0]:
-            self.table = self._k.keyset_grow(self.table, 2 * self.table.shape[0])
-        fresh, added = self._k.keyset_insert(self.table, keys)
+        self.table, fresh, added = self._k.keyset_add(self.table, np.ascontiguousarray(s, dtype=np.int64), self.n,
+                                                      self.size)
         self.size += int(added)
         return fresh
 
