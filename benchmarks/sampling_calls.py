@@ -14,15 +14,22 @@ Compare two checkouts by running it alternately from each (A B B A), or in one p
 under another package name (what the figures below did: main's plugin/reftri copied to reftri_old with its
 imports renamed, both replayed in turn, 4 rounds of the best of 5 passes).
 
-Measured (session 8, helper snap, CPU per call, A B B A in one process, load 1.6-3.6 on the 2-core host; main
-9b7caa0 against branch snap):
-- 3D: 4.01-4.39 ms (main) -> 3.71-3.88 ms (snap). Of a call, the compiled proposals (`_grid_numba.propose`) are
-  about 2.2-2.4 ms (14,900 snaps of 4 vertices' worth per step, ~150 ns each: the 3^3 block read as 9 runs),
-  numpy's normal draws for the rotations 0.25 ms, the rest Python and small numpy calls.
-- 2D (1200 disks): 6.7-6.8 ms both (the 2D snap unchanged).
-- 2D at 10^6 disks, 12,000 triangles (/tmp/prof2d.py-like, Tracker step, CPU): `count_cells` 6.3 -> 4.5 ms in
-  isolation (in the step most of SnapIndex.__init__'s 11-15 ms is the first touch of its fresh arrays),
-  `support_cells` 2.4 -> 1.3 ms.
+Measured (session 8, helper snap, CPU; main 880d974 against branch snap; load 0.7-1.5 on the 2-core host unless
+said; the same simplices and rng states in every pair):
+- This script, main then snap, least of 10 passes: 3D 4.04 -> 3.51 ms, 2D 7.10 -> 6.46 ms per call (both
+  hashes f023e5bea9078a73 and 38ec117efbdfec30).
+- 3D captured calls (A B B A in one process, best of 5 passes): 4.19-4.74 ms (main) -> 3.82-3.88 ms (snap) per
+  call. Of a call, the compiled proposals (`_grid_numba.propose`, the 32 captured propose calls of 10 steps)
+  2.30-2.36 -> 2.22-2.27 ms per step, the snaps alone 150-156 -> 137-141 ns each (about 14,900 snaps per step;
+  3^3 block read as 9 runs of 3 cells, ~19 particles and ~3 runs read per snap); numpy's normal draws for the
+  rotations about 0.25 ms; the rest Python and small numpy calls (rounds, support, key set, index set-up).
+- 2D captured calls (1200 disks): 7.67-7.88 -> 7.31-7.49 ms per call (the 2D snap itself unchanged).
+- 2D at 10^6 disks, 12,000 triangles (the Tracker step of /tmp/prof2d.py, CPU per step over 11 steps, main and
+  snap alternating, 3 pairs): sample_simplices 46.1-53.7 -> 42.6-44.5 ms, the step 84.0-95.5 -> 80.6-83.3 ms.
+  `count_cells` 6.3 -> 4.5 ms in isolation; in the step most of SnapIndex.__init__'s 11-16 ms is the first touch
+  of its fresh arrays (page faults): lending the arrays of the index before to the next one saved nothing in
+  sampling and cost the rest of the step more (other large arrays then got fresh pages), so it was dropped.
+  `support_cells` 2.4 -> 1.3 ms (268 x 268 cells, 30 % occupied).
 """
 from __future__ import annotations
 
