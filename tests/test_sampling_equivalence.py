@@ -320,3 +320,39 @@ def test_sampler_gives_the_same_simplices_with_the_lazy_cell_list_or_without(d, 
         monkeypatch.setattr(neighbours, "LAZY_COVER", cover)
         out.append(reftri.sample_simplices(x, r, 3.0, 400, seed=5, warn=False))
     assert out[0].shape[0] > 300 and np.array_equal(out[0], out[1])
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_compiled_support_gives_the_array_codes_cells_and_points(d):
+    """`_Support` with the kernels (`support_cells`: the dilation and each cell's part of the box;
+    `uniform_points`: the refills' cells and points) against its array code, on random occupancies of a dense
+    grid (sparse, half and nearly full) with a sampling box that cuts cells off: the same cells, volumes and
+    points bit for bit, from the same draws."""
+    pytest.importorskip("numba")
+    from reftri.core.neighbours import numba_kernels
+    from reftri.core.sampling import _Support
+
+    kern = numba_kernels()
+    rng = np.random.default_rng(40 + d)
+    drawn = 0
+    for dims_d, frac in (((9, 14, 5)[:d], 0.05), ((30, 7, 11)[:d], 0.5), ((4, 5, 6)[:d], 0.95), ((1, 3, 1)[:d], 1.0)):
+        dims = np.ones(3, dtype=np.int64)
+        dims[:d] = dims_d
+        occ = rng.random(int(np.prod(dims))) < frac
+        side = 1.7
+        blo = rng.normal(size=d)
+        lo = blo + rng.random(d) * 0.45 * side
+        hi = blo + np.asarray(dims_d) * side - rng.random(d) * 0.45 * side
+        x = np.zeros((1, d))
+        fast = _Support(x, np.arange(1), blo, None, side, lo, hi, dims, occ.copy(), kernels=kern)
+        slow = _Support(x, np.arange(1), blo, None, side, lo, hi, dims, occ.copy(), kernels=None)
+        for name in ("cell_lo", "cell_hi", "volume"):
+            assert np.array_equal(getattr(fast, name), getattr(slow, name)), name
+        assert np.array_equal(fast._dense, slow._dense)
+        assert fast.total == slow.total
+        drawn += fast.total > 0
+        for batch in (1, 50, 3000) if fast.total > 0 else ():
+            a, b = np.random.default_rng(batch), np.random.default_rng(batch)
+            assert np.array_equal(fast.uniform(a, batch), slow.uniform(b, batch))
+            assert a.bit_generator.state == b.bit_generator.state
+    assert drawn >= 3
