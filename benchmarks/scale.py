@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: float = 5.0,
-          block_sem: str = "particles") -> dict:
+          block_sem: str = "particles", order: str = "lattice") -> dict:
     """One configuration, in this process: returns the figures as a dict."""
 
     import reftri
@@ -55,6 +55,8 @@ def child(n: int, d: int, count: int, steps: int, seed: int, edge_diameters: flo
     x += rng.uniform(-0.2, 0.2, x.shape)
     radii = rng.uniform(0.35, 0.5, n)
     ids = np.arange(n, dtype=np.int64)
+    if order == "random":  # the particles in no spatial order (ids given at random, e.g. by a pour), gathered by id
+        x = x[rng.permutation(n)]
     L = np.zeros((d, d))
     L[0, 1], L[1, 1], L[0, 0] = 0.02, -0.01, 0.005
     frames = []
@@ -123,7 +125,7 @@ def run_config(n: int, d: int, args) -> dict:
     count = args.count if n > 10 ** 4 or args.small_count is None else args.small_count
     cmd = [sys.executable, __file__, "--child", str(n), str(d), "--count", str(count), "--steps",
            str(args.steps), "--seed", str(args.seed), "--edge-diameters", str(args.edge_diameters),
-           "--block-sem", args.block_sem]
+           "--block-sem", args.block_sem, "--order", args.order]
     p = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=3600)
     if p.returncode != 0:
         raise SystemExit(f"child {n} {d}D failed:\n{p.stderr[-3000:]}")
@@ -194,6 +196,9 @@ def main(argv=None) -> int:
     ap.add_argument("--edge-diameters", type=float, default=5.0, help="simplex edge in mean diameters")
     ap.add_argument("--block-sem", default="particles", choices=("particles", "off"),
                     help="the Tracker's block_sem option ('off': no particle-block errors, whose fits are per particle)")
+    ap.add_argument("--order", default="lattice", choices=("lattice", "random"),
+                    help="the frames' particle order: the lattice's rows (default), or random (ids with no spatial "
+                         "order, as after a pour: every pass over the particles then misses the cache)")
     ap.add_argument("--small", action="store_true",
                     help="the worker's scenes instead: 2D 1,200 particles with 12,000 triangles of 5.6 diameters "
                          "(the default YADE scene: 8 d50 of its disks), 3D 1,000 with 3,000 tetrahedra of 5 "
@@ -209,7 +214,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     if args.child:
         print(json.dumps(child(args.child[0], args.child[1], args.count, args.steps, args.seed, args.edge_diameters,
-                               args.block_sem)))
+                               args.block_sem, args.order)))
         return 0
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; python {platform.python_version()}; code "

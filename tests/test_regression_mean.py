@@ -113,3 +113,39 @@ def test_compiled_kernel_gives_the_array_codes_numbers_to_rounding():
         b = _regression_numba.regression_fit(c, y, G, Wp, Mp, float(MIN_COUNT))
         for x1, x2, what in zip(a, b, ("weights", "mean", "std", "sem")):
             np.testing.assert_allclose(x2, x1, rtol=1e-11, atol=1e-14, err_msg=f"{what}, trial {trial}")
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_material_centroids_are_the_mean_of_the_material_fine_cells(d):
+    """material_moments sums each coarse cell's fine cells by reshaping (no index arrays): the centroids equal the
+    mean position of the material's fine cells listed one by one (np.nonzero of the same closed mask)."""
+    from reftri.core import tiling
+
+    rng = np.random.default_rng(7 + d)
+    x = rng.random((3000, d)) * 30
+    x = x[(x[:, 0] < 12) | (x[:, 1] > 22)]  # an L-shaped body: empty cells (NaN centroids), part-filled ones
+    g = CellGrid.geometry(np.r_[x, np.zeros((1, d)), np.full((1, d), 30.0)], 4.5)
+    seen = {}
+    real = tiling._closed_mask
+
+    def spy(*a):
+        seen["mask"] = real(*a)
+        seen["m"] = np.asarray(a[6])
+        seen["fs"] = np.asarray(a[2], dtype=float)
+        return seen["mask"]
+
+    tiling._closed_mask = spy
+    try:
+        vol, cen = material_moments(g, x, 0.5)
+    finally:
+        tiling._closed_mask = real
+    idx = np.nonzero(seen["mask"])
+    cell = np.ravel_multi_index([idx[a] // seen["m"][a] for a in range(d)], g.shape)
+    count = np.bincount(cell, minlength=g.n_cells)
+    assert (count == 0).any() and (count > 0).sum() > 4
+    for a in range(d):
+        pos = g.lo[a] + (idx[a] + 0.5) * seen["fs"][a]
+        want = np.bincount(cell, weights=pos, minlength=g.n_cells) / np.maximum(count, 1)
+        np.testing.assert_allclose(cen[count > 0, a], want[count > 0], rtol=1e-12)
+        assert np.isnan(cen[count == 0, a]).all()
+    np.testing.assert_allclose(vol, count * np.prod(seen["fs"]))

@@ -377,13 +377,27 @@ def material_moments(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fin
         f *= 1.5
     origin = grid.lo - M * fs
     mat = _closed_mask(p, origin, fs, F, R, M, m, cells, kern)
-    idx = np.nonzero(mat)
-    flat = np.ravel_multi_index([idx[a] // m[a] for a in range(d)], tuple(cells))
-    n = np.bincount(flat, minlength=grid.n_cells).astype(float)
+    # per coarse cell, by sums over its fine cells (no index arrays: at 10^6 spheres the fine grid has ~16 M
+    # cells, and np.nonzero's three index arrays cost 1.5 s and 0.4 GB): the material's fine cells counted,
+    # and along each axis a the sum of their fine index j inside the coarse cell k (integers, exact)
+    blocks = mat.reshape(tuple(x for a in range(d) for x in (int(cells[a]), int(m[a]))))
+    fine_axes = tuple(2 * a + 1 for a in range(d))
+    n = None
+    first = []
+    for a in range(d):
+        # (cells..., with the fine axis j of axis a after k_a: at position a + 1)
+        along = blocks.sum(axis=tuple(b for b in fine_axes if b != 2 * a + 1), dtype=np.int64)
+        if n is None:
+            n = along.sum(axis=a + 1)
+        j = np.arange(int(m[a]), dtype=np.int64).reshape([-1 if b == a + 1 else 1 for b in range(along.ndim)])
+        first.append((along * j).sum(axis=a + 1))
+    n = n.reshape(-1).astype(float)
     fine_vol = float(np.prod(np.where(flat_axis, 1.0, fs)))
     vol[:] = n * fine_vol
+    coords = np.unravel_index(np.arange(grid.n_cells), tuple(cells))
     with np.errstate(invalid="ignore", divide="ignore"):
         for a in range(d):
-            s = np.bincount(flat, weights=grid.lo[a] + (idx[a] + 0.5) * fs[a], minlength=grid.n_cells)
-            cen[:, a] = np.where(n > 0, s / np.where(n > 0, n, 1.0), np.nan)
+            # the centroid lo + (k m + j + 1/2) fs, j averaged over the material's fine cells
+            jbar = first[a].reshape(-1) / np.where(n > 0, n, 1.0)
+            cen[:, a] = np.where(n > 0, grid.lo[a] + (coords[a] * m[a] + jbar + 0.5) * fs[a], np.nan)
     return vol, cen
