@@ -16,6 +16,7 @@ steps, timed one by one (wall and CPU), frames built beforehand. Beside them, in
 - peak: the process's peak resident memory (ru_maxrss), and how much of it came after the frames were built.
 
     python benchmarks/scale.py [--sizes 1e4 1e5 1e6] [--dims 2 3] [--count 12000] [--png scale.png]
+    python benchmarks/scale.py --sizes 1e6 --order random   # the particles in no spatial order (a pour's ids)
     python benchmarks/scale.py --code /path/to/other/plugin   # the same on another copy of reftri
     python benchmarks/scale.py --small   # the worker's scenes: 2D 1,200 / 12,000 triangles, 3D 1,000 / 3,000
     python benchmarks/scale.py --small --compare /path/to/other/plugin --repeat 4   # A B B A against another

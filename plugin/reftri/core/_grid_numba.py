@@ -473,10 +473,10 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
     (`_PRUNE`: exact ties, e.g. on a lattice, go to the lowest index, where `_snap` could skip one by rounding);
     in 2D, in each run the point's own cell first, then the two beside it unless farther (`_scan_run`); in 3D,
     those across a face first, each as a range of the cell list that is empty where skipped (`_run_beside`; in
-    2D the same made the captured 2D frames' sampling 5 % slower). (Tried in 3D and dropped, same answers but slower on the captured 3D frames: the cells of a run pruned along z as
-    well, branchless or not; the particles of a cell sorted along the run's axis and read outwards from the
-    point with an early stop; pruning the runs in nested loops, which mispredicts; a whole proposal fused into
-    one loop with its ideal vertices.)"""
+    2D the same made the captured 2D frames' sampling 5 % slower). (Tried in 3D and dropped, the same answers
+    but slower on the captured 3D frames: the cells of a run pruned along z as well, branchless or not; the
+    particles of a cell sorted along the run's axis and read outwards from the point with an early stop; pruning
+    the runs in nested loops, which mispredicts; a whole proposal fused into one loop with its ideal vertices.)"""
     ci, gl0, gh0 = _axis_cell(px, lo[0], inv_g, g)
     cj, gl1, gh1 = _axis_cell(py, lo[1], inv_g, g)
     n0 = dims[0]
@@ -531,8 +531,8 @@ def _snap_dense(px, py, pz, d3, starts, xs, pid, lo, inv_g, g, dims, r2):
 
 @njit(cache=True, inline="always")
 def _run_beside(i, j, a, n0, n1, n2, k0, k1, starts, xs, pid, px, py, pz, d3, best, bi):
-    """`_snap_dense`'s 3D run of cells k0..k1 along z at (i, j), gap a (squared) from the point: scanned unless outside the grid or farther than the best so
-    far (`_PRUNE`), then an empty range."""
+    """`_snap_dense`'s 3D run of cells k0..k1 along z at (i, j), gap a (squared) from the point: scanned unless
+    outside the grid or farther than the best so far (`_PRUNE`), then an empty range."""
     read = 0 <= i < n0 and 0 <= j < n1 and a <= best * _PRUNE
     base = (i * n1 + j) * n2 if read else 0
     s0 = starts[base + k0] if read else 0
