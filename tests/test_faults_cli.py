@@ -142,7 +142,19 @@ def test_signal_ends_dumps_and_watch_with_one_line_and_the_summary(tmp_path, com
     summary.json with "interrupted", the series complete."""
     out = tmp_path / "o"
     if command == "dumps":
-        args = ["dumps", DUMPS, "--count", 3000, "--edge-diameters", 3]  # a few tenths of a second per step
+        # 110 frames (the 11 dumps ten times over, their time steps renumbered onwards): a run of several seconds,
+        # so that the signal lands inside it (11 frames took about 0.5 s once the steps got faster, and a signal
+        # after the last step found the process exiting with Python's default handler: rc -15)
+        src = tmp_path / "src"
+        src.mkdir()
+        frames = sorted(DATA.glob("dump.*.liggghts"), key=lambda f: int(f.name.split(".")[1]))
+        for k in range(10):
+            for f in frames:
+                lines = f.read_text().splitlines(keepends=True)
+                step = int(lines[1]) + 10000 * k
+                lines[1] = f"{step}\n"
+                (src / f"dump.{step}.liggghts").write_text("".join(lines))
+        args = ["dumps", str(src / "dump.*.liggghts"), "--count", 3000, "--edge-diameters", 3]
     else:  # watch a folder where two dumps are, waiting for more
         src = tmp_path / "src"
         src.mkdir()

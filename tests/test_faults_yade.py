@@ -296,12 +296,13 @@ print("SCRIPT WENT ON", O.iter)
 
 def test_worker_behind_reported_once_with_numbers_nothing_dropped(tmp_path):
     """A worker far slower than the firings (2,000 triangles on 100 disks per step, every 2 iterations): YADE waits for it,
-    which is said once with the numbers, recorded in summary.json, and every step is written. (200 steps: the
+    which is said once with the numbers, recorded in summary.json, and every step is written. (600 steps: the
     waiting while the worker starts does not count, and more than 1 s must remain after it; with 100, a worker
-    at about 11 ms per step left about 1 s, at the edge.)"""
+    at about 11 ms per step left about 1 s, at the edge, and with 200 one at 5 ms per step (the compiled sampler
+    of 2026-12-25) did too.)"""
     out = tmp_path / "o"
     p = run_yade(script(tmp_path, engine_line(iterPeriod=2, count=2000, max_pending=2, vtu_count=10) + """
-O.run(400, True)
+O.run(1200, True)
 s = reftri.yade.close()
 print("STEPS", s["n_steps"], "WAITED", s["engine_wait_seconds"], s["engine_waits"])
 sh = s["engine_cpu_share"]
@@ -317,9 +318,9 @@ print("SHARE", sh["share"], sh["workers_cpu_seconds"], sh["yade_own_cpu_seconds"
     assert msg and int(msg.group(1)) > int(msg.group(2)), text[-3000:]
     assert "count=2000" in text  # what to change
     s = json.loads((out / "summary.json").read_text())
-    assert s["n_steps"] == 200 and s["engine_wait_seconds"] > 1.0 and s["engine_waits"] > 5
+    assert s["n_steps"] == 600 and s["engine_wait_seconds"] > 1.0 and s["engine_waits"] > 5
     assert "cannot keep up" in s["worker_behind"]
-    assert len(steps_in_pvd(out)) == 200
+    assert len(steps_in_pvd(out)) == 600
     assert workers == s["worker_cpu_seconds"] > 0 and 0 < own < s["yade_process_cpu_seconds"]
     assert share > 0.05 and abs(share * own - workers - s["engine_cpu_seconds"]
                                 - sum(s["engine_threads_cpu_seconds"].values())) < 1e-9
