@@ -151,6 +151,25 @@ def _boxes(coords: np.ndarray) -> List[_Box]:
     return out
 
 
+def _fine_grid(size: np.ndarray, n: np.ndarray, rmax: float, cap: int):
+    """The fine grid over n coarse cells of `size` (0 along a flat axis): m fine cells per coarse cell, of side
+    fs = size / m <= f (f = rmax, grown by 1.5 until the grid has at most `cap` cells or m is 1); the closing's
+    reach R = round(MATERIAL_REACH rmax / fs) fine cells, the margin M = R + 1 and the grid's shape
+    F = n m + 2 M (flat axes: m = 1, R = M = 0). Returns (m, fs, R, M, F)."""
+    flat_axis = ~(size > 1e-300)
+    f = float(rmax)
+    while True:
+        m = np.where(flat_axis, 1, np.maximum(1, np.ceil(size / f))).astype(np.int64)
+        fs = size / m
+        R = np.where(flat_axis, 0, np.maximum(1, np.round(MATERIAL_REACH * rmax / np.where(flat_axis, 1, fs))))
+        R = R.astype(np.int64)
+        M = R + np.where(flat_axis, 0, 1)
+        F = n * m + 2 * M
+        if float(np.prod(F.astype(float))) <= cap or np.all(m == 1):
+            return m, fs, R, M, F
+        f *= 1.5
+
+
 def material_volumes(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fine_cells: Optional[int] = None,
                      use_numba: Optional[bool] = None) -> np.ndarray:
     """Area (volume) of material in each cell of `grid` (aligned with `grid.weight`; see the module docstring).
@@ -180,17 +199,7 @@ def material_volumes(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fin
     size = np.asarray(grid.size, dtype=float)
     flat_axis = ~(size > 1e-300)
     for box in boxes:
-        f = float(rmax)
-        while True:
-            m = np.where(flat_axis, 1, np.maximum(1, np.ceil(size / f))).astype(np.int64)
-            fs = size / m
-            R = np.where(flat_axis, 0, np.maximum(1, np.round(MATERIAL_REACH * rmax / np.where(flat_axis, 1, fs))))
-            R = R.astype(np.int64)
-            M = R + np.where(flat_axis, 0, 1)
-            F = box.n * m + 2 * M
-            if float(np.prod(F.astype(float))) <= cap or np.all(m == 1):
-                break
-            f *= 1.5
+        m, fs, R, M, F = _fine_grid(size, box.n, rmax, cap)
         origin = grid.lo + box.c0 * size - M * fs
         if coords is None:
             q = p
@@ -209,13 +218,11 @@ def material_volumes(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fin
     return out
 
 
-def _closed_counts(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.ndarray:
-    """Closed fine cells per coarse cell (array of shape `cells`) of the fine grid F around points q.
-
-    Occupancy compiled where numba is (one pass over the points); the dilations are numpy's OR of shifted
-    bool arrays (3x faster here than a compiled running-window pass); the count subtracts the cells left
-    out (few: space outside the specimen) from full cells.
-    """
+def _left_out(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.ndarray:
+    """The fine cells the closing leaves out (not material), as a bool array over the coarse cells' fine
+    cells (shape cells * m), of the fine grid F around points q: the occupancy compiled where numba is (one
+    pass over the points), the dilations numpy's OR of shifted bool arrays (3x faster here than a compiled
+    running-window pass): the occupied cells dilated by R, then their complement dilated by R."""
     d = q.shape[1]
     with np.errstate(divide="ignore"):
         inv = np.where(fs > 1e-300, 1.0 / np.where(fs > 1e-300, fs, 1.0), 0.0)
@@ -242,7 +249,14 @@ def _closed_counts(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.nda
     for a in range(d):
         if R[a] > 0:
             Z = _dilate_numpy(Z, a, int(R[a]), True)
-    out = Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
+    return Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
+
+
+def _closed_counts(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.ndarray:
+    """Closed fine cells per coarse cell (array of shape `cells`) of the fine grid F around points q: the count
+    subtracts the cells the closing leaves out (`_left_out`; few: space outside the specimen) from full cells."""
+    d = q.shape[1]
+    out = _left_out(q, origin, fs, F, R, M, m, cells, kern)
     # the fine cells left out per coarse cell: none at all (a specimen filling its box) is the common case; else
     # sums over each coarse cell's fine cells, axis by axis (whatever their number; np.nonzero of a strided
     # view walks every fine cell and then every one left out: 10^6 particles, 4.5 M fine cells in 2D, none
@@ -314,33 +328,7 @@ class MaterialCells:
 def _closed_mask(q: np.ndarray, origin, fs, F, R, M, m, cells, kern) -> np.ndarray:
     """`_closed_counts`' material (the closed fine cells) as a bool array over the coarse cells' fine cells
     (shape cells * m): the same occupancy and closing, not counted."""
-    d = q.shape[1]
-    with np.errstate(divide="ignore"):
-        inv = np.where(fs > 1e-300, 1.0 / np.where(fs > 1e-300, fs, 1.0), 0.0)
-    F = np.asarray(F, dtype=np.int64)
-    if kern is not None:
-        dims = np.ones(3, dtype=np.int64)
-        dims[:d] = F
-        o3, i3 = np.zeros(3), np.zeros(3)
-        o3[:d], i3[:d] = origin, inv
-        flat = np.zeros(int(np.prod(dims)), dtype=np.uint8)
-        kern.occupancy(q, o3, i3, np.zeros(3, np.int64), dims, flat)
-        occ = flat.view(bool).reshape(tuple(F))
-    else:
-        k = np.floor((q - origin) * inv).astype(np.int64)
-        k = k[np.all((k >= 0) & (k < F), axis=1)]
-        occ = np.zeros(tuple(F), dtype=bool)
-        occ[tuple(k.T)] = True
-    D = occ
-    for a in range(d):
-        if R[a] > 0:
-            D = _dilate_numpy(D, a, int(R[a]), False)
-    Z = ~D
-    del D
-    for a in range(d):
-        if R[a] > 0:
-            Z = _dilate_numpy(Z, a, int(R[a]), True)
-    return ~Z[tuple(slice(M[a], M[a] + cells[a] * m[a]) for a in range(d))]
+    return ~_left_out(q, origin, fs, F, R, M, m, cells, kern)
 
 
 def material_moments(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fine_cells: Optional[int] = None,
@@ -364,17 +352,7 @@ def material_moments(grid: CellGrid, points: np.ndarray, rmax: float, *, max_fin
     size = np.asarray(grid.size, dtype=float)
     cells = np.asarray(grid.shape, dtype=np.int64)
     flat_axis = ~(size > 1e-300)
-    f = float(rmax)
-    while True:
-        m = np.where(flat_axis, 1, np.maximum(1, np.ceil(size / f))).astype(np.int64)
-        fs = size / m
-        R = np.where(flat_axis, 0, np.maximum(1, np.round(MATERIAL_REACH * rmax / np.where(flat_axis, 1, fs))))
-        R = R.astype(np.int64)
-        M = R + np.where(flat_axis, 0, 1)
-        F = cells * m + 2 * M
-        if float(np.prod(F.astype(float))) <= cap or np.all(m == 1):
-            break
-        f *= 1.5
+    m, fs, R, M, F = _fine_grid(size, cells, rmax, cap)
     origin = grid.lo - M * fs
     mat = _closed_mask(p, origin, fs, F, R, M, m, cells, kern)
     # per coarse cell, by sums over its fine cells (no index arrays: at 10^6 spheres the fine grid has ~16 M
